@@ -1,0 +1,3 @@
+//! One module per subcommand: its clap arguments and its `run`. Library code does the work.
+
+pub mod inspect;

@@ -1,0 +1,3 @@
+//! mcl-dlf: coarse-to-fine 3D LiDAR localization (MCL-DLF) as a library.
+pub mod cloud;
+pub mod geometry;
