@@ -1,3 +1,4 @@
 //! mcl-dlf: coarse-to-fine 3D LiDAR localization (MCL-DLF) as a library.
 pub mod cloud;
 pub mod geometry;
+pub mod net;

@@ -1,0 +1,39 @@
+//! Place-recognition networks and descriptors: MinkUNeXt (global descriptors and deep local features) and the
+//! classical Scan Context baseline, behind the [`descriptor::PlaceDescriptor`] trait.
+//!
+//! This layer turns a preprocessed [`crate::cloud::PointCloud`] into vectors; it knows nothing of maps or filters.
+
+pub mod descriptor;
+
+use std::path::PathBuf;
+use thiserror::Error;
+
+/// Errors from descriptor computation, weights and checkpoints.
+#[derive(Debug, Error)]
+pub enum NetError {
+    /// The cloud has no points (after preprocessing, if any).
+    #[error("empty point cloud: no points left to describe")]
+    EmptyCloud,
+    /// Too few points or voxels to run the model.
+    #[error("too few points: {got} (need at least {need})")]
+    TooFewPoints { got: usize, need: usize },
+    /// The input holds NaN or infinite coordinates.
+    #[error("{count} point(s) with NaN/Inf coordinates; drop them before describing")]
+    NonFinite { count: usize },
+    /// Weights or checkpoint do not fit the requested architecture.
+    #[error("weights do not match the architecture: {0}")]
+    ConfigMismatch(String),
+    /// A weights or checkpoint file is unreadable or malformed.
+    #[error("{path}: {reason}")]
+    BadWeights { path: PathBuf, reason: String },
+    /// An I/O failure on a named file.
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// An error inside the tensor library.
+    #[error("tensor error: {0}")]
+    Tensor(#[from] candle_core::Error),
+}
