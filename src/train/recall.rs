@@ -1,0 +1,143 @@
+//! Retrieval evaluation (PointNetVLAD protocol): for each query scan, rank the database (map drives) by
+//! descriptor distance; recall@1 = share of queries whose best match lies within `radius` metres of the query's
+//! true position, recall@1% = share with a true match among the top max(1, round(1 % of the database)).
+//! Queries with no database scan within `radius` cannot be answered and are skipped and counted.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+/// Result of a retrieval evaluation.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RecallReport {
+    /// Share of evaluated queries whose top-1 match is a true positive.
+    pub recall_at_1: f64,
+    /// Share of evaluated queries with a true positive among the top 1 % of the database.
+    pub recall_at_1pct: f64,
+    /// Number of evaluated queries.
+    pub queries: usize,
+    /// Queries skipped because no database scan lies within the radius.
+    pub skipped_no_positive: usize,
+    /// How many candidates "1 %" meant.
+    pub top_k_1pct: usize,
+}
+
+/// Evaluates recall with a caller-supplied ranking: `rank(query, k)` returns the indices of the `k` best
+/// database entries for that query, best first.
+pub fn recall_with_ranker(
+    db_xy: &[[f64; 2]],
+    query_xy: &[[f64; 2]],
+    radius: f64,
+    rank: impl Fn(usize, usize) -> Vec<usize> + Sync,
+) -> RecallReport {
+    let k = ((db_xy.len() as f64 / 100.0).round() as usize).max(1);
+    if db_xy.is_empty() {
+        return RecallReport {
+            recall_at_1: 0.0,
+            recall_at_1pct: 0.0,
+            queries: 0,
+            skipped_no_positive: query_xy.len(),
+            top_k_1pct: k,
+        };
+    }
+    let tree: ImmutableKdTree<f64, 2> =
+        ImmutableKdTree::new_from_slice(db_xy).expect("non-empty database");
+    let r2 = radius * radius;
+    let results: Vec<Option<(bool, bool)>> = query_xy
+        .par_iter()
+        .enumerate()
+        .map(|(qi, q)| {
+            let nearest = tree
+                .query(q)
+                .nearest_one::<SquaredEuclidean<f64>>()
+                .execute();
+            if nearest.distance >= r2 {
+                return None;
+            }
+            let ranked = rank(qi, k);
+            let is_true = |j: usize| {
+                let p = db_xy[j];
+                (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) < r2
+            };
+            let top1 = ranked.first().is_some_and(|&j| is_true(j));
+            let topk = ranked.iter().take(k).any(|&j| is_true(j));
+            Some((top1, topk))
+        })
+        .collect();
+    let evaluated: Vec<(bool, bool)> = results.iter().flatten().copied().collect();
+    let n = evaluated.len();
+    let frac = |f: fn(&(bool, bool)) -> bool| {
+        if n == 0 {
+            0.0
+        } else {
+            evaluated.iter().filter(|e| f(e)).count() as f64 / n as f64
+        }
+    };
+    RecallReport {
+        recall_at_1: frac(|e| e.0),
+        recall_at_1pct: frac(|e| e.1),
+        queries: n,
+        skipped_no_positive: query_xy.len() - n,
+        top_k_1pct: k,
+    }
+}
+
+/// The `k` rows of `db` (row-major, `dim` columns) nearest to `query` in Euclidean distance, best first.
+pub fn nearest_rows(db: &[f32], dim: usize, query: &[f32], k: usize) -> Vec<usize> {
+    let mut d: Vec<(f32, usize)> = db
+        .chunks_exact(dim)
+        .enumerate()
+        .map(|(i, row)| {
+            (
+                row.iter()
+                    .zip(query)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum::<f32>(),
+                i,
+            )
+        })
+        .collect();
+    let k = k.min(d.len());
+    if k == 0 {
+        return vec![];
+    }
+    d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+    d.truncate(k);
+    d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    d.into_iter().map(|e| e.1).collect()
+}
+
+/// Recall with Euclidean descriptor distance; `db` and `queries` are row-major matrices with `dim` columns.
+pub fn recall_euclidean(
+    db: &[f32],
+    db_xy: &[[f64; 2]],
+    queries: &[f32],
+    query_xy: &[[f64; 2]],
+    dim: usize,
+    radius: f64,
+) -> RecallReport {
+    recall_with_ranker(db_xy, query_xy, radius, |qi, k| {
+        nearest_rows(db, dim, &queries[qi * dim..(qi + 1) * dim], k)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recall_by_hand() {
+        // Database: 4 places on a line; descriptors = position, except place 3 whose descriptor looks like place 0.
+        let db_xy = [[0.0, 0.0], [50.0, 0.0], [100.0, 0.0], [150.0, 0.0]];
+        let db = [0.0f32, 50.0, 100.0, 1.0];
+        // Queries near places 0, 1, 3 and one with no place within 10 m.
+        let q_xy = [[1.0, 0.0], [52.0, 0.0], [151.0, 0.0], [300.0, 0.0]];
+        let q = [0.5f32, 49.0, 150.0, 300.0];
+        let r = recall_euclidean(&db, &db_xy, &q, &q_xy, 1, 10.0);
+        assert_eq!(r.queries, 3);
+        assert_eq!(r.skipped_no_positive, 1);
+        assert_eq!(r.top_k_1pct, 1);
+        // Query at 151 m has descriptor 150 → nearest db descriptor 100 (place 2): wrong.
+        assert!((r.recall_at_1 - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(nearest_rows(&db, 1, &[0.9], 2), vec![3, 0]);
+    }
+}
