@@ -1,5 +1,6 @@
 //! mcl-dlf: coarse-to-fine 3D LiDAR localization (MCL-DLF) as a library.
 pub mod cloud;
 pub mod geometry;
+pub mod mcl;
 pub mod net;
 pub mod train;

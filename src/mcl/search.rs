@@ -1,0 +1,160 @@
+//! Nearest map descriptors by blocked GEMM: squared distances ‖q − d‖² = ‖q‖² + ‖d‖² − 2 q·d over the whole
+//! descriptor matrix at once (row norms precomputed), instead of a k-d tree, which is useless in 128–512 dimensions.
+
+/// A row-major descriptor matrix with precomputed squared row norms.
+#[derive(Debug, Clone)]
+pub struct DescriptorMatrix {
+    data: Vec<f32>,
+    dim: usize,
+    sq_norms: Vec<f32>,
+}
+
+/// `dst (m×n) = a (m×k) · bᵀ` with `b` given row-major as `n×k`, computed by the `gemm` crate on both cores.
+pub fn matmul_abt(a: &[f32], b: &[f32], m: usize, n: usize, k: usize, dst: &mut [f32]) {
+    assert!(
+        a.len() >= m * k && b.len() >= n * k && dst.len() >= m * n,
+        "matmul_abt: buffer too small"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        dst[..m * n].fill(0.0);
+        return;
+    }
+    // SAFETY: the asserts above bound every index gemm touches: dst is m×n row-major (row stride n, column
+    // stride 1), a is m×k row-major, and bᵀ is read as k×n with row stride 1 and column stride k.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            k as isize,
+            1,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(0),
+        );
+    }
+}
+
+impl DescriptorMatrix {
+    /// Wraps `rows × dim` row-major descriptors.
+    pub fn new(data: Vec<f32>, dim: usize) -> Self {
+        assert!(
+            dim > 0 && data.len().is_multiple_of(dim),
+            "descriptor matrix is not rows × dim"
+        );
+        let sq_norms = data
+            .chunks_exact(dim)
+            .map(|r| r.iter().map(|v| v * v).sum())
+            .collect();
+        Self {
+            data,
+            dim,
+            sq_norms,
+        }
+    }
+
+    /// Number of descriptors.
+    pub fn rows(&self) -> usize {
+        self.sq_norms.len()
+    }
+
+    /// Descriptor length.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// One descriptor.
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.data[i * self.dim..(i + 1) * self.dim]
+    }
+
+    /// The raw row-major data.
+    pub fn as_slice(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// Squared distances from each of `queries` (row-major, `q × dim`) to every row: `q × rows`, row-major.
+    pub fn squared_distances(&self, queries: &[f32]) -> Vec<f32> {
+        let q = queries.len() / self.dim;
+        let n = self.rows();
+        let mut dots = vec![0.0f32; q * n];
+        matmul_abt(queries, &self.data, q, n, self.dim, &mut dots);
+        for (qi, qrow) in queries.chunks_exact(self.dim).enumerate() {
+            let qn: f32 = qrow.iter().map(|v| v * v).sum();
+            for (j, d) in dots[qi * n..(qi + 1) * n].iter_mut().enumerate() {
+                *d = (qn + self.sq_norms[j] - 2.0 * *d).max(0.0);
+            }
+        }
+        dots
+    }
+
+    /// Indices and Euclidean distances of the `b` rows nearest to `query`, nearest first (ties by index).
+    pub fn nearest(&self, query: &[f32], b: usize) -> Vec<(usize, f32)> {
+        let d2 = self.squared_distances(query);
+        let mut idx: Vec<(f32, usize)> = d2.into_iter().enumerate().map(|(i, d)| (d, i)).collect();
+        let b = b.min(idx.len());
+        if b == 0 {
+            return vec![];
+        }
+        idx.select_nth_unstable_by(b - 1, |x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+        idx.truncate(b);
+        idx.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+        idx.into_iter().map(|(d, i)| (i, d.sqrt())).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gemm_distances_match_direct_computation() {
+        let dim = 37;
+        let rows = 300;
+        let data: Vec<f32> = (0..rows * dim)
+            .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
+            .collect();
+        let m = DescriptorMatrix::new(data.clone(), dim);
+        let q: Vec<f32> = (0..dim).map(|i| (i as f32 * 0.37).sin()).collect();
+        let d2 = m.squared_distances(&q);
+        for j in 0..rows {
+            let direct: f32 = data[j * dim..(j + 1) * dim]
+                .iter()
+                .zip(&q)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum();
+            assert!(
+                (d2[j] - direct).abs() < 1e-3 * (1.0 + direct),
+                "{j}: {} vs {direct}",
+                d2[j]
+            );
+        }
+        let near = m.nearest(&q, 5);
+        let mut brute: Vec<(f32, usize)> = d2
+            .iter()
+            .copied()
+            .enumerate()
+            .map(|(i, d)| (d, i))
+            .collect();
+        brute.sort_by(|a, b| a.0.total_cmp(&b.0));
+        assert_eq!(
+            near.iter().map(|n| n.0).collect::<Vec<_>>(),
+            brute[..5].iter().map(|b| b.1).collect::<Vec<_>>()
+        );
+        assert_eq!(m.nearest(m.row(42), 1)[0].0, 42);
+    }
+}
