@@ -14,9 +14,9 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
 use resample::Resampling;
 use search::DescriptorMatrix;
-use std::collections::HashMap;
 use thiserror::Error;
 
 /// Errors of the particle filter.
@@ -411,39 +411,51 @@ impl ParticleFilter {
             noise.rotation_frac * delta.dyaw.abs() + noise.rotation_deg_per_m.to_radians() * dist;
         let nt = Normal::new(0.0, sd_t.max(0.0)).expect("finite sigma");
         let nr = Normal::new(0.0, sd_r.max(0.0)).expect("finite sigma");
-        for p in &mut self.particles {
-            let (dx, dy, dyaw) = if sd_t > 0.0 || sd_r > 0.0 {
-                (
-                    delta.dx + nt.sample(&mut self.rng),
-                    delta.dy + nt.sample(&mut self.rng),
-                    delta.dyaw + nr.sample(&mut self.rng),
-                )
-            } else {
-                (delta.dx, delta.dy, delta.dyaw)
-            };
-            let (c, s) = (p.theta.cos(), p.theta.sin());
-            p.x += c * dx - s * dy;
-            p.y += s * dx + c * dy;
-            p.theta = crate::geometry::wrap_angle(p.theta + dyaw);
-            match self.params.snap {
-                SnapMode::Associate => p.node = self.nodes.nearest_node([p.x, p.y]).0 as u32,
-                SnapMode::Nearest => {
-                    let (n, _) = self.nodes.nearest_node([p.x, p.y]);
-                    [p.x, p.y] = self.nodes.xy[n];
-                    p.node = n as u32;
+        // Noise is drawn sequentially (one seeded stream), the geometry and node lookups run in parallel.
+        let noisy = sd_t > 0.0 || sd_r > 0.0;
+        let increments: Vec<(f64, f64, f64)> = (0..self.particles.len())
+            .map(|_| {
+                if noisy {
+                    let (a, b, c) = (
+                        nt.sample(&mut self.rng),
+                        nt.sample(&mut self.rng),
+                        nr.sample(&mut self.rng),
+                    );
+                    (delta.dx + a, delta.dy + b, delta.dyaw + c)
+                } else {
+                    (delta.dx, delta.dy, delta.dyaw)
                 }
-                SnapMode::ReferenceNextNode => {
-                    let near = self.nodes.nearest_nodes([p.x, p.y], 2);
-                    let n = if near[0] as u32 == p.node && near.len() > 1 {
-                        near[1]
-                    } else {
-                        near[0]
-                    };
-                    [p.x, p.y] = self.nodes.xy[n];
-                    p.node = n as u32;
+            })
+            .collect();
+        let nodes = &self.nodes;
+        let snap = self.params.snap;
+        self.particles
+            .par_iter_mut()
+            .zip(increments.par_iter())
+            .for_each(|(p, &(dx, dy, dyaw))| {
+                let (c, s) = (p.theta.cos(), p.theta.sin());
+                p.x += c * dx - s * dy;
+                p.y += s * dx + c * dy;
+                p.theta = crate::geometry::wrap_angle(p.theta + dyaw);
+                match snap {
+                    SnapMode::Associate => p.node = nodes.nearest_node([p.x, p.y]).0 as u32,
+                    SnapMode::Nearest => {
+                        let (n, _) = nodes.nearest_node([p.x, p.y]);
+                        [p.x, p.y] = nodes.xy[n];
+                        p.node = n as u32;
+                    }
+                    SnapMode::ReferenceNextNode => {
+                        let near = nodes.nearest_nodes([p.x, p.y], 2);
+                        let n = if near[0] as u32 == p.node && near.len() > 1 {
+                            near[1]
+                        } else {
+                            near[0]
+                        };
+                        [p.x, p.y] = nodes.xy[n];
+                        p.node = n as u32;
+                    }
                 }
-            }
-        }
+            });
         Ok(())
     }
 
@@ -504,39 +516,40 @@ impl ParticleFilter {
         let node_to_cand: Option<Vec<f32>> = match self.params.observation {
             ObservationModel::Relative => None,
             ObservationModel::Reference => {
-                // ‖D_n − D_j‖ for every distinct node n and candidate j in one GEMM.
-                let b = cand.len();
+                // ‖D_n − D_j‖ for every node n and candidate j in one GEMM against the map matrix itself
+                // (B × M, no copy of the map's descriptors), then gathered per distinct node.
                 let dim = dm.dim();
-                let mut rows = Vec::with_capacity(distinct.len() * dim);
-                for &n in &distinct {
-                    rows.extend_from_slice(dm.row(n as usize));
-                }
-                let mut cands = Vec::with_capacity(b * dim);
+                let mut cands = Vec::with_capacity(cand.len() * dim);
                 for &(j, _) in &cand {
                     cands.extend_from_slice(dm.row(j));
                 }
-                let cm = DescriptorMatrix::new(cands, dim);
-                Some(
-                    cm.squared_distances(&rows)
-                        .into_iter()
-                        .map(f32::sqrt)
-                        .collect(),
-                )
+                let m = dm.rows();
+                let all = dm.squared_distances(&cands);
+                let b = cand.len();
+                let mut out = Vec::with_capacity(distinct.len() * b);
+                for &n in &distinct {
+                    out.extend((0..b).map(|j| all[j * m + n as usize].sqrt()));
+                }
+                Some(out)
             }
         };
         let b = cand.len();
-        let lik: HashMap<u32, f64> = distinct
-            .iter()
+        let mut lik = vec![0.0f64; self.nodes.len()];
+        let values: Vec<f64> = distinct
+            .par_iter()
             .enumerate()
             .map(|(k, &n)| {
                 let d = node_to_cand.as_ref().map(|v| &v[k * b..(k + 1) * b]);
-                (n, self.node_likelihood(n as usize, &cand, d))
+                self.node_likelihood(n as usize, &cand, d)
             })
             .collect();
+        for (&n, v) in distinct.iter().zip(values) {
+            lik[n as usize] = v;
+        }
         let max_dist = self.params.max_node_distance;
         let mut total = 0.0;
         for p in &mut self.particles {
-            let mut l = lik[&p.node];
+            let mut l = lik[p.node as usize];
             if self.params.snap == SnapMode::Associate {
                 let [nx, ny] = self.nodes.xy[p.node as usize];
                 if (p.x - nx).hypot(p.y - ny) > max_dist {
