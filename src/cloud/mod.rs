@@ -4,7 +4,14 @@
 //! one tested path. Nothing here knows about networks, maps or localization.
 
 pub mod filters;
+pub mod format;
+pub mod kitti;
 pub mod nclt;
+pub mod normals;
+pub mod pcd;
+pub mod ply;
+
+pub use format::{CloudFormat, ReadReport, read_cloud, write_cloud};
 
 use nalgebra::{Isometry3, Point3};
 use std::path::{Path, PathBuf};
@@ -26,6 +33,9 @@ pub enum CloudError {
     /// The format could not be chosen from the extension.
     #[error("{path}: unknown point-cloud format (extension {ext:?}); pass an explicit format")]
     UnknownFormat { path: PathBuf, ext: String },
+    /// The file has no bytes at all.
+    #[error("{path}: empty file (0 bytes)")]
+    Empty { path: PathBuf },
     /// A value cannot be represented in the target format.
     #[error("{path}: cannot write: {reason}")]
     Unrepresentable { path: PathBuf, reason: String },

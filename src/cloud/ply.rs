@@ -1,0 +1,228 @@
+//! PLY point files through the `ply-rs-bw` crate: the `vertex` element's x, y, z (any scalar type), an
+//! intensity-like property (`intensity`, `scalar_intensity` as CloudCompare writes it, `reflectance`,
+//! `scalar_Intensity`) and a ring-like property (`ring`, `laser_id`) are read; other elements (faces) are ignored.
+//! Files are written binary little-endian (or ASCII) as float x, y, z [float intensity] [ushort ring].
+//!
+//! Only the container lives here: non-finite points are passed through (counted and dropped in `format.rs`).
+
+use super::{CloudError, PointCloud};
+use nalgebra::Point3;
+use ply_rs_bw::parser::Parser;
+use ply_rs_bw::ply::{
+    Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyAccess,
+    PropertyAccessResult, PropertyDef, PropertyType, ScalarType,
+};
+use ply_rs_bw::writer::Writer;
+use std::path::Path;
+
+/// Property names accepted as intensity (compared case-insensitively).
+pub const PLY_INTENSITY: [&str; 4] = ["intensity", "scalar_intensity", "reflectance", "i"];
+/// Property names accepted as the laser ring.
+pub const PLY_RING: [&str; 3] = ["ring", "laser_id", "scalar_ring"];
+
+/// One parsed vertex; NaN marks a value the file did not have.
+#[derive(Debug, Clone, Copy)]
+struct Vertex {
+    xyz: [f64; 3],
+    intensity: Option<f64>,
+    ring: Option<f64>,
+}
+
+impl PropertyAccess for Vertex {
+    fn new() -> Self {
+        Vertex {
+            xyz: [f64::NAN; 3],
+            intensity: None,
+            ring: None,
+        }
+    }
+
+    fn set_property(&mut self, name: &str, property: Property) -> PropertyAccessResult {
+        let v = match property {
+            Property::Char(v) => v as f64,
+            Property::UChar(v) => v as f64,
+            Property::Short(v) => v as f64,
+            Property::UShort(v) => v as f64,
+            Property::Int(v) => v as f64,
+            Property::UInt(v) => v as f64,
+            Property::Float(v) => v as f64,
+            Property::Double(v) => v,
+            _ => return PropertyAccessResult::Ignored,
+        };
+        let is = |names: &[&str]| names.iter().any(|n| n.eq_ignore_ascii_case(name));
+        match name {
+            "x" => self.xyz[0] = v,
+            "y" => self.xyz[1] = v,
+            "z" => self.xyz[2] = v,
+            _ if is(&PLY_INTENSITY) => self.intensity = Some(v),
+            _ if is(&PLY_RING) => self.ring = Some(v),
+            _ => return PropertyAccessResult::Ignored,
+        }
+        PropertyAccessResult::Set
+    }
+}
+
+/// Decodes PLY bytes (`path` is only used in errors).
+pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
+    if bytes.is_empty() {
+        return Err(CloudError::malformed(path, "empty file, not a PLY"));
+    }
+    let mut src = bytes;
+    let ply = Parser::<Vertex>::new()
+        .read_ply(&mut src)
+        .map_err(|e| CloudError::malformed(path, format!("PLY: {e}")))?;
+    let Some(def) = ply.header.elements.get("vertex") else {
+        return Err(CloudError::malformed(path, "PLY has no 'vertex' element"));
+    };
+    for axis in ["x", "y", "z"] {
+        if !def.properties.contains_key(axis) {
+            return Err(CloudError::malformed(
+                path,
+                format!("PLY vertex element has no '{axis}' property"),
+            ));
+        }
+    }
+    let find = |names: &[&str]| {
+        def.properties
+            .keys()
+            .any(|k| names.iter().any(|n| n.eq_ignore_ascii_case(k)))
+    };
+    let (has_i, has_r) = (find(&PLY_INTENSITY), find(&PLY_RING));
+    let empty = Vec::new();
+    let verts = ply.payload.get("vertex").unwrap_or(&empty);
+    Ok(PointCloud {
+        points: verts
+            .iter()
+            .map(|v| Point3::new(v.xyz[0] as f32, v.xyz[1] as f32, v.xyz[2] as f32))
+            .collect(),
+        intensity: has_i.then(|| {
+            verts
+                .iter()
+                .map(|v| v.intensity.unwrap_or(0.0) as f32)
+                .collect()
+        }),
+        ring: has_r.then(|| {
+            verts
+                .iter()
+                .map(|v| v.ring.unwrap_or(0.0).clamp(0.0, u16::MAX as f64) as u16)
+                .collect()
+        }),
+    })
+}
+
+/// Reads a PLY file.
+pub fn read_ply(path: &Path) -> Result<PointCloud, CloudError> {
+    let bytes = std::fs::read(path).map_err(|e| CloudError::io(path, e))?;
+    decode_ply(&bytes, path)
+}
+
+/// Encodes a cloud as PLY bytes, binary little-endian unless `ascii`.
+pub fn encode_ply(cloud: &PointCloud, ascii: bool, path: &Path) -> Result<Vec<u8>, CloudError> {
+    if !cloud.is_consistent() {
+        return Err(CloudError::Unrepresentable {
+            path: path.to_path_buf(),
+            reason: "attribute lengths differ from the point count".into(),
+        });
+    }
+    let mut ply = Ply::<DefaultElement>::new();
+    ply.header.encoding = if ascii {
+        Encoding::Ascii
+    } else {
+        Encoding::BinaryLittleEndian
+    };
+    let mut def = ElementDef::new("vertex".to_string());
+    let float = || PropertyType::Scalar(ScalarType::Float);
+    for n in ["x", "y", "z"] {
+        def.properties.add(PropertyDef::new(n.to_string(), float()));
+    }
+    if cloud.intensity.is_some() {
+        def.properties
+            .add(PropertyDef::new("intensity".to_string(), float()));
+    }
+    if cloud.ring.is_some() {
+        def.properties.add(PropertyDef::new(
+            "ring".to_string(),
+            PropertyType::Scalar(ScalarType::UShort),
+        ));
+    }
+    ply.header.elements.add(def);
+    let verts = cloud
+        .points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut e = DefaultElement::new();
+            e.insert("x".into(), Property::Float(p.x));
+            e.insert("y".into(), Property::Float(p.y));
+            e.insert("z".into(), Property::Float(p.z));
+            if let Some(v) = &cloud.intensity {
+                e.insert("intensity".into(), Property::Float(v[i]));
+            }
+            if let Some(v) = &cloud.ring {
+                e.insert("ring".into(), Property::UShort(v[i]));
+            }
+            e
+        })
+        .collect();
+    ply.payload.insert("vertex".into(), verts);
+    let mut out = Vec::new();
+    Writer::new()
+        .write_ply(&mut out, &mut ply)
+        .map_err(|e| CloudError::Unrepresentable {
+            path: path.to_path_buf(),
+            reason: format!("PLY writer: {e}"),
+        })?;
+    Ok(out)
+}
+
+/// Writes a PLY file (binary little-endian unless `ascii`).
+pub fn write_ply(path: &Path, cloud: &PointCloud, ascii: bool) -> Result<(), CloudError> {
+    let bytes = encode_ply(cloud, ascii, path)?;
+    std::fs::write(path, bytes).map_err(|e| CloudError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_binary_exact_and_ascii_close() {
+        let c = PointCloud {
+            points: vec![Point3::new(1.5, -2.25, 0.1), Point3::new(-80.0, 3.3, -1.7)],
+            intensity: Some(vec![0.25, 17.0]),
+            ring: Some(vec![0, 31]),
+        };
+        let p = Path::new("t.ply");
+        let back = decode_ply(&encode_ply(&c, false, p).unwrap(), p).unwrap();
+        assert_eq!(back, c);
+        let back = decode_ply(&encode_ply(&c, true, p).unwrap(), p).unwrap();
+        assert_eq!(back.ring, c.ring);
+        for (a, b) in back.points.iter().zip(&c.points) {
+            assert!((a - b).norm() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn double_coordinates_faces_and_bad_files() {
+        let text = "ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n\
+                    property double z\nproperty uchar scalar_Intensity\nelement face 1\n\
+                    property list uchar int vertex_indices\nend_header\n1 2 3 9\n4 5 6 10\n2 0 1\n";
+        let c = decode_ply(text.as_bytes(), Path::new("d.ply")).unwrap();
+        assert_eq!(c.points[1], Point3::new(4.0, 5.0, 6.0));
+        assert_eq!(c.intensity, Some(vec![9.0, 10.0]));
+        assert!(c.ring.is_none());
+        let noz = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+                   end_header\n1 2\n";
+        let e = decode_ply(noz.as_bytes(), Path::new("/q/noz.ply")).unwrap_err();
+        assert!(e.to_string().contains("/q/noz.ply") && e.to_string().contains("'z'"));
+        assert!(decode_ply(b"", Path::new("e.ply")).is_err());
+        assert!(decode_ply(b"ply\nformat nonsense\n", Path::new("g.ply")).is_err());
+        let bin = encode_ply(
+            &PointCloud::from_points(vec![Point3::new(1.0, 2.0, 3.0); 4]),
+            false,
+            Path::new("t.ply"),
+        )
+        .unwrap();
+        assert!(decode_ply(&bin[..bin.len() - 3], Path::new("t.ply")).is_err());
+    }
+}
