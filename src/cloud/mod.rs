@@ -10,6 +10,7 @@ pub mod nclt;
 pub mod normals;
 pub mod pcd;
 pub mod ply;
+pub mod stats;
 
 pub use format::{CloudFormat, ReadReport, read_cloud, write_cloud};
 
