@@ -125,8 +125,9 @@ fn nclt_dataloader_reads_our_session() {
     );
     let v: serde_json::Value = serde_json::from_str(stdout.trim().lines().last().unwrap()).unwrap();
     assert_eq!(v["scans"], 3);
+    // 2.5 mm quantisation plus nclt-dataloader's float32 decoding.
     assert!(
-        v["max_point_error_m"].as_f64().unwrap() <= 0.0025 + 1e-5,
+        v["max_point_error_m"].as_f64().unwrap() <= 0.0025 + 3e-5,
         "{v}"
     );
     eprintln!("nclt-dataloader agreement: {v}");
