@@ -1,20 +1,68 @@
 //! Pure point-cloud filters: range crop, voxel-grid downsampling, RANSAC ground-plane removal and the two
 //! normalisations of docs/minkunext.md §4.2. Each takes a cloud and returns a new one; none does I/O.
+//! Rayon is used where it pays (the crop mask, voxel keys, RANSAC hypothesis scoring); results do not depend on the
+//! thread count.
 
 use super::PointCloud;
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// Below this many points the filters run sequentially (thread start-up would cost more than it saves).
+const PAR_MIN_POINTS: usize = 16_384;
+
+/// A fast multiplicative hasher for integer voxel keys (SipHash dominated the voxel filter's time).
+#[derive(Default, Clone, Copy)]
+struct VoxelKeyHasher(u64);
+
+impl Hasher for VoxelKeyHasher {
+    fn finish(&self) -> u64 {
+        // Final avalanche so that nearby voxels spread over the table.
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7cc1_b727_220a_95);
+    }
+
+    fn write_i64(&mut self, x: i64) {
+        self.write_u64(x as u64);
+    }
+}
+
+type VoxelMap = HashMap<(i64, i64, i64), usize, BuildHasherDefault<VoxelKeyHasher>>;
 
 /// Keeps points whose distance from the origin lies in `[min_range, max_range)` (the reference crops with a strict
 /// `< 50 m`).
 pub fn crop_range(cloud: &PointCloud, min_range: f32, max_range: f32) -> PointCloud {
     let (lo2, hi2) = (min_range * min_range, max_range * max_range);
-    cloud.filter(|_, p| {
+    let keep = |p: &Point3<f32>| {
         let r2 = p.coords.norm_squared();
         r2 >= lo2 && r2 < hi2
-    })
+    };
+    if cloud.len() < PAR_MIN_POINTS {
+        return cloud.filter(|_, p| keep(p));
+    }
+    let idx: Vec<usize> = cloud
+        .points
+        .par_iter()
+        .enumerate()
+        .filter(|(_, p)| keep(p))
+        .map(|(i, _)| i)
+        .collect();
+    cloud.select(&idx)
 }
 
 /// Voxel-grid downsampling with Open3D's semantics: grid origin = min bound − voxel/2, one output point per
@@ -27,11 +75,18 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f32) -> PointCloud {
     };
     let inv = 1.0 / voxel as f64;
     let origin = lo.coords.cast::<f64>() - Vector3::repeat(voxel as f64 * 0.5);
-    let mut slot: HashMap<(i64, i64, i64), usize> = HashMap::with_capacity(cloud.len() / 2);
-    let mut sums: Vec<(Vector3<f64>, f64, u32, usize)> = Vec::new();
-    for (i, p) in cloud.points.iter().enumerate() {
+    let key_of = |p: &Point3<f32>| {
         let q = (p.coords.cast::<f64>() - origin) * inv;
-        let key = (q.x.floor() as i64, q.y.floor() as i64, q.z.floor() as i64);
+        (q.x.floor() as i64, q.y.floor() as i64, q.z.floor() as i64)
+    };
+    let keys: Vec<(i64, i64, i64)> = if cloud.len() < PAR_MIN_POINTS {
+        cloud.points.iter().map(key_of).collect()
+    } else {
+        cloud.points.par_iter().map(key_of).collect()
+    };
+    let mut slot = VoxelMap::with_capacity_and_hasher(cloud.len() / 4, Default::default());
+    let mut sums: Vec<(Vector3<f64>, f64, u32, usize)> = Vec::new();
+    for (i, (p, &key)) in cloud.points.iter().zip(&keys).enumerate() {
         let s = *slot.entry(key).or_insert_with(|| {
             sums.push((Vector3::zeros(), 0.0, 0, i));
             sums.len() - 1
@@ -103,18 +158,23 @@ pub fn fit_plane_ransac(cloud: &PointCloud, params: &PlaneRansacParams) -> Optio
         .map(|p| p.coords.cast::<f64>())
         .collect();
     let thr = params.distance_threshold as f64;
+    // Hypotheses are drawn sequentially from the seeded generator, then scored in parallel and reduced in a fixed
+    // order, so the result is the same as a sequential loop whatever the thread count.
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
-    let mut best: Option<(usize, f64, Vector3<f64>, f64)> = None;
-    for _ in 0..params.iterations {
-        let (a, b, c) = (
-            rng.random_range(0..n),
-            rng.random_range(0..n),
-            rng.random_range(0..n),
-        );
+    let samples: Vec<(usize, usize, usize)> = (0..params.iterations)
+        .map(|_| {
+            (
+                rng.random_range(0..n),
+                rng.random_range(0..n),
+                rng.random_range(0..n),
+            )
+        })
+        .collect();
+    let score = |&(a, b, c): &(usize, usize, usize)| -> Option<(usize, f64, Vector3<f64>, f64)> {
         let normal = (pts[b] - pts[a]).cross(&(pts[c] - pts[a]));
         let len = normal.norm();
         if len < 1e-9 {
-            continue;
+            return None;
         }
         let normal = normal / len;
         let d = -normal.dot(&pts[a]);
@@ -131,16 +191,27 @@ pub fn fit_plane_ransac(cloud: &PointCloud, params: &PlaneRansacParams) -> Optio
         } else {
             f64::INFINITY
         };
+        Some((count, mean_err, normal, d))
+    };
+    let scored: Vec<Option<(usize, f64, Vector3<f64>, f64)>> =
+        if n * params.iterations < PAR_MIN_POINTS * 4 {
+            samples.iter().map(score).collect()
+        } else {
+            samples.par_iter().map(score).collect()
+        };
+    let mut best: Option<(usize, f64, Vector3<f64>, f64)> = None;
+    for cand in scored.into_iter().flatten() {
         let better = match best {
             None => true,
-            Some((bc, be, _, _)) => count > bc || (count == bc && mean_err < be),
+            Some((bc, be, _, _)) => cand.0 > bc || (cand.0 == bc && cand.1 < be),
         };
         if better {
-            best = Some((count, mean_err, normal, d));
+            best = Some(cand);
         }
     }
     let (_, _, normal, d) = best?;
     let inliers = (0..n)
+        .into_par_iter()
         .filter(|&i| (normal.dot(&pts[i]) + d).abs() < thr)
         .collect();
     Some(PlaneFit { normal, d, inliers })
@@ -284,5 +355,80 @@ mod tests {
         );
         let f = normalize_fixed_scale(&c, 50.0);
         assert!((f.points[1].x - 0.06).abs() < 1e-7);
+    }
+
+    fn random_cloud(n: usize, seed: u64) -> PointCloud {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut pts: Vec<Point3<f32>> = (0..n / 2)
+            .map(|_| {
+                Point3::new(
+                    rng.random_range(-40.0..40.0),
+                    rng.random_range(-40.0..40.0),
+                    rng.random_range(-1.75..-1.65),
+                )
+            })
+            .collect();
+        pts.extend((0..n - n / 2).map(|_| {
+            Point3::new(
+                rng.random_range(-60.0..60.0),
+                rng.random_range(-60.0..60.0),
+                rng.random_range(-1.0..8.0),
+            )
+        }));
+        PointCloud::from_points(pts)
+    }
+
+    #[test]
+    fn parallel_paths_match_sequential_references() {
+        let c = random_cloud(60_000, 3);
+        // Crop against a plain sequential filter.
+        let want = c.filter(|_, p| {
+            let r = p.coords.norm_squared();
+            (4.0..2500.0).contains(&r)
+        });
+        assert_eq!(crop_range(&c, 2.0, 50.0), want);
+        // Voxel against a std-HashMap reference.
+        let v = voxel_downsample(&c, 0.5);
+        let (lo, _) = c.bounds().unwrap();
+        let mut groups: HashMap<(i64, i64, i64), (Vector3<f64>, u32)> = HashMap::new();
+        for p in &c.points {
+            let q =
+                (p.coords.cast::<f64>() - lo.coords.cast::<f64>() + Vector3::repeat(0.25)) * 2.0;
+            let e = groups
+                .entry((q.x.floor() as i64, q.y.floor() as i64, q.z.floor() as i64))
+                .or_insert((Vector3::zeros(), 0));
+            e.0 += p.coords.cast::<f64>();
+            e.1 += 1;
+        }
+        assert_eq!(v.len(), groups.len());
+        let mut a: Vec<[i64; 3]> = v
+            .points
+            .iter()
+            .map(|p| [(p.x * 1e4) as i64, (p.y * 1e4) as i64, (p.z * 1e4) as i64])
+            .collect();
+        let mut b: Vec<[i64; 3]> = groups
+            .values()
+            .map(|(s, n)| {
+                let m = (s / *n as f64).cast::<f32>();
+                [(m.x * 1e4) as i64, (m.y * 1e4) as i64, (m.z * 1e4) as i64]
+            })
+            .collect();
+        a.sort();
+        b.sort();
+        assert_eq!(a, b);
+        // RANSAC: the same plane with one thread and with many.
+        let params = PlaneRansacParams {
+            distance_threshold: 0.1,
+            iterations: 300,
+            seed: 11,
+        };
+        let many = fit_plane_ransac(&c, &params).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let one = pool.install(|| fit_plane_ransac(&c, &params)).unwrap();
+        assert_eq!(many, one);
+        assert!(many.normal.z.abs() > 0.99 && many.inliers.len() >= 30_000);
     }
 }
