@@ -34,13 +34,16 @@ impl Hasher for VoxelKeyHasher {
     }
 
     fn write_u64(&mut self, x: u64) {
-        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7cc1_b727_220a_95);
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x517c_c1b7_2722_0a95);
     }
 
     fn write_i64(&mut self, x: i64) {
         self.write_u64(x as u64);
     }
 }
+
+/// A scored plane hypothesis: inlier count, mean inlier distance, unit normal, offset.
+type Hypothesis = (usize, f64, Vector3<f64>, f64);
 
 type VoxelMap = HashMap<(i64, i64, i64), usize, BuildHasherDefault<VoxelKeyHasher>>;
 
@@ -170,7 +173,7 @@ pub fn fit_plane_ransac(cloud: &PointCloud, params: &PlaneRansacParams) -> Optio
             )
         })
         .collect();
-    let score = |&(a, b, c): &(usize, usize, usize)| -> Option<(usize, f64, Vector3<f64>, f64)> {
+    let score = |&(a, b, c): &(usize, usize, usize)| -> Option<Hypothesis> {
         let normal = (pts[b] - pts[a]).cross(&(pts[c] - pts[a]));
         let len = normal.norm();
         if len < 1e-9 {
@@ -193,13 +196,12 @@ pub fn fit_plane_ransac(cloud: &PointCloud, params: &PlaneRansacParams) -> Optio
         };
         Some((count, mean_err, normal, d))
     };
-    let scored: Vec<Option<(usize, f64, Vector3<f64>, f64)>> =
-        if n * params.iterations < PAR_MIN_POINTS * 4 {
-            samples.iter().map(score).collect()
-        } else {
-            samples.par_iter().map(score).collect()
-        };
-    let mut best: Option<(usize, f64, Vector3<f64>, f64)> = None;
+    let scored: Vec<Option<Hypothesis>> = if n * params.iterations < PAR_MIN_POINTS * 4 {
+        samples.iter().map(score).collect()
+    } else {
+        samples.par_iter().map(score).collect()
+    };
+    let mut best: Option<Hypothesis> = None;
     for cand in scored.into_iter().flatten() {
         let better = match best {
             None => true,

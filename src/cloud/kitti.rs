@@ -17,7 +17,7 @@ fn f32_at(rec: &[u8], i: usize) -> f32 {
 }
 
 fn check_size(bytes: &[u8], record: usize, what: &str, path: &Path) -> Result<(), CloudError> {
-    if bytes.len() % record != 0 {
+    if !bytes.len().is_multiple_of(record) {
         return Err(CloudError::malformed(
             path,
             format!(

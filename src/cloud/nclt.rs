@@ -32,7 +32,7 @@ pub fn encode_coord(metres: f64) -> Option<u16> {
 
 /// Decodes the bytes of a `velodyne_sync` file (`path` is only used in errors).
 pub fn decode_velodyne_sync(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
-    if bytes.len() % NCLT_RECORD_BYTES != 0 {
+    if !bytes.len().is_multiple_of(NCLT_RECORD_BYTES) {
         return Err(CloudError::malformed(
             path,
             format!(

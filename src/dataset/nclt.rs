@@ -94,14 +94,13 @@ pub fn odometry_candidates(root: &Path, date: &str) -> Vec<PathBuf> {
 /// If `path` is an NCLT root holding exactly one date, or a date folder, returns `(root, date)`.
 pub fn locate(path: &Path) -> Result<Option<(PathBuf, String)>, DatasetError> {
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-    if is_date(name) {
-        if let Some(root) = path.parent() {
-            if scan_dir_candidates(root, name).iter().any(|d| d.is_dir()) {
-                return Ok(Some((root.to_path_buf(), name.to_string())));
-            }
-        }
+    if let Some(root) = path.parent()
+        && is_date(name)
+        && scan_dir_candidates(root, name).iter().any(|d| d.is_dir())
+    {
+        return Ok(Some((root.to_path_buf(), name.to_string())));
     }
-    let mut dates: Vec<String> = super::list_dir(path, |n| is_date(n))?
+    let mut dates: Vec<String> = super::list_dir(path, is_date)?
         .iter()
         .filter_map(|p| p.file_name()?.to_str().map(String::from))
         .filter(|d| scan_dir_candidates(path, d).iter().any(|c| c.is_dir()))
