@@ -4,6 +4,8 @@
 //! This layer turns a preprocessed [`crate::cloud::PointCloud`] into vectors; it knows nothing of maps or filters.
 
 pub mod descriptor;
+pub mod pth;
+pub mod scancontext;
 
 use std::path::PathBuf;
 use thiserror::Error;
@@ -33,6 +35,15 @@ pub enum NetError {
         #[source]
         source: std::io::Error,
     },
+    /// A descriptor's length does not match the descriptor's configuration.
+    #[error("descriptor length {got} does not match the configured dimension {expected}")]
+    DimMismatch { expected: usize, got: usize },
+    /// Every point lies outside the descriptor's range, so nothing is left to describe.
+    #[error("none of the {total} point(s) lies within the descriptor's {max_radius} m radius")]
+    NoPointsInRange { total: usize, max_radius: f32 },
+    /// A descriptor configuration value is unusable (zero bins, a non-positive radius, ...).
+    #[error("invalid descriptor configuration: {0}")]
+    InvalidConfig(String),
     /// An error inside the tensor library.
     #[error("tensor error: {0}")]
     Tensor(#[from] candle_core::Error),

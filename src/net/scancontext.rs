@@ -1,0 +1,553 @@
+//! Scan Context (Kim & Kim, IROS 2018): the classical, training-free place descriptor used as the baseline next to
+//! MinkUNeXt.
+//!
+//! A scan is binned into a polar grid of `rings` × `sectors` cells (ring = horizontal range bin out to
+//! `max_radius`, sector = azimuth bin counter-clockwise from +x); each cell holds the maximum point height
+//! (z + `sensor_height`, clamped at 0; empty cells are 0). Two descriptors are compared under every column
+//! (sector) shift, which makes the distance invariant to the sensor's yaw and yields a yaw estimate. The ring key
+//! (mean of each ring) is rotation invariant and serves as a cheap prefilter for retrieval ([`RingKeyIndex`]).
+//!
+//! This module only turns clouds into matrices and compares them; it does no I/O, no preprocessing beyond the
+//! binning, and knows nothing of maps.
+
+use super::NetError;
+use super::descriptor::{DescriptorKind, PlaceDescriptor};
+use crate::cloud::PointCloud;
+use std::f32::consts::TAU;
+
+/// Scan Context parameters. The defaults are the paper's: 20 rings, 60 sectors (6° each), 80 m radius.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct ScanContextConfig {
+    /// Number of range bins (matrix rows).
+    pub rings: usize,
+    /// Number of azimuth bins (matrix columns).
+    pub sectors: usize,
+    /// Horizontal range covered, metres; points at or beyond it are ignored.
+    pub max_radius: f32,
+    /// Added to every z before binning so that cell heights are ≥ 0 (the sensor's height above the ground);
+    /// heights still below 0 after the offset are clamped to 0.
+    pub sensor_height: f32,
+}
+
+impl Default for ScanContextConfig {
+    fn default() -> Self {
+        Self {
+            rings: 20,
+            sectors: 60,
+            max_radius: 80.0,
+            sensor_height: 2.0,
+        }
+    }
+}
+
+/// The best column alignment of two Scan Context descriptors.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShiftMatch {
+    /// The column-shift distance: the mean over column pairs where both columns are non-empty of
+    /// (1 − cosine similarity), minimised over shifts. In `[0, 1]`; 1 when no shift has a non-empty pair.
+    pub distance: f32,
+    /// The minimising shift `k`: column `j` of the first descriptor is compared with column `(j + k) mod sectors`
+    /// of the second.
+    pub shift: usize,
+    /// The yaw implied by `shift`, degrees in `(-180, 180]`: if the second cloud is the first rotated by +θ about z
+    /// (`p_b = Rz(θ)·p_a`), this estimates θ. For two sensor poses at one place with yaws ψ_a and ψ_b this is
+    /// ψ_a − ψ_b. Resolution: one sector (6° by default).
+    pub yaw_deg: f32,
+}
+
+/// The Scan Context descriptor (see the module documentation).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanContext {
+    config: ScanContextConfig,
+}
+
+impl ScanContext {
+    /// A descriptor with the given parameters; rejects zero bins and non-finite or non-positive radii.
+    pub fn new(config: ScanContextConfig) -> Result<Self, NetError> {
+        if config.rings == 0 || config.sectors == 0 {
+            return Err(NetError::InvalidConfig(format!(
+                "Scan Context needs at least one ring and one sector (got {} rings, {} sectors)",
+                config.rings, config.sectors
+            )));
+        }
+        if !(config.max_radius.is_finite() && config.max_radius > 0.0) {
+            return Err(NetError::InvalidConfig(format!(
+                "Scan Context max_radius must be a positive number of metres (got {})",
+                config.max_radius
+            )));
+        }
+        if !config.sensor_height.is_finite() {
+            return Err(NetError::InvalidConfig(format!(
+                "Scan Context sensor_height must be finite (got {})",
+                config.sensor_height
+            )));
+        }
+        Ok(Self { config })
+    }
+
+    /// The parameters in use.
+    pub fn config(&self) -> &ScanContextConfig {
+        &self.config
+    }
+
+    /// The ring × sector matrix of `cloud`, flattened row-major (`index = ring · sectors + sector`).
+    ///
+    /// Errors: an empty cloud, non-finite coordinates, or no point within `max_radius`.
+    pub fn matrix(&self, cloud: &PointCloud) -> Result<Vec<f32>, NetError> {
+        if cloud.points.is_empty() {
+            return Err(NetError::EmptyCloud);
+        }
+        let non_finite = cloud
+            .points
+            .iter()
+            .filter(|p| !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()))
+            .count();
+        if non_finite > 0 {
+            return Err(NetError::NonFinite { count: non_finite });
+        }
+        let ScanContextConfig {
+            rings,
+            sectors,
+            max_radius,
+            sensor_height,
+        } = self.config;
+        let mut cells = vec![0.0f32; rings * sectors];
+        let mut used = 0usize;
+        for p in &cloud.points {
+            let range = p.x.hypot(p.y);
+            if range >= max_radius {
+                continue;
+            }
+            used += 1;
+            let ring = ((range / max_radius * rings as f32) as usize).min(rings - 1);
+            let mut azimuth = p.y.atan2(p.x);
+            if azimuth < 0.0 {
+                azimuth += TAU;
+            }
+            let sector = ((azimuth / TAU * sectors as f32) as usize).min(sectors - 1);
+            let cell = &mut cells[ring * sectors + sector];
+            *cell = cell.max(p.z + sensor_height);
+        }
+        if used == 0 {
+            return Err(NetError::NoPointsInRange {
+                total: cloud.len(),
+                max_radius,
+            });
+        }
+        Ok(cells)
+    }
+
+    /// The ring key of a descriptor: the mean of each ring (row) over its sectors, length `rings`. It does not
+    /// change when the scan rotates about z.
+    pub fn ring_key(&self, descriptor: &[f32]) -> Result<Vec<f32>, NetError> {
+        self.check_len(descriptor)?;
+        let s = self.config.sectors;
+        Ok(descriptor
+            .chunks_exact(s)
+            .map(|row| row.iter().sum::<f32>() / s as f32)
+            .collect())
+    }
+
+    /// The best column shift between two descriptors and the distance and yaw it gives (see [`ShiftMatch`]).
+    pub fn align(&self, a: &[f32], b: &[f32]) -> Result<ShiftMatch, NetError> {
+        self.check_len(a)?;
+        self.check_len(b)?;
+        let (rings, sectors) = (self.config.rings, self.config.sectors);
+        // Column-major copies so that each column is one contiguous slice.
+        let columns = |m: &[f32]| -> Vec<f32> {
+            (0..sectors)
+                .flat_map(|j| (0..rings).map(move |r| (r, j)))
+                .map(|(r, j)| m[r * sectors + j])
+                .collect()
+        };
+        let (ca, cb) = (columns(a), columns(b));
+        let norms = |c: &[f32]| -> Vec<f32> {
+            c.chunks_exact(rings)
+                .map(|col| col.iter().map(|v| v * v).sum::<f32>().sqrt())
+                .collect()
+        };
+        let (na, nb) = (norms(&ca), norms(&cb));
+        let mut best = ShiftMatch {
+            distance: f32::INFINITY,
+            shift: 0,
+            yaw_deg: 0.0,
+        };
+        for shift in 0..sectors {
+            let mut sum = 0.0f32;
+            let mut pairs = 0usize;
+            for j in 0..sectors {
+                let jb = (j + shift) % sectors;
+                if na[j] == 0.0 || nb[jb] == 0.0 {
+                    continue;
+                }
+                let (col_a, col_b) = (&ca[j * rings..][..rings], &cb[jb * rings..][..rings]);
+                let dot: f32 = col_a.iter().zip(col_b).map(|(x, y)| x * y).sum();
+                sum += 1.0 - dot / (na[j] * nb[jb]);
+                pairs += 1;
+            }
+            let distance = if pairs == 0 { 1.0 } else { sum / pairs as f32 };
+            if distance < best.distance {
+                best = ShiftMatch {
+                    distance,
+                    shift,
+                    yaw_deg: self.shift_to_yaw_deg(shift),
+                };
+            }
+        }
+        Ok(best)
+    }
+
+    /// The yaw, degrees in `(-180, 180]`, of a column shift (`shift · 360 / sectors`, wrapped).
+    pub fn shift_to_yaw_deg(&self, shift: usize) -> f32 {
+        let sectors = self.config.sectors;
+        let k = shift % sectors;
+        let deg = k as f32 * 360.0 / sectors as f32;
+        if deg > 180.0 { deg - 360.0 } else { deg }
+    }
+
+    /// Retrieval: among the `candidates` map entries whose ring keys are nearest to the query's (via `index`),
+    /// the one with the smallest column-shift distance, as `(map index, match)`. `None` when the index is empty.
+    /// `map[i]` must be the descriptor whose ring key is entry `i` of `index`. The match is `align(query, map[i])`,
+    /// so its `yaw_deg` is the query sensor's yaw minus the map scan's (ψ_query = ψ_map + yaw).
+    pub fn search(
+        &self,
+        query: &[f32],
+        map: &[Vec<f32>],
+        index: &RingKeyIndex,
+        candidates: usize,
+    ) -> Result<Option<(usize, ShiftMatch)>, NetError> {
+        if index.len() != map.len() {
+            return Err(NetError::DimMismatch {
+                expected: index.len(),
+                got: map.len(),
+            });
+        }
+        let key = self.ring_key(query)?;
+        let mut best: Option<(usize, ShiftMatch)> = None;
+        for (i, _) in index.nearest(&key, candidates)? {
+            let m = self.align(query, &map[i])?;
+            if best.is_none_or(|(_, b)| m.distance < b.distance) {
+                best = Some((i, m));
+            }
+        }
+        Ok(best)
+    }
+
+    fn check_len(&self, descriptor: &[f32]) -> Result<(), NetError> {
+        let expected = self.dim();
+        if descriptor.len() == expected {
+            Ok(())
+        } else {
+            Err(NetError::DimMismatch {
+                expected,
+                got: descriptor.len(),
+            })
+        }
+    }
+}
+
+impl PlaceDescriptor for ScanContext {
+    fn kind(&self) -> DescriptorKind {
+        DescriptorKind::Scancontext
+    }
+
+    fn dim(&self) -> usize {
+        self.config.rings * self.config.sectors
+    }
+
+    fn describe(&self, cloud: &PointCloud) -> Result<Vec<f32>, NetError> {
+        self.matrix(cloud)
+    }
+
+    /// The column-shift distance ([`ScanContext::align`]); `f32::INFINITY` when a vector has the wrong length,
+    /// so a malformed entry never wins a retrieval.
+    fn distance(&self, a: &[f32], b: &[f32]) -> f32 {
+        self.align(a, b).map_or(f32::INFINITY, |m| m.distance)
+    }
+}
+
+/// A flat store of ring keys with a brute-force k-nearest search (Euclidean): the prefilter of Scan Context
+/// retrieval. A linear scan over `rings`-dimensional keys is a few microseconds per thousand entries.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RingKeyIndex {
+    rings: usize,
+    keys: Vec<f32>,
+}
+
+impl RingKeyIndex {
+    /// An empty index for keys of length `rings`.
+    pub fn new(rings: usize) -> Self {
+        Self {
+            rings,
+            keys: Vec::new(),
+        }
+    }
+
+    /// Appends a key; its position is its index in [`RingKeyIndex::nearest`] results.
+    pub fn push(&mut self, key: &[f32]) -> Result<(), NetError> {
+        if key.len() != self.rings {
+            return Err(NetError::DimMismatch {
+                expected: self.rings,
+                got: key.len(),
+            });
+        }
+        self.keys.extend_from_slice(key);
+        Ok(())
+    }
+
+    /// Number of keys stored.
+    pub fn len(&self) -> usize {
+        self.keys.len().checked_div(self.rings).unwrap_or(0)
+    }
+
+    /// True when no key is stored.
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    /// The `k` stored keys nearest to `query`, as `(index, Euclidean distance)` sorted by distance (ties by index).
+    pub fn nearest(&self, query: &[f32], k: usize) -> Result<Vec<(usize, f32)>, NetError> {
+        if query.len() != self.rings {
+            return Err(NetError::DimMismatch {
+                expected: self.rings,
+                got: query.len(),
+            });
+        }
+        if self.rings == 0 || k == 0 {
+            return Ok(Vec::new());
+        }
+        let mut all: Vec<(usize, f32)> = self
+            .keys
+            .chunks_exact(self.rings)
+            .enumerate()
+            .map(|(i, key)| {
+                let d2: f32 = key.iter().zip(query).map(|(a, b)| (a - b) * (a - b)).sum();
+                (i, d2)
+            })
+            .collect();
+        let by_distance =
+            |a: &(usize, f32), b: &(usize, f32)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
+        if all.len() > k {
+            all.select_nth_unstable_by(k - 1, by_distance);
+            all.truncate(k);
+        }
+        all.sort_by(by_distance);
+        Ok(all.into_iter().map(|(i, d2)| (i, d2.sqrt())).collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point3;
+
+    /// `n` random cells with random heights (seeded): rich enough that only the true shift aligns them.
+    fn random_cells(n: usize, seed: u64) -> Vec<(usize, usize, f32)> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| {
+                (
+                    rng.random_range(0..20),
+                    rng.random_range(0..60),
+                    rng.random_range(0.1f32..4.0),
+                )
+            })
+            .collect()
+    }
+
+    fn sc() -> ScanContext {
+        ScanContext::new(ScanContextConfig::default()).unwrap()
+    }
+
+    /// Points at cell centres of (ring, sector) with the given heights above the sensor offset.
+    fn cloud_at_cells(cells: &[(usize, usize, f32)]) -> PointCloud {
+        let cfg = ScanContextConfig::default();
+        let points = cells
+            .iter()
+            .map(|&(r, s, h)| {
+                let range = (r as f32 + 0.5) * cfg.max_radius / cfg.rings as f32;
+                let az = (s as f32 + 0.5) * TAU / cfg.sectors as f32;
+                Point3::new(range * az.cos(), range * az.sin(), h - cfg.sensor_height)
+            })
+            .collect();
+        PointCloud::from_points(points)
+    }
+
+    #[test]
+    fn bins_max_height_per_cell_and_leaves_empty_cells_zero() {
+        let c = cloud_at_cells(&[(0, 0, 1.0), (0, 0, 3.0), (5, 59, 2.5), (19, 30, 0.5)]);
+        let m = sc().matrix(&c).unwrap();
+        assert_eq!(m.len(), 1200);
+        assert!((m[0] - 3.0).abs() < 1e-5);
+        assert!((m[5 * 60 + 59] - 2.5).abs() < 1e-5);
+        assert!((m[19 * 60 + 30] - 0.5).abs() < 1e-5);
+        assert_eq!(m.iter().filter(|v| **v != 0.0).count(), 3);
+    }
+
+    #[test]
+    fn azimuth_is_counter_clockwise_from_x_forward() {
+        // +y (left) is 90°, i.e. sector 15 of 60; -y (right) is 270°, sector 45.
+        let c = PointCloud::from_points(vec![
+            Point3::new(0.0, 10.0, 0.0),
+            Point3::new(0.0, -10.0, 1.0),
+        ]);
+        let m = sc().matrix(&c).unwrap();
+        let ring = (10.0f32 / 80.0 * 20.0) as usize;
+        assert!(m[ring * 60 + 15] > 0.0);
+        assert!(m[ring * 60 + 45] > 0.0);
+    }
+
+    #[test]
+    fn points_below_the_offset_clamp_to_zero_and_out_of_range_points_are_ignored() {
+        let c = PointCloud::from_points(vec![
+            Point3::new(5.0, 0.0, -10.0),
+            Point3::new(90.0, 0.0, 1.0),
+        ]);
+        let m = sc().matrix(&c).unwrap();
+        assert!(m.iter().all(|v| *v == 0.0));
+        let far = PointCloud::from_points(vec![Point3::new(80.0, 0.0, 0.0)]);
+        assert!(matches!(
+            sc().matrix(&far),
+            Err(NetError::NoPointsInRange { total: 1, .. })
+        ));
+    }
+
+    #[test]
+    fn bad_input_gives_specific_errors() {
+        assert!(matches!(
+            sc().describe(&PointCloud::default()),
+            Err(NetError::EmptyCloud)
+        ));
+        let nan = PointCloud::from_points(vec![
+            Point3::new(f32::NAN, 0.0, 0.0),
+            Point3::new(1.0, f32::INFINITY, 0.0),
+            Point3::new(1.0, 1.0, 1.0),
+        ]);
+        assert!(matches!(
+            sc().describe(&nan),
+            Err(NetError::NonFinite { count: 2 })
+        ));
+        for cfg in [
+            ScanContextConfig {
+                rings: 0,
+                ..Default::default()
+            },
+            ScanContextConfig {
+                sectors: 0,
+                ..Default::default()
+            },
+            ScanContextConfig {
+                max_radius: 0.0,
+                ..Default::default()
+            },
+            ScanContextConfig {
+                max_radius: f32::NAN,
+                ..Default::default()
+            },
+            ScanContextConfig {
+                sensor_height: f32::INFINITY,
+                ..Default::default()
+            },
+        ] {
+            assert!(
+                matches!(ScanContext::new(cfg), Err(NetError::InvalidConfig(_))),
+                "{cfg:?}"
+            );
+        }
+        let s = sc();
+        assert!(matches!(
+            s.align(&[0.0; 3], &[0.0; 1200]),
+            Err(NetError::DimMismatch {
+                expected: 1200,
+                got: 3
+            })
+        ));
+        assert!(matches!(
+            s.ring_key(&[0.0; 1199]),
+            Err(NetError::DimMismatch { .. })
+        ));
+        assert_eq!(s.distance(&[0.0; 3], &[0.0; 1200]), f32::INFINITY);
+    }
+
+    #[test]
+    fn column_shift_recovers_the_rotation_exactly_on_cell_centres() {
+        let base = random_cells(400, 1);
+        let s = sc();
+        let a = s.matrix(&cloud_at_cells(&base)).unwrap();
+        for k in [0usize, 1, 7, 30, 45, 59] {
+            let rotated: Vec<_> = base.iter().map(|&(r, c, h)| (r, (c + k) % 60, h)).collect();
+            let b = s.matrix(&cloud_at_cells(&rotated)).unwrap();
+            let m = s.align(&a, &b).unwrap();
+            assert!(m.distance < 1e-5, "k={k}: {m:?}");
+            assert_eq!(m.shift, k);
+            let want = if k * 6 > 180 {
+                k as f32 * 6.0 - 360.0
+            } else {
+                k as f32 * 6.0
+            };
+            assert!((m.yaw_deg - want).abs() < 1e-4, "k={k}: {m:?}");
+            let (ka, kb) = (s.ring_key(&a).unwrap(), s.ring_key(&b).unwrap());
+            assert!(ka.iter().zip(&kb).all(|(x, y)| (x - y).abs() < 1e-5));
+        }
+    }
+
+    #[test]
+    fn distance_is_one_without_common_columns_and_zero_for_scaled_copies() {
+        let s = sc();
+        let a = s
+            .matrix(&cloud_at_cells(&[(3, 10, 1.0), (4, 10, 2.0)]))
+            .unwrap();
+        let doubled = s
+            .matrix(&cloud_at_cells(&[(3, 10, 2.0), (4, 10, 4.0)]))
+            .unwrap();
+        assert!(s.align(&a, &doubled).unwrap().distance < 1e-6);
+        let zeros = vec![0.0; 1200];
+        assert_eq!(s.align(&a, &zeros).unwrap().distance, 1.0);
+    }
+
+    #[test]
+    fn ring_key_index_returns_nearest_first() {
+        let mut idx = RingKeyIndex::new(2);
+        assert!(idx.is_empty());
+        for key in [[0.0, 0.0], [5.0, 5.0], [1.0, 0.0], [0.0, 2.0]] {
+            idx.push(&key).unwrap();
+        }
+        assert_eq!(idx.len(), 4);
+        let got = idx.nearest(&[0.1, 0.0], 3).unwrap();
+        let order: Vec<usize> = got.iter().map(|g| g.0).collect();
+        assert_eq!(order, vec![0, 2, 3]);
+        assert!((got[0].1 - 0.1).abs() < 1e-6);
+        assert_eq!(idx.nearest(&[0.0, 0.0], 10).unwrap().len(), 4);
+        assert!(idx.push(&[1.0]).is_err());
+        assert!(idx.nearest(&[1.0, 2.0, 3.0], 1).is_err());
+    }
+
+    #[test]
+    fn search_picks_the_matching_place_among_candidates() {
+        let s = sc();
+        let places: Vec<Vec<(usize, usize, f32)>> =
+            (0..5).map(|p| random_cells(300, 10 + p)).collect();
+        let map: Vec<Vec<f32>> = places
+            .iter()
+            .map(|c| s.matrix(&cloud_at_cells(c)).unwrap())
+            .collect();
+        let mut idx = RingKeyIndex::new(20);
+        for d in &map {
+            idx.push(&s.ring_key(d).unwrap()).unwrap();
+        }
+        let query_cells: Vec<_> = places[3]
+            .iter()
+            .map(|&(r, c, h)| (r, (c + 10) % 60, h))
+            .collect();
+        let q = s.matrix(&cloud_at_cells(&query_cells)).unwrap();
+        let (i, m) = s.search(&q, &map, &idx, 3).unwrap().unwrap();
+        assert_eq!(i, 3);
+        // The query is the place rotated by +10 sectors, so the map is the query rotated by −10 (= 50) sectors:
+        // the query's yaw is 60° less than the map node's.
+        assert_eq!(m.shift, 50);
+        assert!((m.yaw_deg + 60.0).abs() < 1e-4);
+        assert!(s.search(&q, &map[..2], &idx, 3).is_err());
+    }
+}
