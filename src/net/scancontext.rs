@@ -183,7 +183,8 @@ impl ScanContext {
                 }
                 let (col_a, col_b) = (&ca[j * rings..][..rings], &cb[jb * rings..][..rings]);
                 let dot: f32 = col_a.iter().zip(col_b).map(|(x, y)| x * y).sum();
-                sum += 1.0 - dot / (na[j] * nb[jb]);
+                // Clamp: rounding can push the cosine of identical columns a hair above 1.
+                sum += 1.0 - (dot / (na[j] * nb[jb])).min(1.0);
                 pairs += 1;
             }
             let distance = if pairs == 0 { 1.0 } else { sum / pairs as f32 };
