@@ -83,9 +83,11 @@ fn official_tiny_state_dict_reads_all_171_entries_with_their_shapes_and_values()
     assert_eq!(p, vec![3.0]);
 }
 
+/// Also the regression test for 21-character archive names (see make_pth_fixture.py): candle's own reader fails on
+/// this file with "Invalid Central Directory header".
 #[test]
 fn nested_model_state_dict_is_found_by_its_key() {
-    let ck = read_pth_checkpoint(&fixture("minkunext_tiny_nested_ckpt.pth")).unwrap();
+    let ck = read_pth_checkpoint(&fixture("minkunext_tiny_nested.pth")).unwrap();
     assert_eq!(ck.nested_key.as_deref(), Some("model_state_dict"));
     let keys: Vec<&str> = ck.tensors.iter().map(|(k, _)| k.as_str()).collect();
     assert_eq!(
@@ -117,7 +119,7 @@ fn nested_model_state_dict_is_found_by_its_key() {
 
 #[test]
 fn legacy_non_zip_checkpoint_is_rejected_with_a_resave_hint() {
-    let path = fixture("minkunext_tiny_legacy_ckpt.pth");
+    let path = fixture("minkunext_tiny_legacy.pth");
     match read_pth_state_dict(&path) {
         Err(NetError::BadWeights { path: p, reason }) => {
             assert_eq!(p, path);
@@ -164,4 +166,19 @@ fn a_file_that_is_not_a_checkpoint_is_named_in_the_error() {
         read_pth_state_dict(&fixture("no_such_file.pth")),
         Err(NetError::Io { .. })
     ));
+}
+
+#[test]
+fn checkpoints_without_a_state_dict_say_what_they_hold() {
+    let msg = read_pth_state_dict(&fixture("pth_no_tensors.pth"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("no tensors found") && msg.contains("epoch") && msg.contains("optimizer"),
+        "{msg}"
+    );
+    let msg = read_pth_state_dict(&fixture("pth_list.pth"))
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("not a dict"), "{msg}");
 }

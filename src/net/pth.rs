@@ -1,7 +1,7 @@
 //! Reading PyTorch `.pth` checkpoints (the official MinkUNeXt / MCL-DLF weights) into candle tensors.
 //!
-//! Only the zip serialization that `torch.save` writes by default since torch 1.6 is readable (through
-//! `candle_core::pickle`); the legacy non-zip format is recognised from its magic number and rejected with a
+//! Only the zip serialization that `torch.save` writes by default since torch 1.6 is readable (the archive is
+//! indexed here, the pickle is parsed by `candle_core::pickle`); the legacy non-zip format is recognised from its magic number and rejected with a
 //! message that says how to re-save the file. A state_dict stored inside a dict (`model_state_dict`, `state_dict`,
 //! `model`, as training scripts do) is found automatically, and a DataParallel `module.` prefix is stripped.
 //!
@@ -13,8 +13,11 @@
 //! names and shapes against a configuration is the importer's job) and never writes anything.
 
 use super::NetError;
-use candle_core::{DType, Tensor, pickle};
+use candle_core::pickle::{self, Object};
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
 use std::io::Read;
+use std::ops::Range;
 use std::path::Path;
 
 /// The keys under which a state_dict is looked for when the top level of the checkpoint holds no tensors,
@@ -48,43 +51,72 @@ pub fn read_pth_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>, NetErro
 /// Like [`read_pth_state_dict`], but also says where the state_dict was found (for provenance metadata).
 pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
     check_container(path)?;
-    let nested_key = locate_state_dict(path)?;
-    let lazy = pickle::PthTensors::new(path, nested_key.as_deref())
-        .map_err(|e| bad(path, format!("cannot read the checkpoint's pickle: {e}")))?;
-    let mut names: Vec<String> = lazy.tensor_infos().keys().cloned().collect();
-    names.sort();
-    let stripped_prefix = names.iter().any(|n| n.starts_with(DATA_PARALLEL_PREFIX));
-    let mut tensors = Vec::with_capacity(names.len());
-    for name in names {
-        let tensor = match lazy.get(&name) {
-            Ok(Some(t)) => t,
-            Ok(None) => return Err(bad(path, format!("tensor {name:?} vanished while reading"))),
-            Err(e) => {
-                return Err(bad(
-                    path,
-                    format!(
-                        "cannot decode tensor {name:?}: {e} (non-contiguous tensors must be saved with \
-                         .contiguous())"
-                    ),
-                ));
-            }
+    let bytes = std::fs::read(path).map_err(|source| NetError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let entries =
+        zip_entries(&bytes).map_err(|e| bad(path, format!("malformed zip archive: {e}")))?;
+    let (pkl_name, pkl) = entries
+        .iter()
+        .filter(|(name, _)| name.ends_with("data.pkl"))
+        .min_by_key(|(name, _)| name.len())
+        .ok_or_else(|| {
+            bad(
+                path,
+                "zip archive without a data.pkl: not a torch.save checkpoint",
+            )
+        })?;
+    let dir = pkl_name
+        .strip_suffix(".pkl")
+        .unwrap_or(pkl_name)
+        .to_string();
+    let mut stack = pickle::Stack::empty();
+    let mut reader = &bytes[pkl.clone()];
+    stack
+        .read_loop(&mut reader)
+        .map_err(|e| bad(path, format!("cannot parse {pkl_name}: {e}")))?;
+    let top = stack
+        .finalize()
+        .map_err(|e| bad(path, format!("cannot parse {pkl_name}: {e}")))?;
+    let (nested_key, dict) = locate_state_dict(path, top)?;
+
+    let mut tensors = Vec::with_capacity(dict.len());
+    for (name, value) in dict {
+        let Object::Unicode(key) = &name else {
+            continue;
         };
+        let key = key.clone();
+        let info = match value.into_tensor_info(name, Path::new(&dir)) {
+            Ok(Some(info)) => info,
+            Ok(None) => continue, // not a tensor (e.g. a nested `_metadata` dict)
+            Err(e) => return Err(bad(path, format!("entry {key:?}: {e}"))),
+        };
+        let tensor = decode_tensor(&bytes, &entries, &info)
+            .map_err(|e| bad(path, format!("tensor {key:?}: {e}")))?;
         let tensor = match tensor.dtype() {
             DType::F16 | DType::BF16 | DType::F64 => tensor.to_dtype(DType::F32)?,
             _ => tensor,
         };
-        let key = name
-            .strip_prefix(DATA_PARALLEL_PREFIX)
-            .unwrap_or(&name)
-            .to_string();
         tensors.push((key, tensor));
+    }
+    if tensors.is_empty() {
+        return Err(bad(path, "the state_dict holds no tensors"));
+    }
+    let stripped_prefix = tensors
+        .iter()
+        .any(|(k, _)| k.starts_with(DATA_PARALLEL_PREFIX));
+    for (key, _) in tensors.iter_mut() {
+        if let Some(rest) = key.strip_prefix(DATA_PARALLEL_PREFIX) {
+            *key = rest.to_string();
+        }
     }
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
     if let Some(w) = tensors.windows(2).find(|w| w[0].0 == w[1].0) {
         return Err(bad(
             path,
             format!(
-                "key {:?} occurs both with and without the {DATA_PARALLEL_PREFIX:?} prefix",
+                "key {:?} occurs twice (with and without the {DATA_PARALLEL_PREFIX:?} prefix)",
                 w[0].0
             ),
         ));
@@ -94,6 +126,202 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
         stripped_prefix,
         tensors,
     })
+}
+
+/// Whether a pickled value is a tensor that [`Object::into_tensor_info`] understands.
+fn is_tensor(name: &Object, value: &Object) -> bool {
+    matches!(
+        value.clone().into_tensor_info(name.clone(), Path::new("")),
+        Ok(Some(_))
+    )
+}
+
+/// Finds the state_dict in the unpickled top-level object: the object itself when it is a dict holding tensors,
+/// otherwise the first of [`NESTED_STATE_DICT_KEYS`] whose value is such a dict.
+fn locate_state_dict(
+    path: &Path,
+    top: Object,
+) -> Result<(Option<String>, Vec<(Object, Object)>), NetError> {
+    let Object::Dict(items) = top else {
+        return Err(bad(
+            path,
+            "the checkpoint's top-level object is not a dict (a whole pickled nn.Module or TorchScript file?); \
+             save `model.state_dict()` instead",
+        ));
+    };
+    if items.iter().any(|(k, v)| is_tensor(k, v)) {
+        return Ok((None, items));
+    }
+    for key in NESTED_STATE_DICT_KEYS {
+        let found = items
+            .iter()
+            .find(|(k, _)| matches!(k, Object::Unicode(s) if s == key));
+        if let Some((_, Object::Dict(inner))) = found
+            && inner.iter().any(|(k, v)| is_tensor(k, v))
+        {
+            return Ok((Some(key.to_string()), inner.clone()));
+        }
+    }
+    let keys: Vec<String> = items
+        .iter()
+        .map(|(k, _)| match k {
+            Object::Unicode(s) => s.clone(),
+            other => format!("{other:?}"),
+        })
+        .collect();
+    Err(bad(
+        path,
+        format!(
+            "no tensors found, neither as a state_dict at the top level nor under any of the keys {} \
+             (top-level keys: {})",
+            NESTED_STATE_DICT_KEYS.join(", "),
+            keys.join(", ")
+        ),
+    ))
+}
+
+/// Builds the tensor described by `info` from its storage entry (contiguous or Fortran-ordered layouts only).
+fn decode_tensor(
+    bytes: &[u8],
+    entries: &HashMap<String, Range<usize>>,
+    info: &pickle::TensorInfo,
+) -> Result<Tensor, String> {
+    let range = entries
+        .get(&info.path)
+        .ok_or_else(|| format!("storage {:?} is missing from the archive", info.path))?;
+    let storage = &bytes[range.clone()];
+    let layout = &info.layout;
+    let fortran = layout.is_fortran_contiguous() && !layout.is_contiguous();
+    if !layout.is_contiguous() && !fortran {
+        return Err("non-contiguous tensor; save it with .contiguous()".into());
+    }
+    let start = layout.start_offset();
+    let len = layout.shape().elem_count() * info.dtype.size_in_bytes();
+    let data = storage.get(start..start + len).ok_or_else(|| {
+        format!(
+            "storage {:?} is truncated ({} bytes, need {})",
+            info.path,
+            storage.len(),
+            start + len
+        )
+    })?;
+    let dims = layout.dims();
+    if fortran && dims.len() > 1 {
+        let reversed: Vec<usize> = dims.iter().rev().copied().collect();
+        let t = Tensor::from_raw_buffer(data, info.dtype, &reversed, &Device::Cpu)
+            .map_err(|e| e.to_string())?;
+        let order: Vec<usize> = (0..dims.len()).rev().collect();
+        t.permute(order)
+            .and_then(|t| t.contiguous())
+            .map_err(|e| e.to_string())
+    } else {
+        Tensor::from_raw_buffer(data, info.dtype, dims, &Device::Cpu).map_err(|e| e.to_string())
+    }
+}
+
+/// The stored (uncompressed) entries of a zip archive, name → byte range of the entry's data.
+///
+/// Written here rather than taken from the `zip` crate that candle uses: zip 9.x mis-locates the central directory
+/// of torch archives whose root folder name is 21 characters long (the zip64 trailer torch writes is then exactly as
+/// long as the first central-directory entry, and the crate's "central directory abuts the end record" guess lands
+/// on the second entry).
+fn zip_entries(bytes: &[u8]) -> Result<HashMap<String, Range<usize>>, String> {
+    let u16_at = |o: usize| -> Result<usize, String> {
+        bytes
+            .get(o..o + 2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]) as usize)
+            .ok_or_else(|| format!("truncated at byte {o}"))
+    };
+    let u32_at = |o: usize| -> Result<u64, String> {
+        bytes
+            .get(o..o + 4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as u64)
+            .ok_or_else(|| format!("truncated at byte {o}"))
+    };
+    let u64_at = |o: usize| -> Result<u64, String> {
+        bytes
+            .get(o..o + 8)
+            .and_then(|b| b.try_into().ok())
+            .map(u64::from_le_bytes)
+            .ok_or_else(|| format!("truncated at byte {o}"))
+    };
+    let sig_at = |o: usize, sig: &[u8; 4]| bytes.get(o..o + 4) == Some(&sig[..]);
+    let to_usize = |v: u64| usize::try_from(v).map_err(|_| format!("offset {v} too large"));
+
+    // End of central directory: the last signature whose comment ends exactly at the end of the file.
+    const EOCD_LEN: usize = 22;
+    let lowest = bytes.len().saturating_sub(EOCD_LEN + u16::MAX as usize);
+    let eocd = (lowest..=bytes.len().saturating_sub(EOCD_LEN))
+        .rev()
+        .find(|&o| {
+            sig_at(o, b"PK\x05\x06")
+                && u16_at(o + 20).is_ok_and(|c| o + EOCD_LEN + c == bytes.len())
+        })
+        .ok_or("no end-of-central-directory record")?;
+    let (mut count, mut cd_offset) = (u16_at(eocd + 10)? as u64, u32_at(eocd + 16)?);
+    // The zip64 locator sits just before it when present (torch always writes one).
+    if eocd >= 20 && sig_at(eocd - 20, b"PK\x06\x07") {
+        let record = to_usize(u64_at(eocd - 20 + 8)?)?;
+        if !sig_at(record, b"PK\x06\x06") {
+            return Err("zip64 locator points at no zip64 end record".into());
+        }
+        count = u64_at(record + 32)?;
+        cd_offset = u64_at(record + 48)?;
+    }
+
+    let mut entries = HashMap::new();
+    let mut o = to_usize(cd_offset)?;
+    for _ in 0..count {
+        if !sig_at(o, b"PK\x01\x02") {
+            return Err(format!("bad central-directory header at byte {o}"));
+        }
+        let method = u16_at(o + 10)?;
+        let (mut size, mut local) = (u32_at(o + 20)?, u32_at(o + 42)?);
+        let uncompressed = u32_at(o + 24)?;
+        let (name_len, extra_len, comment_len) =
+            (u16_at(o + 28)?, u16_at(o + 30)?, u16_at(o + 32)?);
+        let name_bytes = bytes
+            .get(o + 46..o + 46 + name_len)
+            .ok_or("truncated entry name")?;
+        let name = String::from_utf8_lossy(name_bytes).into_owned();
+        // zip64 extended information: the 8-byte values of the fields set to 0xFFFFFFFF, in this order.
+        let mut e = o + 46 + name_len;
+        let extra_end = e + extra_len;
+        while e + 4 <= extra_end {
+            let (id, len) = (u16_at(e)?, u16_at(e + 2)?);
+            if id == 1 {
+                let mut f = e + 4;
+                if uncompressed == u32::MAX as u64 {
+                    f += 8;
+                }
+                if size == u32::MAX as u64 {
+                    size = u64_at(f)?;
+                    f += 8;
+                }
+                if local == u32::MAX as u64 {
+                    local = u64_at(f)?;
+                }
+            }
+            e += 4 + len;
+        }
+        if method != 0 {
+            return Err(format!(
+                "entry {name:?} is compressed (method {method}); torch.save stores entries"
+            ));
+        }
+        let local = to_usize(local)?;
+        if !sig_at(local, b"PK\x03\x04") {
+            return Err(format!("entry {name:?}: bad local header at byte {local}"));
+        }
+        let data = local + 30 + u16_at(local + 26)? + u16_at(local + 28)?;
+        let end = data + to_usize(size)?;
+        if end > bytes.len() {
+            return Err(format!("entry {name:?} runs past the end of the file"));
+        }
+        entries.insert(name, data..end);
+        o += 46 + name_len + extra_len + comment_len;
+    }
+    Ok(entries)
 }
 
 /// What the first bytes of a file say it is.
@@ -170,30 +398,6 @@ fn check_container(path: &Path) -> Result<(), NetError> {
     }
 }
 
-/// Finds the state_dict: `None` for the top level, else the first of [`NESTED_STATE_DICT_KEYS`] that holds tensors.
-fn locate_state_dict(path: &Path) -> Result<Option<String>, NetError> {
-    let top = pickle::read_pth_tensor_info(path, false, None)
-        .map_err(|e| bad(path, format!("cannot read the PyTorch zip archive: {e}")))?;
-    if !top.is_empty() {
-        return Ok(None);
-    }
-    // The pickle parsed above, so an error here can only be candle's "key not found": try the next key.
-    for key in NESTED_STATE_DICT_KEYS {
-        if let Ok(infos) = pickle::read_pth_tensor_info(path, false, Some(key))
-            && !infos.is_empty()
-        {
-            return Ok(Some(key.to_string()));
-        }
-    }
-    Err(bad(
-        path,
-        format!(
-            "no tensors found, neither as a state_dict at the top level nor under any of the keys {}",
-            NESTED_STATE_DICT_KEYS.join(", ")
-        ),
-    ))
-}
-
 fn bad(path: &Path, reason: impl Into<String>) -> NetError {
     NetError::BadWeights {
         path: path.to_path_buf(),
@@ -258,6 +462,8 @@ mod tests {
         let st = write(&dir, "w.safetensors", b"\x02\0\0\0\0\0\0\0{}");
         assert!(reason(read_pth_state_dict(&st).unwrap_err()).contains("safetensors"));
         let broken_zip = write(&dir, "broken.pth", b"PK\x03\x04 truncated archive");
-        assert!(reason(read_pth_state_dict(&broken_zip).unwrap_err()).contains("zip archive"));
+        assert!(
+            reason(read_pth_state_dict(&broken_zip).unwrap_err()).contains("malformed zip archive")
+        );
     }
 }

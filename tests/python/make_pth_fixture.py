@@ -16,13 +16,15 @@ Outputs (all seeded, so re-running gives the same tensor values):
 - minkunext_tiny_keys.txt: one line `key [d0,d1,...]` per state_dict entry (171 lines, state_dict order;
   `[]` for 0-d tensors).
 - minkunext_tiny_checksums.txt: `key sum abs_sum first_element` per entry (float64), so readers can check values.
-- minkunext_tiny_nested_ckpt.pth: {"model_state_dict": <a few of those tensors>, "epoch": 3}.
-  (Not named minkunext_tiny_nested.pth: torch names the archive's root folder after the file stem, and with a
-  21-character stem the zip64 trailer torch writes is exactly as long as the first central-directory entry, which
-  makes the zip crate 9.x under candle_core::pickle mis-locate the central directory. See src/net/pth.rs.)
-- minkunext_tiny_legacy_ckpt.pth: the same small dict saved with _use_new_zipfile_serialization=False.
+- minkunext_tiny_nested.pth: {"model_state_dict": <a few of those tensors>, "epoch": 3}.
+  Its stem is 21 characters on purpose: torch names the archive's root folder after the file stem, and with 21
+  characters the zip64 trailer torch writes is exactly as long as the first central-directory entry, which makes
+  the zip crate 9.x (used by candle_core::pickle) mis-locate the central directory. src/net/pth.rs indexes the
+  archive itself; this file keeps that path tested.
+- minkunext_tiny_legacy.pth: the same small dict saved with _use_new_zipfile_serialization=False.
 - pth_misc.pth: {"state_dict": {"module.<name>": ...}} with a DataParallel prefix, an f64, an f16 and a
   transposed (Fortran-ordered) tensor, for the reader's conversion paths.
+- pth_no_tensors.pth ({"epoch": 3, "optimizer": {...}}) and pth_list.pth (a list at the top level): error cases.
 
 The module tree is built here from docs/minkunext.md sections 1.2-1.4 (MinkowskiEngine is not imported):
 conv kernels are parameters named `kernel` with shape [K^3, Cin, Cout], or [Cin, Cout] for 1x1 stride-1
@@ -184,8 +186,8 @@ def main():
     few = OrderedDict((k, sd[k].clone()) for k in
                       ["conv0p1s1.kernel", "bn0.bn.weight", "bn0.bn.running_var", "bn0.bn.num_batches_tracked",
                        "final.bias", "GeM_pool.p"])
-    torch.save({"model_state_dict": few, "epoch": 3}, out / "minkunext_tiny_nested_ckpt.pth")
-    torch.save({"model_state_dict": few, "epoch": 3}, out / "minkunext_tiny_legacy_ckpt.pth",
+    torch.save({"model_state_dict": few, "epoch": 3}, out / "minkunext_tiny_nested.pth")
+    torch.save({"model_state_dict": few, "epoch": 3}, out / "minkunext_tiny_legacy.pth",
                _use_new_zipfile_serialization=False)
 
     misc = OrderedDict()
@@ -194,6 +196,8 @@ def main():
     misc["module.c_transposed"] = torch.arange(6, dtype=torch.float32).reshape(2, 3).t()
     misc["module.d_count"] = torch.tensor(7, dtype=torch.int64)
     torch.save({"state_dict": misc, "epoch": 1}, out / "pth_misc.pth")
+    torch.save({"epoch": 3, "optimizer": {"lr": 1e-3}}, out / "pth_no_tensors.pth")
+    torch.save([torch.zeros(2), 3], out / "pth_list.pth")
     print(f"wrote {len(sd)} entries ({n_params} parameters) and the small fixtures to {out}")
 
 
