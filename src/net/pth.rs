@@ -128,6 +128,9 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
     })
 }
 
+/// A pickled dict's `(key, value)` items.
+type PickleItems = Vec<(Object, Object)>;
+
 /// Whether a pickled value is a tensor that [`Object::into_tensor_info`] understands.
 fn is_tensor(name: &Object, value: &Object) -> bool {
     matches!(
@@ -138,10 +141,7 @@ fn is_tensor(name: &Object, value: &Object) -> bool {
 
 /// Finds the state_dict in the unpickled top-level object: the object itself when it is a dict holding tensors,
 /// otherwise the first of [`NESTED_STATE_DICT_KEYS`] whose value is such a dict.
-fn locate_state_dict(
-    path: &Path,
-    top: Object,
-) -> Result<(Option<String>, Vec<(Object, Object)>), NetError> {
+fn locate_state_dict(path: &Path, top: Object) -> Result<(Option<String>, PickleItems), NetError> {
     let Object::Dict(items) = top else {
         return Err(bad(
             path,
