@@ -71,6 +71,15 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
         .strip_suffix(".pkl")
         .unwrap_or(pkl_name)
         .to_string();
+    let root = pkl_name.strip_suffix("data.pkl").unwrap_or("");
+    if let Some(order) = entries.get(&format!("{root}byteorder"))
+        && bytes[order.clone()].trim_ascii() != b"little"
+    {
+        return Err(bad(
+            path,
+            "big-endian checkpoint; only little-endian storages are supported",
+        ));
+    }
     let mut stack = pickle::Stack::empty();
     let mut reader = &bytes[pkl.clone()];
     stack
