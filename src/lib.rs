@@ -2,6 +2,7 @@
 pub mod cloud;
 pub mod dataset;
 pub mod geometry;
+pub mod localizer;
 pub mod mcl;
 pub mod net;
 pub mod train;

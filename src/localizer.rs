@@ -1,0 +1,511 @@
+//! The coarse-to-fine pipeline for **one** robot: odometry in, scans in, map-frame pose estimates out.
+//!
+//! It composes three parts and nothing else: a [`PlaceDescriptor`] (scan → global descriptor), the topological
+//! [`ParticleFilter`] over the map's nodes, and (from the fine-registration stage) a refinement of the coarse
+//! estimate. It does no I/O and knows nothing of IPC, files or other robots; the daemon and `eval` drive it.
+//!
+//! Frames follow REP-105: the localizer keeps `T_map_odom`, so every odometry pose can be turned into a fused
+//! map pose `T_map_odom · T_odom_base` between fixes.
+
+use crate::cloud::PointCloud;
+use crate::geometry::{Pose, StampNs, pose_from_xy_yaw, wrap_angle, yaw_of};
+use crate::mcl::estimate::Estimate;
+use crate::mcl::{MapNodes, MclError, MclParams, OdometryDelta, ParticleFilter};
+use crate::net::descriptor::PlaceDescriptor;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Localizer settings; every field has a default.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct LocalizerConfig {
+    /// Odometry travel between MCL updates, metres (the paper: 1 m).
+    pub update_distance: f64,
+    /// Scans with fewer finite points are skipped.
+    pub min_scan_points: usize,
+    /// Odometry messages further apart than this are a gap: the increment is not applied, seconds.
+    pub max_odometry_gap_s: f64,
+    /// An increment faster than this is a jump: not applied, m/s.
+    pub max_speed: f64,
+    /// An increment turning faster than this is a jump: not applied, rad/s.
+    pub max_yaw_rate: f64,
+    /// Consecutive non-converged updates after which a tracking robot counts as lost.
+    pub lost_after_updates: usize,
+    /// Re-initialise globally when the robot becomes lost.
+    pub reinit_when_lost: bool,
+    /// The particle filter.
+    pub mcl: MclParams,
+}
+
+impl Default for LocalizerConfig {
+    fn default() -> Self {
+        Self {
+            update_distance: 1.0,
+            min_scan_points: 200,
+            max_odometry_gap_s: 2.0,
+            max_speed: 10.0,
+            max_yaw_rate: 4.0,
+            lost_after_updates: 5,
+            reinit_when_lost: true,
+            mcl: MclParams::default(),
+        }
+    }
+}
+
+/// Localization status of a robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    /// No update has run yet.
+    Initializing,
+    /// Updates run, the particles have not converged.
+    Converging,
+    /// The estimate has converged and is being tracked.
+    Tracking,
+    /// A tracked estimate diverged; global re-initialisation follows.
+    Lost,
+}
+
+/// Where a fix came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FixSource {
+    /// The particle filter's estimate.
+    Coarse,
+    /// The coarse estimate refined by scan registration.
+    Fine,
+}
+
+/// What went wrong with an odometry message that was not applied.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum OdometryIssue {
+    /// A NaN or infinite value.
+    NonFinite,
+    /// The stamp is not after the previous one.
+    TimeNotIncreasing { previous: StampNs, got: StampNs },
+    /// Too long since the previous message, seconds.
+    Gap { dt_s: f64 },
+    /// Implausibly fast motion since the previous message.
+    Jump { distance_m: f64, dt_s: f64 },
+}
+
+/// Result of feeding one odometry message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum OdometryEvent {
+    /// The first message: the reference for later increments.
+    First,
+    /// The increment was accumulated.
+    Applied,
+    /// The increment was not applied; the message becomes the new reference.
+    Rejected(OdometryIssue),
+}
+
+/// Why a scan did not produce an update.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SkipReason {
+    /// Not enough travel since the last update.
+    NotDue { travelled_m: f64 },
+    /// Too few finite points.
+    TooFewPoints { got: usize, need: usize },
+    /// No odometry has been received yet.
+    NoOdometry,
+    /// The descriptor could not be computed.
+    Descriptor(String),
+    /// The filter refused the input.
+    Filter(String),
+}
+
+/// Quality figures of a fix.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Quality {
+    /// Spread of the dominant particle cluster, metres.
+    pub spread_m: f64,
+    /// Spread of all particles, metres.
+    pub global_spread_m: f64,
+    /// Share of weight in the dominant cluster.
+    pub cluster_weight: f64,
+    /// Effective sample size after the update.
+    pub n_eff: f64,
+    /// Map node nearest to the estimate.
+    pub nearest_node: usize,
+}
+
+/// Timings of one update, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct UpdateTiming {
+    /// Descriptor (preprocessing + network).
+    pub descriptor_ms: f64,
+    /// Motion + observation + resampling + estimate.
+    pub mcl_ms: f64,
+}
+
+/// One localization fix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fix {
+    /// Stamp of the scan the fix is based on.
+    pub stamp_ns: StampNs,
+    /// Pose of the robot base in the map frame.
+    pub pose: Pose,
+    /// The map → odom correction after this fix.
+    pub t_map_odom: Pose,
+    /// Covariance over (x, y, z, roll, pitch, yaw), row-major.
+    pub covariance: [[f64; 6]; 6],
+    /// Status after the fix.
+    pub status: Status,
+    /// Coarse or fine.
+    pub source: FixSource,
+    /// Quality figures.
+    pub quality: Quality,
+    /// The raw filter estimate.
+    pub estimate: Estimate,
+    /// Count of updates since the localizer started.
+    pub update_index: usize,
+    /// Timings.
+    pub timing: UpdateTiming,
+}
+
+/// The per-robot pipeline.
+pub struct Localizer {
+    config: LocalizerConfig,
+    nodes: Arc<MapNodes>,
+    descriptor: Arc<dyn PlaceDescriptor>,
+    filter: ParticleFilter,
+    last_odom: Option<(StampNs, Pose)>,
+    pending: Pose,
+    travelled: f64,
+    t_map_odom: Pose,
+    status: Status,
+    updates: usize,
+    not_converged_streak: usize,
+}
+
+fn planar(p: &Pose) -> (f64, f64, f64) {
+    (p.translation.x, p.translation.y, yaw_of(p))
+}
+
+impl Localizer {
+    /// A localizer over a shared map and descriptor, initialised for global localization.
+    pub fn new(
+        nodes: Arc<MapNodes>,
+        descriptor: Arc<dyn PlaceDescriptor>,
+        config: LocalizerConfig,
+    ) -> Self {
+        let filter = ParticleFilter::new(nodes.clone(), config.mcl);
+        Self {
+            config,
+            nodes,
+            descriptor,
+            filter,
+            last_odom: None,
+            pending: Pose::identity(),
+            travelled: 0.0,
+            t_map_odom: Pose::identity(),
+            status: Status::Initializing,
+            updates: 0,
+            not_converged_streak: 0,
+        }
+    }
+
+    /// Current status.
+    pub fn status(&self) -> Status {
+        self.status
+    }
+
+    /// The particle filter (for snapshots and plots).
+    pub fn filter(&self) -> &ParticleFilter {
+        &self.filter
+    }
+
+    /// The current map → odom correction.
+    pub fn t_map_odom(&self) -> Pose {
+        self.t_map_odom
+    }
+
+    /// Number of updates run.
+    pub fn updates(&self) -> usize {
+        self.updates
+    }
+
+    /// The fused map pose of an odometry pose: `T_map_odom · T_odom_base`.
+    pub fn fused_pose(&self, t_odom_base: &Pose) -> Pose {
+        self.t_map_odom * t_odom_base
+    }
+
+    /// Back to global localization (kidnapped robot, the paper's periodic re-initialisation).
+    pub fn reset_global(&mut self) {
+        self.filter.init_global();
+        self.status = Status::Initializing;
+        self.not_converged_streak = 0;
+    }
+
+    /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map.
+    pub fn set_pose_hint(&mut self, map_pose: &Pose, sigma_xy: f64, sigma_yaw: f64) {
+        let (x, y, yaw) = planar(map_pose);
+        let count = (self.nodes.len() * self.config.mcl.particles_per_node.max(1)).clamp(500, 5000);
+        self.filter
+            .init_around(x, y, yaw, sigma_xy, sigma_yaw, count);
+        self.status = Status::Converging;
+        self.not_converged_streak = 0;
+    }
+
+    /// Feeds one odometry pose `T_odom_base`; implausible increments are reported and not applied.
+    pub fn on_odometry(&mut self, stamp: StampNs, t_odom_base: &Pose) -> OdometryEvent {
+        let finite = t_odom_base.translation.vector.iter().all(|v| v.is_finite())
+            && t_odom_base.rotation.coords.iter().all(|v| v.is_finite());
+        if !finite {
+            return OdometryEvent::Rejected(OdometryIssue::NonFinite);
+        }
+        let Some((prev_stamp, prev)) = self.last_odom else {
+            self.last_odom = Some((stamp, *t_odom_base));
+            return OdometryEvent::First;
+        };
+        if stamp <= prev_stamp {
+            return OdometryEvent::Rejected(OdometryIssue::TimeNotIncreasing {
+                previous: prev_stamp,
+                got: stamp,
+            });
+        }
+        let dt_s = (stamp - prev_stamp) as f64 * 1e-9;
+        let inc = prev.inverse() * t_odom_base;
+        let dist = inc.translation.vector.xy().norm();
+        let dyaw = wrap_angle(yaw_of(&inc)).abs();
+        self.last_odom = Some((stamp, *t_odom_base));
+        if dt_s > self.config.max_odometry_gap_s {
+            return OdometryEvent::Rejected(OdometryIssue::Gap { dt_s });
+        }
+        if dist > self.config.max_speed * dt_s || dyaw > self.config.max_yaw_rate * dt_s {
+            return OdometryEvent::Rejected(OdometryIssue::Jump {
+                distance_m: dist,
+                dt_s,
+            });
+        }
+        self.pending *= inc;
+        self.travelled += dist;
+        OdometryEvent::Applied
+    }
+
+    /// Feeds one scan (sensor frame = base frame, REP-103). Runs an MCL update when enough odometry travel has
+    /// accumulated (or for the first scan), otherwise says why not.
+    pub fn on_scan(&mut self, stamp: StampNs, scan: &PointCloud) -> Result<Fix, SkipReason> {
+        let Some((_, t_odom_base)) = self.last_odom else {
+            return Err(SkipReason::NoOdometry);
+        };
+        if self.updates > 0
+            && self.status != Status::Initializing
+            && self.travelled < self.config.update_distance
+        {
+            return Err(SkipReason::NotDue {
+                travelled_m: self.travelled,
+            });
+        }
+        let finite = scan
+            .points
+            .iter()
+            .filter(|p| p.iter().all(|v| v.is_finite()))
+            .count();
+        if finite < self.config.min_scan_points {
+            return Err(SkipReason::TooFewPoints {
+                got: finite,
+                need: self.config.min_scan_points,
+            });
+        }
+        let t0 = Instant::now();
+        let (clean, _) = scan.without_non_finite();
+        let descriptor = self
+            .descriptor
+            .describe(&clean)
+            .map_err(|e| SkipReason::Descriptor(e.to_string()))?;
+        let descriptor_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let t1 = Instant::now();
+        let (dx, dy, dyaw) = planar(&self.pending);
+        self.filter
+            .predict(&OdometryDelta { dx, dy, dyaw })
+            .map_err(|e: MclError| SkipReason::Filter(e.to_string()))?;
+        self.pending = Pose::identity();
+        self.travelled = 0.0;
+        let stats = self
+            .filter
+            .update(&descriptor)
+            .map_err(|e| SkipReason::Filter(e.to_string()))?;
+        let est = self.filter.estimate();
+        let mcl_ms = t1.elapsed().as_secs_f64() * 1e3;
+        self.updates += 1;
+        self.status = self.next_status(&est);
+        let pose = pose_from_xy_yaw(est.x, est.y, est.yaw);
+        self.t_map_odom = pose * t_odom_base.inverse();
+        let nearest_node = self.nodes.nearest_node([est.x, est.y]).0;
+        let fix = Fix {
+            stamp_ns: stamp,
+            pose,
+            t_map_odom: self.t_map_odom,
+            covariance: covariance_6x6(&est),
+            status: self.status,
+            source: FixSource::Coarse,
+            quality: Quality {
+                spread_m: est.spread_m,
+                global_spread_m: est.global_spread_m,
+                cluster_weight: est.cluster_weight,
+                n_eff: stats.n_eff,
+                nearest_node,
+            },
+            estimate: est,
+            update_index: self.updates,
+            timing: UpdateTiming {
+                descriptor_ms,
+                mcl_ms,
+            },
+        };
+        if self.status == Status::Lost && self.config.reinit_when_lost {
+            self.filter.init_global();
+            self.not_converged_streak = 0;
+        }
+        Ok(fix)
+    }
+
+    fn next_status(&mut self, est: &Estimate) -> Status {
+        if est.converged {
+            self.not_converged_streak = 0;
+            return Status::Tracking;
+        }
+        self.not_converged_streak += 1;
+        match self.status {
+            Status::Tracking | Status::Lost
+                if self.not_converged_streak >= self.config.lost_after_updates =>
+            {
+                Status::Lost
+            }
+            Status::Tracking => Status::Tracking,
+            _ => Status::Converging,
+        }
+    }
+}
+
+/// The planar (x, y, yaw) covariance of the estimate embedded in 6×6 over (x, y, z, roll, pitch, yaw); z, roll
+/// and pitch are not observed by the planar filter and get a wide variance.
+fn covariance_6x6(est: &Estimate) -> [[f64; 6]; 6] {
+    let mut c = [[0.0; 6]; 6];
+    let map = [0usize, 1, 5];
+    for (i, &a) in map.iter().enumerate() {
+        for (j, &b) in map.iter().enumerate() {
+            c[a][b] = est.covariance[i][j];
+        }
+    }
+    c[2][2] = 1.0;
+    c[3][3] = 0.1;
+    c[4][4] = 0.1;
+    c
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose_from_xyz_rpy;
+    use crate::mcl::search::DescriptorMatrix;
+    use crate::net::scancontext::{ScanContext, ScanContextConfig};
+    use nalgebra::Point3;
+
+    /// A room-like scan around a position: walls of a 40 m square with a few pillars, seen from `at`.
+    fn scan_at(at: [f64; 2]) -> PointCloud {
+        let mut pts = Vec::new();
+        let pillars = [[5.0, 5.0], [-8.0, 3.0], [2.0, -12.0], [14.0, -6.0]];
+        for k in 0..720 {
+            let a = k as f64 * std::f64::consts::TAU / 720.0;
+            for z in [-1.0, 0.0, 1.0, 2.0] {
+                let wall = 20.0 / a.cos().abs().max(a.sin().abs());
+                pts.push(Point3::new(
+                    (wall * a.cos() - at[0]) as f32,
+                    (wall * a.sin() - at[1]) as f32,
+                    z as f32,
+                ));
+            }
+        }
+        for p in pillars {
+            for k in 0..60 {
+                let a = k as f64 * std::f64::consts::TAU / 60.0;
+                for z in 0..12 {
+                    pts.push(Point3::new(
+                        (p[0] + 0.4 * a.cos() - at[0]) as f32,
+                        (p[1] + 0.4 * a.sin() - at[1]) as f32,
+                        z as f32 * 0.3,
+                    ));
+                }
+            }
+        }
+        PointCloud::from_points(pts)
+    }
+
+    fn localizer() -> Localizer {
+        let sc = Arc::new(ScanContext::new(ScanContextConfig::default()).unwrap());
+        let xy: Vec<[f64; 2]> = (-10..=10).map(|i| [i as f64, 0.0]).collect();
+        let desc: Vec<f32> = xy
+            .iter()
+            .flat_map(|&p| sc.describe(&scan_at(p)).unwrap())
+            .collect();
+        let nodes = Arc::new(MapNodes::new(xy, DescriptorMatrix::new(desc, sc.dim())).unwrap());
+        Localizer::new(nodes, sc, LocalizerConfig::default())
+    }
+
+    #[test]
+    fn odometry_sanity_checks() {
+        let mut l = localizer();
+        assert_eq!(l.on_odometry(0, &Pose::identity()), OdometryEvent::First);
+        let p = pose_from_xyz_rpy(0.5, 0.0, 0.0, 0.0, 0.0, 0.0);
+        assert_eq!(l.on_odometry(100_000_000, &p), OdometryEvent::Applied);
+        assert!(matches!(
+            l.on_odometry(100_000_000, &p),
+            OdometryEvent::Rejected(OdometryIssue::TimeNotIncreasing { .. })
+        ));
+        let far = pose_from_xyz_rpy(50.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        assert!(matches!(
+            l.on_odometry(200_000_000, &far),
+            OdometryEvent::Rejected(OdometryIssue::Jump { .. })
+        ));
+        assert!(matches!(
+            l.on_odometry(10_000_000_000, &far),
+            OdometryEvent::Rejected(OdometryIssue::Gap { .. })
+        ));
+        let mut nan = far;
+        nan.translation.x = f64::NAN;
+        assert_eq!(
+            l.on_odometry(10_100_000_000, &nan),
+            OdometryEvent::Rejected(OdometryIssue::NonFinite)
+        );
+        // Only the 0.5 m increment was applied.
+        assert!((l.travelled - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn scans_update_every_metre_and_skip_with_reasons() {
+        let mut l = localizer();
+        assert_eq!(
+            l.on_scan(0, &scan_at([0.0, 0.0])).unwrap_err(),
+            SkipReason::NoOdometry
+        );
+        l.on_odometry(0, &pose_from_xyz_rpy(-4.0, 0.0, 0.0, 0.0, 0.0, 0.0));
+        let few = PointCloud::from_points(vec![Point3::new(1.0, 0.0, 0.0); 10]);
+        assert!(matches!(
+            l.on_scan(0, &few),
+            Err(SkipReason::TooFewPoints { got: 10, .. })
+        ));
+        let first = l.on_scan(0, &scan_at([-4.0, 0.0])).unwrap();
+        assert_eq!(first.update_index, 1);
+        let mut last = first;
+        for step in 1..=8 {
+            let x = -4.0 + step as f64 * 0.5;
+            let stamp = step as i64 * 400_000_000;
+            l.on_odometry(stamp, &pose_from_xyz_rpy(x, 0.0, 0.0, 0.0, 0.0, 0.0));
+            match l.on_scan(stamp, &scan_at([x, 0.0])) {
+                Ok(fix) => last = fix,
+                Err(SkipReason::NotDue { travelled_m }) => assert!(travelled_m < 1.0),
+                Err(e) => panic!("{e:?}"),
+            }
+        }
+        assert_eq!(last.update_index, 5, "one update per metre of travel");
+        assert_ne!(l.status(), Status::Initializing);
+        // The fused pose of the latest odometry equals the fix pose.
+        let fused = l.fused_pose(&pose_from_xyz_rpy(0.0, 0.0, 0.0, 0.0, 0.0, 0.0));
+        assert!((fused.translation.vector - last.pose.translation.vector).norm() < 1e-9);
+        l.reset_global();
+        assert_eq!(l.status(), Status::Initializing);
+    }
+}
