@@ -1,8 +1,8 @@
 //! Reading PyTorch `.pth` checkpoints (the official MinkUNeXt / MCL-DLF weights) into candle tensors.
 //!
 //! Only the zip serialization that `torch.save` writes by default since torch 1.6 is readable (the archive is
-//! indexed here, the pickle is parsed by `candle_core::pickle`); the legacy non-zip format is recognised from its magic number and rejected with a
-//! message that says how to re-save the file. A state_dict stored inside a dict (`model_state_dict`, `state_dict`,
+//! indexed here, the pickle is parsed by `candle_core::pickle`); the legacy non-zip format is recognised from its
+//! magic number and rejected with a message that says how to re-save the file. A state_dict stored inside a dict (`model_state_dict`, `state_dict`,
 //! `model`, as training scripts do) is found automatically, and a DataParallel `module.` prefix is stripped.
 //!
 //! Floating-point tensors come back as f32 (f16, bf16 and f64 are converted). Integer tensors keep their dtype:
@@ -80,14 +80,19 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
             "big-endian checkpoint; only little-endian storages are supported",
         ));
     }
-    let mut stack = pickle::Stack::empty();
-    let mut reader = &bytes[pkl.clone()];
-    stack
-        .read_loop(&mut reader)
-        .map_err(|e| bad(path, format!("cannot parse {pkl_name}: {e}")))?;
-    let top = stack
-        .finalize()
-        .map_err(|e| bad(path, format!("cannot parse {pkl_name}: {e}")))?;
+    // candle's unpickler indexes vectors directly in a few places, so a malformed pickle could panic there:
+    // contain that as an error about this file.
+    let parsed = std::panic::catch_unwind(|| {
+        let mut stack = pickle::Stack::empty();
+        let mut reader = &bytes[pkl.clone()];
+        stack.read_loop(&mut reader)?;
+        stack.finalize()
+    });
+    let top = match parsed {
+        Ok(Ok(top)) => top,
+        Ok(Err(e)) => return Err(bad(path, format!("cannot parse {pkl_name}: {e}"))),
+        Err(_) => return Err(bad(path, format!("malformed pickle in {pkl_name}"))),
+    };
     let (nested_key, dict) = locate_state_dict(path, top)?;
 
     let mut tensors = Vec::with_capacity(dict.len());
@@ -96,7 +101,7 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
             continue;
         };
         let key = key.clone();
-        let info = match value.into_tensor_info(name, Path::new(&dir)) {
+        let info = match tensor_info(name, value, &dir) {
             Ok(Some(info)) => info,
             Ok(None) => continue, // not a tensor (e.g. a nested `_metadata` dict)
             Err(e) => return Err(bad(path, format!("entry {key:?}: {e}"))),
@@ -140,12 +145,23 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
 /// A pickled dict's `(key, value)` items.
 type PickleItems = Vec<(Object, Object)>;
 
+/// [`Object::into_tensor_info`] with its panics (direct `Vec::remove` on malformed argument tuples) turned into
+/// errors.
+fn tensor_info(
+    name: Object,
+    value: Object,
+    dir: &str,
+) -> Result<Option<pickle::TensorInfo>, String> {
+    match std::panic::catch_unwind(move || value.into_tensor_info(name, Path::new(dir))) {
+        Ok(Ok(info)) => Ok(info),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(_) => Err("malformed tensor record".to_string()),
+    }
+}
+
 /// Whether a pickled value is a tensor that [`Object::into_tensor_info`] understands.
 fn is_tensor(name: &Object, value: &Object) -> bool {
-    matches!(
-        value.clone().into_tensor_info(name.clone(), Path::new("")),
-        Ok(Some(_))
-    )
+    matches!(tensor_info(name.clone(), value.clone(), ""), Ok(Some(_)))
 }
 
 /// Finds the state_dict in the unpickled top-level object: the object itself when it is a dict holding tensors,
@@ -205,13 +221,17 @@ fn decode_tensor(
         return Err("non-contiguous tensor; save it with .contiguous()".into());
     }
     let start = layout.start_offset();
-    let len = layout.shape().elem_count() * info.dtype.size_in_bytes();
-    let data = storage.get(start..start + len).ok_or_else(|| {
+    let len = layout
+        .dims()
+        .iter()
+        .try_fold(info.dtype.size_in_bytes(), |n, &d| n.checked_mul(d))
+        .ok_or("tensor size overflows")?;
+    let end = start.checked_add(len).ok_or("tensor size overflows")?;
+    let data = storage.get(start..end).ok_or_else(|| {
         format!(
-            "storage {:?} is truncated ({} bytes, need {})",
+            "storage {:?} is truncated ({} bytes, need {end})",
             info.path,
-            storage.len(),
-            start + len
+            storage.len()
         )
     })?;
     let dims = layout.dims();
@@ -429,6 +449,75 @@ mod tests {
             NetError::BadWeights { reason, .. } => reason,
             other => panic!("expected BadWeights, got {other:?}"),
         }
+    }
+
+    /// A minimal stored (uncompressed) zip archive without zip64 records, as a test vehicle.
+    fn stored_zip(files: &[(&str, &[u8])]) -> Vec<u8> {
+        let (mut out, mut central) = (Vec::new(), Vec::new());
+        for (name, data) in files {
+            let offset = out.len() as u32;
+            let (n, len) = (name.len() as u16, data.len() as u32);
+            out.extend_from_slice(b"PK\x03\x04");
+            out.extend_from_slice(&[20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+            out.extend_from_slice(&len.to_le_bytes());
+            out.extend_from_slice(&len.to_le_bytes());
+            out.extend_from_slice(&n.to_le_bytes());
+            out.extend_from_slice(&0u16.to_le_bytes());
+            out.extend_from_slice(name.as_bytes());
+            out.extend_from_slice(data);
+            central.extend_from_slice(b"PK\x01\x02");
+            central.extend_from_slice(&[20, 0, 20, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+            central.extend_from_slice(&len.to_le_bytes());
+            central.extend_from_slice(&len.to_le_bytes());
+            central.extend_from_slice(&n.to_le_bytes());
+            central.extend_from_slice(&[0; 12]);
+            central.extend_from_slice(&offset.to_le_bytes());
+            central.extend_from_slice(name.as_bytes());
+        }
+        let cd_offset = out.len() as u32;
+        out.extend_from_slice(&central);
+        out.extend_from_slice(b"PK\x05\x06\0\0\0\0");
+        let count = files.len() as u16;
+        out.extend_from_slice(&count.to_le_bytes());
+        out.extend_from_slice(&count.to_le_bytes());
+        out.extend_from_slice(&(central.len() as u32).to_le_bytes());
+        out.extend_from_slice(&cd_offset.to_le_bytes());
+        out.extend_from_slice(&0u16.to_le_bytes());
+        out
+    }
+
+    #[test]
+    fn indexes_a_plain_zip_and_rejects_damaged_ones() {
+        let zip = stored_zip(&[("a/data.pkl", b"xyz"), ("a/data/0", b"0123")]);
+        let entries = zip_entries(&zip).unwrap();
+        assert_eq!(&zip[entries["a/data.pkl"].clone()], b"xyz");
+        assert_eq!(&zip[entries["a/data/0"].clone()], b"0123");
+        for cut in [1, 10, 30, zip.len() / 2, zip.len() - 1] {
+            assert!(zip_entries(&zip[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut bad_offset = zip.clone();
+        let n = bad_offset.len();
+        bad_offset[n - 6..n - 2].copy_from_slice(&9999u32.to_le_bytes());
+        assert!(zip_entries(&bad_offset).is_err());
+    }
+
+    #[test]
+    fn malformed_pickles_are_errors_not_panics() {
+        let dir = tempfile::tempdir().unwrap();
+        // {"a": torch._utils._rebuild_tensor_v2()} -- a tensor record with no arguments.
+        let pkl =
+            b"\x80\x02}q\x00(X\x01\x00\x00\x00actorch._utils\n_rebuild_tensor_v2\nq\x01)Rq\x02u.";
+        let p = write(&dir, "short.pth", &stored_zip(&[("short/data.pkl", pkl)]));
+        let r = reason(read_pth_state_dict(&p).unwrap_err());
+        assert!(r.contains("\"a\"") || r.contains("no tensors"), "{r}");
+        let p = write(
+            &dir,
+            "garbage.pth",
+            &stored_zip(&[("g/data.pkl", b"\x80\x02\xff\xfe")]),
+        );
+        assert!(reason(read_pth_state_dict(&p).unwrap_err()).contains("pickle"));
+        let p = write(&dir, "nopkl.pth", &stored_zip(&[("g/other", b"1")]));
+        assert!(reason(read_pth_state_dict(&p).unwrap_err()).contains("data.pkl"));
     }
 
     #[test]
