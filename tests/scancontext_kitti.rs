@@ -3,7 +3,9 @@
 
 use mcl_dlf::cloud::PointCloud;
 use mcl_dlf::net::descriptor::{DescriptorKind, PlaceDescriptor};
-use mcl_dlf::net::scancontext::{RingKeyIndex, ScanContext, ScanContextConfig};
+use mcl_dlf::net::scancontext::{
+    REFERENCE_MATCH_THRESHOLD, RingKeyIndex, ScanContext, ScanContextConfig,
+};
 use nalgebra::{Point3, Rotation3, Vector3};
 
 /// Reads a KITTI velodyne `.bin` (little-endian float32 x, y, z, reflectance per point).

@@ -15,6 +15,13 @@ use super::descriptor::{DescriptorKind, PlaceDescriptor};
 use crate::cloud::PointCloud;
 use std::f32::consts::TAU;
 
+/// The loop-closure threshold of the reference implementation (`SC_DIST_THRES`): a column-shift distance below
+/// it counts as the same place.
+pub const REFERENCE_MATCH_THRESHOLD: f32 = 0.13;
+
+/// How many ring-key candidates the reference implementation re-ranks with the full distance.
+pub const REFERENCE_CANDIDATES: usize = 10;
+
 /// Scan Context parameters. The defaults are the paper's: 20 rings, 60 sectors (6° each), 80 m radius.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
