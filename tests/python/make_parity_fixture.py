@@ -9,6 +9,16 @@
 - <state_dict key>.npy (float32): the weights of the slice evaluated by minkunext_ref.py, official MinkUNeXt key
   names, `tiny` widths (INIT_DIM 8, PLANES[0] 8, PLANES[1] 16), Kaiming-like scales, BN running_var > 0.
 
+Optional cross-check of the reference itself (needs torch, which is not in requirements.txt; run it in the
+throwaway venv of make_pth_fixture.py):
+
+    python tests/python/make_parity_fixture.py --torch-check tests/fixtures/parity_slice
+
+evaluates every sparse layer of the slice a second way, as dense torch conv3d / conv_transpose3d on a voxel grid
+(dilation = tensor stride, stride-2 convs as dense stride-2s convs on a grid aligned to 8), and fails unless both
+agree to 1e-9. Dense cross-correlation on a zero-filled grid, sampled at occupied voxels, is exactly the sparse
+gather convolution, so this checks offset order, strided floors and the transposed mapping independently.
+
 It then runs the reference on the fixture and prints the voxel counts per level and the smallest per-row spread
 seen before each LayerNorm (a near-constant row would make the parity test ill-conditioned; exactly
 constant rows, from voxels whose ReLU output is all zero, are harmless: LayerNorm maps them to its bias).
@@ -82,7 +92,72 @@ def weights(rng):
     return {k: v.astype(np.float32) for k, v in p.items()}
 
 
+def torch_dense_check(fixture_dir):
+    """Compares the reference's sparse layers with dense torch convolutions (see the module docstring)."""
+    import torch
+    import torch.nn.functional as F
+
+    torch.set_default_dtype(torch.float64)
+    coords, p = ref.load_fixture(fixture_dir)
+    res = ref.evaluate_slice(coords, p)
+    c1, c2, c4 = res["out_p1"][0], res["out_b1p2"][0], res["out_b2p4"][0]
+    lo = np.floor_divide(coords.min(0), 8) * 8 - 8  # grid origin, a multiple of 8 so parents align
+    size = tuple(int(v) for v in coords.max(0) - lo + 9)
+
+    def grid(cmap, feats, step=1):
+        shape = tuple(n // step + 1 for n in size)
+        g = torch.zeros(1, feats.shape[1], *shape)
+        i = (cmap.coords - lo) // step
+        g[0, :, i[:, 0], i[:, 1], i[:, 2]] = torch.from_numpy(np.asarray(feats, np.float64)).T
+        return g
+
+    def sample(g, cmap, step=1):
+        i = (cmap.coords - lo) // step
+        return g[0, :, i[:, 0], i[:, 1], i[:, 2]].T.numpy()
+
+    def dense_kernel(w, k):  # ME [k^3, Cin, Cout], index = ix + k iy + k^2 iz -> torch [Cout, Cin, x, y, z]
+        w = torch.from_numpy(np.asarray(w, np.float64)).reshape(k, k, k, w.shape[1], w.shape[2])
+        return w.permute(4, 3, 2, 1, 0).contiguous()
+
+    checks = []
+    x = np.ones((len(c1), 1))
+    checks.append(("conv0p1s1 (K5, ts1)", sample(F.conv3d(grid(c1, x), dense_kernel(p["conv0p1s1.kernel"], 5),
+                                                          padding=2), c1),
+                   ref.conv(x, c1, c1, p["conv0p1s1.kernel"], 5)))
+    out_p1 = res["out_p1"][1]
+    checks.append(("conv1p1s2 (K2, ts1->2)", sample(F.conv3d(grid(c1, out_p1), dense_kernel(p["conv1p1s2.kernel"], 2),
+                                                             stride=2), c2, 2),
+                   ref.conv(out_p1, c1, c2, p["conv1p1s2.kernel"], 2)))
+    h = np.random.default_rng(0).normal(size=(len(c2), 8))
+    checks.append(("pwconv1 (K3, ts2)", sample(F.conv3d(grid(c2, h), dense_kernel(p["block1.0.pwconv1.kernel"], 3),
+                                                        padding=2, dilation=2), c2),
+                   ref.conv(h, c2, c2, p["block1.0.pwconv1.kernel"], 3)))
+    b1 = res["out_b1p2"][1]
+    checks.append(("conv2p2s2 (K2, ts2->4)", sample(F.conv3d(grid(c2, b1), dense_kernel(p["conv2p2s2.kernel"], 2),
+                                                             stride=4, dilation=2), c4, 4),
+                   ref.conv(b1, c2, c4, p["conv2p2s2.kernel"], 2)))
+    h4 = np.random.default_rng(1).normal(size=(len(c4), 16))
+    checks.append(("pwconv1 (K3, ts4)", sample(F.conv3d(grid(c4, h4), dense_kernel(p["block2.0.pwconv1.kernel"], 3),
+                                                        padding=4, dilation=4), c4),
+                   ref.conv(h4, c4, c4, p["block2.0.pwconv1.kernel"], 3)))
+    b2 = res["out_b2p4"][1]
+    wt = torch.from_numpy(p["convtr6p4s2.kernel"]).reshape(2, 2, 2, 16, 8).permute(3, 4, 2, 1, 0).contiguous()
+    checks.append(("convtr6p4s2 (K2T, ts4->2)", sample(F.conv_transpose3d(grid(c4, b2, 4), wt, stride=2), c2, 2),
+                   ref.conv_transpose(b2, c4, c2, p["convtr6p4s2.kernel"])))
+    worst = 0.0
+    for name, dense, sparse in checks:
+        diff = float(np.abs(dense - sparse).max() / max(np.abs(dense).max(), 1e-30))
+        worst = max(worst, diff)
+        print(f"  torch dense vs reference, {name}: max relative difference {diff:.1e}")
+    if worst > 1e-9:
+        raise SystemExit("the NumPy reference disagrees with dense torch convolutions")
+    print("torch dense check passed")
+
+
 def main(argv):
+    if len(argv) == 3 and argv[1] == "--torch-check":
+        torch_dense_check(argv[2])
+        return 0
     out = Path(argv[1] if len(argv) > 1 else "tests/fixtures/parity_slice")
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(SEED)
