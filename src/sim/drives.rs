@@ -81,7 +81,8 @@ struct PlanEntry {
 
 fn plan_entries(preset: WorldPreset) -> Vec<PlanEntry> {
     use Role::*;
-    let (len, dates): (f64, &[((i32, u32, u32), Role)]) = match preset {
+    type Dated = ((i32, u32, u32), Role);
+    let (len, dates): (f64, &[Dated]) = match preset {
         WorldPreset::Tiny => (
             220.0,
             &[
@@ -327,14 +328,17 @@ pub fn sample_drive(
     let way: Vec<[f64; 2]> = drive.route.iter().map(|&n| world.nodes[n].xy).collect();
     let path = Path2::rounded(&way);
     let mut rng = stream(world.seed, Stream::Route, 1000 + index as u64);
-    let (ph1, ph2) = (rng.random_range(0.0..6.28), rng.random_range(0.0..6.28));
+    let (ph1, ph2) = (
+        rng.random_range(0.0..std::f64::consts::TAU),
+        rng.random_range(0.0..std::f64::consts::TAU),
+    );
     let mut orng = stream(world.seed, Stream::Odometry, index as u64);
     let normal = |s: f64| Normal::new(0.0, s).map_err(|_| ()).ok();
     let draw = |r: &mut rand_chacha::ChaCha8Rng, s: f64| normal(s).map_or(0.0, |n| n.sample(r));
     let errors = OdometryErrors {
-        scale: draw(&mut orng, 0.006),
-        yaw_bias: draw(&mut orng, 1.5e-5),
-        yaw_walk: 2.0e-4,
+        scale: draw(&mut orng, 0.008),
+        yaw_bias: draw(&mut orng, 3.0e-5),
+        yaw_walk: 3.0e-4,
     };
     let dt = 0.01;
     let total = path.length();
@@ -373,7 +377,7 @@ pub fn sample_drive(
                     false
                 }
             }
-            ScanTrigger::Rate(_) => k % rate_every == 0,
+            ScanTrigger::Rate(_) => k.is_multiple_of(rate_every),
         };
         if is_scan {
             samples.scan_ticks.push(k);
@@ -385,7 +389,7 @@ pub fn sample_drive(
         if s >= total {
             break;
         }
-        let ramp = (t / 2.0).min(1.0).max(0.05);
+        let ramp = (t / 2.0).clamp(0.05, 1.0);
         let v = drive.speed
             + 0.12 * (std::f64::consts::TAU * t / 47.0 + ph1).sin()
             + 0.06 * (std::f64::consts::TAU * t / 13.0 + ph2).sin();
@@ -395,17 +399,38 @@ pub fn sample_drive(
     samples
 }
 
-/// Odometry drift of a sampled drive: the planar end-point error divided by the distance, metres per km.
+/// Odometry drift of a sampled drive, metres per km: the mean planar error of the odometry's relative motion over
+/// 200 m windows (started every 50 m; motion expressed in the window's start frame), divided by 0.2 km — the
+/// KITTI-style relative drift, which loops cannot hide the way an end-point error can.
 pub fn drift_per_km(samples: &DriveSamples) -> f64 {
-    let (Some(g0), Some(g1), Some(o1)) =
-        (samples.gt.first(), samples.gt.last(), samples.odom.last())
-    else {
-        return 0.0;
-    };
-    let rel = g0.inverse() * g1;
-    let d = rel.translation.vector - o1.translation.vector;
-    let km = samples.travelled.last().copied().unwrap_or(0.0) / 1000.0;
-    if km <= 0.0 { 0.0 } else { d.x.hypot(d.y) / km }
+    const WINDOW: f64 = 200.0;
+    let n = samples.travelled.len();
+    let (mut sum, mut count) = (0.0, 0usize);
+    let mut start = 0usize;
+    let mut next_start_s = 0.0;
+    while start < n {
+        if samples.travelled[start] >= next_start_s {
+            next_start_s += 50.0;
+            let target = samples.travelled[start] + WINDOW;
+            let Some(end) = (start..n).find(|&k| samples.travelled[k] >= target) else {
+                break;
+            };
+            let gt = samples.gt[start].inverse() * samples.gt[end];
+            let od = samples.odom[start].inverse() * samples.odom[end];
+            let d = gt.translation.vector - od.translation.vector;
+            sum += d.x.hypot(d.y);
+            count += 1;
+        }
+        start += 1;
+    }
+    if count == 0 {
+        // drive shorter than a window: end-point error over the whole drive
+        let (g0, g1, o1) = (&samples.gt[0], &samples.gt[n - 1], &samples.odom[n - 1]);
+        let d = (g0.inverse() * g1).translation.vector - o1.translation.vector;
+        let km = samples.travelled[n - 1] / 1000.0;
+        return if km > 0.0 { d.x.hypot(d.y) / km } else { 0.0 };
+    }
+    sum / count as f64 / (WINDOW / 1000.0)
 }
 
 #[cfg(test)]
@@ -460,6 +485,8 @@ mod tests {
             assert!((w2[1].translation.vector - w2[0].translation.vector).norm() < 0.02);
         }
         assert!(s.odom[0] == Pose::identity());
+        let drift = drift_per_km(&s);
+        assert!(drift > 0.05 && drift < 40.0, "drift {drift} m/km");
         let r = sample_drive(&w, &plan[0], 0, ScanTrigger::Rate(10.0));
         assert!(r.scan_ticks.windows(2).all(|p| p[1] - p[0] == 10));
     }

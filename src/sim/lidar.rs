@@ -4,7 +4,7 @@
 //! (REP-103: x forward, y left, z up). Noise, dropouts and leaf returns come from a counter-based hash of
 //! (scan seed, ray index), so parallel and serial rendering give identical clouds. No file I/O here.
 
-use super::rng::{hash_words, normal_f32, unit_f32};
+use super::rng::{approx_normal_f32, hash_words, mix64, unit_f32};
 use super::world::{Hit, ObjectClass, Scene};
 use crate::cloud::PointCloud;
 use crate::geometry::Pose;
@@ -158,13 +158,14 @@ impl Lidar {
         if unit_f32(h) < drop {
             return None;
         }
-        let r = hit.t + self.range_sigma * normal_f32(h.rotate_left(17));
+        let r = hit.t + self.range_sigma * approx_normal_f32(mix64(h));
         if r < self.min_range || r > self.max_range {
             return None;
         }
         let base = hit.material.intensity();
-        let inten =
-            base * (1.0 - 0.35 * range_factor) * (1.0 + 0.15 * normal_f32(h.rotate_left(33)));
+        let inten = base
+            * (1.0 - 0.35 * range_factor)
+            * (1.0 + 0.15 * approx_normal_f32(mix64(h ^ 0x5EED)));
         Some((r, inten.clamp(0.0, 255.0).round()))
     }
 
@@ -204,7 +205,6 @@ impl Lidar {
             .into_par_iter()
             .flat_map_iter(|col| {
                 let az = std::f32::consts::TAU * col as f32 / self.columns as f32;
-                let m = m;
                 self.elevations
                     .iter()
                     .enumerate()

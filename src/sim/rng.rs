@@ -33,6 +33,13 @@ pub fn normal_f32(h: u64) -> f32 {
     ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }
 
+/// An approximately standard-normal sample (Irwin–Hall sum of four 16-bit uniforms, σ = 1): cheap enough for
+/// every ray; tails are cut at ±3.46.
+pub fn approx_normal_f32(h: u64) -> f32 {
+    let s: u32 = (0..4).map(|k| ((h >> (16 * k)) & 0xFFFF) as u32).sum();
+    (s as f32 / 65536.0 - 2.0) * 3f32.sqrt()
+}
+
 /// Named purposes of RNG streams, so that adding a stream never shifts another one.
 #[derive(Debug, Clone, Copy)]
 #[repr(u64)]

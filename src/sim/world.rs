@@ -359,11 +359,36 @@ pub struct Ground {
     /// 1 where the ground is paved.
     #[serde(skip)]
     pub paved: Vec<u8>,
+    /// Terrain heights sampled at the corners of `height_cell`-sized cells from `origin` (bilinear in between;
+    /// ray casting would otherwise spend half its time in `sin`).
+    #[serde(skip)]
+    pub heights: Vec<f32>,
+    /// Height raster cell, metres.
+    pub height_cell: f32,
+    /// Height raster corner counts (x, y).
+    pub height_dims: [usize; 2],
 }
 
 impl Ground {
-    /// Terrain height at (x, y).
+    /// Terrain height at (x, y): bilinear in the height raster, the analytic surface outside it.
     pub fn height(&self, x: f32, y: f32) -> f32 {
+        let fx = (x - self.origin[0]) / self.height_cell;
+        let fy = (y - self.origin[1]) / self.height_cell;
+        let [nx, ny] = self.height_dims;
+        if !(fx >= 0.0 && fy >= 0.0 && fx + 1.0 < nx as f32 && fy + 1.0 < ny as f32) {
+            return self.analytic_height(x, y);
+        }
+        // non-negative, so truncation is floor
+        let (i, j) = ((fx as usize) as f32, (fy as usize) as f32);
+        let (u, v) = (fx - i, fy - j);
+        let k = j as usize * nx + i as usize;
+        let h = &self.heights;
+        let (a, b, c, d) = (h[k], h[k + 1], h[k + nx], h[k + nx + 1]);
+        (a + (b - a) * u) * (1.0 - v) + (c + (d - c) * u) * v
+    }
+
+    /// The smooth analytic terrain (sum of sines) the raster samples.
+    pub fn analytic_height(&self, x: f32, y: f32) -> f32 {
         self.waves
             .iter()
             .map(|w| w[0] * (w[1] * x + w[2] * y + w[3]).sin())
@@ -396,11 +421,37 @@ impl Ground {
             return None;
         }
         let f = |t: f32| o.z + t * d.z - self.height(o.x + t * d.x, o.y + t * d.y) - lift;
+        if -d.z > 2.0 * self.max_slope * dxy {
+            // f is strictly decreasing (f' ≤ d.z + slope·|dxy| < 0): one root, Newton from the local plane.
+            let mut t = t0 + f(t0) / -d.z;
+            for _ in 0..8 {
+                let p = o + d * t;
+                let v = f(t);
+                if v.abs() < 1e-3 {
+                    return (t <= max_t).then_some(t);
+                }
+                let g = self.gradient(p.x, p.y);
+                let slope = d.z - (g[0] * d.x + g[1] * d.y);
+                t = (t - v / slope).max(t0);
+            }
+        }
         let mut t = t0;
         for _ in 0..96 {
             let v = f(t);
             if v < 2e-3 {
                 return (t <= max_t).then_some(t);
+            }
+            if v < 0.3 {
+                // close to the surface: Newton on the local slope converges in a step or two
+                let p = o + d * t;
+                let g = self.gradient(p.x, p.y);
+                let slope = d.z - (g[0] * d.x + g[1] * d.y);
+                if slope < -0.01 {
+                    let tn = t - v / slope;
+                    if tn <= max_t && f(tn).abs() < 2e-3 {
+                        return Some(tn);
+                    }
+                }
             }
             t += v / rate;
             if t > max_t {
@@ -613,9 +664,24 @@ impl World {
 
         // --- terrain
         let waves = vec![
-            [1.0, 0.0209, 0.0071, rng.random_range(0.0..6.28)],
-            [0.5, -0.0112, 0.0362, rng.random_range(0.0..6.28)],
-            [0.22, 0.0581, 0.0412, rng.random_range(0.0..6.28)],
+            [
+                1.0,
+                0.0209,
+                0.0071,
+                rng.random_range(0.0..std::f32::consts::TAU),
+            ],
+            [
+                0.5,
+                -0.0112,
+                0.0362,
+                rng.random_range(0.0..std::f32::consts::TAU),
+            ],
+            [
+                0.22,
+                0.0581,
+                0.0412,
+                rng.random_range(0.0..std::f32::consts::TAU),
+            ],
         ];
         let max_slope = waves
             .iter()
@@ -634,7 +700,22 @@ impl World {
             cell,
             dims: [dim, dim],
             paved: vec![0; dim * dim],
+            heights: Vec::new(),
+            height_cell: 1.0,
+            height_dims: [0, 0],
         };
+        let hn = (size / ground.height_cell).ceil() as usize + 1;
+        let mut heights = Vec::with_capacity(hn * hn);
+        for j in 0..hn {
+            for i in 0..hn {
+                heights.push(ground.analytic_height(
+                    origin[0] + i as f32 * ground.height_cell,
+                    origin[1] + j as f32 * ground.height_cell,
+                ));
+            }
+        }
+        ground.heights = heights;
+        ground.height_dims = [hn, hn];
         for &(a, b) in &edges {
             rasterize_path(
                 &mut ground,
