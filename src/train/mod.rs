@@ -6,7 +6,9 @@
 
 pub mod augment;
 pub mod loss;
+pub mod optim;
 pub mod recall;
+pub mod sampler;
 pub mod tuples;
 
 use thiserror::Error;
