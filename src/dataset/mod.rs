@@ -165,6 +165,18 @@ impl Session {
         Some((self.scans.first()?.stamp_ns, self.scans.last()?.stamp_ns))
     }
 
+    /// The ground truth at the scan stamps as a [`Trajectory`] (for interpolation between scans), if any.
+    pub fn ground_truth_trajectory(&self) -> Option<Trajectory> {
+        if self.ground_truth.len() != self.scans.len() || self.scans.is_empty() {
+            return None;
+        }
+        Trajectory::new(
+            self.scans.iter().map(|s| s.stamp_ns).collect(),
+            self.ground_truth.clone(),
+        )
+        .ok()
+    }
+
     /// Ground-truth pose of scan `i`, if the session has ground truth.
     pub fn ground_truth_at(&self, i: usize) -> Option<&Pose> {
         self.ground_truth.get(i)
@@ -374,6 +386,8 @@ mod tests {
         );
         assert_eq!(s.skipped_outside_ground_truth, 2);
         assert!((s.ground_truth[1].translation.x - 1.0).abs() < 1e-12);
+        let traj = s.ground_truth_trajectory().unwrap();
+        assert!((traj.interpolate(25).unwrap().translation.x - 1.5).abs() < 1e-12);
         assert_eq!(s.segments, Some(vec![false, false, true]));
         let e = align(parts(&[1, 2], Some((&[10, 40], &[0.0, 3.0])))).unwrap_err();
         assert!(e.to_string().contains("outside the ground-truth"));
