@@ -79,7 +79,17 @@ fn main() {
             out: out.len(),
         });
     }
-    let (ms, (rest, _)) = median_ms(repeat, || remove_ground(&cropped, &ransac));
+    let (ms, (rest, fit)) = median_ms(repeat, || remove_ground(&cropped, &ransac));
+    if let Some(f) = &fit {
+        eprintln!(
+            "our ground plane: normal ({:.4}, {:.4}, {:.4}), d {:.3}, {} inliers",
+            f.normal.x,
+            f.normal.y,
+            f.normal.z,
+            f.d,
+            f.inliers.len()
+        );
+    }
     rows.push(Row {
         step: "ground_ransac",
         input: cropped.len(),

@@ -50,6 +50,40 @@ impl Normals {
     }
 }
 
+/// Smallest eigenvalue and its unit eigenvector of a symmetric 3×3 matrix, in closed form (trigonometric solution
+/// of the characteristic cubic, eigenvector from the best-conditioned cross product of rows of A − λI). `None` when
+/// the smallest eigenvalue is repeated (the eigenvector is not unique) or the input is not finite.
+pub fn smallest_eigen_sym3(a: &Matrix3<f64>) -> Option<(f64, Vector3<f64>)> {
+    let p1 = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let q = a.trace() / 3.0;
+    let p2 = (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    if !(p.is_finite() && p > 1e-300) {
+        return None;
+    }
+    let b = (a - Matrix3::identity() * q) / p;
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    // Eigenvalues q + 2p·cos(φ + 2πk/3); k = 1 gives the smallest.
+    let lambda = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let m = a - Matrix3::identity() * lambda;
+    let (r0, r1, r2) = (
+        m.row(0).transpose(),
+        m.row(1).transpose(),
+        m.row(2).transpose(),
+    );
+    let cands = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)];
+    let best = cands
+        .iter()
+        .max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared()))?;
+    let len2 = best.norm_squared();
+    let scale = m.norm_squared();
+    if !(len2 > 1e-12 * scale * scale && len2.is_finite()) {
+        return None;
+    }
+    Some((lambda, best / len2.sqrt()))
+}
+
 /// PCA normal and surface variation of a neighbourhood, or `None` for fewer than 3 points or a degenerate set.
 pub fn pca_normal(points: &[Point3<f32>]) -> Option<(Vector3<f64>, f64)> {
     if points.len() < 3 {
@@ -64,6 +98,12 @@ pub fn pca_normal(points: &[Point3<f32>]) -> Option<(Vector3<f64>, f64)> {
         let d = p.coords.cast::<f64>() - mean;
         s + d * d.transpose()
     }) / n;
+    let trace = cov.trace();
+    if let Some((lambda, normal)) = smallest_eigen_sym3(&cov)
+        && trace > 0.0
+    {
+        return Some((normal, lambda.max(0.0) / trace));
+    }
     let eig = SymmetricEigen::new(cov);
     let (imin, _) = eig
         .eigenvalues
@@ -181,6 +221,36 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(estimate_normals(&c, &tiny).undefined(), c.len());
+    }
+
+    #[test]
+    fn closed_form_eigen_matches_nalgebra() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..500 {
+            let m = Matrix3::from_fn(|_, _| rng.random_range(-1.0..1.0));
+            let a = m * m.transpose()
+                + Matrix3::from_diagonal(&Vector3::new(0.0, 0.0, rng.random_range(0.0..1e-3)));
+            let (lambda, v) = smallest_eigen_sym3(&a).unwrap();
+            let e = SymmetricEigen::new(a);
+            let (imin, lmin) = e
+                .eigenvalues
+                .iter()
+                .enumerate()
+                .min_by(|x, y| x.1.total_cmp(y.1))
+                .unwrap();
+            assert!(
+                (lambda - lmin).abs() < 1e-9 * a.norm().max(1.0),
+                "{lambda} vs {lmin}"
+            );
+            let w = e.eigenvectors.column(imin);
+            assert!(v.dot(&w).abs() > 1.0 - 1e-6, "{v} vs {w}");
+        }
+        // Repeated smallest eigenvalue: no unique vector.
+        assert!(
+            smallest_eigen_sym3(&Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 2.0))).is_none()
+        );
+        assert!(smallest_eigen_sym3(&Matrix3::identity()).is_none());
     }
 
     #[test]
