@@ -246,10 +246,24 @@ pub fn write_session(
     }
     let gt_dir = root.join("ground_truth");
     std::fs::create_dir_all(&gt_dir).map_err(|e| DatasetError::io(&gt_dir, e))?;
-    let gt_path = gt_dir.join(format!("groundtruth_{date}.csv"));
+    write_pose_csv(
+        &gt_dir.join(format!("groundtruth_{date}.csv")),
+        ground_truth,
+        opts.convert_to_rep103,
+    )?;
+    Ok(paths)
+}
+
+/// Writes an NCLT pose CSV (utime, x, y, z, roll, pitch, heading; no header; full precision) — ground truth or
+/// `odometry_mu_100hz.csv`. With `from_rep103` the poses are REP-103 and are converted to the NED-style frames.
+pub fn write_pose_csv(
+    path: &Path,
+    poses: &[(i64, Pose)],
+    from_rep103: bool,
+) -> Result<(), DatasetError> {
     let mut text = String::new();
-    for (utime, pose) in ground_truth {
-        let p = if opts.convert_to_rep103 {
+    for (utime, pose) in poses {
+        let p = if from_rep103 {
             nclt_to_rep103_pose(pose)
         } else {
             *pose
@@ -257,8 +271,23 @@ pub fn write_session(
         let [x, y, z, r, pi, h] = xyz_rpy_from_pose(&p);
         text.push_str(&format!("{utime},{x},{y},{z},{r},{pi},{h}\n"));
     }
-    std::fs::write(&gt_path, text).map_err(|e| DatasetError::io(&gt_path, e))?;
-    Ok(paths)
+    std::fs::write(path, text).map_err(|e| DatasetError::io(path, e))
+}
+
+/// Writes `<root>/<date>/segments.csv` rows `utime,indoor` (0/1), read back as per-scan indoor flags.
+pub fn write_segments_csv(
+    root: &Path,
+    date: &str,
+    rows: &[(i64, bool)],
+) -> Result<(), DatasetError> {
+    let dir = root.join(date);
+    std::fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+    let path = dir.join("segments.csv");
+    let text: String = rows
+        .iter()
+        .map(|(t, indoor)| format!("{t},{}\n", u8::from(*indoor)))
+        .collect();
+    std::fs::write(&path, text).map_err(|e| DatasetError::io(&path, e))
 }
 
 #[cfg(test)]
@@ -324,6 +353,18 @@ mod tests {
         assert!((p - Point3::new(2.0, -2.0, 0.5)).abs().max() <= 0.0025 + 1e-5);
         let f = nclt_to_rep103_pose(&raw.ground_truth[0]);
         assert!((f.to_homogeneous() - want.to_homogeneous()).abs().max() < 1e-9);
+        // Odometry and segments written by the writers are read back aligned.
+        write_pose_csv(&root.join("2012-01-08/odometry_mu_100hz.csv"), &gt, true).unwrap();
+        write_segments_csv(root, "2012-01-08", &[(0, true), (1_200_000, false)]).unwrap();
+        let s = open_session(root, "2012-01-08").unwrap();
+        let odo = s.odometry.as_ref().unwrap();
+        assert!(
+            (odo[0].to_homogeneous() - want.to_homogeneous())
+                .abs()
+                .max()
+                < 1e-9
+        );
+        assert_eq!(s.segments, Some(vec![true, false]));
         // The same session found by detection, from the root and from the date folder.
         assert_eq!(super::super::open(root).unwrap().len(), 2);
         assert_eq!(
