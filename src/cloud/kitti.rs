@@ -50,7 +50,11 @@ pub fn decode_kitti_bin(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudEr
 pub fn encode_kitti_bin(cloud: &PointCloud) -> Vec<u8> {
     let mut out = Vec::with_capacity(cloud.len() * KITTI_RECORD_BYTES);
     for (i, p) in cloud.points.iter().enumerate() {
-        let r = cloud.intensity.as_ref().map_or(0.0, |v| v[i]);
+        let r = cloud
+            .intensity
+            .as_ref()
+            .and_then(|v| v.get(i).copied())
+            .unwrap_or(0.0);
         for v in [p.x, p.y, p.z, r] {
             out.extend_from_slice(&v.to_le_bytes());
         }

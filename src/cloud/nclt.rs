@@ -62,6 +62,12 @@ pub fn decode_velodyne_sync(bytes: &[u8], path: &Path) -> Result<PointCloud, Clo
 
 /// Encodes a cloud as `velodyne_sync` bytes. Intensity is clamped to 0–255 (0 when absent), ring to 0–255.
 pub fn encode_velodyne_sync(cloud: &PointCloud, path: &Path) -> Result<Vec<u8>, CloudError> {
+    if !cloud.is_consistent() {
+        return Err(CloudError::Unrepresentable {
+            path: path.to_path_buf(),
+            reason: "attribute lengths differ from the point count".into(),
+        });
+    }
     let mut out = Vec::with_capacity(cloud.len() * NCLT_RECORD_BYTES);
     for (i, p) in cloud.points.iter().enumerate() {
         for v in [p.x, p.y, p.z] {
@@ -288,6 +294,11 @@ mod tests {
             encode_velodyne_sync(&far, Path::new("o.bin")),
             Err(CloudError::Unrepresentable { .. })
         ));
+        let bad = PointCloud {
+            intensity: Some(vec![]),
+            ..PointCloud::from_points(vec![Point3::origin()])
+        };
+        assert!(encode_velodyne_sync(&bad, Path::new("o.bin")).is_err());
     }
 
     #[test]
