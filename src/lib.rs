@@ -2,3 +2,4 @@
 pub mod cloud;
 pub mod geometry;
 pub mod net;
+pub mod sparse;
