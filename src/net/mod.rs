@@ -3,7 +3,16 @@
 //!
 //! This layer turns a preprocessed [`crate::cloud::PointCloud`] into vectors; it knows nothing of maps or filters.
 
+pub mod config;
 pub mod descriptor;
+pub mod layers;
+pub mod minkunext;
+pub mod preprocess;
+pub mod weights;
+
+pub use config::MinkConfig;
+pub use minkunext::{LocalFeatures, MinkUNeXt, Mode, SparseInput, expected_state_dict};
+pub use preprocess::{GlobalPreprocess, LocalPreprocess, MinkUNeXtDescriptor, Normalization};
 
 use std::path::PathBuf;
 use thiserror::Error;
@@ -33,6 +42,25 @@ pub enum NetError {
         #[source]
         source: std::io::Error,
     },
+    /// The weights file was made for another architecture configuration than the one requested.
+    #[error("{path}: weights are for config `{found}`, but `{requested}` was requested")]
+    WrongConfig {
+        path: PathBuf,
+        found: String,
+        requested: String,
+    },
+    /// An unknown configuration name.
+    #[error("unknown MinkUNeXt config `{0}` (expected paper, small or tiny)")]
+    UnknownConfig(String),
+    /// An unknown layer name for local features.
+    #[error("unknown layer `{name}` for local features (known: {known})")]
+    UnknownLayer { name: String, known: String },
+    /// A preprocessing parameter is invalid.
+    #[error("invalid preprocessing parameter: {0}")]
+    BadParameter(String),
+    /// Building sparse tensors or kernel maps failed.
+    #[error("sparse tensor: {0}")]
+    Sparse(#[from] crate::sparse::SparseError),
     /// An error inside the tensor library.
     #[error("tensor error: {0}")]
     Tensor(#[from] candle_core::Error),
