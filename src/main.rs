@@ -17,6 +17,10 @@ struct Cli {
 enum Command {
     /// Describe a scan file or a session folder (format, points, bounds, ranges, time span, poses).
     Inspect(cli::inspect::InspectArgs),
+    /// MinkUNeXt global descriptor of one scan: summary, voxels per tensor stride, timings (`--bench` for GFLOP/s).
+    Describe(cli::describe::DescribeArgs),
+    /// Network weights: `init` (Kaiming, seeded) and `info`.
+    Weights(cli::weights::WeightsArgs),
 }
 
 fn main() -> ExitCode {
@@ -30,6 +34,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
+        Command::Describe(args) => cli::describe::run(args),
+        Command::Weights(args) => cli::weights::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

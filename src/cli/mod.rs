@@ -1,3 +1,5 @@
 //! One module per subcommand: its clap arguments and its `run`. Library code does the work.
 
+pub mod describe;
 pub mod inspect;
+pub mod weights;

@@ -3,6 +3,7 @@
 //!
 //! This layer turns a preprocessed [`crate::cloud::PointCloud`] into vectors; it knows nothing of maps or filters.
 
+pub mod bench;
 pub mod config;
 pub mod descriptor;
 pub mod layers;

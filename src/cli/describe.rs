@@ -1,0 +1,116 @@
+//! `mcl-dlf describe --weights W SCAN [--json] [--bench N]`: one MinkUNeXt global descriptor of a scan, with the
+//! voxel counts per tensor stride and timings; `--bench` adds the network benchmark (GFLOP per pass, achieved
+//! GFLOP/s per conv layer and for the whole pass, against a dense GEMM timed in the same run).
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use mcl_dlf::cloud::PointCloud;
+use mcl_dlf::net::minkunext::SparseInput;
+use mcl_dlf::net::{GlobalPreprocess, MinkUNeXtDescriptor, Mode, bench, weights};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Arguments of `describe`.
+#[derive(Args, Debug)]
+pub struct DescribeArgs {
+    /// MinkUNeXt weights (safetensors; the config is read from its metadata).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// A scan: KITTI `.bin` (float32 x y z reflectance) or NCLT `velodyne_sync` `.bin`.
+    pub scan: PathBuf,
+    /// Use the paper text's fixed-scale normalisation (÷50 m) instead of the reference's unit ball.
+    #[arg(long)]
+    pub paper_text: bool,
+    /// Print one JSON object (keys descriptor, descriptor_dim, voxels, timing_ms).
+    #[arg(long)]
+    pub json: bool,
+    /// Also benchmark: N timed forwards, per-layer conv rates and a dense GEMM reference.
+    #[arg(long, value_name = "N")]
+    pub bench: Option<usize>,
+}
+
+/// Reads a scan. KITTI files are float32×4 records; NCLT velodyne_sync files are 8-byte records.
+/// (The one place that reads scans: swap in `cloud::read_cloud` when it is available.)
+fn read_scan(path: &Path) -> Result<PointCloud> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let nclt = path.components().any(|c| c.as_os_str() == "velodyne_sync");
+    if nclt {
+        return Ok(mcl_dlf::cloud::nclt::decode_velodyne_sync(&bytes, path)?);
+    }
+    if bytes.len() % 16 != 0 {
+        bail!("{}: {} bytes is not a whole number of KITTI float32×4 records", path.display(), bytes.len());
+    }
+    let mut cloud = PointCloud::default();
+    let mut intensity = Vec::with_capacity(bytes.len() / 16);
+    for r in bytes.chunks_exact(16) {
+        let f = |i: usize| f32::from_le_bytes([r[i], r[i + 1], r[i + 2], r[i + 3]]);
+        cloud.points.push(nalgebra::Point3::new(f(0), f(4), f(8)));
+        intensity.push(f(12));
+    }
+    cloud.intensity = Some(intensity);
+    Ok(cloud)
+}
+
+/// Runs `describe`.
+pub fn run(args: DescribeArgs) -> Result<()> {
+    let (model, info) = weights::load_any(&args.weights)?;
+    let mut desc = MinkUNeXtDescriptor::new(model);
+    if args.paper_text {
+        desc.global = GlobalPreprocess::paper_text();
+    }
+    let cloud = read_scan(&args.scan)?;
+    let t0 = Instant::now();
+    let coords = desc.global.voxelize(&cloud)?;
+    let t1 = Instant::now();
+    let input = SparseInput::from_clouds(&[coords])?;
+    let t2 = Instant::now();
+    let d = desc.model.forward(&input, Mode::Eval)?.to_vec2::<f32>()?;
+    let t3 = Instant::now();
+    let d = d.into_iter().next().unwrap_or_default();
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    let voxels: serde_json::Map<String, serde_json::Value> = input
+        .pyramid
+        .voxels()
+        .into_iter()
+        .map(|(s, n)| (s.to_string(), n.into()))
+        .collect();
+    let timing = serde_json::json!({
+        "preprocess": ms(t0, t1), "kernel_maps": ms(t1, t2), "forward": ms(t2, t3), "total": ms(t0, t3)
+    });
+    let report = args
+        .bench
+        .map(|reps| bench::run(&desc.model, &input, reps.max(1)))
+        .transpose()?;
+    if args.json {
+        let mut obj = serde_json::json!({
+            "descriptor": d, "descriptor_dim": d.len(), "voxels": voxels, "timing_ms": timing,
+            "config": info.config, "points": cloud.len(),
+        });
+        if let Some(r) = &report {
+            obj["bench"] = serde_json::to_value(r)?;
+        }
+        println!("{obj}");
+        return Ok(());
+    }
+    let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+    let (lo, hi) = d.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    println!("weights     {} (config {}, {})", args.weights.display(), info.config, info.provenance);
+    println!("scan        {} ({} points)", args.scan.display(), cloud.len());
+    println!("descriptor  {} values, L2 norm {norm:.4}, min {lo:.4}, max {hi:.4}", d.len());
+    print!("voxels     ");
+    for (s, n) in input.pyramid.voxels() {
+        print!(" ts{s}: {n}");
+    }
+    println!();
+    println!(
+        "timing ms   preprocess {:.1}, kernel maps {:.1}, forward {:.1}, total {:.1}",
+        ms(t0, t1),
+        ms(t1, t2),
+        ms(t2, t3),
+        ms(t0, t3)
+    );
+    if let Some(r) = report {
+        println!("{}", r.table());
+    }
+    Ok(())
+}
