@@ -1,0 +1,150 @@
+//! MinkUNeXt descriptor behaviour on real KITTI scans with Kaiming weights: determinism, point-order
+//! invariance, nearby scans closer than far ones, batching equals one-by-one, local features, bad input.
+
+use mcl_dlf::cloud::PointCloud;
+use mcl_dlf::net::descriptor::PlaceDescriptor;
+use mcl_dlf::net::minkunext::{Output, SparseInput};
+use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor, Mode, NetError, weights};
+use nalgebra::Point3;
+use std::path::Path;
+
+const KITTI: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real/kitti/sequences/00/velodyne");
+
+fn kitti(frame: u32) -> PointCloud {
+    let path = Path::new(KITTI).join(format!("{frame:06}.bin"));
+    let bytes = std::fs::read(&path).expect("KITTI sample");
+    let points = bytes
+        .chunks_exact(16)
+        .map(|r| {
+            let f = |i: usize| f32::from_le_bytes([r[i], r[i + 1], r[i + 2], r[i + 3]]);
+            Point3::new(f(0), f(4), f(8))
+        })
+        .collect();
+    PointCloud::from_points(points)
+}
+
+fn dist(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
+}
+
+fn tiny(seed: u64) -> MinkUNeXtDescriptor {
+    MinkUNeXtDescriptor::new(MinkUNeXt::init(MinkConfig::Tiny, seed).unwrap())
+}
+
+#[test]
+fn nearby_scans_are_closer_than_far_scans_and_descriptors_are_deterministic() {
+    let d = tiny(7);
+    let (a, b, c) = (kitti(94), kitti(95), kitti(198));
+    let da = d.describe(&a).unwrap();
+    let db = d.describe(&b).unwrap();
+    let dc = d.describe(&c).unwrap();
+    assert_eq!(da.len(), 128);
+    assert!(da.iter().all(|v| v.is_finite() && *v > 0.0));
+    let near = dist(&da, &db);
+    let far = dist(&da, &dc);
+    let far2 = dist(&db, &dc);
+    assert!(near < far && near < far2, "near {near}, far {far}, {far2}");
+    // Deterministic: same input, same weights, bit-identical output.
+    assert_eq!(d.describe(&a).unwrap(), da);
+    // A batch of three gives the same rows as one at a time.
+    let batch = d.describe_batch(&[a, b, c]).unwrap();
+    for (x, y) in batch.iter().zip([&da, &db, &dc]) {
+        assert!(dist(x, y) <= 1e-5 * (1.0 + dist(y, &vec![0.0; y.len()])));
+    }
+}
+
+#[test]
+fn descriptor_is_invariant_to_point_order() {
+    let d = tiny(3);
+    let a = kitti(94);
+    let mut rev = a.clone();
+    rev.points.reverse();
+    // A fixed interleaving permutation too.
+    let n = a.len();
+    let perm: Vec<usize> = (0..n).map(|i| (i * 7919) % n).collect();
+    let mut uniq = perm.clone();
+    uniq.sort_unstable();
+    uniq.dedup();
+    let shuffled = if uniq.len() == n { a.select(&perm) } else { rev.clone() };
+    // Ground RANSAC samples by index, so order matters there; disable it for this test.
+    let mut d = d;
+    d.global.ground_threshold = 0.0;
+    let x = d.describe(&a).unwrap();
+    for other in [rev, shuffled] {
+        let y = d.describe(&other).unwrap();
+        let rel = dist(&x, &y) / dist(&x, &vec![0.0; x.len()]);
+        assert!(rel < 1e-5, "relative change {rel}");
+    }
+}
+
+#[test]
+fn bad_input_gives_specific_errors() {
+    let d = tiny(1);
+    assert!(matches!(d.describe(&PointCloud::default()), Err(NetError::EmptyCloud)));
+    let one = PointCloud::from_points(vec![Point3::new(1.0, 2.0, 0.5)]);
+    assert!(matches!(d.describe(&one), Err(NetError::TooFewPoints { got: 1, .. })));
+    let mut nan = kitti(94);
+    nan.points[10].y = f32::NAN;
+    assert!(matches!(d.describe(&nan), Err(NetError::NonFinite { count: 1 })));
+    let far = PointCloud::from_points(vec![Point3::new(80.0, 0.0, 0.0); 20]);
+    assert!(matches!(d.describe(&far), Err(NetError::TooFewPoints { got: 0, .. })));
+    assert!(matches!(d.local_features(&kitti(94), "relu99"), Err(NetError::UnknownLayer { .. })));
+
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("tiny.safetensors");
+    weights::save(&d.model, &p, "t", "test").unwrap();
+    assert!(matches!(weights::load(&p, MinkConfig::Small), Err(NetError::WrongConfig { .. })));
+    let (_, entries) = weights::read(&p).unwrap();
+    let err = MinkUNeXt::from_state_dict(MinkConfig::Small, entries).unwrap_err();
+    assert!(matches!(err, NetError::ConfigMismatch(_)));
+}
+
+#[test]
+fn local_features_stop_at_the_named_layer() {
+    let d = tiny(5);
+    let scan = kitti(94);
+    let f = d.local_features(&scan, "convtr5p8s2").unwrap();
+    assert_eq!(f.dim, 48);
+    assert_eq!(f.features.len(), f.coords_m.len() * 48);
+    // Coordinates sit on the ts-4 grid: multiples of 4 cm.
+    for p in f.coords_m.iter().take(100) {
+        let k = p.x / 0.04;
+        assert!((k - k.round()).abs() < 1e-3, "{p:?}");
+    }
+    // bntr5 = BN(convtr5p8s2) with running stats: per channel an affine map of the raw features.
+    let g = d.local_features(&scan, "bntr5").unwrap();
+    let (scale, shift) = d.model.up_bn[1].eval_affine().unwrap();
+    let (scale, shift) = (scale.to_vec1::<f32>().unwrap(), shift.to_vec1::<f32>().unwrap());
+    for i in 0..200 {
+        let c = i % 48;
+        let want = f.features[i] * scale[c] + shift[c];
+        assert!((g.features[i] - want).abs() < 1e-5);
+    }
+    let r = d.local_features(&scan, "relu7").unwrap();
+    assert!(r.features.iter().all(|v| *v >= 0.0));
+    let c4 = d.local_features(&scan, "convtr4p16s2").unwrap();
+    assert_eq!(c4.dim, 48);
+    assert!(c4.coords_m.len() < f.coords_m.len());
+}
+
+#[test]
+fn training_forward_builds_gradients_for_every_used_parameter() {
+    let m = MinkUNeXt::init(MinkConfig::Tiny, 2).unwrap();
+    let d = MinkUNeXtDescriptor::new(MinkUNeXt::init(MinkConfig::Tiny, 2).unwrap());
+    let coords: Vec<_> = [94, 198]
+        .iter()
+        .map(|&f| d.global.voxelize(&kitti(f)).unwrap())
+        .collect();
+    let input = SparseInput::from_clouds(&coords).unwrap();
+    let before = m.bn0.running_mean.to_vec1::<f32>().unwrap();
+    let out = m.forward(&input, Mode::Train).unwrap();
+    assert_eq!(out.dims(), &[2, 128]);
+    let grads = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+    let vars = m.varmap().data().lock().unwrap().clone();
+    let missing: Vec<_> = vars.iter().filter(|(_, v)| grads.get(v).is_none()).map(|(k, _)| k.clone()).collect();
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+    assert_ne!(m.bn0.running_mean.to_vec1::<f32>().unwrap(), before);
+    // Eval after training-mode stats change still runs, and forward_until refuses unknown layers.
+    assert!(matches!(m.forward_until(&input, "nope", Mode::Eval), Err(NetError::UnknownLayer { .. })));
+    assert!(matches!(m.forward_until(&input, "block7", Mode::Eval), Ok(Output::Layer { level: 1, .. })));
+}
