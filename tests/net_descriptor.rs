@@ -8,7 +8,10 @@ use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor, Mode, NetError, w
 use nalgebra::Point3;
 use std::path::Path;
 
-const KITTI: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real/kitti/sequences/00/velodyne");
+const KITTI: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../shared/data/real/kitti/sequences/00/velodyne"
+);
 
 fn kitti(frame: u32) -> PointCloud {
     let path = Path::new(KITTI).join(format!("{frame:06}.bin"));
@@ -24,7 +27,11 @@ fn kitti(frame: u32) -> PointCloud {
 }
 
 fn dist(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
 }
 
 fn tiny(seed: u64) -> MinkUNeXtDescriptor {
@@ -65,7 +72,11 @@ fn descriptor_is_invariant_to_point_order() {
     let mut uniq = perm.clone();
     uniq.sort_unstable();
     uniq.dedup();
-    let shuffled = if uniq.len() == n { a.select(&perm) } else { rev.clone() };
+    let shuffled = if uniq.len() == n {
+        a.select(&perm)
+    } else {
+        rev.clone()
+    };
     // Ground RANSAC samples by index, so order matters there; disable it for this test.
     let mut d = d;
     d.global.ground_threshold = 0.0;
@@ -80,20 +91,38 @@ fn descriptor_is_invariant_to_point_order() {
 #[test]
 fn bad_input_gives_specific_errors() {
     let d = tiny(1);
-    assert!(matches!(d.describe(&PointCloud::default()), Err(NetError::EmptyCloud)));
+    assert!(matches!(
+        d.describe(&PointCloud::default()),
+        Err(NetError::EmptyCloud)
+    ));
     let one = PointCloud::from_points(vec![Point3::new(1.0, 2.0, 0.5)]);
-    assert!(matches!(d.describe(&one), Err(NetError::TooFewPoints { got: 1, .. })));
+    assert!(matches!(
+        d.describe(&one),
+        Err(NetError::TooFewPoints { got: 1, .. })
+    ));
     let mut nan = kitti(94);
     nan.points[10].y = f32::NAN;
-    assert!(matches!(d.describe(&nan), Err(NetError::NonFinite { count: 1 })));
+    assert!(matches!(
+        d.describe(&nan),
+        Err(NetError::NonFinite { count: 1 })
+    ));
     let far = PointCloud::from_points(vec![Point3::new(80.0, 0.0, 0.0); 20]);
-    assert!(matches!(d.describe(&far), Err(NetError::TooFewPoints { got: 0, .. })));
-    assert!(matches!(d.local_features(&kitti(94), "relu99"), Err(NetError::UnknownLayer { .. })));
+    assert!(matches!(
+        d.describe(&far),
+        Err(NetError::TooFewPoints { got: 0, .. })
+    ));
+    assert!(matches!(
+        d.local_features(&kitti(94), "relu99"),
+        Err(NetError::UnknownLayer { .. })
+    ));
 
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("tiny.safetensors");
     weights::save(&d.model, &p, "t", "test").unwrap();
-    assert!(matches!(weights::load(&p, MinkConfig::Small), Err(NetError::WrongConfig { .. })));
+    assert!(matches!(
+        weights::load(&p, MinkConfig::Small),
+        Err(NetError::WrongConfig { .. })
+    ));
     let (_, entries) = weights::read(&p).unwrap();
     let err = MinkUNeXt::from_state_dict(MinkConfig::Small, entries).unwrap_err();
     assert!(matches!(err, NetError::ConfigMismatch(_)));
@@ -114,7 +143,10 @@ fn local_features_stop_at_the_named_layer() {
     // bntr5 = BN(convtr5p8s2) with running stats: per channel an affine map of the raw features.
     let g = d.local_features(&scan, "bntr5").unwrap();
     let (scale, shift) = d.model.up_bn[1].eval_affine().unwrap();
-    let (scale, shift) = (scale.to_vec1::<f32>().unwrap(), shift.to_vec1::<f32>().unwrap());
+    let (scale, shift) = (
+        scale.to_vec1::<f32>().unwrap(),
+        shift.to_vec1::<f32>().unwrap(),
+    );
     for i in 0..200 {
         let c = i % 48;
         let want = f.features[i] * scale[c] + shift[c];
@@ -141,10 +173,20 @@ fn training_forward_builds_gradients_for_every_used_parameter() {
     assert_eq!(out.dims(), &[2, 128]);
     let grads = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
     let vars = m.varmap().data().lock().unwrap().clone();
-    let missing: Vec<_> = vars.iter().filter(|(_, v)| grads.get(v).is_none()).map(|(k, _)| k.clone()).collect();
+    let missing: Vec<_> = vars
+        .iter()
+        .filter(|(_, v)| grads.get(v).is_none())
+        .map(|(k, _)| k.clone())
+        .collect();
     assert!(missing.is_empty(), "no gradient for {missing:?}");
     assert_ne!(m.bn0.running_mean.to_vec1::<f32>().unwrap(), before);
     // Eval after training-mode stats change still runs, and forward_until refuses unknown layers.
-    assert!(matches!(m.forward_until(&input, "nope", Mode::Eval), Err(NetError::UnknownLayer { .. })));
-    assert!(matches!(m.forward_until(&input, "block7", Mode::Eval), Ok(Output::Layer { level: 1, .. })));
+    assert!(matches!(
+        m.forward_until(&input, "nope", Mode::Eval),
+        Err(NetError::UnknownLayer { .. })
+    ));
+    assert!(matches!(
+        m.forward_until(&input, "block7", Mode::Eval),
+        Ok(Output::Layer { level: 1, .. })
+    ));
 }

@@ -37,8 +37,12 @@ fn read_scan(path: &Path) -> Result<PointCloud> {
     if nclt {
         return Ok(mcl_dlf::cloud::nclt::decode_velodyne_sync(&bytes, path)?);
     }
-    if bytes.len() % 16 != 0 {
-        bail!("{}: {} bytes is not a whole number of KITTI float32×4 records", path.display(), bytes.len());
+    if !bytes.len().is_multiple_of(16) {
+        bail!(
+            "{}: {} bytes is not a whole number of KITTI float32×4 records",
+            path.display(),
+            bytes.len()
+        );
     }
     let mut cloud = PointCloud::default();
     let mut intensity = Vec::with_capacity(bytes.len() / 16);
@@ -93,10 +97,26 @@ pub fn run(args: DescribeArgs) -> Result<()> {
         return Ok(());
     }
     let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-    let (lo, hi) = d.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-    println!("weights     {} (config {}, {})", args.weights.display(), info.config, info.provenance);
-    println!("scan        {} ({} points)", args.scan.display(), cloud.len());
-    println!("descriptor  {} values, L2 norm {norm:.4}, min {lo:.4}, max {hi:.4}", d.len());
+    let (lo, hi) = d
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    println!(
+        "weights     {} (config {}, {})",
+        args.weights.display(),
+        info.config,
+        info.provenance
+    );
+    println!(
+        "scan        {} ({} points)",
+        args.scan.display(),
+        cloud.len()
+    );
+    println!(
+        "descriptor  {} values, L2 norm {norm:.4}, min {lo:.4}, max {hi:.4}",
+        d.len()
+    );
     print!("voxels     ");
     for (s, n) in input.pyramid.voxels() {
         print!(" ts{s}: {n}");

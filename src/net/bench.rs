@@ -69,7 +69,12 @@ impl BenchReport {
     pub fn table(&self) -> String {
         let mut s = format!(
             "bench ({}, median of {}): {:.2} GFLOP/pass, forward {:.1} ms = {:.1} GFLOP/s; kernel maps {:.1} ms\n",
-            self.config, self.reps, self.gflop_per_pass, self.forward_ms, self.forward_gflops, self.kernel_maps_ms
+            self.config,
+            self.reps,
+            self.gflop_per_pass,
+            self.forward_ms,
+            self.forward_gflops,
+            self.kernel_maps_ms
         );
         s += &format!(
             "sparse conv layers: {:.1} ms, {:.1} GFLOP/s = {:.0} % of dense GEMM {:?} at {:.1} GFLOP/s\n",
@@ -99,30 +104,57 @@ fn weights_of(v: &candle_core::Var) -> Result<(Vec<f32>, usize, usize), NetError
     let dims = v.dims().to_vec();
     let (cin, cout) = match dims.as_slice() {
         [_, a, b] | [a, b] => (*a, *b),
-        _ => return Err(NetError::ConfigMismatch(format!("unexpected weight shape {dims:?}"))),
+        _ => {
+            return Err(NetError::ConfigMismatch(format!(
+                "unexpected weight shape {dims:?}"
+            )));
+        }
     };
     Ok((v.flatten_all()?.to_vec1::<f32>()?, cin, cout))
 }
 
 /// Every convolution of a forward as (name, kernel map, weights var).
-fn conv_layers<'a>(m: &'a MinkUNeXt, input: &SparseInput) -> Vec<(String, Arc<KernelMap>, &'a candle_core::Var)> {
+fn conv_layers<'a>(
+    m: &'a MinkUNeXt,
+    input: &SparseInput,
+) -> Vec<(String, Arc<KernelMap>, &'a candle_core::Var)> {
     let py = &input.pyramid;
     let id = |l: usize| Arc::new(KernelMap::identity(py.levels[l].len()));
-    let mut v = vec![("conv0p1s1".to_string(), py.stem.clone(), &m.conv0p1s1.weight)];
+    let mut v = vec![(
+        "conv0p1s1".to_string(),
+        py.stem.clone(),
+        &m.conv0p1s1.weight,
+    )];
     let block = |v: &mut Vec<_>, name: String, b: &'a super::layers::Block, l: usize| {
         v.push((format!("{name}.conv"), id(l), &b.conv.weight));
-        v.push((format!("{name}.pwconv1"), py.k3[l].clone(), &b.pwconv1.weight));
-        v.push((format!("{name}.pwconv2"), py.k3[l].clone(), &b.pwconv2.weight));
+        v.push((
+            format!("{name}.pwconv1"),
+            py.k3[l].clone(),
+            &b.pwconv1.weight,
+        ));
+        v.push((
+            format!("{name}.pwconv2"),
+            py.k3[l].clone(),
+            &b.pwconv2.weight,
+        ));
         if let Some((c, _)) = &b.downsample {
             v.push((format!("{name}.downsample.0"), id(l), &c.weight));
         }
     };
     for l in 0..4 {
-        v.push((format!("conv{}p{}s2", l + 1, 1 << l), py.down[l].clone(), &m.down[l].weight));
+        v.push((
+            format!("conv{}p{}s2", l + 1, 1 << l),
+            py.down[l].clone(),
+            &m.down[l].weight,
+        ));
         block(&mut v, format!("block{}.0", l + 1), &m.enc[l], l + 1);
     }
     for d in 0..3 {
-        v.push((format!("convtr{}p{}s2", d + 4, 16 >> d), py.up[3 - d].clone(), &m.up[d].weight));
+        v.push((
+            format!("convtr{}p{}s2", d + 4, 16 >> d),
+            py.up[3 - d].clone(),
+            &m.up[d].weight,
+        ));
         block(&mut v, format!("block{}.0", d + 5), &m.dec[d], 3 - d);
     }
     v.push(("final".to_string(), id(1), &m.final_conv.weight));
@@ -156,7 +188,9 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
     let mut heaviest = (0.0f64, 0usize, 0usize, 0usize);
     for (name, map, var) in conv_layers(model, input) {
         let (w, cin, cout) = weights_of(var)?;
-        let x: Vec<f32> = (0..map.n_in * cin).map(|i| ((i * 7919) % 1000) as f32 * 1e-3).collect();
+        let x: Vec<f32> = (0..map.n_in * cin)
+            .map(|i| ((i * 7919) % 1000) as f32 * 1e-3)
+            .collect();
         let pairs = map.total_pairs();
         let gflop = 2.0 * (pairs * cin * cout) as f64 * 1e-9;
         sparse_conv_forward(&map, &x, &w, cin, cout)?;

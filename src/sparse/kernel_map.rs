@@ -14,7 +14,11 @@ use std::sync::Arc;
 /// The kernel offsets of a K×K×K hypercube at tensor stride `s`, in MinkowskiEngine order (x fastest, then y,
 /// then z). Odd K is centred (`(i − ⌊K/2⌋)·s`), even K is anchored at the output and extends in + (`i·s`).
 pub fn kernel_offsets(k: usize, s: i32) -> Vec<[i32; 3]> {
-    let half = if k % 2 == 1 { (k / 2) as i32 } else { 0 };
+    let half = if !k.is_multiple_of(2) {
+        (k / 2) as i32
+    } else {
+        0
+    };
     let mut out = Vec::with_capacity(k * k * k);
     for iz in 0..k as i32 {
         for iy in 0..k as i32 {
@@ -130,7 +134,7 @@ impl KernelMap {
 pub fn submanifold_map(map: &CoordMap, k: usize) -> KernelMap {
     let offsets = kernel_offsets(k, map.stride);
     let vol = offsets.len();
-    let centre = (k % 2 == 1).then_some(vol / 2);
+    let centre = (!k.is_multiple_of(2)).then_some(vol / 2);
     let n = map.len();
     // Neighbour table, row-major [n, vol], u32::MAX where absent; built in parallel, then grouped per offset.
     let mut table = vec![u32::MAX; n * vol];
