@@ -190,3 +190,30 @@ fn training_forward_builds_gradients_for_every_used_parameter() {
         Ok(Output::Layer { level: 1, .. })
     ));
 }
+
+#[test]
+fn fast_inference_path_matches_the_candle_forward() {
+    for config in [MinkConfig::Tiny, MinkConfig::Small] {
+        let d = MinkUNeXtDescriptor::new(MinkUNeXt::init(config, 11).unwrap());
+        let coords: Vec<_> = [94, 95]
+            .iter()
+            .map(|&f| d.global.voxelize(&kitti(f)).unwrap())
+            .collect();
+        let input = SparseInput::from_clouds(&coords).unwrap();
+        let slow = d
+            .model
+            .forward(&input, Mode::Eval)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let fast = d.fast_net().unwrap().descriptors(&input).unwrap();
+        for (a, b) in slow.iter().zip(&fast) {
+            let scale = dist(a, &vec![0.0; a.len()]);
+            assert!(
+                dist(a, b) <= 1e-4 * scale,
+                "{config}: {} vs scale {scale}",
+                dist(a, b)
+            );
+        }
+    }
+}

@@ -42,8 +42,10 @@ pub struct BenchReport {
     pub voxels: Vec<(i32, usize)>,
     /// GFLOP of one forward pass (all convolutions, 1×1 included).
     pub gflop_per_pass: f64,
-    /// Median forward time (inference mode, kernel maps prebuilt), ms.
+    /// Median forward time of the graph-free inference path (kernel maps prebuilt), ms.
     pub forward_ms: f64,
+    /// Median forward time of the candle eval-mode path (the training graph code, detached), ms.
+    pub candle_forward_ms: f64,
     /// Time to build the kernel-map pyramid, ms.
     pub kernel_maps_ms: f64,
     /// Whole-pass GFLOP/s.
@@ -68,12 +70,13 @@ impl BenchReport {
     /// A human table.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "bench ({}, median of {}): {:.2} GFLOP/pass, forward {:.1} ms = {:.1} GFLOP/s; kernel maps {:.1} ms\n",
+            "bench ({}, median of {}): {:.2} GFLOP/pass, forward {:.1} ms = {:.1} GFLOP/s (candle eval path {:.1} ms); kernel maps {:.1} ms\n",
             self.config,
             self.reps,
             self.gflop_per_pass,
             self.forward_ms,
             self.forward_gflops,
+            self.candle_forward_ms,
             self.kernel_maps_ms
         );
         s += &format!(
@@ -182,6 +185,15 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
         model.forward(input, Mode::Eval)?;
         t.push(t0.elapsed().as_secs_f64() * 1e3);
     }
+    let candle_forward_ms = median(t);
+    let fast = super::infer::FastNet::new(model)?;
+    fast.descriptors(input)?;
+    let mut t = Vec::new();
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        std::hint::black_box(fast.descriptors(input)?);
+        t.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
     let forward_ms = median(t);
     // Per layer.
     let mut layers = Vec::new();
@@ -239,6 +251,7 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
         voxels: input.pyramid.voxels(),
         gflop_per_pass,
         forward_ms,
+        candle_forward_ms,
         kernel_maps_ms,
         forward_gflops: gflop_per_pass / (forward_ms * 1e-3),
         layers,

@@ -7,6 +7,7 @@
 
 use super::NetError;
 use super::descriptor::{DescriptorKind, PlaceDescriptor};
+use super::infer::FastNet;
 use super::minkunext::{LocalFeatures, MinkUNeXt, Mode, Output, SparseInput};
 use crate::cloud::PointCloud;
 use crate::cloud::filters::{
@@ -15,6 +16,7 @@ use crate::cloud::filters::{
 };
 use crate::sparse::quantize;
 use nalgebra::Point3;
+use std::sync::OnceLock;
 
 /// Fewest points left after preprocessing that the network is run on.
 pub const MIN_POINTS: usize = 8;
@@ -216,10 +218,14 @@ impl LocalPreprocess {
 }
 
 /// MinkUNeXt as a place descriptor: the network plus both preprocessing paths.
+///
+/// Global descriptors use the graph-free [`FastNet`], a snapshot of `model`'s weights taken on first use; call
+/// [`MinkUNeXtDescriptor::reload_weights`] after changing `model`'s parameters.
 #[derive(Debug)]
 pub struct MinkUNeXtDescriptor {
-    /// The network.
+    /// The network (local features run on it directly).
     pub model: MinkUNeXt,
+    fast: OnceLock<FastNet>,
     /// Global-descriptor preprocessing.
     pub global: GlobalPreprocess,
     /// Local-feature preprocessing.
@@ -231,6 +237,7 @@ impl MinkUNeXtDescriptor {
     pub fn new(model: MinkUNeXt) -> Self {
         Self {
             model,
+            fast: OnceLock::new(),
             global: GlobalPreprocess::default(),
             local: LocalPreprocess::default(),
         }
@@ -243,7 +250,21 @@ impl MinkUNeXtDescriptor {
             .map(|c| self.global.voxelize(c))
             .collect::<Result<Vec<_>, _>>()?;
         let input = SparseInput::from_clouds(&coords)?;
-        Ok(self.model.forward(&input, Mode::Eval)?.to_vec2::<f32>()?)
+        self.fast_net()?.descriptors(&input)
+    }
+
+    /// The inference snapshot of the weights (built on first use).
+    pub fn fast_net(&self) -> Result<&FastNet, NetError> {
+        if let Some(f) = self.fast.get() {
+            return Ok(f);
+        }
+        let f = FastNet::new(&self.model)?;
+        Ok(self.fast.get_or_init(|| f))
+    }
+
+    /// Drops the inference snapshot so the next descriptor uses `model`'s current weights.
+    pub fn reload_weights(&mut self) {
+        self.fast = OnceLock::new();
     }
 
     /// Per-voxel features of the named layer (e.g. `convtr5p8s2`, `bntr5`, `relu7`, `convtr4p16s2`, `bntr4`),

@@ -14,7 +14,9 @@ use rayon::prelude::*;
 use std::sync::Arc;
 
 /// Element types the kernel supports (f32 for inference and training, f64 for gradient checks).
-pub trait Elem: Copy + Send + Sync + Default + std::ops::AddAssign + 'static {
+pub trait Elem:
+    Copy + Send + Sync + Default + std::ops::AddAssign + std::ops::Mul<Output = Self> + 'static
+{
     /// The value 1.
     const ONE: Self;
 }
@@ -137,6 +139,61 @@ fn check(
     Ok(())
 }
 
+/// Inputs with at most this many channels use the output-major direct kernel (the K = 5 stem has Cin = 1, where
+/// per-offset GEMMs would be all overhead).
+const DIRECT_MAX_CIN: usize = 2;
+
+/// Output-major direct kernel for tiny Cin: per output row (rayon), accumulate `x[i][c] · W[k][c][:]` over its
+/// (input, offset) list in ascending offset order.
+fn forward_direct<T: Elem>(map: &KernelMap, x: &[T], w: &[T], cin: usize, cout: usize) -> Vec<T> {
+    let n = map.n_out;
+    let mut start = vec![0usize; n + 1];
+    for k in 0..map.volume {
+        if map.identity == Some(k) {
+            start[1..].iter_mut().for_each(|s| *s += 1);
+        } else {
+            for &o in map.offset_pairs(k).1 {
+                start[o as usize + 1] += 1;
+            }
+        }
+    }
+    for i in 0..n {
+        start[i + 1] += start[i];
+    }
+    let mut fill = start.clone();
+    let mut list = vec![(0u32, 0u32); start[n]];
+    for k in 0..map.volume {
+        if map.identity == Some(k) {
+            for o in 0..n {
+                list[fill[o]] = (o as u32, k as u32);
+                fill[o] += 1;
+            }
+        } else {
+            let (ins, outs) = map.offset_pairs(k);
+            for (&i, &o) in ins.iter().zip(outs) {
+                list[fill[o as usize]] = (i, k as u32);
+                fill[o as usize] += 1;
+            }
+        }
+    }
+    let mut out = vec![T::default(); n * cout];
+    out.par_chunks_mut(cout)
+        .with_min_len(64)
+        .enumerate()
+        .for_each(|(o, row)| {
+            for &(i, k) in &list[start[o]..start[o + 1]] {
+                for c in 0..cin {
+                    let xv = x[i as usize * cin + c];
+                    let wr = &w[(k as usize * cin + c) * cout..][..cout];
+                    for (r, &wv) in row.iter_mut().zip(wr) {
+                        *r += xv * wv;
+                    }
+                }
+            }
+        });
+    out
+}
+
 /// Forward: `out[o] = Σ_k Σ_{(i, o) ∈ pairs_k} x[i] · W[k]`, `x` row-major `[n_in, cin]`, `w` `[K, cin, cout]`;
 /// returns `[n_out, cout]`.
 pub fn sparse_conv_forward<T: Elem>(
@@ -147,6 +204,9 @@ pub fn sparse_conv_forward<T: Elem>(
     cout: usize,
 ) -> Result<Vec<T>, SparseError> {
     check(map, x.len(), w.len(), cin, cout)?;
+    if cin <= DIRECT_MAX_CIN && map.volume > 1 {
+        return Ok(forward_direct(map, x, w, cin, cout));
+    }
     let mut out = vec![T::default(); map.n_out * cout];
     let wk = |k: usize| w[k * cin * cout..].as_ptr();
     if let Some(c) = map.identity {
