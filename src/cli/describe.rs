@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use mcl_dlf::cloud::PointCloud;
 use mcl_dlf::net::minkunext::SparseInput;
-use mcl_dlf::net::{GlobalPreprocess, MinkUNeXtDescriptor, Mode, bench, weights};
+use mcl_dlf::net::{GlobalPreprocess, MinkUNeXtDescriptor, bench, weights};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -68,7 +68,9 @@ pub fn run(args: DescribeArgs) -> Result<()> {
     let t1 = Instant::now();
     let input = SparseInput::from_clouds(&[coords])?;
     let t2 = Instant::now();
-    let d = desc.model.forward(&input, Mode::Eval)?.to_vec2::<f32>()?;
+    let fast = desc.fast_net()?;
+    let ts = Instant::now();
+    let d = fast.descriptors(&input)?;
     let t3 = Instant::now();
     let d = d.into_iter().next().unwrap_or_default();
     let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
@@ -79,7 +81,8 @@ pub fn run(args: DescribeArgs) -> Result<()> {
         .map(|(s, n)| (s.to_string(), n.into()))
         .collect();
     let timing = serde_json::json!({
-        "preprocess": ms(t0, t1), "kernel_maps": ms(t1, t2), "forward": ms(t2, t3), "total": ms(t0, t3)
+        "preprocess": ms(t0, t1), "kernel_maps": ms(t1, t2), "weights_snapshot": ms(t2, ts),
+        "forward": ms(ts, t3), "total": ms(t0, t3)
     });
     let report = args
         .bench
@@ -123,10 +126,11 @@ pub fn run(args: DescribeArgs) -> Result<()> {
     }
     println!();
     println!(
-        "timing ms   preprocess {:.1}, kernel maps {:.1}, forward {:.1}, total {:.1}",
+        "timing ms   preprocess {:.1}, kernel maps {:.1}, weights snapshot {:.1}, forward {:.1}, total {:.1}",
         ms(t0, t1),
         ms(t1, t2),
-        ms(t2, t3),
+        ms(t2, ts),
+        ms(ts, t3),
         ms(t0, t3)
     );
     if let Some(r) = report {

@@ -27,7 +27,7 @@ pub struct LayerRate {
     pub pairs: usize,
     /// GFLOP of one application (2 · pairs · cin · cout).
     pub gflop: f64,
-    /// Median time, ms.
+    /// Best time, ms.
     pub ms: f64,
     /// Achieved GFLOP/s.
     pub gflops: f64,
@@ -42,9 +42,9 @@ pub struct BenchReport {
     pub voxels: Vec<(i32, usize)>,
     /// GFLOP of one forward pass (all convolutions, 1×1 included).
     pub gflop_per_pass: f64,
-    /// Median forward time of the graph-free inference path (kernel maps prebuilt), ms.
+    /// Best forward time of the graph-free inference path (kernel maps prebuilt), ms.
     pub forward_ms: f64,
-    /// Median forward time of the candle eval-mode path (the training graph code, detached), ms.
+    /// Best forward time of the candle eval-mode path (the training graph code, detached), ms.
     pub candle_forward_ms: f64,
     /// Time to build the kernel-map pyramid, ms.
     pub kernel_maps_ms: f64,
@@ -62,7 +62,7 @@ pub struct BenchReport {
     pub dense_gflops: f64,
     /// conv_gflops / dense_gflops.
     pub conv_ratio_to_dense: f64,
-    /// Repetitions per median.
+    /// Repetitions per timing (the best is reported).
     pub reps: usize,
 }
 
@@ -70,7 +70,7 @@ impl BenchReport {
     /// A human table.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "bench ({}, median of {}): {:.2} GFLOP/pass, forward {:.1} ms = {:.1} GFLOP/s (candle eval path {:.1} ms); kernel maps {:.1} ms\n",
+            "bench ({}, best of {}): {:.2} GFLOP/pass, forward {:.1} ms = {:.1} GFLOP/s (candle eval path {:.1} ms); kernel maps {:.1} ms\n",
             self.config,
             self.reps,
             self.gflop_per_pass,
@@ -98,9 +98,9 @@ impl BenchReport {
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+/// Best of the repetitions: on a shared machine the minimum is the least load-disturbed estimate.
+fn median(v: Vec<f64>) -> f64 {
+    v.into_iter().fold(f64::INFINITY, f64::min)
 }
 
 fn weights_of(v: &candle_core::Var) -> Result<(Vec<f32>, usize, usize), NetError> {
@@ -195,9 +195,30 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
         t.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     let forward_ms = median(t);
+    // Dense GEMM ceiling, timed before and after the layers (best of both) so load spikes do not bias it.
+    let dense = |m: usize, k: usize, n: usize| -> Result<f64, NetError> {
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 31) % 97) as f32 * 1e-2).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| ((i * 17) % 89) as f32 * 1e-2).collect();
+        let dense_map = KernelMap::identity(m);
+        sparse_conv_forward(&dense_map, &a, &b, k, n)?;
+        let mut t = Vec::new();
+        for _ in 0..reps {
+            let t0 = Instant::now();
+            let y = sparse_conv_forward(&dense_map, &a, &b, k, n)?;
+            t.push(t0.elapsed().as_secs_f64());
+            std::hint::black_box(y);
+        }
+        Ok(2.0 * (m * k * n) as f64 * 1e-9 / median(t))
+    };
+    let heavy = conv_layers(model, input)
+        .into_iter()
+        .map(|(_, map, var)| (map.total_pairs(), var.dims().to_vec()))
+        .max_by_key(|(p, d)| p * d[d.len() - 2] * d[d.len() - 1])
+        .map(|(p, d)| (p, d[d.len() - 2], d[d.len() - 1]))
+        .unwrap_or((1, 1, 1));
+    let dense_before = dense(heavy.0, heavy.1, heavy.2)?;
     // Per layer.
     let mut layers = Vec::new();
-    let mut heaviest = (0.0f64, 0usize, 0usize, 0usize);
     for (name, map, var) in conv_layers(model, input) {
         let (w, cin, cout) = weights_of(var)?;
         let x: Vec<f32> = (0..map.n_in * cin)
@@ -214,9 +235,6 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
             std::hint::black_box(y);
         }
         let ms = median(t);
-        if gflop > heaviest.0 {
-            heaviest = (gflop, pairs, cin, cout);
-        }
         layers.push(LayerRate {
             name,
             n_in: map.n_in,
@@ -232,20 +250,8 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
     let gflop_per_pass: f64 = layers.iter().map(|l| l.gflop).sum();
     let conv_ms: f64 = layers.iter().map(|l| l.ms).sum();
     let conv_gflops = gflop_per_pass / (conv_ms * 1e-3);
-    // Dense GEMM with the heaviest layer's FLOPs: [pairs, cin] × [cin, cout].
-    let (_, m, k, n) = heaviest;
-    let a: Vec<f32> = (0..m * k).map(|i| ((i * 31) % 97) as f32 * 1e-2).collect();
-    let b: Vec<f32> = (0..k * n).map(|i| ((i * 17) % 89) as f32 * 1e-2).collect();
-    let dense_map = KernelMap::identity(m);
-    sparse_conv_forward(&dense_map, &a, &b, k, n)?;
-    let mut t = Vec::new();
-    for _ in 0..reps {
-        let t0 = Instant::now();
-        let y = sparse_conv_forward(&dense_map, &a, &b, k, n)?;
-        t.push(t0.elapsed().as_secs_f64());
-        std::hint::black_box(y);
-    }
-    let dense_gflops = 2.0 * (m * k * n) as f64 * 1e-9 / median(t);
+    let (m, k, n) = heavy;
+    let dense_gflops = dense_before.max(dense(m, k, n)?);
     Ok(BenchReport {
         config: model.config.name().to_string(),
         voxels: input.pyramid.voxels(),

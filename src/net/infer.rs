@@ -258,7 +258,7 @@ impl FastNet {
                     let mut s = vec![0f64; c];
                     for r in chunk.chunks(c) {
                         for (acc, v) in s.iter_mut().zip(r) {
-                            *acc += (v.max(1e-6) as f64).powf(self.p as f64);
+                            *acc += (self.p * v.max(1e-6).ln()).exp() as f64;
                         }
                     }
                     s
