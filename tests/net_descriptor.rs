@@ -217,3 +217,45 @@ fn fast_inference_path_matches_the_candle_forward() {
         }
     }
 }
+
+#[test]
+fn adamw_steps_through_the_training_forward_reduce_a_loss() {
+    use candle_nn::Optimizer;
+    let m = MinkUNeXt::init(MinkConfig::Tiny, 9).unwrap();
+    // Two small synthetic clouds (a floor and a wall each, offset), batch of 2.
+    let cloud = |shift: i32| -> Vec<[i32; 3]> {
+        let mut v = Vec::new();
+        for x in -12..12 {
+            for y in -12..12 {
+                v.push([x + shift, y, -5]);
+            }
+            for z in -4..6 {
+                v.push([x + shift, 10, z]);
+            }
+        }
+        v
+    };
+    let input = SparseInput::from_clouds(&[cloud(0), cloud(7)]).unwrap();
+    let target =
+        candle_core::Tensor::zeros((2, 128), candle_core::DType::F32, &candle_core::Device::Cpu)
+            .unwrap();
+    let mut opt = candle_nn::AdamW::new(
+        m.varmap().all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: 1e-3,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let loss = |m: &MinkUNeXt| {
+        let out = m.forward(&input, Mode::Train).unwrap();
+        (out - &target).unwrap().sqr().unwrap().mean_all().unwrap()
+    };
+    let first = loss(&m).to_scalar::<f32>().unwrap();
+    for _ in 0..5 {
+        let l = loss(&m);
+        opt.backward_step(&l).unwrap();
+    }
+    let last = loss(&m).to_scalar::<f32>().unwrap();
+    assert!(last < first, "loss {first} → {last}");
+}
