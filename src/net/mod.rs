@@ -47,8 +47,11 @@ pub enum NetError {
     /// The weights file was made for another architecture configuration than the one requested.
     #[error("{path}: weights are for config `{found}`, but `{requested}` was requested")]
     WrongConfig {
+        /// The weights file.
         path: PathBuf,
+        /// The config named in its metadata.
         found: String,
+        /// The config the caller asked for.
         requested: String,
     },
     /// An unknown configuration name.
@@ -56,7 +59,12 @@ pub enum NetError {
     UnknownConfig(String),
     /// An unknown layer name for local features.
     #[error("unknown layer `{name}` for local features (known: {known})")]
-    UnknownLayer { name: String, known: String },
+    UnknownLayer {
+        /// The requested name.
+        name: String,
+        /// The names that exist.
+        known: String,
+    },
     /// A preprocessing parameter is invalid.
     #[error("invalid preprocessing parameter: {0}")]
     BadParameter(String),
