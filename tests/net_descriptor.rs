@@ -259,3 +259,27 @@ fn adamw_steps_through_the_training_forward_reduce_a_loss() {
     let last = loss(&m).to_scalar::<f32>().unwrap();
     assert!(last < first, "loss {first} → {last}");
 }
+
+#[test]
+fn fast_local_features_match_the_candle_forward() {
+    use mcl_dlf::net::preprocess::local_features_of;
+    let d = tiny(13);
+    let scan = kitti(95);
+    let coords = d.local.voxelize(&scan).unwrap();
+    for layer in ["convtr5p8s2", "bntr5", "relu7", "convtr4p16s2", "block1"] {
+        let fast = d.local_features(&scan, layer).unwrap();
+        let slow = local_features_of(&d.model, &coords, layer, d.local.quantization).unwrap();
+        assert_eq!(fast.dim, slow.dim, "{layer}");
+        assert_eq!(fast.coords_m, slow.coords_m, "{layer}");
+        let scale = slow.features.iter().fold(0f32, |a, v| a.max(v.abs()));
+        let worst = fast
+            .features
+            .iter()
+            .zip(&slow.features)
+            .fold(0f32, |a, (x, y)| a.max((x - y).abs()));
+        assert!(
+            worst <= 1e-4 * scale.max(1e-6),
+            "{layer}: {worst} vs scale {scale}"
+        );
+    }
+}

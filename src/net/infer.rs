@@ -1,14 +1,15 @@
-//! The graph-free inference path for global descriptors: weights snapshotted once with every eval-mode
-//! BatchNorm folded into the convolution before it (W·scale, bias = shift), features as plain row-major `Vec<f32>`,
+//! The graph-free inference path for global descriptors and local features: weights snapshotted once, eval-mode
+//! BatchNorm applied as a fused per-channel affine (+ ReLU) pass after its conv (folded into the conv for the
+//! block downsample branch), features as plain row-major `Vec<f32>`,
 //! the fused sparse conv for every convolution, and rayon-parallel fused element-wise passes (bias + ReLU,
 //! LayerNorm + GELU, LayerNorm + residual + GELU). It computes exactly the eval forward of
 //! [`MinkUNeXt::forward`] up to float rounding; a test holds the two together.
 //!
-//! Inference only: no autodiff, no training-mode BatchNorm, no intermediate-layer taps.
+//! Inference only: no autodiff, no training-mode BatchNorm.
 
 use super::NetError;
 use super::layers::{BatchNorm, Block, LN_EPS, LayerNorm};
-use super::minkunext::{MinkUNeXt, SparseInput};
+use super::minkunext::{LAYERS, MinkUNeXt, SparseInput};
 use crate::sparse::{KernelMap, sparse_conv_forward};
 use candle_core::cpu::erf::erf_f32;
 use candle_core::{Tensor, Var};
@@ -73,6 +74,53 @@ fn folded(w: &Var, bn: &BatchNorm) -> Result<Conv, NetError> {
     Ok(c)
 }
 
+/// An eval-mode BatchNorm as a per-channel affine map.
+#[derive(Debug, Clone)]
+struct Affine {
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+}
+
+fn with_bn(w: &Var, bn: &BatchNorm) -> Result<(Conv, Affine), NetError> {
+    let (scale, shift) = bn.eval_affine()?;
+    Ok((
+        conv_of(w, None)?,
+        Affine {
+            scale: tensor_values(&scale)?,
+            shift: tensor_values(&shift)?,
+        },
+    ))
+}
+
+/// Runs the conv, then (optionally) its BN and ReLU, stopping at the named tap: returns the features and
+/// whether the tap named one of these three layers.
+fn conv_bn_relu(
+    layer: &(Conv, Affine),
+    x: &[f32],
+    map: &KernelMap,
+    names: [&str; 3],
+    stop: Option<&str>,
+) -> Result<(Vec<f32>, bool), NetError> {
+    let (conv, aff) = layer;
+    let mut y = conv.apply(x, map)?;
+    if stop == Some(names[0]) {
+        return Ok((y, true));
+    }
+    let c = conv.cout;
+    let relu_too = stop != Some(names[1]);
+    y.par_chunks_mut(c * ROWS).for_each(|rows| {
+        for r in rows.chunks_mut(c) {
+            for ((v, s), t) in r.iter_mut().zip(&aff.scale).zip(&aff.shift) {
+                *v = *v * s + t;
+                if relu_too {
+                    *v = v.max(0.0);
+                }
+            }
+        }
+    });
+    Ok((y, !relu_too || stop == Some(names[2])))
+}
+
 #[derive(Debug, Clone)]
 struct Ln {
     w: Vec<f32>,
@@ -110,11 +158,6 @@ fn ln_gelu(y: &mut [f32], c: usize, ln: &Ln) {
             r.iter_mut().for_each(|v| *v = gelu(*v));
         }
     });
-}
-
-fn relu(y: &mut [f32]) {
-    y.par_chunks_mut(4096)
-        .for_each(|c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
 }
 
 #[derive(Debug, Clone)]
@@ -168,13 +211,22 @@ impl FastBlock {
     }
 }
 
+enum FastOutput {
+    Descriptors(Vec<Vec<f32>>),
+    Layer {
+        level: usize,
+        features: Vec<f32>,
+        dim: usize,
+    },
+}
+
 /// A weights snapshot of a [`MinkUNeXt`] prepared for fast inference (BN folded, plain vectors).
 #[derive(Debug, Clone)]
 pub struct FastNet {
-    stem: Conv,
-    down: Vec<Conv>,
+    stem: (Conv, Affine),
+    down: Vec<(Conv, Affine)>,
     enc: Vec<FastBlock>,
-    up: Vec<Conv>,
+    up: Vec<(Conv, Affine)>,
     dec: Vec<FastBlock>,
     final_conv: Conv,
     p: f32,
@@ -195,17 +247,17 @@ fn concat_rows(a: &[f32], ca: usize, b: &[f32], cb: usize) -> Vec<f32> {
 }
 
 impl FastNet {
-    /// Snapshots the model's current weights (eval-mode BatchNorm folded into the preceding convolutions).
+    /// Snapshots the model's current weights.
     pub fn new(m: &MinkUNeXt) -> Result<Self, NetError> {
         let p = values(&m.gem_p)?;
         Ok(Self {
-            stem: folded(&m.conv0p1s1.weight, &m.bn0)?,
+            stem: with_bn(&m.conv0p1s1.weight, &m.bn0)?,
             down: (0..4)
-                .map(|l| folded(&m.down[l].weight, &m.down_bn[l]))
+                .map(|l| with_bn(&m.down[l].weight, &m.down_bn[l]))
                 .collect::<Result<_, _>>()?,
             enc: m.enc.iter().map(FastBlock::of).collect::<Result<_, _>>()?,
             up: (0..3)
-                .map(|d| folded(&m.up[d].weight, &m.up_bn[d]))
+                .map(|d| with_bn(&m.up[d].weight, &m.up_bn[d]))
                 .collect::<Result<_, _>>()?,
             dec: m.dec.iter().map(FastBlock::of).collect::<Result<_, _>>()?,
             final_conv: conv_of(&m.final_conv.weight, m.final_conv.bias.as_ref())?,
@@ -216,6 +268,55 @@ impl FastNet {
 
     /// Descriptors (one `Vec` per batch item) of a batch.
     pub fn descriptors(&self, input: &SparseInput) -> Result<Vec<Vec<f32>>, NetError> {
+        match self.run(input, None)? {
+            FastOutput::Descriptors(d) => Ok(d),
+            FastOutput::Layer { .. } => {
+                Err(NetError::ConfigMismatch("internal: stopped early".into()))
+            }
+        }
+    }
+
+    /// The output of a named layer (see [`crate::net::minkunext::LAYERS`]; not `descriptor`) as
+    /// (level, row-major features, width), computing only as far as that layer.
+    pub fn layer(
+        &self,
+        input: &SparseInput,
+        name: &str,
+    ) -> Result<(usize, Vec<f32>, usize), NetError> {
+        if name == "descriptor" || !LAYERS.iter().any(|(n, _)| *n == name) {
+            return Err(NetError::UnknownLayer {
+                name: name.to_string(),
+                known: LAYERS
+                    .iter()
+                    .map(|(n, _)| *n)
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            });
+        }
+        match self.run(input, Some(name))? {
+            FastOutput::Layer {
+                level,
+                features,
+                dim,
+            } => Ok((level, features, dim)),
+            FastOutput::Descriptors(_) => {
+                Err(NetError::ConfigMismatch("internal: tap not reached".into()))
+            }
+        }
+    }
+
+    fn run(&self, input: &SparseInput, stop: Option<&str>) -> Result<FastOutput, NetError> {
+        macro_rules! tap {
+            ($hit:expr, $level:expr, $t:expr, $dim:expr) => {
+                if $hit {
+                    return Ok(FastOutput::Layer {
+                        level: $level,
+                        features: $t,
+                        dim: $dim,
+                    });
+                }
+            };
+        }
         let py = &input.pyramid;
         let ids: Vec<Arc<KernelMap>> = py
             .levels
@@ -223,27 +324,56 @@ impl FastNet {
             .map(|l| Arc::new(KernelMap::identity(l.len())))
             .collect();
         let ones = vec![1f32; py.levels[0].len()];
-        let mut x = self.stem.apply(&ones, &py.stem)?;
-        relu(&mut x);
+        let (mut x, hit) = conv_bn_relu(
+            &self.stem,
+            &ones,
+            &py.stem,
+            ["conv0p1s1", "bn0", "relu1"],
+            stop,
+        )?;
+        tap!(hit, 0, x, self.stem.0.cout);
         let mut skips = Vec::new();
         for l in 0..4 {
-            let mut y = self.down[l].apply(&x, &py.down[l])?;
-            relu(&mut y);
+            let names = [
+                LAYERS[3 + 4 * l].0,
+                LAYERS[4 + 4 * l].0,
+                LAYERS[5 + 4 * l].0,
+            ];
+            let (y, hit) = conv_bn_relu(&self.down[l], &x, &py.down[l], names, stop)?;
+            tap!(hit, l + 1, y, self.down[l].0.cout);
             x = self.enc[l].apply(&y, &ids[l + 1], &py.k3[l + 1])?;
+            tap!(
+                stop == Some(LAYERS[6 + 4 * l].0),
+                l + 1,
+                x,
+                self.enc[l].conv.cout
+            );
             if l < 3 {
                 skips.push((x.clone(), self.enc[l].conv.cout));
             }
         }
         for d in 0..3 {
             let lvl = 3 - d;
-            let mut y = self.up[d].apply(&x, &py.up[lvl])?;
-            relu(&mut y);
+            let names = [
+                LAYERS[19 + 4 * d].0,
+                LAYERS[20 + 4 * d].0,
+                LAYERS[21 + 4 * d].0,
+            ];
+            let (y, hit) = conv_bn_relu(&self.up[d], &x, &py.up[lvl], names, stop)?;
+            tap!(hit, lvl, y, self.up[d].0.cout);
             let (skip, cs) = &skips[2 - d];
-            let cat = concat_rows(&y, self.up[d].cout, skip, *cs);
+            let cat = concat_rows(&y, self.up[d].0.cout, skip, *cs);
             x = self.dec[d].apply(&cat, &ids[lvl], &py.k3[lvl])?;
+            tap!(
+                stop == Some(LAYERS[22 + 4 * d].0),
+                lvl,
+                x,
+                self.dec[d].conv.cout
+            );
         }
         let f = self.final_conv.apply(&x, &ids[1])?;
         let c = self.out_dim;
+        tap!(matches!(stop, Some("final") | Some("gem_input")), 1, f, c);
         let segments = py.levels[1].batch_counts(input.batch_size);
         let mut out = Vec::with_capacity(segments.len());
         let mut start = 0;
@@ -277,6 +407,6 @@ impl FastNet {
             );
             start += n;
         }
-        Ok(out)
+        Ok(FastOutput::Descriptors(out))
     }
 }

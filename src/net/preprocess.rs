@@ -275,11 +275,18 @@ impl MinkUNeXtDescriptor {
         layer: &str,
     ) -> Result<LocalFeatures, NetError> {
         let coords = self.local.voxelize(cloud)?;
-        local_features_of(&self.model, &coords, layer, self.local.quantization)
+        let input = SparseInput::from_clouds(&[coords])?;
+        let (level, features, dim) = self.fast_net()?.layer(&input, layer)?;
+        Ok(LocalFeatures {
+            coords_m: metres(&input, level, self.local.quantization),
+            features,
+            dim,
+        })
     }
 }
 
-/// Local features of a layer for already-quantised coordinates (grid size `q` metres).
+/// Local features of a layer for already-quantised coordinates (grid size `q` metres), through the candle
+/// eval-mode forward (the reference for the fast path used by [`MinkUNeXtDescriptor::local_features`]).
 pub fn local_features_of(
     model: &MinkUNeXt,
     coords: &[[i32; 3]],
@@ -295,7 +302,15 @@ pub fn local_features_of(
     };
     let dim = features.dim(1)?;
     let features = features.flatten_all()?.to_vec1::<f32>()?;
-    let coords_m = input.pyramid.levels[level]
+    Ok(LocalFeatures {
+        coords_m: metres(&input, level, q),
+        features,
+        dim,
+    })
+}
+
+fn metres(input: &SparseInput, level: usize, q: f64) -> Vec<Point3<f32>> {
+    input.pyramid.levels[level]
         .coords
         .iter()
         .map(|c| {
@@ -305,12 +320,7 @@ pub fn local_features_of(
                 (c[3] as f64 * q) as f32,
             )
         })
-        .collect();
-    Ok(LocalFeatures {
-        coords_m,
-        features,
-        dim,
-    })
+        .collect()
 }
 
 impl PlaceDescriptor for MinkUNeXtDescriptor {
