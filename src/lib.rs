@@ -10,3 +10,4 @@ pub mod mcl;
 pub mod net;
 pub mod sim;
 pub mod train;
+pub mod sparse;

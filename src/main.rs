@@ -19,6 +19,10 @@ enum Command {
     Inspect(cli::inspect::InspectArgs),
     /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
     Simulate(cli::simulate::SimulateArgs),
+    /// MinkUNeXt global descriptor of one scan: summary, voxels per tensor stride, timings (`--bench` for GFLOP/s).
+    Describe(cli::describe::DescribeArgs),
+    /// Network weights: `init` (Kaiming, seeded) and `info`.
+    Weights(cli::weights::WeightsArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +37,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Simulate(args) => cli::simulate::run(args),
+        Command::Describe(args) => cli::describe::run(args),
+        Command::Weights(args) => cli::weights::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

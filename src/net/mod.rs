@@ -3,9 +3,20 @@
 //!
 //! This layer turns a preprocessed [`crate::cloud::PointCloud`] into vectors; it knows nothing of maps or filters.
 
+pub mod bench;
+pub mod config;
 pub mod descriptor;
 pub mod pth;
 pub mod scancontext;
+pub mod infer;
+pub mod layers;
+pub mod minkunext;
+pub mod preprocess;
+pub mod weights;
+
+pub use config::MinkConfig;
+pub use minkunext::{LocalFeatures, MinkUNeXt, Mode, SparseInput, expected_state_dict};
+pub use preprocess::{GlobalPreprocess, LocalPreprocess, MinkUNeXtDescriptor, Normalization};
 
 use std::path::PathBuf;
 use thiserror::Error;
@@ -44,6 +55,33 @@ pub enum NetError {
     /// A descriptor configuration value is unusable (zero bins, a non-positive radius, ...).
     #[error("invalid descriptor configuration: {0}")]
     InvalidConfig(String),
+    /// The weights file was made for another architecture configuration than the one requested.
+    #[error("{path}: weights are for config `{found}`, but `{requested}` was requested")]
+    WrongConfig {
+        /// The weights file.
+        path: PathBuf,
+        /// The config named in its metadata.
+        found: String,
+        /// The config the caller asked for.
+        requested: String,
+    },
+    /// An unknown configuration name.
+    #[error("unknown MinkUNeXt config `{0}` (expected paper, small or tiny)")]
+    UnknownConfig(String),
+    /// An unknown layer name for local features.
+    #[error("unknown layer `{name}` for local features (known: {known})")]
+    UnknownLayer {
+        /// The requested name.
+        name: String,
+        /// The names that exist.
+        known: String,
+    },
+    /// A preprocessing parameter is invalid.
+    #[error("invalid preprocessing parameter: {0}")]
+    BadParameter(String),
+    /// Building sparse tensors or kernel maps failed.
+    #[error("sparse tensor: {0}")]
+    Sparse(#[from] crate::sparse::SparseError),
     /// An error inside the tensor library.
     #[error("tensor error: {0}")]
     Tensor(#[from] candle_core::Error),
