@@ -9,5 +9,5 @@ pub mod localizer;
 pub mod mcl;
 pub mod net;
 pub mod sim;
-pub mod train;
 pub mod sparse;
+pub mod train;

@@ -2,9 +2,10 @@
 //! voxel counts per tensor stride and timings; `--bench` adds the network benchmark (GFLOP per pass, achieved
 //! GFLOP/s per conv layer and for the whole pass, against a dense GEMM timed in the same run).
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::Args;
-use mcl_dlf::cloud::PointCloud;
+use mcl_dlf::cloud::nclt::nclt_to_rep103_points;
+use mcl_dlf::cloud::{CloudFormat, PointCloud, read_cloud};
 use mcl_dlf::net::minkunext::SparseInput;
 use mcl_dlf::net::{GlobalPreprocess, MinkUNeXtDescriptor, bench, weights};
 use std::path::{Path, PathBuf};
@@ -16,8 +17,11 @@ pub struct DescribeArgs {
     /// MinkUNeXt weights (safetensors; the config is read from its metadata).
     #[arg(long)]
     pub weights: PathBuf,
-    /// A scan: KITTI `.bin` (float32 x y z reflectance) or NCLT `velodyne_sync` `.bin`.
+    /// A scan file (NCLT, KITTI, xyz32, PCD, PLY; chosen by extension and folder, or by --format).
     pub scan: PathBuf,
+    /// Scan format, overriding detection: nclt, kitti, xyz32, pcd, ply.
+    #[arg(long)]
+    pub format: Option<CloudFormat>,
     /// Use the paper text's fixed-scale normalisation (÷50 m) instead of the reference's unit ball.
     #[arg(long)]
     pub paper_text: bool,
@@ -29,30 +33,13 @@ pub struct DescribeArgs {
     pub bench: Option<usize>,
 }
 
-/// Reads a scan. KITTI files are float32×4 records; NCLT velodyne_sync files are 8-byte records.
-/// (The one place that reads scans: swap in `cloud::read_cloud` when it is available.)
-fn read_scan(path: &Path) -> Result<PointCloud> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let nclt = path.components().any(|c| c.as_os_str() == "velodyne_sync");
-    if nclt {
-        return Ok(mcl_dlf::cloud::nclt::decode_velodyne_sync(&bytes, path)?);
-    }
-    if !bytes.len().is_multiple_of(16) {
-        bail!(
-            "{}: {} bytes is not a whole number of KITTI float32×4 records",
-            path.display(),
-            bytes.len()
-        );
-    }
-    let mut cloud = PointCloud::default();
-    let mut intensity = Vec::with_capacity(bytes.len() / 16);
-    for r in bytes.chunks_exact(16) {
-        let f = |i: usize| f32::from_le_bytes([r[i], r[i + 1], r[i + 2], r[i + 3]]);
-        cloud.points.push(nalgebra::Point3::new(f(0), f(4), f(8)));
-        intensity.push(f(12));
-    }
-    cloud.intensity = Some(intensity);
-    Ok(cloud)
+/// Reads a scan in any supported format; NCLT files are turned to REP-103 (z up) like every session reader does.
+fn read_scan(path: &Path, format: Option<CloudFormat>) -> Result<PointCloud> {
+    let report = read_cloud(path, format).with_context(|| format!("reading {}", path.display()))?;
+    Ok(match report.format {
+        CloudFormat::Nclt => nclt_to_rep103_points(&report.cloud),
+        _ => report.cloud,
+    })
 }
 
 /// Runs `describe`.
@@ -62,7 +49,7 @@ pub fn run(args: DescribeArgs) -> Result<()> {
     if args.paper_text {
         desc.global = GlobalPreprocess::paper_text();
     }
-    let cloud = read_scan(&args.scan)?;
+    let cloud = read_scan(&args.scan, args.format)?;
     let t0 = Instant::now();
     let coords = desc.global.voxelize(&cloud)?;
     let t1 = Instant::now();

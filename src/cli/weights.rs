@@ -1,9 +1,9 @@
-//! `mcl-dlf weights init|info`: make freshly initialised MinkUNeXt weights, or show a weights file's metadata.
-//! (`weights import --pth` is wired by the lead once the `.pth` reader lands: it is
-//! `net::pth::read_pth_state_dict` followed by `MinkUNeXt::from_state_dict` and `net::weights::save`.)
+//! `mcl-dlf weights init|import|info`: make freshly initialised MinkUNeXt weights, convert an official PyTorch
+//! checkpoint to safetensors, or show a weights file's metadata.
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use mcl_dlf::net::pth::read_pth_checkpoint;
 use mcl_dlf::net::{MinkConfig, MinkUNeXt, weights};
 use std::path::PathBuf;
 
@@ -29,6 +29,19 @@ pub enum WeightsAction {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Convert an official MinkUNeXt / MCL-DLF PyTorch checkpoint (.pth, zip format; a plain state_dict or one
+    /// nested under model_state_dict / state_dict / model) to safetensors, checking every name and shape.
+    Import {
+        /// The .pth checkpoint.
+        #[arg(long)]
+        pth: PathBuf,
+        /// Architecture the checkpoint must match.
+        #[arg(long, default_value = "paper")]
+        config: MinkConfig,
+        /// Output safetensors file.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Print a weights file's metadata (config, name, provenance) and entry count.
     Info {
         /// A safetensors weights file.
@@ -45,6 +58,36 @@ pub fn run(args: WeightsArgs) -> Result<()> {
             weights::save(&model, &out, &name, &format!("kaiming init, seed {seed}"))
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {} ({config}, seed {seed})", out.display());
+        }
+        WeightsAction::Import { pth, config, out } => {
+            let ckpt = read_pth_checkpoint(&pth)?;
+            let n = ckpt.tensors.len();
+            let model = MinkUNeXt::from_state_dict(config, ckpt.tensors).with_context(|| {
+                format!("{} does not fit the {config} architecture", pth.display())
+            })?;
+            let stem = pth
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let provenance = format!(
+                "imported from {}{}{}",
+                pth.display(),
+                ckpt.nested_key
+                    .map(|k| format!(" (state_dict under '{k}')"))
+                    .unwrap_or_default(),
+                if ckpt.stripped_prefix {
+                    ", 'module.' prefix stripped"
+                } else {
+                    ""
+                }
+            );
+            weights::save(&model, &out, &stem, &provenance)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{}: {n} entries imported as config {config} → {}",
+                pth.display(),
+                out.display()
+            );
         }
         WeightsAction::Info { path } => {
             let (info, entries) = weights::read(&path)?;

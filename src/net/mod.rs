@@ -6,12 +6,12 @@
 pub mod bench;
 pub mod config;
 pub mod descriptor;
-pub mod pth;
-pub mod scancontext;
 pub mod infer;
 pub mod layers;
 pub mod minkunext;
 pub mod preprocess;
+pub mod pth;
+pub mod scancontext;
 pub mod weights;
 
 pub use config::MinkConfig;
