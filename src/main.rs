@@ -21,6 +21,8 @@ enum Command {
     Describe(cli::describe::DescribeArgs),
     /// Network weights: `init` (Kaiming, seeded) and `info`.
     Weights(cli::weights::WeightsArgs),
+    /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
+    Simulate(cli::simulate::SimulateArgs),
 }
 
 fn main() -> ExitCode {
@@ -36,6 +38,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Describe(args) => cli::describe::run(args),
         Command::Weights(args) => cli::weights::run(args),
+        Command::Simulate(args) => cli::simulate::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

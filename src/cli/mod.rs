@@ -3,3 +3,4 @@
 pub mod describe;
 pub mod inspect;
 pub mod weights;
+pub mod simulate;

@@ -15,6 +15,8 @@ pub mod weights;
 pub use config::MinkConfig;
 pub use minkunext::{LocalFeatures, MinkUNeXt, Mode, SparseInput, expected_state_dict};
 pub use preprocess::{GlobalPreprocess, LocalPreprocess, MinkUNeXtDescriptor, Normalization};
+pub mod pth;
+pub mod scancontext;
 
 use std::path::PathBuf;
 use thiserror::Error;
@@ -63,6 +65,15 @@ pub enum NetError {
     /// Building sparse tensors or kernel maps failed.
     #[error("sparse tensor: {0}")]
     Sparse(#[from] crate::sparse::SparseError),
+    /// A descriptor's length does not match the descriptor's configuration.
+    #[error("descriptor length {got} does not match the configured dimension {expected}")]
+    DimMismatch { expected: usize, got: usize },
+    /// Every point lies outside the descriptor's range, so nothing is left to describe.
+    #[error("none of the {total} point(s) lies within the descriptor's {max_radius} m radius")]
+    NoPointsInRange { total: usize, max_radius: f32 },
+    /// A descriptor configuration value is unusable (zero bins, a non-positive radius, ...).
+    #[error("invalid descriptor configuration: {0}")]
+    InvalidConfig(String),
     /// An error inside the tensor library.
     #[error("tensor error: {0}")]
     Tensor(#[from] candle_core::Error),
