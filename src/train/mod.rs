@@ -9,6 +9,7 @@ pub mod loss;
 pub mod optim;
 pub mod recall;
 pub mod sampler;
+pub mod trainer;
 pub mod tuples;
 
 use thiserror::Error;
@@ -22,6 +23,9 @@ pub enum TrainError {
     /// No query in the batch has both a positive and a negative.
     #[error("no valid training tuples in the batch")]
     NoValidTuples,
+    /// Reading or preparing the training data failed.
+    #[error("training data: {0}")]
+    Data(String),
     /// An error inside the tensor library.
     #[error("tensor error: {0}")]
     Tensor(#[from] candle_core::Error),

@@ -4,7 +4,7 @@
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 /// Radii that define positives and negatives, metres (planar distance).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TupleRadii {
     /// Scans closer than this are positives.
     pub pos_radius: f64,

@@ -1,0 +1,376 @@
+//! The training loop: MinkUNeXt on the scans of mapping drives with positives/negatives from ground truth,
+//! validated after every epoch by place-recognition recall on a held-out drive; checkpoints every epoch and
+//! resumes exactly (weights + optimiser moments + epoch counter).
+
+use super::TrainError;
+use super::augment::{AugmentParams, augment};
+use super::loss::{SmoothApParams, batch_hard_triplet, truncated_smooth_ap};
+use super::optim::{AdamW, AdamWParams, LrSchedule};
+use super::recall::{RecallReport, recall_euclidean};
+use super::sampler::pair_batches;
+use super::tuples::{TrainingTuples, TupleRadii};
+use crate::cloud::PointCloud;
+use crate::dataset::Session;
+use crate::net::config::MinkConfig;
+use crate::net::infer::FastNet;
+use crate::net::minkunext::{MinkUNeXt, Mode, SparseInput};
+use crate::net::preprocess::GlobalPreprocess;
+use crate::net::weights;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The metric-learning loss.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossKind {
+    /// Truncated Smooth AP (MinkUNeXt's loss).
+    SmoothAp { tau: f64, positives_per_query: usize },
+    /// Batch-hard triplet loss.
+    Triplet { margin: f64 },
+}
+
+/// Everything that defines a training run; every field has a default.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct TrainOptions {
+    /// Epochs to train (in total, counting resumed ones).
+    pub epochs: usize,
+    /// Scans per batch (pairs of positives).
+    pub batch_size: usize,
+    /// Optimiser.
+    pub adam: AdamWParams,
+    /// Linear warm-up steps before the cosine decay.
+    pub warmup_steps: usize,
+    /// Loss.
+    pub loss: LossKind,
+    /// Positive / negative radii.
+    pub radii: TupleRadii,
+    /// Augmentation.
+    pub augment: AugmentParams,
+    /// Training scans are taken at least this far apart along each drive, metres.
+    pub scan_spacing_m: f64,
+    /// Validation (database and query) scans at least this far apart, metres.
+    pub val_spacing_m: f64,
+    /// Stop an epoch after this many batches (0 = no limit).
+    pub max_batches_per_epoch: usize,
+    /// Seed of sampling and augmentation.
+    pub seed: u64,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        Self {
+            epochs: 10,
+            batch_size: 16,
+            adam: AdamWParams::default(),
+            warmup_steps: 20,
+            loss: LossKind::SmoothAp { tau: 0.01, positives_per_query: 4 },
+            radii: TupleRadii::default(),
+            augment: AugmentParams::default(),
+            scan_spacing_m: 2.0,
+            val_spacing_m: 2.0,
+            max_batches_per_epoch: 0,
+            seed: 0,
+        }
+    }
+}
+
+/// Scans chosen from several sessions, with their planar ground-truth positions and drive ids.
+#[derive(Debug, Clone, Default)]
+pub struct ScanSet {
+    /// (session index, scan index) of each chosen scan.
+    pub items: Vec<(usize, usize)>,
+    /// Planar ground-truth position of each chosen scan.
+    pub xy: Vec<[f64; 2]>,
+    /// Drive (session index) of each chosen scan.
+    pub drive: Vec<usize>,
+}
+
+impl ScanSet {
+    /// Scans of `sessions` at least `spacing` metres apart along each drive's ground truth.
+    pub fn along(sessions: &[Session], spacing: f64) -> Self {
+        let mut set = Self::default();
+        for (si, s) in sessions.iter().enumerate() {
+            let mut last: Option<[f64; 2]> = None;
+            for (i, p) in s.ground_truth.iter().enumerate() {
+                let xy = [p.translation.x, p.translation.y];
+                if last.is_none_or(|l| (l[0] - xy[0]).hypot(l[1] - xy[1]) >= spacing) {
+                    set.items.push((si, i));
+                    set.xy.push(xy);
+                    set.drive.push(si);
+                    last = Some(xy);
+                }
+            }
+        }
+        set
+    }
+
+    /// Number of scans.
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+}
+
+/// One epoch's figures.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpochRecord {
+    /// Epoch number (1-based; 0 = before training).
+    pub epoch: usize,
+    /// Mean training loss.
+    pub loss: f64,
+    /// Validation recall@1.
+    pub recall_at_1: f64,
+    /// Validation recall@1%.
+    pub recall_at_1pct: f64,
+    /// Learning rate at the end of the epoch.
+    pub lr: f64,
+    /// Wall time of the epoch, seconds.
+    pub seconds: f64,
+}
+
+/// Result of a run.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TrainReport {
+    /// Per-epoch history, epoch 0 = the initial weights.
+    pub history: Vec<EpochRecord>,
+    /// Training scans used.
+    pub train_scans: usize,
+    /// Training scans without any positive (never anchors), counted.
+    pub scans_without_positive: usize,
+    /// Validation queries evaluated / skipped for lack of a database scan within the radius.
+    pub val_queries: usize,
+    /// Skipped validation queries.
+    pub val_skipped: usize,
+    /// The options used.
+    pub options: TrainOptions,
+}
+
+fn read_scan(sessions: &[Session], item: (usize, usize)) -> Result<PointCloud, TrainError> {
+    sessions[item.0]
+        .read_scan(item.1)
+        .map_err(|e| TrainError::Data(format!("{}: {e}", sessions[item.0].name)))
+}
+
+/// Descriptors of a scan set with the inference snapshot of the network, in batches.
+pub fn describe_set(
+    net: &FastNet,
+    pre: &GlobalPreprocess,
+    sessions: &[Session],
+    set: &ScanSet,
+    batch: usize,
+) -> Result<Vec<f32>, TrainError> {
+    let mut out = Vec::new();
+    for chunk in set.items.chunks(batch.max(1)) {
+        let coords = chunk
+            .par_iter()
+            .map(|&it| {
+                let c = read_scan(sessions, it)?;
+                pre.voxelize(&c).map_err(|e| TrainError::Data(e.to_string()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let input = SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
+        for d in net.descriptors(&input).map_err(|e| TrainError::Data(e.to_string()))? {
+            out.extend(d);
+        }
+    }
+    Ok(out)
+}
+
+/// Recall of `model` with `db` as database and `queries` as queries (10 m positives by default).
+pub fn validate(
+    model: &MinkUNeXt,
+    pre: &GlobalPreprocess,
+    db_sessions: &[Session],
+    db: &ScanSet,
+    q_sessions: &[Session],
+    queries: &ScanSet,
+    radius: f64,
+) -> Result<RecallReport, TrainError> {
+    let net = FastNet::new(model).map_err(|e| TrainError::Data(e.to_string()))?;
+    let dim = model.config.out_dim();
+    let d = describe_set(&net, pre, db_sessions, db, 16)?;
+    let q = describe_set(&net, pre, q_sessions, queries, 16)?;
+    Ok(recall_euclidean(&d, &db.xy, &q, &queries.xy, dim, radius))
+}
+
+/// Paths of a run's files next to the output weights `W`: `W` (final weights), `W.ckpt.safetensors`,
+/// `W.opt.safetensors`, `W.history.json`.
+pub struct RunPaths {
+    /// Final weights.
+    pub weights: PathBuf,
+    /// Latest checkpoint weights.
+    pub checkpoint: PathBuf,
+    /// Optimiser state of the checkpoint.
+    pub optimizer: PathBuf,
+    /// History of the checkpoint (JSON).
+    pub history: PathBuf,
+}
+
+impl RunPaths {
+    /// Paths beside `out`.
+    pub fn beside(out: &Path) -> Self {
+        let s = out.to_string_lossy();
+        Self {
+            weights: out.to_path_buf(),
+            checkpoint: PathBuf::from(format!("{s}.ckpt.safetensors")),
+            optimizer: PathBuf::from(format!("{s}.opt.safetensors")),
+            history: PathBuf::from(format!("{s}.history.json")),
+        }
+    }
+}
+
+/// Trains `model` in place. `on_batch(epoch, batch, batches, loss)` reports progress; returns the report.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    model: &MinkUNeXt,
+    train_sessions: &[Session],
+    val_sessions: &[Session],
+    opts: &TrainOptions,
+    paths: &RunPaths,
+    resume: bool,
+    name: &str,
+    mut on_batch: impl FnMut(usize, usize, usize, f64),
+) -> Result<TrainReport, TrainError> {
+    let pre = GlobalPreprocess::default();
+    let set = ScanSet::along(train_sessions, opts.scan_spacing_m);
+    if set.len() < opts.batch_size.max(4) {
+        return Err(TrainError::Data(format!("only {} training scans", set.len())));
+    }
+    let tuples = TrainingTuples::build(&set.xy, opts.radii);
+    let scans_without_positive = tuples.positives.iter().filter(|p| p.is_empty()).count();
+    let db = ScanSet::along(train_sessions, opts.val_spacing_m);
+    let queries = ScanSet::along(val_sessions, opts.val_spacing_m);
+    let vars: Vec<(String, candle_core::Var)> = {
+        let data = model.varmap().data().lock().map_err(|_| TrainError::Data("poisoned var map".into()))?;
+        let mut v: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let mut opt = AdamW::new(vars, opts.adam)?;
+    let batches_per_epoch = {
+        let n = pair_batches(&tuples, &set.drive, opts.batch_size, opts.seed).len();
+        if opts.max_batches_per_epoch > 0 { n.min(opts.max_batches_per_epoch) } else { n }
+    };
+    let schedule = LrSchedule::WarmupCosine {
+        warmup_steps: opts.warmup_steps,
+        total_steps: batches_per_epoch * opts.epochs,
+        final_frac: 0.05,
+    };
+    let mut history: Vec<EpochRecord> = Vec::new();
+    let mut first_epoch = 1;
+    if resume && paths.checkpoint.exists() {
+        let (ck, _) = weights::load(&paths.checkpoint, model.config).map_err(|e| TrainError::Data(e.to_string()))?;
+        copy_weights(&ck, model)?;
+        opt.load_state(&paths.optimizer)?;
+        let text = std::fs::read_to_string(&paths.history)
+            .map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
+        history = serde_json::from_str(&text).map_err(|e| TrainError::Data(format!("history: {e}")))?;
+        first_epoch = history.last().map_or(1, |h| h.epoch + 1);
+    }
+    let mut last_val = RecallReport {
+        recall_at_1: 0.0,
+        recall_at_1pct: 0.0,
+        queries: 0,
+        skipped_no_positive: 0,
+        top_k_1pct: 0,
+    };
+    if history.is_empty() {
+        last_val = validate(model, &pre, train_sessions, &db, val_sessions, &queries, opts.radii.pos_radius)?;
+        history.push(EpochRecord {
+            epoch: 0,
+            loss: f64::NAN,
+            recall_at_1: last_val.recall_at_1,
+            recall_at_1pct: last_val.recall_at_1pct,
+            lr: 0.0,
+            seconds: 0.0,
+        });
+    }
+    for epoch in first_epoch..=opts.epochs {
+        let t0 = Instant::now();
+        let mut batches = pair_batches(&tuples, &set.drive, opts.batch_size, opts.seed ^ (epoch as u64 * 0x9E37));
+        batches.truncate(batches_per_epoch);
+        let (mut loss_sum, mut loss_n) = (0.0, 0usize);
+        let mut lr = opts.adam.lr;
+        for (bi, batch) in batches.iter().enumerate() {
+            let coords = batch
+                .par_iter()
+                .enumerate()
+                .map(|(k, &i)| {
+                    let c = read_scan(train_sessions, set.items[i])?;
+                    let seed = opts.seed ^ ((epoch as u64) << 40) ^ ((bi as u64) << 20) ^ k as u64;
+                    let a = augment(&c, &opts.augment, &mut ChaCha8Rng::seed_from_u64(seed));
+                    pre.voxelize(&a).map_err(|e| TrainError::Data(e.to_string()))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            let input = SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
+            let emb = model.forward(&input, Mode::Train).map_err(|e| TrainError::Data(e.to_string()))?;
+            let (pos, neg) = tuples.batch_masks(batch);
+            let loss = match opts.loss {
+                LossKind::SmoothAp { tau, positives_per_query } => {
+                    truncated_smooth_ap(&emb, &pos, &neg, &SmoothApParams { tau, positives_per_query })
+                }
+                LossKind::Triplet { margin } => batch_hard_triplet(&emb, &pos, &neg, margin),
+            };
+            let loss = match loss {
+                Ok(l) => l,
+                Err(TrainError::NoValidTuples) => continue,
+                Err(e) => return Err(e),
+            };
+            let value = loss.to_scalar::<f32>()? as f64;
+            let grads = loss.backward()?;
+            lr = schedule.rate(opts.adam.lr, opt.step);
+            opt.step(&grads, lr)?;
+            loss_sum += value;
+            loss_n += 1;
+            on_batch(epoch, bi + 1, batches.len(), value);
+        }
+        last_val = validate(model, &pre, train_sessions, &db, val_sessions, &queries, opts.radii.pos_radius)?;
+        history.push(EpochRecord {
+            epoch,
+            loss: if loss_n > 0 { loss_sum / loss_n as f64 } else { f64::NAN },
+            recall_at_1: last_val.recall_at_1,
+            recall_at_1pct: last_val.recall_at_1pct,
+            lr,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+        let provenance = format!("training epoch {epoch}/{} ({name})", opts.epochs);
+        weights::save(model, &paths.checkpoint, name, &provenance).map_err(|e| TrainError::Data(e.to_string()))?;
+        opt.save_state(&paths.optimizer)?;
+        let json = serde_json::to_string_pretty(&history).map_err(|e| TrainError::Data(e.to_string()))?;
+        std::fs::write(&paths.history, json).map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
+    }
+    let provenance = format!("trained {} epochs ({name}); options {}", opts.epochs, serde_json::to_string(opts).unwrap_or_default());
+    weights::save(model, &paths.weights, name, &provenance).map_err(|e| TrainError::Data(e.to_string()))?;
+    Ok(TrainReport {
+        history,
+        train_scans: set.len(),
+        scans_without_positive,
+        val_queries: last_val.queries,
+        val_skipped: last_val.skipped_no_positive,
+        options: opts.clone(),
+    })
+}
+
+/// Copies every parameter and buffer of `from` into `to` (same configuration).
+fn copy_weights(from: &MinkUNeXt, to: &MinkUNeXt) -> Result<(), TrainError> {
+    let src = from.varmap().data().lock().map_err(|_| TrainError::Data("poisoned var map".into()))?;
+    let dst = to.varmap().data().lock().map_err(|_| TrainError::Data("poisoned var map".into()))?;
+    for (k, v) in dst.iter() {
+        let s = src.get(k).ok_or_else(|| TrainError::Data(format!("checkpoint lacks {k}")))?;
+        v.set(s.as_tensor())?;
+    }
+    Ok(())
+}
+
+/// The configuration a weights file declares, checked against the requested one.
+pub fn check_init_config(path: &Path, requested: MinkConfig) -> Result<MinkUNeXt, TrainError> {
+    weights::load(path, requested).map(|(m, _)| m).map_err(|e| TrainError::Data(e.to_string()))
+}
