@@ -109,3 +109,21 @@ fn construction_appears_between_months() {
     assert_ne!(cons(&feb), cons(&aug));
     assert!(!cons(&feb).is_empty() && !cons(&aug).is_empty());
 }
+
+#[test]
+fn cast_scan_convenience_matches_scene_path() {
+    let world = World::generate(WorldPreset::Tiny, 5);
+    let [x, y] = world.nodes[0].xy;
+    let z = world.ground.height(x as f32, y as f32) as f64 + 1.25;
+    let pose = pose_from_xyz_rpy(x, y, z, 0.0, 0.0, 0.5);
+    let a = world.cast_scan(&pose, 6);
+    let b = Lidar::new(SensorKind::HDL32E).scan_serial(
+        &world.scene(&Conditions::for_month(6)),
+        &pose,
+        0,
+    );
+    assert_eq!(a, b);
+    assert!(a.len() > 30_000 && a.len() <= 69_440, "{}", a.len());
+    let within_100 = a.points.iter().all(|p| p.coords.norm() <= 100.5);
+    assert!(within_100);
+}

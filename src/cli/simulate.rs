@@ -213,19 +213,29 @@ fn measure(preset: sim::WorldPreset, args: &SimulateArgs, opts: &SimOptions) -> 
             println!("{}", serde_json::to_string(&figs)?);
         } else {
             println!(
-                "{:>5} {:>10} {:>8} {:>8} {:>9} {:>8} {:>9}",
-                "month", "pts/scan", "<=50 m", "ground", "foliage", "parked", "building"
+                "{:>5} {:>10} {:>8} {:>8} {:>9} {:>8} {:>9} {:>8} {:>8}",
+                "month",
+                "pts/scan",
+                "<=50 m",
+                "ground",
+                "foliage",
+                "parked",
+                "building",
+                "r50 m",
+                "r99 m"
             );
             for f in figs {
                 println!(
-                    "{:>5} {:>10.0} {:>8.3} {:>8.3} {:>9.0} {:>8.0} {:>9.0}",
+                    "{:>5} {:>10.0} {:>8.3} {:>8.3} {:>9.0} {:>8.0} {:>9.0} {:>8.1} {:>8.1}",
                     f.month,
                     f.points_per_scan,
                     f.within_50m,
                     f.ground_fraction,
                     f.foliage_points_per_scan,
                     f.parked_points_per_scan,
-                    f.building_points_per_scan
+                    f.building_points_per_scan,
+                    f.median_range_m,
+                    f.p99_range_m
                 );
             }
         }

@@ -28,6 +28,10 @@ pub struct MonthFigures {
     pub parked_points_per_scan: f64,
     /// Mean returns per scan from buildings and halls.
     pub building_points_per_scan: f64,
+    /// Median range of the returns, metres.
+    pub median_range_m: f64,
+    /// 99th-percentile range of the returns, metres.
+    pub p99_range_m: f64,
 }
 
 /// Sensor poses (world, REP-103) of `count` scans evenly spread along the world's first planned drive.
@@ -55,9 +59,11 @@ pub fn month_figures(
             let scene = world.scene(&cond);
             let (mut n, mut near, mut ground, mut foliage, mut parked, mut building) =
                 (0usize, 0, 0, 0, 0, 0);
+            let mut ranges: Vec<f32> = Vec::new();
             for (i, p) in poses.iter().enumerate() {
                 for (class, r) in lidar.classify(&scene, p, hash_words(&[m as u64, i as u64])) {
                     n += 1;
+                    ranges.push(r);
                     near += (r <= 50.0) as usize;
                     match class {
                         None => ground += 1,
@@ -71,6 +77,13 @@ pub fn month_figures(
                 }
             }
             let k = poses.len().max(1) as f64;
+            ranges.sort_by(f32::total_cmp);
+            let pct = |q: f64| {
+                ranges
+                    .get(((ranges.len() as f64 - 1.0) * q) as usize)
+                    .copied()
+                    .unwrap_or(0.0) as f64
+            };
             MonthFigures {
                 month: m,
                 points_per_scan: n as f64 / k,
@@ -79,6 +92,8 @@ pub fn month_figures(
                 foliage_points_per_scan: foliage as f64 / k,
                 parked_points_per_scan: parked as f64 / k,
                 building_points_per_scan: building as f64 / k,
+                median_range_m: pct(0.5),
+                p99_range_m: pct(0.99),
             }
         })
         .collect()

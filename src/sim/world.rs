@@ -1246,6 +1246,18 @@ impl World {
         out
     }
 
+    /// Convenience: one HDL-32E scan (REP-103 sensor frame) at `sensor_pose` (world, REP-103) in `month`
+    /// (representative day, variant 0, noise seed 0). Builds the scene on every call (a few ms); for many scans
+    /// build [`World::scene`] once and call [`super::Lidar::scan`] / [`super::Lidar::scan_serial`].
+    pub fn cast_scan(
+        &self,
+        sensor_pose: &crate::geometry::Pose,
+        month: u8,
+    ) -> crate::cloud::PointCloud {
+        let scene = self.scene(&Conditions::for_month(month));
+        super::Lidar::new(super::SensorKind::HDL32E).scan(&scene, sensor_pose, 0)
+    }
+
     /// The world under `conditions`, with a BVH over its solids.
     pub fn scene(&self, conditions: &Conditions) -> Scene {
         let snow = conditions.snow_depth();
