@@ -69,7 +69,12 @@ fn same_seed_same_bytes_and_nclt_layout() {
         assert!(tb[k] == *v, "{} differs between runs", k.display());
     }
     // a different seed gives a different world
-    sim::generate(WorldPreset::Tiny, 8, &quick(), &c).unwrap();
+    let sparse = SimOptions {
+        scan_spacing: 20.0,
+        max_drives: Some(1),
+        ..SimOptions::default()
+    };
+    sim::generate(WorldPreset::Tiny, 8, &sparse, &c).unwrap();
     assert_ne!(
         ta.get(Path::new("world.json")),
         tree(&c).get(Path::new("world.json"))

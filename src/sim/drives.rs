@@ -84,7 +84,7 @@ fn plan_entries(preset: WorldPreset) -> Vec<PlanEntry> {
     type Dated = ((i32, u32, u32), Role);
     let (len, dates): (f64, &[Dated]) = match preset {
         WorldPreset::Tiny => (
-            220.0,
+            160.0,
             &[
                 ((2025, 1, 15), Mapping),
                 ((2025, 2, 4), Mapping),

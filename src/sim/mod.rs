@@ -116,6 +116,21 @@ impl Default for SimOptions {
 impl SimOptions {
     /// Checks ranges; returns the scan trigger.
     pub fn validate(&self) -> Result<ScanTrigger, SimError> {
+        match self.sensor {
+            SensorKind::Hdl32e { azimuth_steps } if !(90..=20_000).contains(&azimuth_steps) => {
+                return Err(SimError::InvalidOption {
+                    name: "sensor",
+                    reason: format!("{azimuth_steps} azimuth steps is not in 90..=20000"),
+                });
+            }
+            SensorKind::Os1_128 { columns } if ![512, 1024, 2048].contains(&columns) => {
+                return Err(SimError::InvalidOption {
+                    name: "sensor",
+                    reason: format!("OS1-128 columns must be 512, 1024 or 2048, not {columns}"),
+                });
+            }
+            _ => {}
+        }
         if let Some(rate) = self.scan_rate {
             if !(rate.is_finite() && rate > 0.0 && rate <= 100.0) {
                 return Err(SimError::InvalidOption {
@@ -134,21 +149,7 @@ impl SimOptions {
                 ),
             });
         }
-        match self.sensor {
-            SensorKind::Hdl32e { azimuth_steps } if !(90..=20_000).contains(&azimuth_steps) => {
-                Err(SimError::InvalidOption {
-                    name: "sensor",
-                    reason: format!("{azimuth_steps} azimuth steps is not in 90..=20000"),
-                })
-            }
-            SensorKind::Os1_128 { columns } if ![512, 1024, 2048].contains(&columns) => {
-                Err(SimError::InvalidOption {
-                    name: "sensor",
-                    reason: format!("OS1-128 columns must be 512, 1024 or 2048, not {columns}"),
-                })
-            }
-            _ => Ok(ScanTrigger::Spacing(self.scan_spacing)),
-        }
+        Ok(ScanTrigger::Spacing(self.scan_spacing))
     }
 }
 

@@ -900,18 +900,30 @@ impl World {
                         }
                     }
                     4..=6 => {
-                        // L shape
+                        // L shape: random wing proportions, mirrored at random
                         let h2 = h * rng.random_range(0.5..1.0);
+                        let (fx, fy) = (
+                            if rng.random_bool(0.5) { 1.0f32 } else { -1.0 },
+                            if rng.random_bool(0.5) { 1.0f32 } else { -1.0 },
+                        );
+                        let a = rng.random_range(0.14..0.24f32); // half width of the long wing (× wx)
+                        let b = rng.random_range(0.10..0.18f32); // half depth of the short wing (× wy)
+                        let l = rng.random_range(0.32..0.48f32); // half length of the long wing (× wy)
                         self.primitives.push(bx(
-                            [cx as f32 - wx * 0.25, cy as f32, gz + h / 2.0],
-                            [wx * 0.2, wy * 0.45, h / 2.0],
+                            [cx as f32 - fx * wx * (0.5 - a), cy as f32, gz + h / 2.0],
+                            [wx * a, wy * l, h / 2.0],
                             yaw,
                             mat,
                             ObjectClass::Building,
                         ));
+                        let sw = (rng.random_range(0.25..0.32f32) * wx).min((0.5 - a) * wx);
                         self.primitives.push(bx(
-                            [cx as f32 + wx * 0.15, cy as f32 + wy * 0.3, gz + h2 / 2.0],
-                            [wx * 0.3, wy * 0.15, h2 / 2.0],
+                            [
+                                cx as f32 - fx * wx * (0.5 - 2.0 * a) + fx * sw,
+                                cy as f32 + fy * wy * (l - b),
+                                gz + h2 / 2.0,
+                            ],
+                            [sw, wy * b, h2 / 2.0],
                             yaw,
                             mat,
                             ObjectClass::Building,
