@@ -30,8 +30,8 @@ pub struct SimulateArgs {
     #[arg(long)]
     pub scan_rate: Option<f64>,
     /// Sensor mounting on the body, REP-103: x,y,z (m),roll,pitch,yaw (deg). Default 0,0,0.95,0,0,0.
-    #[arg(long, value_delimiter = ',', num_args = 6, allow_hyphen_values = true)]
-    pub mount: Option<Vec<f64>>,
+    #[arg(long, allow_hyphen_values = true)]
+    pub mount: Option<String>,
     /// Replace an existing non-empty output folder (atomically: new folder renamed into place).
     #[arg(long)]
     pub force: bool,
@@ -45,8 +45,8 @@ pub struct SimulateArgs {
     #[arg(long, default_value_t = 7)]
     pub month: u8,
     /// Preview sensor position and heading in the world: x,y,yaw(deg). Default: the network node nearest the centre.
-    #[arg(long, value_delimiter = ',', num_args = 3, allow_hyphen_values = true)]
-    pub at: Option<Vec<f64>>,
+    #[arg(long, allow_hyphen_values = true)]
+    pub at: Option<String>,
     /// Print realism figures (points per scan, fraction within 50 m, ground and foliage by month) and exit.
     #[arg(long)]
     pub stats: bool,
@@ -58,18 +58,33 @@ pub struct SimulateArgs {
     pub json: bool,
 }
 
+/// Parses `n` comma-separated numbers of option `--name`.
+fn numbers(name: &'static str, text: &str, n: usize) -> Result<Vec<f64>, SimError> {
+    let v: Result<Vec<f64>, _> = text.split(',').map(|t| t.trim().parse::<f64>()).collect();
+    match v {
+        Ok(v) if v.len() == n && v.iter().all(|x| x.is_finite()) => Ok(v),
+        _ => Err(SimError::InvalidOption {
+            name,
+            reason: format!("{text:?} is not {n} comma-separated numbers"),
+        }),
+    }
+}
+
 fn options(args: &SimulateArgs) -> Result<SimOptions, SimError> {
     let sensor = SensorKind::parse(&args.sensor)
         .ok_or_else(|| SimError::UnknownSensor(args.sensor.clone()))?;
     let mount = match &args.mount {
-        Some(m) => pose_from_xyz_rpy(
-            m[0],
-            m[1],
-            m[2],
-            m[3].to_radians(),
-            m[4].to_radians(),
-            m[5].to_radians(),
-        ),
+        Some(text) => {
+            let m = numbers("mount", text, 6)?;
+            pose_from_xyz_rpy(
+                m[0],
+                m[1],
+                m[2],
+                m[3].to_radians(),
+                m[4].to_radians(),
+                m[5].to_radians(),
+            )
+        }
         None => sim::default_mount(),
     };
     let opts = SimOptions {
@@ -155,7 +170,10 @@ fn preview(
 ) -> Result<()> {
     let world = World::generate(preset, args.seed);
     let (x, y, yaw) = match &args.at {
-        Some(a) => (a[0], a[1], a[2].to_radians()),
+        Some(text) => {
+            let a = numbers("at", text, 3)?;
+            (a[0], a[1], a[2].to_radians())
+        }
         None => {
             let n = world
                 .nodes
