@@ -190,8 +190,17 @@ fn walk(world: &World, route: &mut Vec<usize>, length: f64, rng: &mut impl Rng) 
     }
 }
 
+/// True when the route drives along an edge covered by a hall.
+fn passes_hall(world: &World, route: &[usize]) -> bool {
+    route.windows(2).any(|w| {
+        let e = (w[0].min(w[1]), w[0].max(w[1]));
+        world.halls.iter().any(|h| world.edges[h.edge] == e)
+    })
+}
+
 /// The preset's drive plan for `world`: dates, roles, routes, speeds. Query drives begin by retracing part of a
-/// mapping drive backwards (opposite direction, overlap), then wander.
+/// mapping drive backwards (opposite direction, overlap), then wander. If no earlier mapping drive passed under
+/// a hall, the last mapping drive starts through one, so every map has an indoor segment.
 pub fn plan_drives(world: &World) -> Vec<DriveSpec> {
     let entries = plan_entries(world.preset);
     let mut out: Vec<DriveSpec> = Vec::new();
@@ -199,7 +208,13 @@ pub fn plan_drives(world: &World) -> Vec<DriveSpec> {
         let mut rng = stream(world.seed, Stream::Route, k as u64);
         let mut route = Vec::new();
         let mappings: Vec<&DriveSpec> = out.iter().filter(|d| d.role == Role::Mapping).collect();
-        if e.role == Role::Query && !mappings.is_empty() {
+        let last_mapping = entries[k + 1..].iter().all(|n| n.role != Role::Mapping);
+        let indoor_so_far = mappings.iter().any(|m| passes_hall(world, &m.route));
+        if e.role == Role::Mapping && last_mapping && !indoor_so_far && !world.halls.is_empty() {
+            // guarantee that the map covers an indoor segment: start the last mapping drive through a hall
+            let (a, b) = world.edges[world.halls[0].edge];
+            route.extend([a, b]);
+        } else if e.role == Role::Query && !mappings.is_empty() {
             let m = mappings[rng.random_range(0..mappings.len())];
             let take = (m.route.len() * 2 / 5).max(2);
             route.extend(m.route[..take].iter().rev());
@@ -458,6 +473,16 @@ mod tests {
                         .is_ok()
                 );
             }
+        }
+        // every preset's map passes under a hall (an indoor segment)
+        for preset in [WorldPreset::Tiny, WorldPreset::Demo] {
+            let wp = World::generate(preset, 1);
+            let p = plan_drives(&wp);
+            assert!(
+                p.iter()
+                    .any(|d| d.role == Role::Mapping && passes_hall(&wp, &d.route)),
+                "{preset:?}"
+            );
         }
         // a query retraces a mapping route backwards
         let q = plan.iter().find(|d| d.role == Role::Query).unwrap();
