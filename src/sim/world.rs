@@ -1259,7 +1259,7 @@ impl World {
     }
 
     /// Convenience: one HDL-32E scan (REP-103 sensor frame) at `sensor_pose` (world, REP-103) in `month`
-    /// (representative day, variant 0, noise seed 0). Builds the scene on every call (a few ms); for many scans
+    /// (representative day, variant 0, noise seed 0). Builds the scene (one BVH) on every call; for many scans
     /// build [`World::scene`] once and call [`super::Lidar::scan`] / [`super::Lidar::scan_serial`].
     pub fn cast_scan(
         &self,
