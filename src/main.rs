@@ -17,6 +17,10 @@ struct Cli {
 enum Command {
     /// Describe a scan file or a session folder (format, points, bounds, ranges, time span, poses).
     Inspect(cli::inspect::InspectArgs),
+    /// Train or fine-tune MinkUNeXt on mapping drives (positives/negatives from ground truth).
+    Train(cli::train::TrainArgs),
+    /// Place-recognition recall@1 / recall@1% of MinkUNeXt weights or Scan Context on recorded drives.
+    Recall(cli::train::RecallArgs),
     /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
     Simulate(cli::simulate::SimulateArgs),
     /// MinkUNeXt global descriptor of one scan: summary, voxels per tensor stride, timings (`--bench` for GFLOP/s).
@@ -36,6 +40,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
+        Command::Train(args) => cli::train::run_train(args),
+        Command::Recall(args) => cli::train::run_recall(args),
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Describe(args) => cli::describe::run(args),
         Command::Weights(args) => cli::weights::run(args),

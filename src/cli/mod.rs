@@ -3,4 +3,5 @@
 pub mod describe;
 pub mod inspect;
 pub mod simulate;
+pub mod train;
 pub mod weights;

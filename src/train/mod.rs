@@ -5,8 +5,10 @@
 //! positions, recall takes descriptor matrices. The training loop that ties them to the network lives beside them.
 
 pub mod augment;
+pub mod evaluate;
 pub mod loss;
 pub mod optim;
+pub mod plot;
 pub mod recall;
 pub mod sampler;
 pub mod trainer;

@@ -27,7 +27,10 @@ use std::time::Instant;
 #[serde(rename_all = "kebab-case")]
 pub enum LossKind {
     /// Truncated Smooth AP (MinkUNeXt's loss).
-    SmoothAp { tau: f64, positives_per_query: usize },
+    SmoothAp {
+        tau: f64,
+        positives_per_query: usize,
+    },
     /// Batch-hard triplet loss.
     Triplet { margin: f64 },
 }
@@ -67,7 +70,10 @@ impl Default for TrainOptions {
             batch_size: 16,
             adam: AdamWParams::default(),
             warmup_steps: 20,
-            loss: LossKind::SmoothAp { tau: 0.01, positives_per_query: 4 },
+            loss: LossKind::SmoothAp {
+                tau: 0.01,
+                positives_per_query: 4,
+            },
             radii: TupleRadii::default(),
             augment: AugmentParams::default(),
             scan_spacing_m: 2.0,
@@ -173,11 +179,16 @@ pub fn describe_set(
             .par_iter()
             .map(|&it| {
                 let c = read_scan(sessions, it)?;
-                pre.voxelize(&c).map_err(|e| TrainError::Data(e.to_string()))
+                pre.voxelize(&c)
+                    .map_err(|e| TrainError::Data(e.to_string()))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let input = SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
-        for d in net.descriptors(&input).map_err(|e| TrainError::Data(e.to_string()))? {
+        let input =
+            SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
+        for d in net
+            .descriptors(&input)
+            .map_err(|e| TrainError::Data(e.to_string()))?
+        {
             out.extend(d);
         }
     }
@@ -242,14 +253,22 @@ pub fn train(
     let pre = GlobalPreprocess::default();
     let set = ScanSet::along(train_sessions, opts.scan_spacing_m);
     if set.len() < opts.batch_size.max(4) {
-        return Err(TrainError::Data(format!("only {} training scans", set.len())));
+        return Err(TrainError::Data(format!(
+            "only {} training scans",
+            set.len()
+        )));
     }
     let tuples = TrainingTuples::build(&set.xy, opts.radii);
     let scans_without_positive = tuples.positives.iter().filter(|p| p.is_empty()).count();
-    let db = ScanSet::along(train_sessions, opts.val_spacing_m);
+    // The database is every training scan; queries are thinned to `val_spacing_m` to bound validation time.
+    let db = set.clone();
     let queries = ScanSet::along(val_sessions, opts.val_spacing_m);
     let vars: Vec<(String, candle_core::Var)> = {
-        let data = model.varmap().data().lock().map_err(|_| TrainError::Data("poisoned var map".into()))?;
+        let data = model
+            .varmap()
+            .data()
+            .lock()
+            .map_err(|_| TrainError::Data("poisoned var map".into()))?;
         let mut v: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
@@ -257,7 +276,11 @@ pub fn train(
     let mut opt = AdamW::new(vars, opts.adam)?;
     let batches_per_epoch = {
         let n = pair_batches(&tuples, &set.drive, opts.batch_size, opts.seed).len();
-        if opts.max_batches_per_epoch > 0 { n.min(opts.max_batches_per_epoch) } else { n }
+        if opts.max_batches_per_epoch > 0 {
+            n.min(opts.max_batches_per_epoch)
+        } else {
+            n
+        }
     };
     let schedule = LrSchedule::WarmupCosine {
         warmup_steps: opts.warmup_steps,
@@ -267,12 +290,14 @@ pub fn train(
     let mut history: Vec<EpochRecord> = Vec::new();
     let mut first_epoch = 1;
     if resume && paths.checkpoint.exists() {
-        let (ck, _) = weights::load(&paths.checkpoint, model.config).map_err(|e| TrainError::Data(e.to_string()))?;
+        let (ck, _) = weights::load(&paths.checkpoint, model.config)
+            .map_err(|e| TrainError::Data(e.to_string()))?;
         copy_weights(&ck, model)?;
         opt.load_state(&paths.optimizer)?;
         let text = std::fs::read_to_string(&paths.history)
             .map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
-        history = serde_json::from_str(&text).map_err(|e| TrainError::Data(format!("history: {e}")))?;
+        history =
+            serde_json::from_str(&text).map_err(|e| TrainError::Data(format!("history: {e}")))?;
         first_epoch = history.last().map_or(1, |h| h.epoch + 1);
     }
     let mut last_val = RecallReport {
@@ -283,7 +308,15 @@ pub fn train(
         top_k_1pct: 0,
     };
     if history.is_empty() {
-        last_val = validate(model, &pre, train_sessions, &db, val_sessions, &queries, opts.radii.pos_radius)?;
+        last_val = validate(
+            model,
+            &pre,
+            train_sessions,
+            &db,
+            val_sessions,
+            &queries,
+            opts.radii.pos_radius,
+        )?;
         history.push(EpochRecord {
             epoch: 0,
             loss: f64::NAN,
@@ -295,7 +328,12 @@ pub fn train(
     }
     for epoch in first_epoch..=opts.epochs {
         let t0 = Instant::now();
-        let mut batches = pair_batches(&tuples, &set.drive, opts.batch_size, opts.seed ^ (epoch as u64 * 0x9E37));
+        let mut batches = pair_batches(
+            &tuples,
+            &set.drive,
+            opts.batch_size,
+            opts.seed ^ (epoch as u64 * 0x9E37),
+        );
         batches.truncate(batches_per_epoch);
         let (mut loss_sum, mut loss_n) = (0.0, 0usize);
         let mut lr = opts.adam.lr;
@@ -307,16 +345,29 @@ pub fn train(
                     let c = read_scan(train_sessions, set.items[i])?;
                     let seed = opts.seed ^ ((epoch as u64) << 40) ^ ((bi as u64) << 20) ^ k as u64;
                     let a = augment(&c, &opts.augment, &mut ChaCha8Rng::seed_from_u64(seed));
-                    pre.voxelize(&a).map_err(|e| TrainError::Data(e.to_string()))
+                    pre.voxelize(&a)
+                        .map_err(|e| TrainError::Data(e.to_string()))
                 })
                 .collect::<Result<Vec<_>, _>>()?;
-            let input = SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
-            let emb = model.forward(&input, Mode::Train).map_err(|e| TrainError::Data(e.to_string()))?;
+            let input =
+                SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
+            let emb = model
+                .forward(&input, Mode::Train)
+                .map_err(|e| TrainError::Data(e.to_string()))?;
             let (pos, neg) = tuples.batch_masks(batch);
             let loss = match opts.loss {
-                LossKind::SmoothAp { tau, positives_per_query } => {
-                    truncated_smooth_ap(&emb, &pos, &neg, &SmoothApParams { tau, positives_per_query })
-                }
+                LossKind::SmoothAp {
+                    tau,
+                    positives_per_query,
+                } => truncated_smooth_ap(
+                    &emb,
+                    &pos,
+                    &neg,
+                    &SmoothApParams {
+                        tau,
+                        positives_per_query,
+                    },
+                ),
                 LossKind::Triplet { margin } => batch_hard_triplet(&emb, &pos, &neg, margin),
             };
             let loss = match loss {
@@ -332,23 +383,43 @@ pub fn train(
             loss_n += 1;
             on_batch(epoch, bi + 1, batches.len(), value);
         }
-        last_val = validate(model, &pre, train_sessions, &db, val_sessions, &queries, opts.radii.pos_radius)?;
+        last_val = validate(
+            model,
+            &pre,
+            train_sessions,
+            &db,
+            val_sessions,
+            &queries,
+            opts.radii.pos_radius,
+        )?;
         history.push(EpochRecord {
             epoch,
-            loss: if loss_n > 0 { loss_sum / loss_n as f64 } else { f64::NAN },
+            loss: if loss_n > 0 {
+                loss_sum / loss_n as f64
+            } else {
+                f64::NAN
+            },
             recall_at_1: last_val.recall_at_1,
             recall_at_1pct: last_val.recall_at_1pct,
             lr,
             seconds: t0.elapsed().as_secs_f64(),
         });
         let provenance = format!("training epoch {epoch}/{} ({name})", opts.epochs);
-        weights::save(model, &paths.checkpoint, name, &provenance).map_err(|e| TrainError::Data(e.to_string()))?;
+        weights::save(model, &paths.checkpoint, name, &provenance)
+            .map_err(|e| TrainError::Data(e.to_string()))?;
         opt.save_state(&paths.optimizer)?;
-        let json = serde_json::to_string_pretty(&history).map_err(|e| TrainError::Data(e.to_string()))?;
-        std::fs::write(&paths.history, json).map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
+        let json =
+            serde_json::to_string_pretty(&history).map_err(|e| TrainError::Data(e.to_string()))?;
+        std::fs::write(&paths.history, json)
+            .map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
     }
-    let provenance = format!("trained {} epochs ({name}); options {}", opts.epochs, serde_json::to_string(opts).unwrap_or_default());
-    weights::save(model, &paths.weights, name, &provenance).map_err(|e| TrainError::Data(e.to_string()))?;
+    let provenance = format!(
+        "trained {} epochs ({name}); options {}",
+        opts.epochs,
+        serde_json::to_string(opts).unwrap_or_default()
+    );
+    weights::save(model, &paths.weights, name, &provenance)
+        .map_err(|e| TrainError::Data(e.to_string()))?;
     Ok(TrainReport {
         history,
         train_scans: set.len(),
@@ -361,10 +432,20 @@ pub fn train(
 
 /// Copies every parameter and buffer of `from` into `to` (same configuration).
 fn copy_weights(from: &MinkUNeXt, to: &MinkUNeXt) -> Result<(), TrainError> {
-    let src = from.varmap().data().lock().map_err(|_| TrainError::Data("poisoned var map".into()))?;
-    let dst = to.varmap().data().lock().map_err(|_| TrainError::Data("poisoned var map".into()))?;
+    let src = from
+        .varmap()
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Data("poisoned var map".into()))?;
+    let dst = to
+        .varmap()
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Data("poisoned var map".into()))?;
     for (k, v) in dst.iter() {
-        let s = src.get(k).ok_or_else(|| TrainError::Data(format!("checkpoint lacks {k}")))?;
+        let s = src
+            .get(k)
+            .ok_or_else(|| TrainError::Data(format!("checkpoint lacks {k}")))?;
         v.set(s.as_tensor())?;
     }
     Ok(())
@@ -372,5 +453,7 @@ fn copy_weights(from: &MinkUNeXt, to: &MinkUNeXt) -> Result<(), TrainError> {
 
 /// The configuration a weights file declares, checked against the requested one.
 pub fn check_init_config(path: &Path, requested: MinkConfig) -> Result<MinkUNeXt, TrainError> {
-    weights::load(path, requested).map(|(m, _)| m).map_err(|e| TrainError::Data(e.to_string()))
+    weights::load(path, requested)
+        .map(|(m, _)| m)
+        .map_err(|e| TrainError::Data(e.to_string()))
 }

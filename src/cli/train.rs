@@ -1,0 +1,286 @@
+//! `mcl-dlf train` (fine-tune or train MinkUNeXt on mapping drives) and `mcl-dlf recall` (place-recognition recall
+//! of any weights or of Scan Context).
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use mcl_dlf::dataset::{self, Session};
+use mcl_dlf::net::descriptor::PlaceDescriptor;
+use mcl_dlf::net::scancontext::ScanContext;
+use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor, weights};
+use mcl_dlf::train::evaluate::recall_of;
+use mcl_dlf::train::trainer::{EpochRecord, LossKind, RunPaths, ScanSet, TrainOptions, train};
+use mcl_dlf::train::tuples::TupleRadii;
+use std::path::{Path, PathBuf};
+
+/// Loss choice on the command line.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum LossArg {
+    /// Truncated Smooth AP (MinkUNeXt's loss).
+    SmoothAp,
+    /// Batch-hard triplet.
+    Triplet,
+}
+
+/// Arguments of `train`.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Dataset root (NCLT layout: <root>/<session>/velodyne_sync, <root>/ground_truth).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Training (mapping) sessions, comma-separated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub sessions: Vec<String>,
+    /// Validation session (queries against the training sessions after every epoch).
+    #[arg(long)]
+    pub val_session: String,
+    /// Architecture: tiny, small or paper.
+    #[arg(long, default_value = "tiny")]
+    pub config: MinkConfig,
+    /// Initial weights (fine-tuning); their config must equal --config. Default: Kaiming initialisation.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Output weights (checkpoints, optimiser state and history are written beside it).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Epochs.
+    #[arg(long, default_value_t = 10)]
+    pub epochs: usize,
+    /// Seed (initialisation, sampling, augmentation).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Scans per batch.
+    #[arg(long, default_value_t = 16)]
+    pub batch_size: usize,
+    /// Base learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Positives lie within this distance, metres.
+    #[arg(long, default_value_t = 10.0)]
+    pub pos_radius: f64,
+    /// Negatives lie beyond this distance, metres.
+    #[arg(long, default_value_t = 25.0)]
+    pub neg_radius: f64,
+    /// Loss.
+    #[arg(long, value_enum, default_value = "smooth-ap")]
+    pub loss: LossArg,
+    /// Training scans at least this far apart along each drive, metres.
+    #[arg(long, default_value_t = 2.0)]
+    pub scan_spacing: f64,
+    /// Validation scans at least this far apart, metres.
+    #[arg(long, default_value_t = 2.0)]
+    pub val_spacing: f64,
+    /// At most this many batches per epoch (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_batches: usize,
+    /// Turn off the full-circle yaw augmentation.
+    #[arg(long)]
+    pub no_yaw_augmentation: bool,
+    /// Continue from the checkpoint beside --out.
+    #[arg(long)]
+    pub resume: bool,
+    /// Print the final summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn open_sessions(root: &Path, names: &[String]) -> Result<Vec<Session>> {
+    names
+        .iter()
+        .map(|n| {
+            let dir = root.join(n);
+            if !dir.is_dir() {
+                bail!("session {n}: no folder {}", dir.display());
+            }
+            dataset::open(&dir)
+                .with_context(|| format!("opening session {n} in {}", root.display()))
+        })
+        .collect()
+}
+
+fn write_history(paths: &RunPaths, out: &Path, history: &[EpochRecord]) -> Result<()> {
+    let csv = PathBuf::from(format!("{}.history.csv", out.display()));
+    let mut text = String::from("epoch,loss,recall_at_1,recall_at_1pct,lr,seconds\n");
+    for h in history {
+        text += &format!(
+            "{},{:.6},{:.4},{:.4},{:.3e},{:.1}\n",
+            h.epoch, h.loss, h.recall_at_1, h.recall_at_1pct, h.lr, h.seconds
+        );
+    }
+    std::fs::write(&csv, text).with_context(|| format!("writing {}", csv.display()))?;
+    let png = PathBuf::from(format!("{}.recall.png", out.display()));
+    mcl_dlf::train::plot::recall_curve(history, &png)
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", png.display()))?;
+    let _ = paths;
+    Ok(())
+}
+
+/// Runs `train`.
+pub fn run_train(args: TrainArgs) -> Result<()> {
+    let train_sessions = open_sessions(&args.dataset, &args.sessions)?;
+    let val_sessions = open_sessions(&args.dataset, std::slice::from_ref(&args.val_session))
+        .context("the validation session is required")?;
+    let model = match &args.init {
+        Some(w) => {
+            weights::load(w, args.config)
+                .with_context(|| format!("--init {} vs --config {}", w.display(), args.config))?
+                .0
+        }
+        None => MinkUNeXt::init(args.config, args.seed)?,
+    };
+    let mut opts = TrainOptions {
+        epochs: args.epochs,
+        batch_size: args.batch_size,
+        radii: TupleRadii {
+            pos_radius: args.pos_radius,
+            neg_radius: args.neg_radius,
+        },
+        loss: match args.loss {
+            LossArg::SmoothAp => LossKind::SmoothAp {
+                tau: 0.01,
+                positives_per_query: 4,
+            },
+            LossArg::Triplet => LossKind::Triplet { margin: 0.5 },
+        },
+        scan_spacing_m: args.scan_spacing,
+        val_spacing_m: args.val_spacing,
+        max_batches_per_epoch: args.max_batches,
+        seed: args.seed,
+        ..TrainOptions::default()
+    };
+    opts.adam.lr = args.lr;
+    opts.augment.random_yaw = !args.no_yaw_augmentation;
+    if args.pos_radius <= 0.0 || args.neg_radius < args.pos_radius {
+        bail!("need 0 < --pos-radius <= --neg-radius");
+    }
+    let paths = RunPaths::beside(&args.out);
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} loss {msg} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let name = args
+        .out
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "minkunext".into());
+    let report = train(
+        &model,
+        &train_sessions,
+        &val_sessions,
+        &opts,
+        &paths,
+        args.resume,
+        &name,
+        |epoch, b, n, loss| {
+            if b == 1 {
+                bar.set_length(n as u64);
+                bar.set_position(0);
+                bar.set_prefix(format!("{epoch}/{}", opts.epochs));
+            }
+            bar.set_position(b as u64);
+            bar.set_message(format!("{loss:.4}"));
+        },
+    )?;
+    bar.finish_and_clear();
+    write_history(&paths, &args.out, &report.history)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("epoch  loss     recall@1  recall@1%  s");
+        for h in &report.history {
+            println!(
+                "{:5}  {:.4}   {:.3}     {:.3}      {:.0}",
+                h.epoch, h.loss, h.recall_at_1, h.recall_at_1pct, h.seconds
+            );
+        }
+        println!(
+            "{} training scans ({} without positives), {} validation queries ({} skipped: no map scan within {} m)",
+            report.train_scans,
+            report.scans_without_positive,
+            report.val_queries,
+            report.val_skipped,
+            args.pos_radius
+        );
+        println!("weights: {}", args.out.display());
+    }
+    Ok(())
+}
+
+/// Which descriptor `recall` evaluates.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum DescriptorArg {
+    /// MinkUNeXt with --weights.
+    Minkunext,
+    /// Scan Context (no weights).
+    Scancontext,
+}
+
+/// Arguments of `recall`.
+#[derive(Args, Debug)]
+pub struct RecallArgs {
+    /// Dataset root.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Map (database) sessions, comma-separated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub map_sessions: Vec<String>,
+    /// Query session.
+    #[arg(long)]
+    pub query_session: String,
+    /// Descriptor.
+    #[arg(long, value_enum, default_value = "minkunext")]
+    pub descriptor: DescriptorArg,
+    /// MinkUNeXt weights (safetensors).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// A query is correct when the retrieved scan lies within this distance, metres.
+    #[arg(long, default_value_t = 10.0)]
+    pub radius: f64,
+    /// Database and query scans at least this far apart, metres.
+    #[arg(long, default_value_t = 2.0)]
+    pub spacing: f64,
+    /// Print one JSON object (keys recall_at_1, recall_at_1pct, queries, skipped_no_positive).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `recall`.
+pub fn run_recall(args: RecallArgs) -> Result<()> {
+    let db_sessions = open_sessions(&args.dataset, &args.map_sessions)?;
+    let q_sessions = open_sessions(&args.dataset, std::slice::from_ref(&args.query_session))?;
+    let desc: Box<dyn PlaceDescriptor> = match args.descriptor {
+        DescriptorArg::Scancontext => Box::new(ScanContext::new(Default::default())?),
+        DescriptorArg::Minkunext => {
+            let w = args
+                .weights
+                .as_ref()
+                .context("--descriptor minkunext needs --weights")?;
+            Box::new(MinkUNeXtDescriptor::new(weights::load_any(w)?.0))
+        }
+    };
+    let db = ScanSet::along(&db_sessions, args.spacing);
+    let queries = ScanSet::along(&q_sessions, args.spacing);
+    let r = recall_of(
+        desc.as_ref(),
+        &db_sessions,
+        &db,
+        &q_sessions,
+        &queries,
+        args.radius,
+    )?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "recall@1 {:.3}  recall@1% {:.3} (top {})  queries {}  skipped {}  database {}",
+            r.recall_at_1,
+            r.recall_at_1pct,
+            r.top_k_1pct,
+            r.queries,
+            r.skipped_no_positive,
+            db.len()
+        );
+    }
+    Ok(())
+}

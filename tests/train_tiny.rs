@@ -1,0 +1,122 @@
+//! Training on a small simulated world: a short deterministic run lowers the loss and raises recall@1 over the
+//! initial weights; fine-tuning from imported official-format weights is the same code path; bad input is a
+//! specific error.
+
+use mcl_dlf::dataset::{self, Session};
+use mcl_dlf::net::pth::read_pth_state_dict;
+use mcl_dlf::net::{MinkConfig, MinkUNeXt, weights};
+use mcl_dlf::sim::{self, SimOptions, WorldPreset};
+use mcl_dlf::train::trainer::{RunPaths, TrainOptions, train};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// The tiny world's first three (winter mapping) drives, 2 m between scans, generated once per test binary.
+fn world() -> &'static (tempfile::TempDir, Vec<String>) {
+    static WORLD: OnceLock<(tempfile::TempDir, Vec<String>)> = OnceLock::new();
+    WORLD.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("tiny");
+        let opts = SimOptions {
+            scan_spacing: 2.0,
+            max_drives: Some(3),
+            ..SimOptions::default()
+        };
+        let summary = sim::generate(WorldPreset::Tiny, 3, &opts, &out).unwrap();
+        let names = summary.drives.iter().map(|d| d.date.clone()).collect();
+        (dir, names)
+    })
+}
+
+fn sessions(names: &[String]) -> Vec<Session> {
+    let root = world().0.path().join("tiny");
+    names
+        .iter()
+        .map(|n| dataset::open(&root.join(n)).unwrap())
+        .collect()
+}
+
+fn quick_options() -> TrainOptions {
+    TrainOptions {
+        epochs: 2,
+        batch_size: 8,
+        max_batches_per_epoch: 6,
+        scan_spacing_m: 4.0,
+        val_spacing_m: 6.0,
+        warmup_steps: 2,
+        seed: 5,
+        ..TrainOptions::default()
+    }
+}
+
+fn run(model: &MinkUNeXt, out: &Path) -> mcl_dlf::train::trainer::TrainReport {
+    let names = &world().1;
+    let train_s = sessions(&names[..2]);
+    let val_s = sessions(&names[2..3]);
+    train(
+        model,
+        &train_s,
+        &val_s,
+        &quick_options(),
+        &RunPaths::beside(out),
+        false,
+        "test",
+        |_, _, _, _| {},
+    )
+    .unwrap()
+}
+
+#[test]
+fn short_run_lowers_loss_and_raises_recall() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("w.safetensors");
+    let model = MinkUNeXt::init(MinkConfig::Tiny, 1).unwrap();
+    let report = run(&model, &out);
+    let h = &report.history;
+    eprintln!("{h:#?}");
+    assert_eq!(h.len(), 3);
+    assert!(h[2].loss < h[1].loss, "loss did not fall: {h:?}");
+    assert!(
+        h[2].recall_at_1 >= h[0].recall_at_1 + 0.1,
+        "recall@1 did not rise: {h:?}"
+    );
+    assert!(out.exists() && RunPaths::beside(&out).checkpoint.exists());
+    let (_, info) = weights::load(&out, MinkConfig::Tiny).unwrap();
+    assert!(
+        info.provenance.contains("trained 2 epochs"),
+        "{}",
+        info.provenance
+    );
+}
+
+#[test]
+fn fine_tunes_imported_official_weights_and_rejects_mismatches() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/minkunext_tiny_official.pth");
+    let imported =
+        MinkUNeXt::from_state_dict(MinkConfig::Tiny, read_pth_state_dict(&fixture).unwrap())
+            .unwrap();
+    let init = dir.path().join("imported.safetensors");
+    weights::save(&imported, &init, "imported", "test import").unwrap();
+    // --config paper with tiny weights is a specific error.
+    assert!(weights::load(&init, MinkConfig::Paper).is_err());
+    let (model, _) = weights::load(&init, MinkConfig::Tiny).unwrap();
+    // Deep copies: state-dict tensors share storage with the parameters, which training updates in place.
+    let snapshot = |m: &MinkUNeXt| -> Vec<Vec<f32>> {
+        m.state_dict()
+            .unwrap()
+            .iter()
+            .filter(|(_, t)| t.dtype() == candle_core::DType::F32)
+            .map(|(_, t)| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    };
+    let before = snapshot(&model);
+    let report = run(&model, &dir.path().join("tuned.safetensors"));
+    assert!(report.history.iter().skip(1).all(|h| h.loss.is_finite()));
+    let after = snapshot(&model);
+    let changed = before.iter().zip(&after).filter(|(a, b)| a != b).count();
+    assert!(changed > 50, "fine-tuning changed only {changed} tensors");
+    // A validation session that does not exist.
+    let root = world().0.path().join("tiny");
+    assert!(dataset::open(&root.join("2030-01-01")).is_err());
+}
