@@ -3,3 +3,4 @@ pub mod cloud;
 pub mod dataset;
 pub mod geometry;
 pub mod net;
+pub mod register;

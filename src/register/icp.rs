@@ -1,0 +1,476 @@
+//! Point-to-plane ICP: Gauss–Newton on SE(3) (left perturbation, 6×6 normal equations solved by Cholesky), one
+//! nearest target point per source point from a `kiddo` k-d tree within a maximum correspondence distance,
+//! an optional robust kernel on the point-to-plane residual, and Open3D-style convergence (change of fitness
+//! and RMSE between iterations) plus an optional minimum-update test.
+//!
+//! Works on clouds already downsampled by the caller; does not read files and does not choose initial guesses.
+
+use super::{FailureReason, RegistrationError, check_points};
+use crate::cloud::PointCloud;
+use crate::cloud::normals::{NormalParams, estimate_normals};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// Robust kernel applied to the point-to-plane residual `r`, with scale `k` (metres). Each gives the IRLS weight.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum RobustKernel {
+    /// Plain least squares (weight 1).
+    None,
+    /// Huber: 1 for |r| ≤ k, k/|r| beyond.
+    Huber(f64),
+    /// Tukey biweight: (1 − (r/k)²)² for |r| ≤ k, 0 beyond.
+    Tukey(f64),
+    /// Cauchy: 1 / (1 + (r/k)²).
+    Cauchy(f64),
+    /// Geman–McClure: (k² / (k² + r²))².
+    GemanMcClure(f64),
+}
+
+impl RobustKernel {
+    /// IRLS weight of residual `r`.
+    pub fn weight(self, r: f64) -> f64 {
+        match self {
+            Self::None => 1.0,
+            Self::Huber(k) => {
+                let a = r.abs();
+                if a <= k { 1.0 } else { k / a }
+            }
+            Self::Tukey(k) => {
+                let u = r / k;
+                if u.abs() <= 1.0 {
+                    let v = 1.0 - u * u;
+                    v * v
+                } else {
+                    0.0
+                }
+            }
+            Self::Cauchy(k) => 1.0 / (1.0 + (r / k) * (r / k)),
+            Self::GemanMcClure(k) => {
+                let v = k * k / (k * k + r * r);
+                v * v
+            }
+        }
+    }
+
+    fn scale(self) -> Option<f64> {
+        match self {
+            Self::None => None,
+            Self::Huber(k) | Self::Tukey(k) | Self::Cauchy(k) | Self::GemanMcClure(k) => Some(k),
+        }
+    }
+}
+
+/// ICP settings. Every field has a default ([`IcpParams::default`], measured on the KITTI and small_gicp pairs);
+/// [`IcpParams::reference`] reproduces the MCL-DLF reference (Open3D `registration_icp` point-to-plane).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IcpParams {
+    /// Source–target pairs farther apart than this (metres) are not correspondences.
+    pub max_correspondence_distance: f64,
+    /// Iteration limit.
+    pub max_iterations: usize,
+    /// Stop when the fitness changes by less than this between iterations.
+    pub relative_fitness: f64,
+    /// Stop when the inlier RMSE changes by less than this (metres) between iterations.
+    pub relative_rmse: f64,
+    /// Stop when the update's rotation (rad) and translation (m) are both below this; 0 disables.
+    pub min_update: f64,
+    /// Robust kernel on the point-to-plane residual.
+    pub kernel: RobustKernel,
+    /// Target normals (kNN PCA) when the target is built from a plain cloud.
+    pub normals: NormalParams,
+    /// Fewest correspondences accepted (fewer: `NoOverlap`).
+    pub min_correspondences: usize,
+}
+
+impl IcpParams {
+    /// The reference's settings: 1 m threshold, normals radius 0.5 m / 300 neighbours, 2000 iterations, relative
+    /// fitness and RMSE 1e-6, no kernel, no update test.
+    pub fn reference() -> Self {
+        Self {
+            max_correspondence_distance: 1.0,
+            max_iterations: 2000,
+            relative_fitness: 1e-6,
+            relative_rmse: 1e-6,
+            min_update: 0.0,
+            kernel: RobustKernel::None,
+            normals: NormalParams {
+                k: 300,
+                radius: Some(0.5),
+                viewpoint: Point3::origin(),
+            },
+            min_correspondences: 6,
+        }
+    }
+}
+
+impl Default for IcpParams {
+    /// Measured defaults: 1.5 m threshold with a Geman–McClure kernel of 0.3 m (converges from ±1 m / ±10°),
+    /// normals from 20 neighbours within 1 m, at most 100 iterations, stop on updates below 1e-5.
+    fn default() -> Self {
+        Self {
+            max_correspondence_distance: 1.5,
+            max_iterations: 100,
+            relative_fitness: 1e-6,
+            relative_rmse: 1e-6,
+            min_update: 1e-5,
+            kernel: RobustKernel::GemanMcClure(0.3),
+            normals: NormalParams {
+                k: 20,
+                radius: Some(1.0),
+                viewpoint: Point3::origin(),
+            },
+            min_correspondences: 6,
+        }
+    }
+}
+
+/// A target prepared once for many ICP calls: points with a defined normal, their normals and a k-d tree.
+pub struct IcpTarget {
+    points: Vec<[f32; 3]>,
+    normals: Vec<Vector3<f32>>,
+    tree: ImmutableKdTree<f32, 3>,
+}
+
+impl std::fmt::Debug for IcpTarget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IcpTarget")
+            .field("points", &self.points.len())
+            .finish()
+    }
+}
+
+impl IcpTarget {
+    /// Estimates normals of `cloud` with `normals` and keeps the points that got one.
+    pub fn new(cloud: &PointCloud, normals: &NormalParams) -> Result<Self, RegistrationError> {
+        check_points("ICP target", &cloud.points, 3)?;
+        let est = estimate_normals(cloud, normals);
+        Self::with_normals(&cloud.points, &est.normals)
+    }
+
+    /// Uses given normals; points whose normal is zero or non-finite are dropped.
+    pub fn with_normals(
+        points: &[Point3<f32>],
+        normals: &[Vector3<f32>],
+    ) -> Result<Self, RegistrationError> {
+        if points.len() != normals.len() {
+            return Err(RegistrationError::InvalidParameter {
+                name: "normals",
+                reason: format!("{} normals for {} points", normals.len(), points.len()),
+            });
+        }
+        check_points("ICP target", points, 3)?;
+        let (pts, nrm): (Vec<[f32; 3]>, Vec<Vector3<f32>>) = points
+            .iter()
+            .zip(normals)
+            .filter(|(_, n)| n.norm_squared() > 0.5 && n.iter().all(|v| v.is_finite()))
+            .map(|(p, n)| ([p.x, p.y, p.z], *n))
+            .unzip();
+        if pts.len() < 3 {
+            return Err(RegistrationError::failed(FailureReason::DegenerateSample));
+        }
+        let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&pts).map_err(|e| {
+            RegistrationError::InvalidParameter {
+                name: "ICP target",
+                reason: format!("k-d tree: {e:?}"),
+            }
+        })?;
+        Ok(Self {
+            points: pts,
+            normals: nrm,
+            tree,
+        })
+    }
+
+    /// Points that have a normal.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True when empty (never, after a successful constructor).
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Nearest target point to `q`: (index, squared distance).
+    pub fn nearest(&self, q: &[f32; 3]) -> (usize, f32) {
+        let r = self
+            .tree
+            .query(q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        (r.item as usize, r.distance)
+    }
+}
+
+/// Result of [`point_to_plane`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IcpResult {
+    /// `T_target_source`.
+    pub transform: Isometry3<f64>,
+    /// Source points with a correspondence within the distance / all source points, at `transform`.
+    pub fitness: f64,
+    /// RMS point-to-point distance of those correspondences (metres), at `transform`.
+    pub rmse: f64,
+    /// Number of those correspondences.
+    pub inliers: usize,
+    /// Gauss–Newton updates applied.
+    pub iterations: usize,
+}
+
+/// Normal equations and statistics of one correspondence pass.
+#[derive(Clone, Copy)]
+struct Pass {
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+    count: usize,
+    sse: f64,
+}
+
+impl Pass {
+    fn zero() -> Self {
+        Self {
+            h: Matrix6::zeros(),
+            g: Vector6::zeros(),
+            count: 0,
+            sse: 0.0,
+        }
+    }
+    fn add(mut self, o: &Self) -> Self {
+        self.h += o.h;
+        self.g += o.g;
+        self.count += o.count;
+        self.sse += o.sse;
+        self
+    }
+}
+
+/// Fixed chunk size so that the floating-point sums do not depend on the thread count.
+const CHUNK: usize = 1024;
+
+fn pass(source: &[Point3<f64>], target: &IcpTarget, t: &Isometry3<f64>, p: &IcpParams) -> Pass {
+    let d2 = (p.max_correspondence_distance * p.max_correspondence_distance) as f32;
+    let parts: Vec<Pass> = source
+        .par_chunks(CHUNK)
+        .map(|chunk| {
+            let mut acc = Pass::zero();
+            for s in chunk {
+                let q = t * s;
+                let qf = [q.x as f32, q.y as f32, q.z as f32];
+                let (j, dist2) = target.nearest(&qf);
+                if dist2 > d2 {
+                    continue;
+                }
+                let tp = target.points[j];
+                let n = target.normals[j].cast::<f64>();
+                let diff = q.coords - Vector3::new(tp[0] as f64, tp[1] as f64, tp[2] as f64);
+                let r = n.dot(&diff);
+                let w = p.kernel.weight(r);
+                acc.count += 1;
+                acc.sse += dist2 as f64;
+                if w <= 0.0 {
+                    continue;
+                }
+                let c = q.coords.cross(&n);
+                let jac = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
+                acc.h += w * jac * jac.transpose();
+                acc.g += w * r * jac;
+            }
+            acc
+        })
+        .collect();
+    parts.iter().fold(Pass::zero(), |a, b| a.add(b))
+}
+
+/// Aligns `source` (already transformed by nothing: its own frame) to `target`, starting from `init`
+/// (`T_target_source` guess).
+pub fn point_to_plane(
+    source: &[Point3<f32>],
+    target: &IcpTarget,
+    init: &Isometry3<f64>,
+    params: &IcpParams,
+) -> Result<IcpResult, RegistrationError> {
+    check_points("ICP source", source, 3)?;
+    if !(params.max_correspondence_distance > 0.0) {
+        return Err(RegistrationError::InvalidParameter {
+            name: "max_correspondence_distance",
+            reason: format!("{} is not positive", params.max_correspondence_distance),
+        });
+    }
+    if let Some(k) = params.kernel.scale()
+        && !(k > 0.0)
+    {
+        return Err(RegistrationError::InvalidParameter {
+            name: "kernel",
+            reason: format!("scale {k} is not positive"),
+        });
+    }
+    let src: Vec<Point3<f64>> = source.iter().map(|p| p.cast::<f64>()).collect();
+    let n = src.len() as f64;
+    let mut t = *init;
+    let mut iterations = 0;
+    let mut cur = pass(&src, target, &t, params);
+    let need = params.min_correspondences.max(6);
+    let stats = |p: &Pass| {
+        let fit = p.count as f64 / n;
+        let rmse = if p.count > 0 {
+            (p.sse / p.count as f64).sqrt()
+        } else {
+            0.0
+        };
+        (fit, rmse)
+    };
+    while iterations < params.max_iterations {
+        if cur.count < need {
+            return Err(RegistrationError::failed(FailureReason::NoOverlap {
+                correspondences: cur.count,
+                source_points: src.len(),
+            }));
+        }
+        let Some(chol) = cur.h.cholesky() else {
+            return Err(RegistrationError::failed(FailureReason::SingularSystem));
+        };
+        let delta = -chol.solve(&cur.g);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return Err(RegistrationError::failed(FailureReason::SingularSystem));
+        }
+        let w = Vector3::new(delta[0], delta[1], delta[2]);
+        let v = Vector3::new(delta[3], delta[4], delta[5]);
+        let update =
+            Isometry3::from_parts(Translation3::from(v), UnitQuaternion::from_scaled_axis(w));
+        t = update * t;
+        iterations += 1;
+        let prev = stats(&cur);
+        cur = pass(&src, target, &t, params);
+        let now = stats(&cur);
+        if (prev.0 - now.0).abs() < params.relative_fitness
+            && (prev.1 - now.1).abs() < params.relative_rmse
+        {
+            break;
+        }
+        if params.min_update > 0.0 && w.norm() < params.min_update && v.norm() < params.min_update {
+            break;
+        }
+    }
+    if cur.count < need {
+        return Err(RegistrationError::failed(FailureReason::NoOverlap {
+            correspondences: cur.count,
+            source_points: src.len(),
+        }));
+    }
+    let (fitness, rmse) = stats(&cur);
+    Ok(IcpResult {
+        transform: t,
+        fitness,
+        rmse,
+        inliers: cur.count,
+        iterations,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Three perpendicular planar patches (a room corner) with known normals.
+    fn corner() -> (Vec<Point3<f32>>, Vec<Vector3<f32>>) {
+        let mut p = Vec::new();
+        let mut n = Vec::new();
+        for i in 0..30 {
+            for j in 0..30 {
+                let (a, b) = (i as f32 * 0.1, j as f32 * 0.1);
+                p.push(Point3::new(a, b, 0.0));
+                n.push(Vector3::z());
+                p.push(Point3::new(a, 0.0, b + 0.05));
+                n.push(Vector3::y());
+                p.push(Point3::new(0.0, a + 0.05, b + 0.05));
+                n.push(Vector3::x());
+            }
+        }
+        (p, n)
+    }
+
+    #[test]
+    fn converges_on_a_corner_with_every_kernel() {
+        let (p, n) = corner();
+        let target = IcpTarget::with_normals(&p, &n).expect("target");
+        let truth = Isometry3::new(
+            Vector3::new(0.1, -0.05, 0.08),
+            Vector3::new(0.02, -0.03, 0.05),
+        );
+        let source: Vec<Point3<f32>> = p
+            .iter()
+            .map(|q| (truth.inverse() * q.cast::<f64>()).cast::<f32>())
+            .collect();
+        for kernel in [
+            RobustKernel::None,
+            RobustKernel::Huber(0.1),
+            RobustKernel::Tukey(0.5),
+            RobustKernel::Cauchy(0.1),
+            RobustKernel::GemanMcClure(0.1),
+        ] {
+            let params = IcpParams {
+                kernel,
+                ..IcpParams::default()
+            };
+            let r = point_to_plane(&source, &target, &Isometry3::identity(), &params).expect("icp");
+            let err = r.transform.inverse() * truth;
+            assert!(err.translation.vector.norm() < 1e-3, "{kernel:?}: {err:?}");
+            assert!(err.rotation.angle() < 1e-3, "{kernel:?}");
+            assert!(r.fitness > 0.95, "{kernel:?}: fitness {}", r.fitness);
+        }
+    }
+
+    #[test]
+    fn identical_clouds_give_identity_and_single_plane_is_singular() {
+        let (p, n) = corner();
+        let target = IcpTarget::with_normals(&p, &n).expect("target");
+        let r = point_to_plane(&p, &target, &Isometry3::identity(), &IcpParams::default())
+            .expect("icp");
+        assert!(r.transform.translation.vector.norm() < 1e-9);
+        assert!(r.rmse < 1e-6);
+        let plane: Vec<_> = (0..100)
+            .map(|i| Point3::new((i % 10) as f32, (i / 10) as f32, 0.0))
+            .collect();
+        let normals = vec![Vector3::z(); plane.len()];
+        let t = IcpTarget::with_normals(&plane, &normals).expect("target");
+        assert!(matches!(
+            point_to_plane(&plane, &t, &Isometry3::identity(), &IcpParams::default()),
+            Err(RegistrationError::Failed {
+                reason: FailureReason::SingularSystem
+            })
+        ));
+    }
+
+    #[test]
+    fn bad_inputs_are_specific_errors() {
+        let (p, n) = corner();
+        let target = IcpTarget::with_normals(&p, &n).expect("target");
+        assert!(matches!(
+            point_to_plane(
+                &p[..2],
+                &target,
+                &Isometry3::identity(),
+                &IcpParams::default()
+            ),
+            Err(RegistrationError::TooFewPoints { .. })
+        ));
+        let far: Vec<_> = p
+            .iter()
+            .map(|q| q + Vector3::new(100.0, 0.0, 0.0))
+            .collect();
+        assert!(matches!(
+            point_to_plane(&far, &target, &Isometry3::identity(), &IcpParams::default()),
+            Err(RegistrationError::Failed {
+                reason: FailureReason::NoOverlap { .. }
+            })
+        ));
+        let mut nan = p.clone();
+        nan[5].y = f32::NAN;
+        assert!(matches!(
+            point_to_plane(&nan, &target, &Isometry3::identity(), &IcpParams::default()),
+            Err(RegistrationError::NonFinitePoint { .. })
+        ));
+    }
+}
