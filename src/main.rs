@@ -17,6 +17,8 @@ struct Cli {
 enum Command {
     /// Describe a scan file or a session folder (format, points, bounds, ranges, time span, poses).
     Inspect(cli::inspect::InspectArgs),
+    /// Register two scans (icp, fpfh, fpfh+icp) and print T_target_source, fitness, RMSE, inliers and time.
+    Register(cli::register::RegisterArgs),
 }
 
 fn main() -> ExitCode {
@@ -30,6 +32,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
+        Command::Register(args) => cli::register::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -106,22 +106,68 @@ impl IcpParams {
 }
 
 impl Default for IcpParams {
-    /// Measured defaults: 1.5 m threshold with a Geman–McClure kernel of 0.3 m (converges from ±1 m / ±10°),
-    /// normals from 20 neighbours within 1 m, at most 100 iterations, stop on updates below 1e-5.
+    /// Measured defaults (fine stage after [`CoarseIcp`], on 0.3 m voxels): 1 m threshold with a Huber kernel of
+    /// 0.1 m, normals from 20 neighbours within 1 m, at most 100 iterations, relative fitness / RMSE 1e-6, stop on
+    /// updates below 1e-5.
     fn default() -> Self {
         Self {
-            max_correspondence_distance: 1.5,
+            max_correspondence_distance: 1.0,
             max_iterations: 100,
             relative_fitness: 1e-6,
             relative_rmse: 1e-6,
             min_update: 1e-5,
-            kernel: RobustKernel::GemanMcClure(0.3),
+            kernel: RobustKernel::Huber(0.1),
             normals: NormalParams {
                 k: 20,
                 radius: Some(1.0),
                 viewpoint: Point3::origin(),
             },
             min_correspondences: 6,
+        }
+    }
+}
+
+/// A coarse ICP stage run before the fine one on a coarser grid with a wider threshold, which widens the basin of
+/// convergence: on the small_gicp pair a single 1 m stage stops in a local minimum 1° off from a +10° yaw guess,
+/// while this stage first brings every ±1 m / ±10° guess within 0.02 m / 0.3°.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CoarseIcp {
+    /// Voxel size of both clouds for this stage (metres).
+    pub voxel: f32,
+    /// Correspondence distance (metres).
+    pub max_correspondence_distance: f64,
+    /// Robust kernel.
+    pub kernel: RobustKernel,
+    /// Iteration limit.
+    pub max_iterations: usize,
+}
+
+impl Default for CoarseIcp {
+    /// 1 m voxels, 5 m threshold, Geman–McClure kernel of 1 m, 50 iterations (normals from 20 neighbours within
+    /// 2.5 voxels).
+    fn default() -> Self {
+        Self {
+            voxel: 1.0,
+            max_correspondence_distance: 5.0,
+            kernel: RobustKernel::GemanMcClure(1.0),
+            max_iterations: 50,
+        }
+    }
+}
+
+impl CoarseIcp {
+    /// The full ICP settings of this stage, taking the convergence criteria from `fine`.
+    pub fn params(&self, fine: &IcpParams) -> IcpParams {
+        IcpParams {
+            max_correspondence_distance: self.max_correspondence_distance,
+            max_iterations: self.max_iterations,
+            kernel: self.kernel,
+            normals: NormalParams {
+                k: 20,
+                radius: Some(2.5 * self.voxel),
+                viewpoint: fine.normals.viewpoint,
+            },
+            ..*fine
         }
     }
 }

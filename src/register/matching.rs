@@ -140,48 +140,57 @@ pub fn match_features(
     let nb = sq_norms(target);
     let (br, bc) = (params.block_rows, params.block_cols);
     // Each source block: best two per source row over all targets, and best source row per target column.
-    let blocks: Vec<(Vec<Best2>, Vec<(f32, u32)>)> = (0..n.div_ceil(br))
+    let blocks: Vec<(Vec<Best2>, Vec<f32>, Vec<u32>)> = (0..n.div_ceil(br))
         .into_par_iter()
         .map(|bi| {
             let r0 = bi * br;
             let rows = br.min(n - r0);
             let a = &source.data()[r0 * d..(r0 + rows) * d];
             let mut row_best = vec![Best2::EMPTY; rows];
-            let mut col_best = vec![(f32::INFINITY, u32::MAX); m];
+            let mut col_d = vec![f32::INFINITY; m];
+            let mut col_i = vec![u32::MAX; m];
             let mut buf = vec![0.0f32; rows * bc.min(m)];
             for c0 in (0..m).step_by(bc) {
                 let cols = bc.min(m - c0);
                 let b = &target.data()[c0 * d..(c0 + cols) * d];
                 dots(a, rows, b, cols, d, &mut buf[..rows * cols]);
-                for i in 0..rows {
-                    let line = &buf[i * cols..(i + 1) * cols];
+                let nbb = &nb[c0..c0 + cols];
+                let (cd, ci) = (&mut col_d[c0..c0 + cols], &mut col_i[c0..c0 + cols]);
+                for (i, line) in buf[..rows * cols].chunks_exact_mut(cols).enumerate() {
                     let ai = na[r0 + i];
+                    // Branch-free passes the compiler vectorises: distances, then column minima.
+                    for (v, &bj) in line.iter_mut().zip(nbb) {
+                        *v = (ai + bj - 2.0 * *v).max(0.0);
+                    }
+                    let gi = (r0 + i) as u32;
+                    for ((dj, ij), &v) in cd.iter_mut().zip(ci.iter_mut()).zip(line.iter()) {
+                        let better = v < *dj;
+                        *dj = if better { v } else { *dj };
+                        *ij = if better { gi } else { *ij };
+                    }
                     let rb = &mut row_best[i];
-                    for (j, &dot) in line.iter().enumerate() {
-                        let dist = (ai + nb[c0 + j] - 2.0 * dot).max(0.0);
-                        rb.push(dist, (c0 + j) as u32);
-                        let cb = &mut col_best[c0 + j];
-                        if dist < cb.0 {
-                            *cb = (dist, (r0 + i) as u32);
+                    for (j, &v) in line.iter().enumerate() {
+                        if v < rb.d2 {
+                            rb.push(v, (c0 + j) as u32);
                         }
                     }
                 }
             }
-            (row_best, col_best)
+            (row_best, col_d, col_i)
         })
         .collect();
     // Merge the per-block column minima in block order: ties keep the lower source row.
     let mut col_best = vec![(f32::INFINITY, u32::MAX); m];
-    for (_, cb) in &blocks {
-        for (acc, &c) in col_best.iter_mut().zip(cb) {
-            if c.0 < acc.0 {
-                *acc = c;
+    for (_, cd, ci) in &blocks {
+        for ((acc, &d), &i) in col_best.iter_mut().zip(cd).zip(ci) {
+            if d < acc.0 {
+                *acc = (d, i);
             }
         }
     }
     let ratio2 = params.ratio * params.ratio;
     let mut out = Vec::new();
-    for (bi, (rows, _)) in blocks.iter().enumerate() {
+    for (bi, (rows, _, _)) in blocks.iter().enumerate() {
         for (k, b) in rows.iter().enumerate() {
             let i = (bi * br + k) as u32;
             if b.i1 == u32::MAX {

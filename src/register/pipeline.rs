@@ -6,7 +6,7 @@
 //! Composition only: no file I/O, no network, no choice of initial guesses.
 
 use super::fpfh::{FpfhParams, compute_fpfh};
-use super::icp::{IcpParams, IcpTarget, point_to_plane};
+use super::icp::{CoarseIcp, IcpParams, IcpTarget, point_to_plane};
 use super::matching::{MatchParams, match_features};
 use super::ransac::{RansacParams, ransac};
 use super::{
@@ -103,13 +103,15 @@ pub struct PipelineConfig {
     pub ransac: RansacParams,
     /// ICP (also its target normals).
     pub icp: IcpParams,
+    /// Optional coarse ICP stage before `icp` (both for `icp` and for the polish after RANSAC).
+    pub coarse: Option<CoarseIcp>,
 }
 
 impl PipelineConfig {
-    /// Settings for scans downsampled to `voxel` for ICP: features on a 2.5 × coarser grid (normals within
+    /// Settings for scans downsampled to `voxel` for ICP: features on a 1.5 × coarser grid (normals within
     /// 2 feature voxels, FPFH within 5), RANSAC threshold 1.5 feature voxels, default ICP.
     pub fn for_voxel(voxel: f32) -> Self {
-        let fv = 2.5 * voxel;
+        let fv = 1.5 * voxel;
         Self {
             icp_voxel: voxel,
             feature_voxel: fv,
@@ -122,6 +124,18 @@ impl PipelineConfig {
             matching: MatchParams::default(),
             ransac: RansacParams::with_threshold(1.5 * fv as f64),
             icp: IcpParams::default(),
+            coarse: Some(CoarseIcp::default()),
+        }
+    }
+
+    /// The MCL-DLF reference's settings: single-stage ICP as [`IcpParams::reference`] on clouds downsampled to
+    /// `voxel`, and Open3D-default RANSAC with a 1 m threshold and no refit.
+    pub fn reference(voxel: f32) -> Self {
+        Self {
+            icp: IcpParams::reference(),
+            coarse: None,
+            ransac: RansacParams::open3d(1.0),
+            ..Self::for_voxel(voxel)
         }
     }
 }
@@ -170,6 +184,20 @@ pub struct Polish<'a> {
     pub target: &'a IcpTarget,
     /// ICP settings.
     pub params: &'a IcpParams,
+    /// Optional coarse stage run first: its source points, its target and its settings.
+    pub coarse: Option<(&'a [Point3<f32>], &'a IcpTarget, IcpParams)>,
+}
+
+/// Runs the optional coarse stage, then the fine one, from `init`.
+fn run_icp(
+    p: &Polish<'_>,
+    init: &Isometry3<f64>,
+) -> Result<super::icp::IcpResult, RegistrationError> {
+    let start = match &p.coarse {
+        Some((src, tgt, params)) => point_to_plane(src, tgt, init, params)?.transform,
+        None => *init,
+    };
+    point_to_plane(p.source, p.target, &start, p.params)
 }
 
 /// Caller's features → mutual matching → RANSAC → optional ICP polish. Stage timings cover matching, RANSAC and
@@ -218,7 +246,7 @@ pub fn register_features(
     };
     if let Some(p) = polish {
         let t = Instant::now();
-        let icp = point_to_plane(p.source, p.target, &out.transform, p.params)?;
+        let icp = run_icp(&p, &out.transform)?;
         out.timings.icp_ms = ms_since(t);
         out.transform = icp.transform;
         out.fitness = icp.fitness;
@@ -261,20 +289,38 @@ pub fn register_clouds(
         let src = downsample(source, cfg.icp_voxel);
         check_points("downsampled source", &src.points, 3)?;
         let tgt = IcpTarget::new(&downsample(target, cfg.icp_voxel), &cfg.icp.normals)?;
+        let coarse = match &cfg.coarse {
+            Some(c) => {
+                let cs = downsample(source, c.voxel);
+                check_points("coarse source", &cs.points, 3)?;
+                let params = c.params(&cfg.icp);
+                let ct = IcpTarget::new(&downsample(target, c.voxel), &params.normals)?;
+                Some((cs, ct, params))
+            }
+            None => None,
+        };
         timings.preprocess_ms = ms_since(t);
-        Some((src, tgt))
+        Some((src, tgt, coarse))
     } else {
         None
     };
+    let polish = prepared.as_ref().map(|(s, t, c)| Polish {
+        source: &s.points,
+        target: t,
+        params: &cfg.icp,
+        coarse: c
+            .as_ref()
+            .map(|(cs, ct, cp)| (cs.points.as_slice(), ct, *cp)),
+    });
     let mut out = match method {
         Method::Icp => {
-            let (src, tgt) = prepared.as_ref().ok_or(RegistrationError::MissingInput {
+            let p = polish.ok_or(RegistrationError::MissingInput {
                 method: "icp",
                 what: "a prepared target",
             })?;
             let guess = init.copied().unwrap_or_else(Isometry3::identity);
             let t = Instant::now();
-            let r = point_to_plane(&src.points, tgt, &guess, &cfg.icp)?;
+            let r = run_icp(&p, &guess)?;
             timings.icp_ms = ms_since(t);
             Registration {
                 transform: r.transform,
@@ -291,11 +337,6 @@ pub fn register_clouds(
             let fs = fpfh_features(source, cfg)?;
             let ft = fpfh_features(target, cfg)?;
             let features_ms = ms_since(t);
-            let polish = prepared.as_ref().map(|(s, t)| Polish {
-                source: &s.points,
-                target: t,
-                params: &cfg.icp,
-            });
             let mut r = register_features(&fs, &ft, &cfg.matching, &cfg.ransac, polish)?;
             r.timings.features_ms = features_ms;
             r.timings.preprocess_ms = timings.preprocess_ms;
