@@ -50,7 +50,7 @@ fn parse_init(s: &str) -> Result<[f64; 4], String> {
 
 /// Runs `register`.
 pub fn run(args: RegisterArgs) -> Result<()> {
-    if !(args.voxel > 0.0) {
+    if args.voxel.is_nan() || args.voxel <= 0.0 {
         bail!("--voxel must be positive, got {}", args.voxel);
     }
     let t0 = Instant::now();

@@ -96,7 +96,7 @@ pub fn compute_fpfh(
             reason: format!("{} normals for {} points", normals.len(), points.len()),
         });
     }
-    if !(params.radius > 0.0) {
+    if super::not_positive(params.radius as f64) {
         return Err(RegistrationError::InvalidParameter {
             name: "radius",
             reason: format!("{} is not positive", params.radius),

@@ -338,14 +338,14 @@ pub fn point_to_plane(
     params: &IcpParams,
 ) -> Result<IcpResult, RegistrationError> {
     check_points("ICP source", source, 3)?;
-    if !(params.max_correspondence_distance > 0.0) {
+    if super::not_positive(params.max_correspondence_distance) {
         return Err(RegistrationError::InvalidParameter {
             name: "max_correspondence_distance",
             reason: format!("{} is not positive", params.max_correspondence_distance),
         });
     }
     if let Some(k) = params.kernel.scale()
-        && !(k > 0.0)
+        && super::not_positive(k)
     {
         return Err(RegistrationError::InvalidParameter {
             name: "kernel",

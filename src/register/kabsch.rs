@@ -64,7 +64,7 @@ pub fn align_from_covariance(
     };
     let mut s: Vec<f64> = svd.singular_values.iter().copied().collect();
     s.sort_by(|a, b| b.total_cmp(a));
-    if !(s[0] > 0.0) || s[1] <= COLLINEAR_TOLERANCE * s[0] {
+    if super::not_positive(s[0]) || s[1] <= COLLINEAR_TOLERANCE * s[0] {
         return Err(RegistrationError::Failed {
             reason: FailureReason::DegenerateSample,
         });

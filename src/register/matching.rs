@@ -126,7 +126,7 @@ pub fn match_features(
             reason: "block sizes must be positive".into(),
         });
     }
-    if !(params.ratio > 0.0) {
+    if super::not_positive(params.ratio as f64) {
         return Err(RegistrationError::InvalidParameter {
             name: "ratio",
             reason: format!("{} is not positive", params.ratio),
@@ -199,7 +199,7 @@ pub fn match_features(
             if params.mutual && col_best[b.i1 as usize].1 != i {
                 continue;
             }
-            if params.ratio < 1.0 && !(b.d1 < ratio2 * b.d2) {
+            if params.ratio < 1.0 && b.d1 >= ratio2 * b.d2 {
                 continue;
             }
             out.push(Match {

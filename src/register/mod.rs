@@ -298,3 +298,8 @@ pub(crate) fn check_points(
 pub(crate) fn ms_since(t: std::time::Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
+
+/// True for NaN, zero and negative values (parameter checks).
+pub(crate) fn not_positive(x: f64) -> bool {
+    x.is_nan() || x <= 0.0
+}

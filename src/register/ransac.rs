@@ -160,7 +160,7 @@ pub fn ransac(
             ),
         });
     }
-    if !(params.inlier_threshold > 0.0) {
+    if super::not_positive(params.inlier_threshold) {
         return Err(RegistrationError::InvalidParameter {
             name: "inlier_threshold",
             reason: format!("{} is not positive", params.inlier_threshold),
