@@ -19,6 +19,8 @@ enum Command {
     Inspect(cli::inspect::InspectArgs),
     /// Register two scans (icp, fpfh, fpfh+icp) and print T_target_source, fitness, RMSE, inliers and time.
     Register(cli::register::RegisterArgs),
+    /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
+    Simulate(cli::simulate::SimulateArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +35,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Register(args) => cli::register::run(args),
+        Command::Simulate(args) => cli::simulate::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -2,3 +2,4 @@
 
 pub mod inspect;
 pub mod register;
+pub mod simulate;
