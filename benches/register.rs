@@ -1,0 +1,447 @@
+//! Registration benchmark on the real pairs (small_gicp, KITTI 00 94→95 and 198→199), side by side with the peers
+//! of `benches/peers/register_peers.py` (Open3D point-to-plane ICP, Open3D correspondence RANSAC on **our**
+//! correspondences, small_gicp point-to-plane ICP, KISS-ICP) on the same clouds in the same run, plus the fine step
+//! without the network (matching + RANSAC + ICP) on ~5k-point clouds.
+//! `cargo bench --bench register [-- --repeat N] [--no-peer]`; prints Markdown tables. Timings are medians of N runs
+//! after one warm-up; never used in pass/fail tests.
+
+use mcl_dlf::cloud::filters::voxel_downsample;
+use mcl_dlf::cloud::{PointCloud, read_cloud};
+use mcl_dlf::dataset::kitti::{read_calib_tr, read_poses};
+use mcl_dlf::geometry::{kitti_lidar_pose, pose_to_4x4};
+use mcl_dlf::register::icp::{IcpParams, IcpTarget, RobustKernel, point_to_plane};
+use mcl_dlf::register::matching::{MatchParams, match_features};
+use mcl_dlf::register::pipeline::{Polish, fpfh_features};
+use mcl_dlf::register::ransac::{RansacParams, ransac};
+use mcl_dlf::register::{Features, Method, PipelineConfig, register_clouds, register_features};
+use nalgebra::{Isometry3, Matrix4, Point3, Vector3};
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real");
+const VOXEL: f32 = 0.3;
+const RUNS: u64 = 10;
+
+fn median_ms<T>(repeat: usize, mut f: impl FnMut() -> T) -> (f64, T) {
+    let mut out = f();
+    let mut times = Vec::with_capacity(repeat);
+    for _ in 0..repeat {
+        let t0 = Instant::now();
+        out = f();
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    (times[times.len() / 2], out)
+}
+
+fn err(est: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+    let e = est.inverse() * truth;
+    (e.translation.vector.norm(), e.rotation.angle().to_degrees())
+}
+
+fn load(rel: &str) -> PointCloud {
+    match read_cloud(&Path::new(REAL).join(rel), None) {
+        Ok(r) => r.cloud,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    }
+}
+
+fn pairs() -> Vec<(&'static str, PointCloud, PointCloud, Isometry3<f64>)> {
+    let text = std::fs::read_to_string(Path::new(REAL).join("small_gicp/T_target_source.txt"))
+        .unwrap_or_default();
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .filter_map(|s| s.parse().ok())
+        .collect();
+    let m = if v.len() == 16 {
+        Matrix4::from_row_slice(&v)
+    } else {
+        Matrix4::identity()
+    };
+    let rot = nalgebra::Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    let sg = Isometry3::from_parts(
+        Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]).into(),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
+    );
+    let mut out = vec![(
+        "small_gicp",
+        load("small_gicp/source.ply"),
+        load("small_gicp/target.ply"),
+        sg,
+    )];
+    let tr = read_calib_tr(&Path::new(REAL).join("kitti/sequences/00/calib.txt"));
+    let poses = read_poses(&Path::new(REAL).join("kitti/poses/00.txt"));
+    if let (Ok(tr), Ok(poses)) = (tr, poses) {
+        for (name, s, t) in [
+            ("kitti 94→95", 94usize, 95usize),
+            ("kitti 198→199", 198, 199),
+        ] {
+            let truth =
+                kitti_lidar_pose(&poses[t], &tr).inverse() * kitti_lidar_pose(&poses[s], &tr);
+            out.push((
+                name,
+                load(&format!("kitti/sequences/00/velodyne/{s:06}.bin")),
+                load(&format!("kitti/sequences/00/velodyne/{t:06}.bin")),
+                truth,
+            ));
+        }
+    }
+    out
+}
+
+fn write_xyz(path: &Path, pts: &[Point3<f32>]) {
+    let bytes: Vec<u8> = pts
+        .iter()
+        .flat_map(|p| [p.x, p.y, p.z])
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    if let Err(e) = std::fs::write(path, bytes) {
+        eprintln!("error: writing {}: {e}", path.display());
+        std::process::exit(1);
+    }
+}
+
+fn row_f(v: &Value, k: &str) -> f64 {
+    v[k].as_f64().unwrap_or(f64::NAN)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
+    let repeat = args
+        .iter()
+        .position(|a| a == "--repeat")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5usize);
+    let work = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/target/register-bench"
+    ));
+    if let Err(e) = std::fs::create_dir_all(&work) {
+        eprintln!("error: {}: {e}", work.display());
+        std::process::exit(1);
+    }
+    let cfg = PipelineConfig::for_voxel(VOXEL);
+    let turn = Isometry3::new(
+        Vector3::zeros(),
+        Vector3::new(0.0, 0.0, std::f64::consts::PI),
+    );
+    // The ICP comparison: single stage, 1 m, no kernel, Open3D's default 30 iterations and 1e-6 criteria.
+    let icp_same = IcpParams {
+        max_iterations: 30,
+        min_update: 0.0,
+        kernel: RobustKernel::None,
+        ..IcpParams::reference()
+    };
+    let pert = Isometry3::new(
+        Vector3::new(0.5, 0.3, 0.0),
+        Vector3::new(0.0, 0.0, 5f64.to_radians()),
+    );
+    let mut manifest = Vec::new();
+    let mut ours = Vec::new();
+    for (name, source, target, truth) in pairs() {
+        let slug = name.replace(['→', ' '], "_");
+        let src = voxel_downsample(&source.without_non_finite().0, VOXEL);
+        let tgt = voxel_downsample(&target.without_non_finite().0, VOXEL);
+        write_xyz(&work.join(format!("{slug}_src.xyz")), &src.points);
+        write_xyz(&work.join(format!("{slug}_tgt.xyz")), &tgt.points);
+        let init = pert * truth;
+        let Ok(icp_target) = IcpTarget::new(&tgt, &cfg.icp.normals) else {
+            eprintln!("error: ICP target for {name}");
+            continue;
+        };
+        let (icp_ms, r) = median_ms(repeat, || {
+            point_to_plane(&src.points, &icp_target, &init, &icp_same)
+        });
+        let (icp_e, icp_it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
+            (err(&r.transform, &truth), r.iterations)
+        });
+        let (def_ms, r) = median_ms(repeat, || {
+            register_clouds(&source, &target, Method::Icp, Some(&init), &cfg)
+        });
+        let def_e = r
+            .as_ref()
+            .map_or((f64::NAN, f64::NAN), |r| err(&r.transform, &truth));
+        // RANSAC on our FPFH correspondences, as is and with the source turned 180° about z.
+        let mut ransac_rows = Vec::new();
+        for (label, s_cloud, t_truth) in [
+            ("as is", source.clone(), truth),
+            ("180°", source.transformed(&turn), truth * turn.inverse()),
+        ] {
+            let (Ok(fs), Ok(ft)) = (fpfh_features(&s_cloud, &cfg), fpfh_features(&target, &cfg))
+            else {
+                eprintln!("error: FPFH for {name}");
+                continue;
+            };
+            let Ok(m) = match_features(&fs, &ft, &MatchParams::default()) else {
+                continue;
+            };
+            let cs: Vec<Point3<f64>> = m
+                .iter()
+                .map(|x| fs.points()[x.source as usize].cast())
+                .collect();
+            let ct: Vec<Point3<f64>> = m
+                .iter()
+                .map(|x| ft.points()[x.target as usize].cast())
+                .collect();
+            let tag = format!(
+                "{slug}_{}",
+                if label == "as is" { "asis" } else { "turned" }
+            );
+            write_xyz(
+                &work.join(format!("{tag}_csrc.xyz")),
+                &cs.iter().map(|p| p.cast()).collect::<Vec<_>>(),
+            );
+            write_xyz(
+                &work.join(format!("{tag}_ctgt.xyz")),
+                &ct.iter().map(|p| p.cast()).collect::<Vec<_>>(),
+            );
+            let thr = cfg.ransac.inlier_threshold;
+            let mut stats = Vec::new();
+            for (variant, base) in [
+                ("open3d preset", RansacParams::open3d(thr)),
+                ("default", cfg.ransac),
+            ] {
+                let mut ok = 0;
+                let mut times = Vec::new();
+                for seed in 0..RUNS {
+                    let p = RansacParams { seed, ..base };
+                    let t0 = Instant::now();
+                    let r = ransac(&cs, &ct, &p);
+                    times.push(t0.elapsed().as_secs_f64() * 1e3);
+                    if let Ok(r) = r {
+                        let (et, er) = err(&r.transform, &t_truth);
+                        if et < 0.2 && er < 2.0 {
+                            ok += 1;
+                        }
+                    }
+                }
+                times.sort_by(f64::total_cmp);
+                stats.push(json!({"variant": variant, "success": ok, "runs": RUNS, "ms": times[times.len() / 2]}));
+            }
+            manifest.push(
+                json!({"kind": "ransac", "pair": name, "case": label, "tag": tag, "threshold": thr,
+                "truth": pose_to_4x4(&t_truth), "runs": RUNS}),
+            );
+            ransac_rows.push(
+                json!({"case": label, "correspondences": m.len(), "ours": stats, "tag": tag}),
+            );
+        }
+        manifest.push(json!({"kind": "icp", "pair": name, "slug": slug, "init": pose_to_4x4(&init),
+            "truth": pose_to_4x4(&truth), "threshold": 1.0, "normal_radius": 1.0, "normal_nn": 20, "max_iterations": 30}));
+        ours.push(
+            json!({"pair": name, "slug": slug, "src_pts": src.len(), "tgt_pts": tgt.len(),
+            "icp_ms": icp_ms, "icp_err": [icp_e.0, icp_e.1], "icp_it": icp_it, "default_ms": def_ms,
+            "default_err": [def_e.0, def_e.1], "ransac": ransac_rows}),
+        );
+    }
+    let manifest_path = work.join("manifest.json");
+    if let Err(e) = std::fs::write(
+        &manifest_path,
+        json!({"repeat": repeat, "cases": manifest}).to_string(),
+    ) {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+    let peer: Option<Value> = if args.iter().any(|a| a == "--no-peer") {
+        None
+    } else {
+        let script = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/benches/peers/register_peers.py"
+        );
+        match Command::new("python3")
+            .arg(script)
+            .arg(&manifest_path)
+            .output()
+        {
+            Ok(o) if o.status.success() => serde_json::from_slice(&o.stdout).ok(),
+            Ok(o) => {
+                eprintln!("peer failed: {}", String::from_utf8_lossy(&o.stderr));
+                None
+            }
+            Err(e) => {
+                eprintln!("peer not run: {e}");
+                None
+            }
+        }
+    };
+    let peer_of = |kind: &str, pair: &str, case: Option<&str>| -> Value {
+        peer.as_ref()
+            .and_then(|p| p["results"].as_array())
+            .and_then(|a| {
+                a.iter()
+                    .find(|r| {
+                        r["kind"] == kind
+                            && r["pair"] == pair
+                            && case.is_none_or(|c| r["case"] == c)
+                    })
+                    .cloned()
+            })
+            .unwrap_or(Value::Null)
+    };
+    if let Some(p) = &peer {
+        println!("Peers: {}\n", p["versions"]);
+    }
+    println!(
+        "ICP from a (0.5 m, 0.3 m, 5°) perturbed guess, voxel {VOXEL} m, 1 m threshold, ≤ 30 iterations:\n"
+    );
+    println!(
+        "| pair | src / tgt pts | ours ms | ours err | Open3D ms | Open3D err | Open3D/ours | small_gicp ms | small_gicp err | KISS-ICP ms | KISS-ICP err | ours default (2-stage, incl. normals) ms | err |"
+    );
+    println!("|---|---|---:|---|---:|---|---:|---:|---|---:|---|---:|---|");
+    let e2 = |v: &Value| -> String {
+        match v.as_array() {
+            Some(a) if a.len() == 2 => format!(
+                "{:.3} m / {:.2}°",
+                a[0].as_f64().unwrap_or(f64::NAN),
+                a[1].as_f64().unwrap_or(f64::NAN)
+            ),
+            _ => "-".into(),
+        }
+    };
+    for o in &ours {
+        let pair = o["pair"].as_str().unwrap_or("");
+        let p = peer_of("icp", pair, None);
+        println!(
+            "| {pair} | {} / {} | {:.1} | {} | {:.1} | {} | {:.2} | {:.1} | {} | {:.1} | {} | {:.1} | {} |",
+            o["src_pts"],
+            o["tgt_pts"],
+            row_f(o, "icp_ms"),
+            e2(&o["icp_err"]),
+            row_f(&p["open3d"], "ms"),
+            e2(&p["open3d"]["err"]),
+            row_f(&p["open3d"], "ms") / row_f(o, "icp_ms"),
+            row_f(&p["small_gicp"], "ms"),
+            e2(&p["small_gicp"]["err"]),
+            row_f(&p["kiss_icp"], "ms"),
+            e2(&p["kiss_icp"]["err"]),
+            row_f(o, "default_ms"),
+            e2(&o["default_err"]),
+        );
+    }
+    println!(
+        "\nRANSAC on our FPFH mutual matches ({RUNS} seeds each; success = within 0.2 m / 2°):\n"
+    );
+    println!(
+        "| pair | case | matches | ours (Open3D preset) ok / ms | ours (default: edge check + refit) ok / ms | Open3D ok / ms | Open3D / ours-preset time |"
+    );
+    println!("|---|---|---:|---:|---:|---:|---:|");
+    for o in &ours {
+        let pair = o["pair"].as_str().unwrap_or("");
+        for r in o["ransac"].as_array().into_iter().flatten() {
+            let case = r["case"].as_str().unwrap_or("");
+            let p = peer_of("ransac", pair, Some(case));
+            let s = &r["ours"];
+            println!(
+                "| {pair} | {case} | {} | {}/{} / {:.2} | {}/{} / {:.2} | {}/{} / {:.1} | {:.1} |",
+                r["correspondences"],
+                s[0]["success"],
+                RUNS,
+                row_f(&s[0], "ms"),
+                s[1]["success"],
+                RUNS,
+                row_f(&s[1], "ms"),
+                p["success"],
+                RUNS,
+                row_f(&p, "ms"),
+                row_f(&p, "ms") / row_f(&s[0], "ms"),
+            );
+        }
+    }
+    fine_step(repeat);
+}
+
+/// Matching + RANSAC + ICP on ~5k-point clouds (KITTI 94→95 downsampled to 0.75 m), with FPFH features and the ICP
+/// target prepared beforehand (as a map node's would be), and the matching alone with 192-d features.
+fn fine_step(repeat: usize) {
+    let tr = read_calib_tr(&Path::new(REAL).join("kitti/sequences/00/calib.txt"));
+    let poses = read_poses(&Path::new(REAL).join("kitti/poses/00.txt"));
+    let (Ok(tr), Ok(poses)) = (tr, poses) else {
+        return;
+    };
+    let truth = kitti_lidar_pose(&poses[95], &tr).inverse() * kitti_lidar_pose(&poses[94], &tr);
+    let s = load("kitti/sequences/00/velodyne/000094.bin");
+    let t = load("kitti/sequences/00/velodyne/000095.bin");
+    let v = 0.75f32;
+    let mut cfg = PipelineConfig::for_voxel(v);
+    cfg.feature_voxel = v;
+    cfg.feature_normals.radius = Some(2.0 * v);
+    cfg.fpfh = mcl_dlf::register::fpfh::FpfhParams::for_voxel(v);
+    cfg.ransac.inlier_threshold = 1.5 * v as f64;
+    let (Ok(fs), Ok(ft)) = (fpfh_features(&s, &cfg), fpfh_features(&t, &cfg)) else {
+        return;
+    };
+    let sd = voxel_downsample(&s, v);
+    let Ok(target) = IcpTarget::new(&voxel_downsample(&t, v), &cfg.icp.normals) else {
+        return;
+    };
+    let icp = IcpParams {
+        max_correspondence_distance: 1.5,
+        ..cfg.icp
+    };
+    let (ms, r) = median_ms(repeat, || {
+        register_features(
+            &fs,
+            &ft,
+            &cfg.matching,
+            &cfg.ransac,
+            Some(Polish {
+                source: &sd.points,
+                target: &target,
+                params: &icp,
+                coarse: None,
+            }),
+        )
+    });
+    println!(
+        "\nFine step without the network, KITTI 94→95 at {v} m voxels ({} / {} feature points, FPFH 33-d):\n",
+        fs.len(),
+        ft.len()
+    );
+    println!("| stage | ms |\n|---|---:|");
+    if let Ok(r) = &r {
+        let (et, er) = err(&r.transform, &truth);
+        println!(
+            "| matching | {:.1} |\n| RANSAC | {:.1} |\n| ICP | {:.1} |\n| total (median of {repeat}) | {ms:.1} |",
+            r.timings.matching_ms, r.timings.ransac_ms, r.timings.icp_ms
+        );
+        println!(
+            "\nresult: {et:.3} m / {er:.2}°, {} matches, {} ICP inliers",
+            r.correspondences, r.inliers
+        );
+    }
+    // 192-d features of the same size, random: the matching cost for network features.
+    let n = fs.len();
+    let mut x = 1u64;
+    let mut rnd = || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let a = Features::new(
+        "a",
+        fs.points().to_vec(),
+        (0..n * 192).map(|_| rnd()).collect(),
+        192,
+    );
+    let b = Features::new(
+        "b",
+        fs.points().to_vec(),
+        (0..n * 192).map(|_| rnd()).collect(),
+        192,
+    );
+    if let (Ok(a), Ok(b)) = (a, b) {
+        let (ms, _) = median_ms(repeat, || match_features(&a, &b, &MatchParams::default()));
+        println!("\nmutual matching of {n} × {n} 192-d features: {ms:.1} ms");
+    }
+}
