@@ -8,6 +8,7 @@ pub mod geometry;
 pub mod localizer;
 pub mod mcl;
 pub mod net;
+pub mod register;
 pub mod sim;
 pub mod sparse;
 pub mod train;

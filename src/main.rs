@@ -21,6 +21,8 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// Place-recognition recall@1 / recall@1% of MinkUNeXt weights or Scan Context on recorded drives.
     Recall(cli::train::RecallArgs),
+    /// Register two scans (icp, fpfh, fpfh+icp) and print T_target_source, fitness, RMSE, inliers and time.
+    Register(cli::register::RegisterArgs),
     /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
     Simulate(cli::simulate::SimulateArgs),
     /// MinkUNeXt global descriptor of one scan: summary, voxels per tensor stride, timings (`--bench` for GFLOP/s).
@@ -42,6 +44,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Train(args) => cli::train::run_train(args),
         Command::Recall(args) => cli::train::run_recall(args),
+        Command::Register(args) => cli::register::run(args),
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Describe(args) => cli::describe::run(args),
         Command::Weights(args) => cli::weights::run(args),

@@ -2,6 +2,7 @@
 
 pub mod describe;
 pub mod inspect;
+pub mod register;
 pub mod simulate;
 pub mod train;
 pub mod weights;
