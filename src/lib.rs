@@ -4,8 +4,10 @@
 //! `sim` → `sparse` → `net` → `mcl`, `train` → `localizer`.
 pub mod cloud;
 pub mod dataset;
+pub mod eval;
 pub mod geometry;
 pub mod localizer;
+pub mod map;
 pub mod mcl;
 pub mod net;
 pub mod sim;

@@ -1,0 +1,172 @@
+//! The one place where a global descriptor is constructed from the command line's choices (`--descriptor`,
+//! `--weights`), together with the weights id that maps record and check. Map building, `eval` and the daemon all
+//! call [`build_descriptor`], so a map is always queried with the descriptor it was built with.
+
+use super::MapError;
+use crate::cloud::PointCloud;
+use crate::net::NetError;
+use crate::net::descriptor::{DescriptorKind, PlaceDescriptor};
+use crate::net::scancontext::{ScanContext, ScanContextConfig};
+use std::path::Path;
+use std::sync::Arc;
+
+/// Parses a `--descriptor` value.
+pub fn parse_kind(name: &str) -> Result<DescriptorKind, MapError> {
+    match name.to_ascii_lowercase().as_str() {
+        "minkunext" => Ok(DescriptorKind::Minkunext),
+        "scancontext" | "scan-context" => Ok(DescriptorKind::Scancontext),
+        other => Err(MapError::Descriptor {
+            kind: other.to_string(),
+            reason: "unknown descriptor (expected minkunext or scancontext)".into(),
+        }),
+    }
+}
+
+/// Harmonics per ring kept by [`ScanContextSpectrum`].
+pub const SPECTRUM_HARMONICS: usize = 8;
+
+/// The weights id of a Scan Context configuration (it has no weights: the id names its parameters).
+pub fn scancontext_id(c: &ScanContextConfig) -> String {
+    format!(
+        "scancontext-fft{}-r{}-s{}-m{}-h{}",
+        SPECTRUM_HARMONICS, c.rings, c.sectors, c.max_radius, c.sensor_height
+    )
+}
+
+/// Scan Context made yaw-invariant for Euclidean retrieval: for each ring, the magnitudes of the first
+/// `harmonics` discrete Fourier coefficients of its sector heights (a circular shift of the sectors, i.e. a
+/// sensor yaw, changes only their phases). The filter's B-nearest search is Euclidean over the descriptor matrix;
+/// the raw Scan Context matrix would make a drive in the opposite direction look like another place.
+#[derive(Debug, Clone)]
+pub struct ScanContextSpectrum {
+    sc: ScanContext,
+    harmonics: usize,
+}
+
+impl ScanContextSpectrum {
+    /// Over a Scan Context with `harmonics` ≥ 1 coefficients per ring (at most sectors / 2 + 1).
+    pub fn new(sc: ScanContext, harmonics: usize) -> Result<Self, NetError> {
+        let max = sc.config().sectors / 2 + 1;
+        if harmonics == 0 || harmonics > max {
+            return Err(NetError::InvalidConfig(format!(
+                "{harmonics} harmonics per ring is not in 1..={max}"
+            )));
+        }
+        Ok(Self { sc, harmonics })
+    }
+
+    /// The spectrum of a Scan Context matrix (rings × sectors, row-major).
+    pub fn spectrum(&self, matrix: &[f32]) -> Vec<f32> {
+        let s = self.sc.config().sectors;
+        let mut out = Vec::with_capacity(self.dim());
+        for ring in matrix.chunks_exact(s) {
+            for k in 0..self.harmonics {
+                let (mut re, mut im) = (0.0f64, 0.0f64);
+                for (j, &v) in ring.iter().enumerate() {
+                    let a = std::f64::consts::TAU * (k * j) as f64 / s as f64;
+                    re += v as f64 * a.cos();
+                    im -= v as f64 * a.sin();
+                }
+                out.push((re.hypot(im) / s as f64) as f32);
+            }
+        }
+        out
+    }
+}
+
+impl PlaceDescriptor for ScanContextSpectrum {
+    fn kind(&self) -> DescriptorKind {
+        DescriptorKind::Scancontext
+    }
+
+    fn dim(&self) -> usize {
+        self.sc.config().rings * self.harmonics
+    }
+
+    fn describe(&self, cloud: &PointCloud) -> Result<Vec<f32>, NetError> {
+        Ok(self.spectrum(&self.sc.matrix(cloud)?))
+    }
+}
+
+/// The descriptor of `kind` (with `weights` for learned descriptors) and its weights id.
+pub fn build_descriptor(
+    kind: DescriptorKind,
+    weights: Option<&Path>,
+) -> Result<(Arc<dyn PlaceDescriptor>, String), MapError> {
+    match kind {
+        DescriptorKind::Scancontext => {
+            if let Some(w) = weights {
+                return Err(MapError::Descriptor {
+                    kind: "scancontext".into(),
+                    reason: format!("takes no weights (got --weights {})", w.display()),
+                });
+            }
+            let config = ScanContextConfig::default();
+            let sc = ScanContext::new(config).map_err(|e| MapError::Descriptor {
+                kind: "scancontext".into(),
+                reason: e.to_string(),
+            })?;
+            let spectrum =
+                ScanContextSpectrum::new(sc, SPECTRUM_HARMONICS).map_err(|e| MapError::Descriptor {
+                    kind: "scancontext".into(),
+                    reason: e.to_string(),
+                })?;
+            Ok((Arc::new(spectrum), scancontext_id(&config)))
+        }
+        // The MinkUNeXt arm is wired when the network lands (net branch): load `weights`, id = its hash.
+        DescriptorKind::Minkunext => Err(MapError::Descriptor {
+            kind: "minkunext".into(),
+            reason: match weights {
+                None => "needs --weights W.safetensors".into(),
+                Some(_) => "the MinkUNeXt network is not part of this build yet; use --descriptor scancontext".into(),
+            },
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point3;
+
+    #[test]
+    fn spectrum_is_yaw_invariant_and_kinds_parse() {
+        let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+        assert!(id.starts_with("scancontext-fft8-r20-s60"));
+        let pts: Vec<Point3<f32>> = (0..2000)
+            .map(|i| {
+                let a = i as f32 * 0.0008;
+                let r = 3.0 + (i % 37) as f32;
+                Point3::new(r * a.cos(), r * a.sin(), (i % 7) as f32 * 0.3)
+            })
+            .collect();
+        let cloud = PointCloud::from_points(pts);
+        // Rotating by exactly 10 sectors (60°) shifts the columns: identical magnitudes.
+        let rot = nalgebra::Isometry3::rotation(nalgebra::Vector3::z() * 60f64.to_radians());
+        let a = d.describe(&cloud).unwrap();
+        let b = d.describe(&cloud.transformed(&rot)).unwrap();
+        assert_eq!(a.len(), 160);
+        let diff: f32 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum();
+        let norm: f32 = a.iter().map(|x| x.abs()).sum();
+        // Points on sector borders may change bins under the float rotation: a few percent.
+        assert!(diff < 0.08 * norm, "{diff} vs {norm}");
+        // The raw matrix, by contrast, changes completely.
+        let sc = ScanContext::new(ScanContextConfig::default()).unwrap();
+        let (ra, rb) = (
+            sc.matrix(&cloud).unwrap(),
+            sc.matrix(&cloud.transformed(&rot)).unwrap(),
+        );
+        let raw: f32 = ra.iter().zip(&rb).map(|(x, y)| (x - y).abs()).sum();
+        assert!(raw > 0.3 * ra.iter().map(|x| x.abs()).sum::<f32>());
+        assert!(matches!(
+            parse_kind("nope"),
+            Err(MapError::Descriptor { .. })
+        ));
+        assert_eq!(
+            parse_kind("scancontext").unwrap(),
+            DescriptorKind::Scancontext
+        );
+        assert!(build_descriptor(DescriptorKind::Minkunext, None).is_err());
+        assert!(build_descriptor(DescriptorKind::Scancontext, Some(Path::new("w"))).is_err());
+    }
+}

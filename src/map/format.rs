@@ -1,0 +1,528 @@
+//! The map file: one safetensors file with tensors `node_pose` (f64, N×4: x, y, z, yaw), `node_stamp` (i64, N),
+//! `node_drive` (u32, N), `descriptors` (f32, N×D), `cloud_offsets` (u64, N+1) and `cloud_points` (i16, P×3,
+//! centimetres in each node's sensor frame), and string metadata `format_version`, `weights_id`,
+//! `descriptor_kind`, `descriptor_dim`, `spacing`, `preprocess` (JSON) and `drives` (JSON list).
+//!
+//! Reading validates everything before a [`Map`] exists: version, shapes, dtypes, offsets; it never panics on a
+//! damaged file. Writing goes to a temporary file renamed into place.
+
+use super::{Backing, Map, MapData, MapError, MapMeta, MapNode, Preprocess};
+use crate::net::descriptor::DescriptorKind;
+use safetensors::tensor::{Dtype, SafeTensorError, TensorView};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Version of the map file layout this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
+    v.iter().flat_map(|&x| f(x)).collect()
+}
+
+/// Writes a map (atomically: a temporary file next to `path`, then renamed).
+pub fn write_map(path: &Path, map: &MapData) -> Result<(), MapError> {
+    let n = map.nodes.len();
+    let io = |e: std::io::Error| MapError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    };
+    let st = |e: SafeTensorError| MapError::NotAMap {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
+    if map.descriptors.len() != n * map.descriptor_dim
+        || map.cloud_offsets.len() != n + 1
+        || map.cloud_points.len() as u64 != 3 * map.cloud_offsets.last().copied().unwrap_or(0)
+    {
+        return Err(MapError::Shape {
+            path: path.to_path_buf(),
+            name: "descriptors/cloud_offsets",
+            expected: format!("{n} nodes × {} and {} offsets", map.descriptor_dim, n + 1),
+            got: format!(
+                "{} descriptor values, {} offsets, {} point values",
+                map.descriptors.len(),
+                map.cloud_offsets.len(),
+                map.cloud_points.len()
+            ),
+        });
+    }
+    let pose: Vec<f64> = map
+        .nodes
+        .iter()
+        .flat_map(|p| [p.x, p.y, p.z, p.yaw])
+        .collect();
+    let stamps: Vec<i64> = map.nodes.iter().map(|p| p.stamp_ns).collect();
+    let drives: Vec<u32> = map.nodes.iter().map(|p| p.drive).collect();
+    let buffers = [
+        (
+            "node_pose",
+            Dtype::F64,
+            vec![n, 4],
+            bytes_of(&pose, f64::to_le_bytes),
+        ),
+        (
+            "node_stamp",
+            Dtype::I64,
+            vec![n],
+            bytes_of(&stamps, i64::to_le_bytes),
+        ),
+        (
+            "node_drive",
+            Dtype::U32,
+            vec![n],
+            bytes_of(&drives, u32::to_le_bytes),
+        ),
+        (
+            "descriptors",
+            Dtype::F32,
+            vec![n, map.descriptor_dim],
+            bytes_of(&map.descriptors, f32::to_le_bytes),
+        ),
+        (
+            "cloud_offsets",
+            Dtype::U64,
+            vec![n + 1],
+            bytes_of(&map.cloud_offsets, u64::to_le_bytes),
+        ),
+        (
+            "cloud_points",
+            Dtype::I16,
+            vec![map.cloud_points.len() / 3, 3],
+            bytes_of(&map.cloud_points, i16::to_le_bytes),
+        ),
+    ];
+    let mut views = Vec::new();
+    for (name, dtype, shape, data) in &buffers {
+        views.push((
+            *name,
+            TensorView::new(*dtype, shape.clone(), data).map_err(st)?,
+        ));
+    }
+    let meta = &map.meta;
+    let json = |v: serde_json::Result<String>| {
+        v.map_err(|e| MapError::Metadata {
+            path: path.to_path_buf(),
+            key: "preprocess/drives",
+            reason: e.to_string(),
+        })
+    };
+    let info: HashMap<String, String> = [
+        ("format_version", FORMAT_VERSION.to_string()),
+        ("weights_id", meta.weights_id.clone()),
+        (
+            "descriptor_kind",
+            json(serde_json::to_string(&meta.descriptor_kind))?
+                .trim_matches('"')
+                .to_string(),
+        ),
+        ("descriptor_dim", map.descriptor_dim.to_string()),
+        ("spacing", meta.spacing.to_string()),
+        ("preprocess", json(serde_json::to_string(&meta.preprocess))?),
+        ("drives", json(serde_json::to_string(&meta.drives))?),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    let tmp = path.with_extension("safetensors.partial");
+    safetensors::serialize_to_file(views, Some(info), &tmp).map_err(st)?;
+    std::fs::rename(&tmp, path).map_err(io)?;
+    Ok(())
+}
+
+impl Map {
+    /// Opens a map file by memory map and validates it (see the module documentation).
+    pub fn open(path: &Path) -> Result<Map, MapError> {
+        let file = std::fs::File::open(path).map_err(|e| MapError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        // SAFETY: the map is opened read-only; a file modified underneath a running process is outside the
+        // contract (maps are replaced by rename, which keeps the mapped inode intact).
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| MapError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        Self::from_backing(path, Backing::Mapped(mmap))
+    }
+
+    /// Parses a map from bytes in memory (tests, maps received over the wire).
+    pub fn from_bytes(path: &Path, bytes: Vec<u8>) -> Result<Map, MapError> {
+        Self::from_backing(path, Backing::Owned(bytes))
+    }
+
+    fn from_backing(path: &Path, backing: Backing) -> Result<Map, MapError> {
+        let p = || path.to_path_buf();
+        let st = safetensors::SafeTensors::deserialize(&backing).map_err(|e| match e {
+            SafeTensorError::MetadataIncompleteBuffer => MapError::Truncated {
+                path: p(),
+                reason: format!(
+                    "{} bytes, fewer than the header's tensors need",
+                    backing.len()
+                ),
+            },
+            SafeTensorError::HeaderTooSmall | SafeTensorError::InvalidHeaderLength => {
+                MapError::Truncated {
+                    path: p(),
+                    reason: format!("{} bytes, the header is cut off", backing.len()),
+                }
+            }
+            other => MapError::NotAMap {
+                path: p(),
+                reason: other.to_string(),
+            },
+        })?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&backing).map_err(|e| MapError::NotAMap {
+                path: p(),
+                reason: e.to_string(),
+            })?;
+        let empty = HashMap::new();
+        let md = header.metadata().as_ref().unwrap_or(&empty);
+        let get = |key: &'static str| {
+            md.get(key).ok_or_else(|| MapError::Metadata {
+                path: p(),
+                key,
+                reason: "missing".into(),
+            })
+        };
+        let bad = |key: &'static str, reason: String| MapError::Metadata {
+            path: p(),
+            key,
+            reason,
+        };
+        let version = get("format_version")?;
+        if version.parse::<u32>().ok() != Some(FORMAT_VERSION) {
+            return Err(MapError::Version {
+                path: p(),
+                found: version.clone(),
+                supported: FORMAT_VERSION,
+            });
+        }
+        let kind: DescriptorKind =
+            serde_json::from_str(&format!("\"{}\"", get("descriptor_kind")?))
+                .map_err(|e| bad("descriptor_kind", e.to_string()))?;
+        let dim: usize = get("descriptor_dim")?
+            .parse()
+            .map_err(|e: std::num::ParseIntError| bad("descriptor_dim", e.to_string()))?;
+        let spacing: f64 = get("spacing")?
+            .parse()
+            .map_err(|e: std::num::ParseFloatError| bad("spacing", e.to_string()))?;
+        let preprocess: Preprocess = serde_json::from_str(get("preprocess")?)
+            .map_err(|e| bad("preprocess", e.to_string()))?;
+        let drives: Vec<String> =
+            serde_json::from_str(get("drives")?).map_err(|e| bad("drives", e.to_string()))?;
+        let meta = MapMeta {
+            weights_id: get("weights_id")?.clone(),
+            descriptor_kind: kind,
+            spacing,
+            preprocess,
+            drives,
+        };
+
+        let tensor = |name: &'static str, dtype: Dtype, shape: &[Option<usize>]| {
+            let t = st
+                .tensor(name)
+                .map_err(|_| MapError::MissingTensor { path: p(), name })?;
+            let ok = t.dtype() == dtype
+                && t.shape().len() == shape.len()
+                && t.shape()
+                    .iter()
+                    .zip(shape)
+                    .all(|(a, b)| b.is_none_or(|b| *a == b));
+            if !ok {
+                let fmt = |s: &[Option<usize>]| {
+                    s.iter()
+                        .map(|v| v.map_or("*".to_string(), |v| v.to_string()))
+                        .collect::<Vec<_>>()
+                        .join("×")
+                };
+                return Err(MapError::Shape {
+                    path: p(),
+                    name,
+                    expected: format!("{dtype:?} {}", fmt(shape)),
+                    got: format!(
+                        "{:?} {}",
+                        t.dtype(),
+                        t.shape()
+                            .iter()
+                            .map(|v| v.to_string())
+                            .collect::<Vec<_>>()
+                            .join("×")
+                    ),
+                });
+            }
+            Ok(t)
+        };
+        let pose = tensor("node_pose", Dtype::F64, &[None, Some(4)])?;
+        let n = pose.shape()[0];
+        if n == 0 {
+            return Err(MapError::Empty(p()));
+        }
+        let stamps = tensor("node_stamp", Dtype::I64, &[Some(n)])?;
+        let drive = tensor("node_drive", Dtype::U32, &[Some(n)])?;
+        let desc = tensor("descriptors", Dtype::F32, &[Some(n), Some(dim)])?;
+        if dim == 0 {
+            return Err(bad("descriptor_dim", "zero".into()));
+        }
+        let offsets = tensor("cloud_offsets", Dtype::U64, &[Some(n + 1)])?;
+        let points = tensor("cloud_points", Dtype::I16, &[None, Some(3)])?;
+
+        let pose: Vec<f64> = pose
+            .data()
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+            .collect();
+        let stamps: Vec<i64> = stamps
+            .data()
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+            .collect();
+        let drive: Vec<u32> = drive
+            .data()
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().unwrap_or([0; 4])))
+            .collect();
+        let descriptors: Vec<f32> = desc
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap_or([0; 4])))
+            .collect();
+        let cloud_offsets: Vec<u64> = offsets
+            .data()
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+            .collect();
+        let total = points.shape()[0] as u64;
+        if cloud_offsets[0] != 0
+            || cloud_offsets.windows(2).any(|w| w[1] < w[0])
+            || cloud_offsets[n] != total
+        {
+            return Err(MapError::Shape {
+                path: p(),
+                name: "cloud_offsets",
+                expected: format!("non-decreasing from 0 to {total}"),
+                got: format!("{} … {}", cloud_offsets[0], cloud_offsets[n]),
+            });
+        }
+        if let Some(d) = drive.iter().find(|&&d| d as usize >= meta.drives.len()) {
+            return Err(bad(
+                "drives",
+                format!(
+                    "node drive index {d}, but only {} drives listed",
+                    meta.drives.len()
+                ),
+            ));
+        }
+        if !pose.iter().all(|v| v.is_finite()) || !descriptors.iter().all(|v| v.is_finite()) {
+            return Err(MapError::Shape {
+                path: p(),
+                name: "node_pose/descriptors",
+                expected: "finite values".into(),
+                got: "NaN or infinite values".into(),
+            });
+        }
+        let nodes = (0..n)
+            .map(|i| MapNode {
+                x: pose[4 * i],
+                y: pose[4 * i + 1],
+                z: pose[4 * i + 2],
+                yaw: pose[4 * i + 3],
+                drive: drive[i],
+                stamp_ns: stamps[i],
+            })
+            .collect();
+        // Byte range of the points inside the whole buffer.
+        let start = points.data().as_ptr() as usize - backing.as_ptr() as usize;
+        let cloud_bytes = start..start + points.data().len();
+        drop(st);
+        Ok(Map {
+            path: p(),
+            meta,
+            nodes,
+            descriptor_dim: dim,
+            descriptors,
+            cloud_offsets,
+            backing,
+            cloud_bytes,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::{MapData, MapMeta, MapNode, Preprocess, encode_cloud};
+    use nalgebra::Point3;
+
+    fn sample() -> MapData {
+        let cloud = crate::cloud::PointCloud::from_points(vec![
+            Point3::new(1.234, -5.0, 0.5),
+            Point3::new(-80.0, 12.5, -1.25),
+        ]);
+        let (cm, dropped) = encode_cloud(&cloud);
+        assert_eq!(dropped, 0);
+        MapData {
+            meta: MapMeta {
+                weights_id: "w-123".into(),
+                descriptor_kind: DescriptorKind::Scancontext,
+                spacing: 1.0,
+                preprocess: Preprocess::default(),
+                drives: vec!["a".into(), "b".into()],
+            },
+            nodes: vec![
+                MapNode {
+                    x: 1.0,
+                    y: 2.0,
+                    z: 0.5,
+                    yaw: 0.3,
+                    drive: 0,
+                    stamp_ns: 10,
+                },
+                MapNode {
+                    x: -4.0,
+                    y: 7.5,
+                    z: 0.0,
+                    yaw: -3.0,
+                    drive: 1,
+                    stamp_ns: 20,
+                },
+            ],
+            descriptor_dim: 3,
+            descriptors: vec![1.0, 2.0, 3.0, -1.0, 0.5, 0.25],
+            cloud_offsets: vec![0, 2, 3],
+            cloud_points: [cm, vec![100, 200, 300]].concat(),
+        }
+    }
+
+    #[test]
+    fn round_trip_by_mmap() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let data = sample();
+        write_map(&path, &data).unwrap();
+        let m = Map::open(&path).unwrap();
+        assert_eq!(m.meta(), &data.meta);
+        assert_eq!(m.nodes(), &data.nodes[..]);
+        assert_eq!(m.descriptor(1).unwrap(), &[-1.0, 0.5, 0.25]);
+        let c0 = m.node_cloud(0).unwrap();
+        assert_eq!(c0.len(), 2);
+        assert!((c0.points[0] - Point3::new(1.23, -5.0, 0.5)).norm() < 1e-5);
+        assert!((c0.points[1] - Point3::new(-80.0, 12.5, -1.25)).norm() < 1e-5);
+        assert_eq!(
+            m.node_cloud(1).unwrap().points,
+            vec![Point3::new(1.0, 2.0, 3.0)]
+        );
+        assert!(matches!(
+            m.node_cloud(2),
+            Err(MapError::NodeIndex { index: 2, len: 2 })
+        ));
+        let nodes = m.nodes_for_mcl().unwrap();
+        assert_eq!(nodes.len(), 2);
+        assert_eq!(nodes.position(1), [-4.0, 7.5]);
+        m.check_descriptor(DescriptorKind::Scancontext, "w-123")
+            .unwrap();
+        assert!(matches!(
+            m.check_descriptor(DescriptorKind::Scancontext, "other"),
+            Err(MapError::WeightsMismatch { .. })
+        ));
+        assert!(matches!(
+            m.check_descriptor(DescriptorKind::Minkunext, "w-123"),
+            Err(MapError::KindMismatch { .. })
+        ));
+    }
+
+    /// Writes `data` with its metadata edited by `edit`.
+    fn write_edited(path: &Path, data: &MapData, edit: impl Fn(&mut HashMap<String, String>)) {
+        write_map(path, data).unwrap();
+        let bytes = std::fs::read(path).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let mut md = header.metadata().clone().unwrap();
+        edit(&mut md);
+        let views: Vec<(String, TensorView)> = st.tensors();
+        safetensors::serialize_to_file(views, Some(md), path).unwrap();
+    }
+
+    #[test]
+    fn each_corruption_has_its_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let data = sample();
+
+        write_map(&path, &data).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        for cut in [4, 40, bytes.len() - 5] {
+            let e = Map::from_bytes(&path, bytes[..cut].to_vec()).unwrap_err();
+            assert!(matches!(e, MapError::Truncated { .. }), "cut {cut}: {e}");
+            assert!(e.to_string().contains("m.safetensors"));
+        }
+        let e = Map::from_bytes(&path, b"\x05\0\0\0\0\0\0\0hello".to_vec()).unwrap_err();
+        assert!(matches!(e, MapError::NotAMap { .. }), "{e}");
+
+        write_edited(&path, &data, |m| {
+            m.insert("format_version".into(), "99".into());
+        });
+        assert!(matches!(Map::open(&path), Err(MapError::Version { found, .. }) if found == "99"));
+
+        write_edited(&path, &data, |m| {
+            m.remove("weights_id");
+        });
+        assert!(matches!(
+            Map::open(&path),
+            Err(MapError::Metadata {
+                key: "weights_id",
+                ..
+            })
+        ));
+
+        // The header says 4-d descriptors, the tensor is 2×3.
+        write_edited(&path, &data, |m| {
+            m.insert("descriptor_dim".into(), "4".into());
+        });
+        assert!(matches!(
+            Map::open(&path),
+            Err(MapError::Shape {
+                name: "descriptors",
+                ..
+            })
+        ));
+
+        let mut bad = data.clone();
+        bad.cloud_offsets = vec![0, 3, 2];
+        bad.cloud_points.truncate(6);
+        write_map(&path, &bad).unwrap();
+        assert!(matches!(
+            Map::open(&path),
+            Err(MapError::Shape {
+                name: "cloud_offsets",
+                ..
+            })
+        ));
+
+        let mut bad = data.clone();
+        bad.nodes[1].drive = 7;
+        write_map(&path, &bad).unwrap();
+        assert!(matches!(
+            Map::open(&path),
+            Err(MapError::Metadata { key: "drives", .. })
+        ));
+
+        let empty = MapData {
+            nodes: vec![],
+            descriptors: vec![],
+            cloud_offsets: vec![0],
+            cloud_points: vec![],
+            ..data.clone()
+        };
+        write_map(&path, &empty).unwrap();
+        assert!(matches!(Map::open(&path), Err(MapError::Empty(_))));
+
+        assert!(matches!(
+            Map::open(&dir.path().join("missing.safetensors")),
+            Err(MapError::Io { .. })
+        ));
+    }
+}
