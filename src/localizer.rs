@@ -221,6 +221,15 @@ impl Localizer {
         self.t_map_odom
     }
 
+    /// Whether the next scan would run an MCL update (odometry received and enough travel, or not yet
+    /// initialised); lets a replay skip reading scans that would only be answered `NotDue`.
+    pub fn update_due(&self) -> bool {
+        self.last_odom.is_some()
+            && (self.updates == 0
+                || self.status == Status::Initializing
+                || self.travelled >= self.config.update_distance)
+    }
+
     /// Number of updates run.
     pub fn updates(&self) -> usize {
         self.updates

@@ -19,6 +19,10 @@ enum Command {
     Inspect(cli::inspect::InspectArgs),
     /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
     Simulate(cli::simulate::SimulateArgs),
+    /// Localization maps: build one from mapping drives, print its info, plot it.
+    Map(cli::map::MapArgs),
+    /// Replay query drives through the localizer and score them against ground truth (the paper's tables).
+    Eval(cli::eval::EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +37,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Simulate(args) => cli::simulate::run(args),
+        Command::Map(args) => cli::map::run(args),
+        Command::Eval(args) => cli::eval::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

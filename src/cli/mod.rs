@@ -1,4 +1,6 @@
 //! One module per subcommand: its clap arguments and its `run`. Library code does the work.
 
+pub mod eval;
 pub mod inspect;
+pub mod map;
 pub mod simulate;

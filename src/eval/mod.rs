@@ -1,1 +1,354 @@
-//! placeholder
+//! Offline evaluation with the paper's protocol: each query drive is replayed through the [`Localizer`] (its
+//! odometry drives the filter, an update every metre, global re-initialisation every `reinit_every` updates), and
+//! every update is scored against ground truth as an [`UpdateRecord`].
+//!
+//! Records are the interface: [`stats::summarize`] and [`report::write_report`] take a list of them, so the
+//! daemon's replay client and the demo produce the same `results.csv`, `summary.json`, `tables.md` and plots.
+//! Nothing under `src/` other than the CLI uses this module; it must not be a dependency of the localizer.
+
+pub mod plots;
+pub mod report;
+pub mod stats;
+
+use crate::dataset::{DatasetError, Session};
+use crate::geometry::{Pose, planar_error, pose_from_xy_yaw, yaw_of};
+use crate::localizer::{
+    Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, SkipReason, Status,
+};
+use crate::map::MapError;
+use crate::mcl::MapNodes;
+use crate::net::descriptor::PlaceDescriptor;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use thiserror::Error;
+
+/// Errors of an evaluation run.
+#[derive(Debug, Error)]
+pub enum EvalError {
+    /// Opening or reading a session failed.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// Opening the map failed.
+    #[error(transparent)]
+    Map(#[from] MapError),
+    /// A query session without odometry cannot drive the localizer.
+    #[error(
+        "session {0}: no odometry (odometry_mu_100hz.csv or equivalent) to drive the localizer"
+    )]
+    NoOdometry(String),
+    /// A query session without ground truth cannot be scored.
+    #[error("session {0}: no ground truth to score against")]
+    NoGroundTruth(String),
+    /// An option is out of range or not available.
+    #[error("invalid option --{name}: {reason}")]
+    InvalidOption {
+        /// Option name.
+        name: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Writing a report file failed.
+    #[error("{path}: {reason}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        reason: String,
+    },
+}
+
+/// A planar pose with its error against ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ScoredPose {
+    /// Map-frame x, metres.
+    pub x: f64,
+    /// Map-frame y, metres.
+    pub y: f64,
+    /// Heading, radians.
+    pub yaw: f64,
+    /// Planar position error, metres.
+    pub error_m: f64,
+    /// Absolute yaw error, degrees.
+    pub error_deg: f64,
+}
+
+impl ScoredPose {
+    /// Scores `estimate` against `truth`.
+    pub fn score(estimate: &Pose, truth: &Pose) -> Self {
+        let e = planar_error(estimate, truth);
+        Self {
+            x: estimate.translation.x,
+            y: estimate.translation.y,
+            yaw: yaw_of(estimate),
+            error_m: e.position_m,
+            error_deg: e.yaw_deg,
+        }
+    }
+}
+
+/// Timings of one update, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct RecordTiming {
+    /// Descriptor (preprocessing + network).
+    pub descriptor_ms: f64,
+    /// MCL update.
+    pub mcl_ms: f64,
+    /// Fine registration, when it ran.
+    pub fine_ms: Option<f64>,
+}
+
+/// One scored localization update.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct UpdateRecord {
+    /// Query drive.
+    pub session: String,
+    /// Update number within the drive, from 1.
+    pub update: usize,
+    /// Updates since the last global (re-)initialisation, from 1 (the paper's iteration).
+    pub iteration: usize,
+    /// Scan index within the drive.
+    pub scan_index: usize,
+    /// Scan stamp, nanoseconds.
+    pub stamp_ns: i64,
+    /// Ground truth (x, y, yaw).
+    pub truth: [f64; 3],
+    /// The coarse (particle filter) estimate.
+    pub coarse: ScoredPose,
+    /// The fine (registration) estimate, when fine registration ran.
+    pub fine: Option<ScoredPose>,
+    /// Localizer status after the update.
+    pub status: Status,
+    /// Indoor flag of the scan, when the drive has `segments.csv`.
+    pub indoor: Option<bool>,
+    /// Spread of the dominant particle cluster, metres.
+    pub spread_m: f64,
+    /// Effective sample size after the update.
+    pub n_eff: f64,
+    /// Timings.
+    pub timing: RecordTiming,
+}
+
+/// The replay protocol.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Protocol {
+    /// Re-initialise the particles on all nodes after this many updates (the paper: 20); 0 = never.
+    pub reinit_every: usize,
+    /// Only the first N scans of each drive (quick runs); `None` = all.
+    pub max_scans: Option<usize>,
+    /// Iterations (updates since initialisation) of the first cycle at which particles are snapshotted; 0 =
+    /// right after initialisation.
+    pub snapshot_iterations: [usize; 4],
+}
+
+impl Default for Protocol {
+    fn default() -> Self {
+        Self {
+            reinit_every: 20,
+            max_scans: None,
+            snapshot_iterations: [0, 1, 10, 20],
+        }
+    }
+}
+
+/// The particles at one iteration (the paper's Fig. 4).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    /// Updates since initialisation.
+    pub iteration: usize,
+    /// Particle positions and weights.
+    pub particles: Vec<(f64, f64, f64)>,
+    /// Ground truth (x, y) at that time.
+    pub truth: (f64, f64),
+    /// The estimate (x, y), when an update has run.
+    pub estimate: Option<(f64, f64)>,
+}
+
+/// Everything one replayed drive produced.
+#[derive(Debug, Clone, Default)]
+pub struct SessionRun {
+    /// Scored updates.
+    pub records: Vec<UpdateRecord>,
+    /// Scans that did not produce an update, by reason (`NotDue` is not counted).
+    pub skipped: BTreeMap<String, usize>,
+    /// Odometry messages not applied, by issue.
+    pub odometry_rejected: BTreeMap<String, usize>,
+    /// Particle snapshots of the first cycle.
+    pub snapshots: Vec<Snapshot>,
+    /// Ground-truth (x, y) of every scan, for trajectory plots.
+    pub truth_path: Vec<(f64, f64)>,
+}
+
+/// A short name of a skip reason (the keys of [`SessionRun::skipped`]).
+pub fn skip_name(r: &SkipReason) -> &'static str {
+    match r {
+        SkipReason::NotDue { .. } => "not_due",
+        SkipReason::TooFewPoints { .. } => "too_few_points",
+        SkipReason::NoOdometry => "no_odometry",
+        SkipReason::Descriptor(_) => "descriptor",
+        SkipReason::Filter(_) => "filter",
+    }
+}
+
+/// A short name of an odometry issue (the keys of [`SessionRun::odometry_rejected`]).
+pub fn odometry_issue_name(i: &OdometryIssue) -> &'static str {
+    match i {
+        OdometryIssue::NonFinite => "non_finite",
+        OdometryIssue::TimeNotIncreasing { .. } => "time_not_increasing",
+        OdometryIssue::Gap { .. } => "gap",
+        OdometryIssue::Jump { .. } => "jump",
+    }
+}
+
+fn snapshot(
+    l: &Localizer,
+    iteration: usize,
+    truth: &Pose,
+    estimate: Option<(f64, f64)>,
+) -> Snapshot {
+    Snapshot {
+        iteration,
+        particles: l
+            .filter()
+            .particles()
+            .iter()
+            .map(|p| (p.x, p.y, p.weight))
+            .collect(),
+        truth: (truth.translation.x, truth.translation.y),
+        estimate,
+    }
+}
+
+/// Replays one query drive through a fresh localizer; `tick` is called once per scan.
+pub fn replay_session(
+    session: &Session,
+    nodes: Arc<MapNodes>,
+    descriptor: Arc<dyn PlaceDescriptor>,
+    config: LocalizerConfig,
+    protocol: &Protocol,
+    tick: &dyn Fn(),
+) -> Result<SessionRun, EvalError> {
+    let odometry = session
+        .odometry
+        .as_ref()
+        .ok_or_else(|| EvalError::NoOdometry(session.name.clone()))?;
+    if session.ground_truth.len() != session.len() {
+        return Err(EvalError::NoGroundTruth(session.name.clone()));
+    }
+    let mut l = Localizer::new(nodes, descriptor, config);
+    let mut run = SessionRun {
+        truth_path: session
+            .ground_truth
+            .iter()
+            .map(|p| (p.translation.x, p.translation.y))
+            .collect(),
+        ..SessionRun::default()
+    };
+    let snap_at = protocol.snapshot_iterations;
+    if snap_at.contains(&0) {
+        run.snapshots
+            .push(snapshot(&l, 0, &session.ground_truth[0], None));
+    }
+    let mut iteration = 0usize;
+    let mut first_cycle = true;
+    let n = protocol
+        .max_scans
+        .map_or(session.len(), |m| m.min(session.len()));
+    for i in 0..n {
+        tick();
+        let stamp = session.scans[i].stamp_ns;
+        if let OdometryEvent::Rejected(issue) = l.on_odometry(stamp, &odometry[i]) {
+            *run.odometry_rejected
+                .entry(odometry_issue_name(&issue).into())
+                .or_default() += 1;
+        }
+        if !l.update_due() {
+            continue;
+        }
+        let cloud = session.read_scan(i)?;
+        let fix = match l.on_scan(stamp, &cloud) {
+            Ok(f) => f,
+            Err(SkipReason::NotDue { .. }) => continue,
+            Err(r) => {
+                *run.skipped.entry(skip_name(&r).into()).or_default() += 1;
+                continue;
+            }
+        };
+        iteration += 1;
+        let truth = &session.ground_truth[i];
+        let coarse = ScoredPose::score(&fix.pose, truth);
+        run.records.push(UpdateRecord {
+            session: session.name.clone(),
+            update: run.records.len() + 1,
+            iteration,
+            scan_index: i,
+            stamp_ns: stamp,
+            truth: [truth.translation.x, truth.translation.y, yaw_of(truth)],
+            coarse,
+            fine: None,
+            status: fix.status,
+            indoor: session.segments.as_ref().and_then(|s| s.get(i).copied()),
+            spread_m: fix.quality.spread_m,
+            n_eff: fix.quality.n_eff,
+            timing: RecordTiming {
+                descriptor_ms: fix.timing.descriptor_ms,
+                mcl_ms: fix.timing.mcl_ms,
+                fine_ms: None,
+            },
+        });
+        if first_cycle && snap_at.contains(&iteration) {
+            run.snapshots
+                .push(snapshot(&l, iteration, truth, Some((coarse.x, coarse.y))));
+        }
+        if protocol.reinit_every > 0 && iteration >= protocol.reinit_every {
+            l.reset_global();
+            iteration = 0;
+            first_cycle = false;
+        }
+    }
+    Ok(run)
+}
+
+/// The pose of a record's coarse estimate.
+pub fn coarse_pose(r: &UpdateRecord) -> Pose {
+    pose_from_xy_yaw(r.coarse.x, r.coarse.y, r.coarse.yaw)
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A record with the given coarse errors (for statistics and report tests).
+    pub(crate) fn record(
+        session: &str,
+        error_m: f64,
+        error_deg: f64,
+        indoor: Option<bool>,
+    ) -> UpdateRecord {
+        UpdateRecord {
+            session: session.into(),
+            update: 1,
+            iteration: 1,
+            scan_index: 0,
+            stamp_ns: 0,
+            truth: [0.0, 0.0, 0.0],
+            coarse: ScoredPose {
+                x: error_m,
+                y: 0.0,
+                yaw: error_deg.to_radians(),
+                error_m,
+                error_deg,
+            },
+            fine: None,
+            status: Status::Tracking,
+            indoor,
+            spread_m: 1.0,
+            n_eff: 10.0,
+            timing: RecordTiming {
+                descriptor_ms: 2.0,
+                mcl_ms: 1.0,
+                fine_ms: None,
+            },
+        }
+    }
+}

@@ -74,7 +74,8 @@ pub fn select_nodes(poses: &[Pose], spacing: f64) -> Vec<usize> {
             .norm();
         if acc >= spacing {
             out.push(i);
-            acc = 0.0;
+            // Carry the remainder so nodes average `spacing` apart (scans rarely fall exactly on it).
+            acc = (acc - spacing).min(spacing);
         }
     }
     out

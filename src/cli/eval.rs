@@ -1,0 +1,137 @@
+//! `mcl-dlf eval`: replays query drives through the localizer with the paper's protocol and writes the report.
+//! Argument handling only; the work is in `mcl_dlf::eval`.
+
+use anyhow::{Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use mcl_dlf::eval::plots::{plot_error_cdf, plot_snapshots, plot_trajectories};
+use mcl_dlf::eval::report::{summary_json, write_report};
+use mcl_dlf::eval::{Protocol, replay_session};
+use mcl_dlf::localizer::LocalizerConfig;
+use mcl_dlf::map::Map;
+use mcl_dlf::map::descriptor::{build_descriptor, parse_kind};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// Arguments of `eval`.
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// The map file (from `map build`).
+    #[arg(long)]
+    pub map: PathBuf,
+    /// Dataset root holding the session folders.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Query sessions, comma separated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub sessions: Vec<String>,
+    /// Descriptor (default: the map's).
+    #[arg(long)]
+    pub descriptor: Option<String>,
+    /// Network weights for minkunext; must be the ones the map was built with.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Fine registration: none (dlf, icp, dlf+icp arrive with the registration stage).
+    #[arg(long, default_value = "none")]
+    pub fine: String,
+    /// Re-initialise the particles on all nodes every N updates (the paper: 20); 0 = continuous operation.
+    #[arg(long, default_value_t = 20)]
+    pub reinit_every: usize,
+    /// Only the first N scans of each drive.
+    #[arg(long)]
+    pub max_scans: Option<usize>,
+    /// Localizer / MCL settings (TOML with the LocalizerConfig keys; missing keys keep their defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seed of the particle filter.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Report folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Print the summary as JSON instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `eval`.
+pub fn run(a: EvalArgs) -> Result<()> {
+    if a.fine != "none" {
+        bail!(
+            "invalid option --fine: {:?} is not available in this build (only none until the registration stage lands)",
+            a.fine
+        );
+    }
+    let map = Map::open(&a.map)?;
+    let kind = match &a.descriptor {
+        Some(d) => parse_kind(d)?,
+        None => map.meta().descriptor_kind,
+    };
+    let (descriptor, weights_id) = build_descriptor(kind, a.weights.as_deref())?;
+    map.check_descriptor(kind, &weights_id)?;
+    let nodes = Arc::new(map.nodes_for_mcl()?);
+    let mut config = match &a.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            toml::from_str::<LocalizerConfig>(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+        }
+        None => LocalizerConfig::default(),
+    };
+    config.mcl.seed = a.seed;
+    let protocol = Protocol {
+        reinit_every: a.reinit_every,
+        max_scans: a.max_scans,
+        ..Protocol::default()
+    };
+    let mut records = Vec::new();
+    let mut truth = Vec::new();
+    let mut skipped = serde_json::Map::new();
+    let mut rejected = serde_json::Map::new();
+    let mut first_snapshots = None;
+    for name in &a.sessions {
+        let session = mcl_dlf::dataset::open(&a.dataset.join(name))?;
+        let bar = ProgressBar::new(session.len() as u64);
+        bar.set_style(ProgressStyle::with_template(
+            "{msg} {bar:30} {pos}/{len} scans [{elapsed_precise}<{eta}]",
+        )?);
+        bar.set_message(name.clone());
+        let run = replay_session(
+            &session,
+            nodes.clone(),
+            descriptor.clone(),
+            config,
+            &protocol,
+            &|| bar.inc(1),
+        )?;
+        bar.finish_and_clear();
+        skipped.insert(name.clone(), serde_json::to_value(&run.skipped)?);
+        rejected.insert(name.clone(), serde_json::to_value(&run.odometry_rejected)?);
+        if first_snapshots.is_none() {
+            first_snapshots = Some(run.snapshots.clone());
+        }
+        truth.push(run.truth_path.clone());
+        records.extend(run.records);
+    }
+    let extra = serde_json::json!({
+        "map": a.map, "weights_id": weights_id, "fine": a.fine, "reinit_every": a.reinit_every,
+        "seed": a.seed, "skipped": skipped, "odometry_rejected": rejected,
+    });
+    let summary = write_report(&a.out, &records, "MCL-DLF coarse localization", extra)?;
+    plot_trajectories(&a.out.join("trajectory.png"), &map, &truth, &records)?;
+    plot_error_cdf(&a.out.join("error_cdf.png"), &records)?;
+    if let Some(s) = first_snapshots {
+        plot_snapshots(&a.out.join("particles.png"), &map, &s)?;
+    }
+    if a.json {
+        println!("{}", summary_json(&summary));
+    } else {
+        print!(
+            "{}",
+            std::fs::read_to_string(a.out.join("tables.md")).unwrap_or_default()
+        );
+        println!("report in {}", a.out.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,209 @@
+//! Report files of an evaluation from its per-update records: `results.csv` (one row per update), `summary.json`
+//! ([`Summary`]) and `tables.md` (the paper's Tables 6–7 layout, plus indoor/outdoor rows like Tables 9–10).
+//! Writers only; the statistics are in [`super::stats`].
+
+use super::stats::{GroupSummary, Summary, summarize};
+use super::{EvalError, UpdateRecord};
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// Column names of `results.csv`.
+pub const RESULTS_HEADER: &str = "session,update,iteration,scan_index,stamp_ns,gt_x,gt_y,gt_yaw,coarse_x,coarse_y,coarse_yaw,coarse_error_m,coarse_error_deg,fine_x,fine_y,fine_yaw,fine_error_m,fine_error_deg,status,indoor,spread_m,n_eff,descriptor_ms,mcl_ms,fine_ms";
+
+fn status_name(s: crate::localizer::Status) -> &'static str {
+    use crate::localizer::Status::*;
+    match s {
+        Initializing => "initializing",
+        Converging => "converging",
+        Tracking => "tracking",
+        Lost => "lost",
+    }
+}
+
+/// The CSV text of the records (header + one row each; empty fields for absent fine poses / flags).
+pub fn results_csv(records: &[UpdateRecord]) -> String {
+    let mut s = String::from(RESULTS_HEADER);
+    s.push('\n');
+    let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
+    for r in records {
+        let f = r.fine;
+        let _ = writeln!(
+            s,
+            "{},{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{},{},{},{},{},{},{},{:.4},{:.2},{:.3},{:.3},{}",
+            r.session,
+            r.update,
+            r.iteration,
+            r.scan_index,
+            r.stamp_ns,
+            r.truth[0],
+            r.truth[1],
+            r.truth[2],
+            r.coarse.x,
+            r.coarse.y,
+            r.coarse.yaw,
+            r.coarse.error_m,
+            r.coarse.error_deg,
+            opt(f.map(|f| f.x)),
+            opt(f.map(|f| f.y)),
+            opt(f.map(|f| f.yaw)),
+            opt(f.map(|f| f.error_m)),
+            opt(f.map(|f| f.error_deg)),
+            status_name(r.status),
+            r.indoor.map_or("", |b| if b { "1" } else { "0" }),
+            r.spread_m,
+            r.n_eff,
+            r.timing.descriptor_ms,
+            r.timing.mcl_ms,
+            opt(r.timing.fine_ms),
+        );
+    }
+    s
+}
+
+fn cell(g: Option<&GroupSummary>, fine: bool) -> String {
+    let e = g.and_then(|g| if fine { g.fine } else { g.coarse });
+    match e {
+        Some(e) => format!(
+            "{:.2} / {:.2} | {:.2} / {:.2}",
+            e.position_m.median, e.position_m.mean, e.yaw_deg.median, e.yaw_deg.mean
+        ),
+        None => "– | –".into(),
+    }
+}
+
+/// The markdown tables: per drive + Overall (coarse and fine, median / mean), then indoor/outdoor rows.
+pub fn tables_md(summary: &Summary, title: &str) -> String {
+    let mut s = format!("# {title}\n\n");
+    s.push_str("Errors as median / mean over every update (position in m, yaw in deg).\n\n");
+    s.push_str("| Drive | Updates | Coarse position m | Coarse yaw deg | Fine position m | Fine yaw deg | < 3 m | Tracking |\n");
+    s.push_str("|---|---:|---|---|---|---|---:|---:|\n");
+    let row = |s: &mut String, name: &str, g: &GroupSummary| {
+        let _ = writeln!(
+            s,
+            "| {name} | {} | {} | {} | {:.0} % | {:.0} % |",
+            g.updates,
+            cell(Some(g), false),
+            cell(Some(g), true),
+            100.0 * g.within_3m,
+            100.0 * g.tracking
+        );
+    };
+    for (name, ss) in &summary.sessions {
+        row(&mut s, name, &ss.all);
+    }
+    row(&mut s, "**Overall**", &summary.overall.all);
+    let has_segments = summary
+        .sessions
+        .values()
+        .any(|v| v.indoor.is_some() || v.outdoor.is_some());
+    if has_segments {
+        s.push_str("\n## Indoor / outdoor (from segments.csv)\n\n");
+        s.push_str("| Drive | Segment | Updates | Coarse position m | Coarse yaw deg | Fine position m | Fine yaw deg | < 3 m | Tracking |\n");
+        s.push_str("|---|---|---:|---|---|---|---|---:|---:|\n");
+        let mut seg = |name: &str, label: &str, g: &Option<GroupSummary>| {
+            if let Some(g) = g {
+                let _ = writeln!(
+                    s,
+                    "| {name} | {label} | {} | {} | {} | {:.0} % | {:.0} % |",
+                    g.updates,
+                    cell(Some(g), false),
+                    cell(Some(g), true),
+                    100.0 * g.within_3m,
+                    100.0 * g.tracking
+                );
+            }
+        };
+        for (name, ss) in &summary.sessions {
+            seg(name, "indoor", &ss.indoor);
+            seg(name, "outdoor", &ss.outdoor);
+        }
+        seg("**Overall**", "indoor", &summary.overall.indoor);
+        seg("**Overall**", "outdoor", &summary.overall.outdoor);
+    }
+    let t = &summary.timing_ms;
+    let _ = writeln!(
+        s,
+        "\nTimings per update (median / mean ms): descriptor {:.1} / {:.1}, MCL {:.2} / {:.2}.",
+        t.descriptor.median, t.descriptor.mean, t.mcl.median, t.mcl.mean
+    );
+    s
+}
+
+fn write(path: &Path, text: &str) -> Result<(), EvalError> {
+    std::fs::write(path, text).map_err(|e| EvalError::Write {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
+}
+
+/// Writes `results.csv`, `summary.json` (with `extra` merged in at the top level) and `tables.md` into `dir`
+/// (created); returns the summary.
+pub fn write_report(
+    dir: &Path,
+    records: &[UpdateRecord],
+    title: &str,
+    extra: serde_json::Value,
+) -> Result<Summary, EvalError> {
+    std::fs::create_dir_all(dir).map_err(|e| EvalError::Write {
+        path: dir.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    let summary = summarize(records);
+    write(&dir.join("results.csv"), &results_csv(records))?;
+    let mut json = summary_json(&summary);
+    if let (Some(obj), serde_json::Value::Object(more)) = (json.as_object_mut(), extra) {
+        obj.extend(more);
+    }
+    write(
+        &dir.join("summary.json"),
+        &serde_json::to_string_pretty(&json).unwrap_or_default(),
+    )?;
+    write(&dir.join("tables.md"), &tables_md(&summary, title))?;
+    Ok(summary)
+}
+
+/// The summary as JSON (NaN statistics become null).
+pub fn summary_json(summary: &Summary) -> serde_json::Value {
+    serde_json::to_value(summary).unwrap_or(serde_json::Value::Null)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::tests::record;
+
+    #[test]
+    fn report_files_and_layout() {
+        let dir = tempfile::tempdir().unwrap();
+        let rs = vec![
+            record("2025-06-15", 1.0, 10.0, Some(true)),
+            record("2025-06-15", 3.0, 20.0, Some(false)),
+        ];
+        let s = write_report(dir.path(), &rs, "t", serde_json::json!({"map": "m"})).unwrap();
+        assert_eq!(s.updates, 2);
+        let csv = std::fs::read_to_string(dir.path().join("results.csv")).unwrap();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 3);
+        let cols = RESULTS_HEADER.split(',').count();
+        assert!(lines.iter().all(|l| l.split(',').count() == cols));
+        assert!(lines[1].contains(",tracking,1,"));
+        let json: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join("summary.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(json["overall"]["coarse"]["position_m"]["median"], 2.0);
+        assert_eq!(json["overall"]["coarse"]["yaw_deg"]["mean"], 15.0);
+        assert!(json["overall"]["fine"].is_null());
+        assert_eq!(json["updates"], 2);
+        assert_eq!(json["map"], "m");
+        let md = std::fs::read_to_string(dir.path().join("tables.md")).unwrap();
+        assert!(
+            md.contains("| **Overall** | 2 | 2.00 / 2.00 | 15.00 / 15.00 | – | – |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| 2025-06-15 | indoor | 1 | 1.00 / 1.00 | 10.00 / 10.00"),
+            "{md}"
+        );
+    }
+}

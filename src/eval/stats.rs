@@ -1,0 +1,243 @@
+//! Error statistics of a list of per-update records, in the paper's metrics (median and mean planar position error
+//! in metres and absolute yaw error in degrees), per drive, overall, and split indoor/outdoor. Pure functions of
+//! the records; the offline replay, the daemon's replay client and the demo all summarise through [`summarize`].
+
+use super::UpdateRecord;
+use std::collections::BTreeMap;
+
+/// Statistics of one error series.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct ErrorStats {
+    /// Number of values.
+    pub count: usize,
+    /// Median (mean of the two middle values for an even count); NaN when empty.
+    pub median: f64,
+    /// Mean; NaN when empty.
+    pub mean: f64,
+    /// 90th percentile (nearest rank); NaN when empty.
+    pub p90: f64,
+    /// Maximum; NaN when empty.
+    pub max: f64,
+}
+
+impl ErrorStats {
+    /// Statistics of `values` (non-finite values are ignored).
+    pub fn of(values: impl IntoIterator<Item = f64>) -> Self {
+        let mut v: Vec<f64> = values.into_iter().filter(|x| x.is_finite()).collect();
+        if v.is_empty() {
+            return Self {
+                count: 0,
+                median: f64::NAN,
+                mean: f64::NAN,
+                p90: f64::NAN,
+                max: f64::NAN,
+            };
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        let median = if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            (v[n / 2 - 1] + v[n / 2]) / 2.0
+        };
+        let rank = ((0.9 * n as f64).ceil() as usize).clamp(1, n);
+        Self {
+            count: n,
+            median,
+            mean: v.iter().sum::<f64>() / n as f64,
+            p90: v[rank - 1],
+            max: v[n - 1],
+        }
+    }
+}
+
+/// Position and yaw error statistics.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct PoseErrors {
+    /// Planar position error, metres.
+    pub position_m: ErrorStats,
+    /// Absolute yaw error, degrees.
+    pub yaw_deg: ErrorStats,
+}
+
+impl PoseErrors {
+    fn of<'a>(rs: impl Iterator<Item = &'a UpdateRecord> + Clone, fine: bool) -> Option<Self> {
+        let pick = |r: &UpdateRecord| {
+            if fine {
+                r.fine.map(|f| (f.error_m, f.error_deg))
+            } else {
+                Some((r.coarse.error_m, r.coarse.error_deg))
+            }
+        };
+        let pairs: Vec<(f64, f64)> = rs.filter_map(pick).collect();
+        if pairs.is_empty() {
+            return None;
+        }
+        Some(Self {
+            position_m: ErrorStats::of(pairs.iter().map(|p| p.0)),
+            yaw_deg: ErrorStats::of(pairs.iter().map(|p| p.1)),
+        })
+    }
+}
+
+/// Coarse and fine errors of a group of updates.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct GroupSummary {
+    /// Number of updates.
+    pub updates: usize,
+    /// Coarse (particle filter) errors; `None` without updates.
+    pub coarse: Option<PoseErrors>,
+    /// Fine (registration) errors; `None` when no update was refined.
+    pub fine: Option<PoseErrors>,
+    /// Share of updates whose coarse error is below 3 m.
+    pub within_3m: f64,
+    /// Share of updates with status tracking.
+    pub tracking: f64,
+}
+
+impl GroupSummary {
+    /// Summary of the records.
+    pub fn of<'a>(rs: impl Iterator<Item = &'a UpdateRecord> + Clone) -> Self {
+        let n = rs.clone().count();
+        let share = |f: &dyn Fn(&UpdateRecord) -> bool| {
+            if n == 0 {
+                0.0
+            } else {
+                rs.clone().filter(|r| f(r)).count() as f64 / n as f64
+            }
+        };
+        Self {
+            updates: n,
+            coarse: PoseErrors::of(rs.clone(), false),
+            fine: PoseErrors::of(rs.clone(), true),
+            within_3m: share(&|r| r.coarse.error_m < 3.0),
+            tracking: share(&|r| r.status == crate::localizer::Status::Tracking),
+        }
+    }
+}
+
+/// One drive's (or the overall) summary, with indoor/outdoor splits where the records carry the flag.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct SessionSummary {
+    /// All updates.
+    #[serde(flatten)]
+    pub all: GroupSummary,
+    /// Updates flagged indoor.
+    pub indoor: Option<GroupSummary>,
+    /// Updates flagged outdoor.
+    pub outdoor: Option<GroupSummary>,
+}
+
+impl SessionSummary {
+    fn of(rs: &[&UpdateRecord]) -> Self {
+        let flagged = rs.iter().any(|r| r.indoor.is_some());
+        let split = |want: bool| {
+            let g: Vec<&UpdateRecord> = rs
+                .iter()
+                .copied()
+                .filter(|r| r.indoor == Some(want))
+                .collect();
+            (flagged && !g.is_empty()).then(|| GroupSummary::of(g.iter().copied()))
+        };
+        Self {
+            all: GroupSummary::of(rs.iter().copied()),
+            indoor: split(true),
+            outdoor: split(false),
+        }
+    }
+}
+
+/// Mean and median of the per-update timings, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct TimingSummary {
+    /// Descriptor (preprocessing + network).
+    pub descriptor: ErrorStats,
+    /// MCL update.
+    pub mcl: ErrorStats,
+    /// Fine registration.
+    pub fine: ErrorStats,
+}
+
+/// The whole evaluation's summary (the `summary.json` / `--json` object).
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Summary {
+    /// Per drive, by name.
+    pub sessions: BTreeMap<String, SessionSummary>,
+    /// Over every update of every drive.
+    pub overall: SessionSummary,
+    /// Total updates.
+    pub updates: usize,
+    /// Timings.
+    pub timing_ms: TimingSummary,
+}
+
+/// Summarises per-update records (any order; grouped by `session`).
+pub fn summarize(records: &[UpdateRecord]) -> Summary {
+    let mut by: BTreeMap<String, Vec<&UpdateRecord>> = BTreeMap::new();
+    for r in records {
+        by.entry(r.session.clone()).or_default().push(r);
+    }
+    let all: Vec<&UpdateRecord> = records.iter().collect();
+    Summary {
+        sessions: by
+            .iter()
+            .map(|(k, v)| (k.clone(), SessionSummary::of(v)))
+            .collect(),
+        overall: SessionSummary::of(&all),
+        updates: records.len(),
+        timing_ms: TimingSummary {
+            descriptor: ErrorStats::of(records.iter().map(|r| r.timing.descriptor_ms)),
+            mcl: ErrorStats::of(records.iter().map(|r| r.timing.mcl_ms)),
+            fine: ErrorStats::of(records.iter().filter_map(|r| r.timing.fine_ms)),
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::tests::record;
+
+    #[test]
+    fn statistics_by_hand() {
+        let s = ErrorStats::of([3.0, 1.0, 2.0, 10.0, f64::NAN]);
+        assert_eq!(s.count, 4);
+        assert_eq!(s.median, 2.5);
+        assert_eq!(s.mean, 4.0);
+        assert_eq!(s.p90, 10.0);
+        assert_eq!(s.max, 10.0);
+        let s = ErrorStats::of([5.0, 1.0, 3.0]);
+        assert_eq!((s.median, s.mean), (3.0, 3.0));
+        assert!(ErrorStats::of([]).median.is_nan());
+    }
+
+    #[test]
+    fn summary_groups_by_drive_and_segment() {
+        // Drive a: errors 1, 2, 6 m (indoor, outdoor, outdoor); drive b: 4 m, no segment flags.
+        let rs = vec![
+            record("a", 1.0, 10.0, Some(true)),
+            record("a", 2.0, 20.0, Some(false)),
+            record("a", 6.0, 30.0, Some(false)),
+            record("b", 4.0, 40.0, None),
+        ];
+        let s = summarize(&rs);
+        assert_eq!(s.updates, 4);
+        let a = &s.sessions["a"];
+        let c = a.all.coarse.unwrap();
+        assert_eq!((c.position_m.median, c.position_m.mean), (2.0, 3.0));
+        assert_eq!((c.yaw_deg.median, c.yaw_deg.mean), (20.0, 20.0));
+        assert_eq!(
+            a.indoor.as_ref().unwrap().coarse.unwrap().position_m.median,
+            1.0
+        );
+        assert_eq!(
+            a.outdoor.as_ref().unwrap().coarse.unwrap().position_m.mean,
+            4.0
+        );
+        assert!((a.all.within_3m - 2.0 / 3.0).abs() < 1e-12);
+        assert!(s.sessions["b"].indoor.is_none());
+        let o = s.overall.all.coarse.unwrap();
+        assert_eq!((o.position_m.median, o.position_m.mean), (3.0, 3.25));
+        assert!(s.overall.all.fine.is_none());
+    }
+}
