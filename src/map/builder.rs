@@ -186,10 +186,15 @@ mod tests {
     #[test]
     fn nodes_every_spacing_metres() {
         let poses: Vec<Pose> = (0..=20)
-            .map(|i| pose_from_xy_yaw(i as f64 * 0.3, 0.0, 0.0))
+            .map(|i| pose_from_xy_yaw(i as f64 * 0.25, 0.0, 0.0))
             .collect();
-        // Travel 0.3 m per step: nodes at 0, then after ≥ 1 m: steps 4 (1.2), 8, 12, 16, 20.
+        // Travel 0.25 m per step: a node every 4 steps.
         assert_eq!(select_nodes(&poses, 1.0), vec![0, 4, 8, 12, 16, 20]);
+        // 0.625 m steps: 1.25 → node (carry 0.25), 0.875, 1.5 → node (carry 0.5), 1.125 → node.
+        let poses: Vec<Pose> = (0..=5)
+            .map(|i| pose_from_xy_yaw(i as f64 * 0.625, 0.0, 0.0))
+            .collect();
+        assert_eq!(select_nodes(&poses, 1.0), vec![0, 2, 4, 5]);
         assert_eq!(select_nodes(&[], 1.0), Vec::<usize>::new());
         let bad = BuildOptions {
             spacing: 0.0,

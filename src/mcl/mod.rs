@@ -224,6 +224,10 @@ pub struct MclParams {
     pub converged_spread: f64,
     /// … and the cluster holds at least this share of the weight.
     pub converged_weight: f64,
+    /// Every node's likelihood is raised by this fraction of the update's largest one (a uniform mixture
+    /// component): particles away from all B candidates fade instead of vanishing at the first ambiguous scan;
+    /// 0 = the paper's pure model.
+    pub likelihood_floor: f64,
     /// Seed of the filter's random stream.
     pub seed: u64,
 }
@@ -231,7 +235,10 @@ pub struct MclParams {
 impl Default for MclParams {
     fn default() -> Self {
         Self {
-            particles_per_node: 1,
+            // 4, not the reference's 1: with one random heading per node the cluster often locks onto the
+            // reversed heading and drifts backwards along the path (docs/RESULTS.md, tiny world: median coarse
+            // error 2.6 m → 1.1 m); the per-node likelihood cost does not grow with it.
+            particles_per_node: 4,
             b_closest: 10,
             sigma_position: 2.0,
             sigma_descriptor: 0.1,
@@ -245,6 +252,7 @@ impl Default for MclParams {
             cluster_radius: 5.0,
             converged_spread: 2.0,
             converged_weight: 0.5,
+            likelihood_floor: 0.05,
             seed: 0,
         }
     }
@@ -255,6 +263,8 @@ impl MclParams {
     /// multinomial resampling).
     pub fn reference() -> Self {
         Self {
+            particles_per_node: 1,
+            likelihood_floor: 0.0,
             sigma_position: 10.0,
             sigma_descriptor: 10.0,
             observation: ObservationModel::Reference,
@@ -543,8 +553,10 @@ impl ParticleFilter {
                 self.node_likelihood(n as usize, &cand, d)
             })
             .collect();
+        let floor =
+            self.params.likelihood_floor.max(0.0) * values.iter().copied().fold(0.0, f64::max);
         for (&n, v) in distinct.iter().zip(values) {
-            lik[n as usize] = v;
+            lik[n as usize] = v + floor;
         }
         let max_dist = self.params.max_node_distance;
         let mut total = 0.0;

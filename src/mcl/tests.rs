@@ -89,10 +89,11 @@ fn motion_model_composes_in_the_body_frame() {
     .unwrap();
     let p = f.particles()[0];
     assert!(
-        (p.x - 9.0).abs() < 1e-9 && (p.y - 2.0).abs() < 1e-9,
+        // init_around draws with σ ≥ 1e-9: a few 1e-9 of heading noise, rotated into the position.
+        (p.x - 9.0).abs() < 1e-6 && (p.y - 2.0).abs() < 1e-6,
         "{p:?}"
     );
-    assert!((p.theta - (std::f64::consts::FRAC_PI_2 + 0.5)).abs() < 1e-9);
+    assert!((p.theta - (std::f64::consts::FRAC_PI_2 + 0.5)).abs() < 1e-6);
     assert_eq!(p.node, 9);
     let d = OdometryDelta::between(
         (1.0, 1.0, std::f64::consts::FRAC_PI_2),
