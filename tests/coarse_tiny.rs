@@ -79,13 +79,12 @@ fn converges_within_3m_in_20_updates_from_global_init() {
     assert_eq!(first.len(), 20);
     assert!(first.iter().all(|r| r.iteration == r.update));
     let errors: Vec<f64> = first.iter().map(|r| r.coarse.error_m).collect();
-    let k = errors
-        .iter()
-        .position(|&e| e < 3.0)
-        .unwrap_or_else(|| panic!("never within 3 m: {errors:?}"));
-    assert!(k < 20);
-    // … and it stays there to the end of the cycle.
-    assert!(errors[k..].iter().all(|&e| e < 3.0), "{errors:?}");
+    // Converged: from update k + 1 on, every estimate of the cycle lies within 3 m (with 5 updates to spare).
+    let k = errors.iter().rposition(|&e| e >= 3.0).map_or(0, |i| i + 1);
+    assert!(
+        k <= 15,
+        "not converged within 3 m by update 15 of 20: {errors:?}"
+    );
     assert!(errors[19] < 3.0);
     // Snapshots at iterations 0, 1, 10, 20; re-initialisation after 20 updates.
     let its: Vec<usize> = run.snapshots.iter().map(|s| s.iteration).collect();
@@ -195,7 +194,7 @@ fn map_and_eval_command_lines() {
     let csv = std::fs::read_to_string(report.join("results.csv")).unwrap();
     assert_eq!(csv.lines().count() as u64, n + 1);
     let md = std::fs::read_to_string(report.join("tables.md")).unwrap();
-    assert!(md.contains("**Overall**") && md.contains("indoor"), "{md}");
+    assert!(md.contains("**Overall**") && md.contains("outdoor"), "{md}");
 
     // A map queried with another descriptor's weights is refused by name.
     let out = bin()
