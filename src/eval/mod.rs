@@ -121,6 +121,8 @@ pub struct UpdateRecord {
     pub status: Status,
     /// Indoor flag of the scan, when the drive has `segments.csv`.
     pub indoor: Option<bool>,
+    /// Distance from the ground truth to the nearest map node, metres (large: the robot is off the map).
+    pub truth_to_map_m: f64,
     /// Spread of the dominant particle cluster, metres.
     pub spread_m: f64,
     /// Effective sample size after the update.
@@ -235,7 +237,7 @@ pub fn replay_session(
     if session.ground_truth.len() != session.len() {
         return Err(EvalError::NoGroundTruth(session.name.clone()));
     }
-    let mut l = Localizer::new(nodes, descriptor, config);
+    let mut l = Localizer::new(nodes.clone(), descriptor, config);
     let mut run = SessionRun {
         truth_path: session
             .ground_truth
@@ -288,6 +290,9 @@ pub fn replay_session(
             fine: None,
             status: fix.status,
             indoor: session.segments.as_ref().and_then(|s| s.get(i).copied()),
+            truth_to_map_m: nodes
+                .nearest_node([truth.translation.x, truth.translation.y])
+                .1,
             spread_m: fix.quality.spread_m,
             n_eff: fix.quality.n_eff,
             timing: RecordTiming {
@@ -342,6 +347,7 @@ pub(crate) mod tests {
             fine: None,
             status: Status::Tracking,
             indoor,
+            truth_to_map_m: 0.5,
             spread_m: 1.0,
             n_eff: 10.0,
             timing: RecordTiming {

@@ -8,7 +8,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 /// Column names of `results.csv`.
-pub const RESULTS_HEADER: &str = "session,update,iteration,scan_index,stamp_ns,gt_x,gt_y,gt_yaw,coarse_x,coarse_y,coarse_yaw,coarse_error_m,coarse_error_deg,fine_x,fine_y,fine_yaw,fine_error_m,fine_error_deg,status,indoor,spread_m,n_eff,descriptor_ms,mcl_ms,fine_ms";
+pub const RESULTS_HEADER: &str = "session,update,iteration,scan_index,stamp_ns,gt_x,gt_y,gt_yaw,coarse_x,coarse_y,coarse_yaw,coarse_error_m,coarse_error_deg,fine_x,fine_y,fine_yaw,fine_error_m,fine_error_deg,status,indoor,truth_to_map_m,spread_m,n_eff,descriptor_ms,mcl_ms,fine_ms";
 
 fn status_name(s: crate::localizer::Status) -> &'static str {
     use crate::localizer::Status::*;
@@ -29,7 +29,7 @@ pub fn results_csv(records: &[UpdateRecord]) -> String {
         let f = r.fine;
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{},{},{},{},{},{},{},{:.4},{:.2},{:.3},{:.3},{}",
+            "{},{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{},{},{},{},{},{},{},{:.3},{:.4},{:.2},{:.3},{:.3},{}",
             r.session,
             r.update,
             r.iteration,
@@ -50,6 +50,7 @@ pub fn results_csv(records: &[UpdateRecord]) -> String {
             opt(f.map(|f| f.error_deg)),
             status_name(r.status),
             r.indoor.map_or("", |b| if b { "1" } else { "0" }),
+            r.truth_to_map_m,
             r.spread_m,
             r.n_eff,
             r.timing.descriptor_ms,
@@ -92,6 +93,21 @@ pub fn tables_md(summary: &Summary, title: &str) -> String {
         row(&mut s, name, &ss.all);
     }
     row(&mut s, "**Overall**", &summary.overall.all);
+    let _ = writeln!(
+        s,
+        "\n## On the map (ground truth within {} m of a map node)\n",
+        super::stats::ON_MAP_RADIUS_M
+    );
+    s.push_str("| Drive | Updates | Coarse position m | Coarse yaw deg | Fine position m | Fine yaw deg | < 3 m | Tracking |\n");
+    s.push_str("|---|---:|---|---|---|---|---:|---:|\n");
+    for (name, ss) in &summary.sessions {
+        if let Some(g) = &ss.on_map {
+            row(&mut s, name, g);
+        }
+    }
+    if let Some(g) = &summary.overall.on_map {
+        row(&mut s, "**Overall**", g);
+    }
     let has_segments = summary
         .sessions
         .values()

@@ -116,6 +116,9 @@ impl GroupSummary {
     }
 }
 
+/// Updates whose ground truth lies within this distance of a map node count as on the map, metres.
+pub const ON_MAP_RADIUS_M: f64 = 5.0;
+
 /// One drive's (or the overall) summary, with indoor/outdoor splits where the records carry the flag.
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct SessionSummary {
@@ -126,6 +129,9 @@ pub struct SessionSummary {
     pub indoor: Option<GroupSummary>,
     /// Updates flagged outdoor.
     pub outdoor: Option<GroupSummary>,
+    /// Updates on the map: ground truth within [`ON_MAP_RADIUS_M`] of a node (query drives may leave the mapped
+    /// area, where no place recognition can succeed).
+    pub on_map: Option<GroupSummary>,
 }
 
 impl SessionSummary {
@@ -139,10 +145,16 @@ impl SessionSummary {
                 .collect();
             (flagged && !g.is_empty()).then(|| GroupSummary::of(g.iter().copied()))
         };
+        let on: Vec<&UpdateRecord> = rs
+            .iter()
+            .copied()
+            .filter(|r| r.truth_to_map_m <= ON_MAP_RADIUS_M)
+            .collect();
         Self {
             all: GroupSummary::of(rs.iter().copied()),
             indoor: split(true),
             outdoor: split(false),
+            on_map: (!on.is_empty()).then(|| GroupSummary::of(on.iter().copied())),
         }
     }
 }
@@ -214,12 +226,13 @@ mod tests {
     #[test]
     fn summary_groups_by_drive_and_segment() {
         // Drive a: errors 1, 2, 6 m (indoor, outdoor, outdoor); drive b: 4 m, no segment flags.
-        let rs = vec![
+        let mut rs = vec![
             record("a", 1.0, 10.0, Some(true)),
             record("a", 2.0, 20.0, Some(false)),
             record("a", 6.0, 30.0, Some(false)),
             record("b", 4.0, 40.0, None),
         ];
+        rs[2].truth_to_map_m = 12.0;
         let s = summarize(&rs);
         assert_eq!(s.updates, 4);
         let a = &s.sessions["a"];
@@ -239,5 +252,10 @@ mod tests {
         let o = s.overall.all.coarse.unwrap();
         assert_eq!((o.position_m.median, o.position_m.mean), (3.0, 3.25));
         assert!(s.overall.all.fine.is_none());
+        // The 6 m update lies 12 m off the map: on-map errors 1, 2, 4 m.
+        let on = s.overall.on_map.as_ref().unwrap();
+        assert_eq!(on.updates, 3);
+        assert_eq!(on.coarse.unwrap().position_m.median, 2.0);
+        assert_eq!(s.sessions["a"].on_map.as_ref().unwrap().updates, 2);
     }
 }
