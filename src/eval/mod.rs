@@ -256,10 +256,10 @@ pub fn replay_session(
     let n = protocol
         .max_scans
         .map_or(session.len(), |m| m.min(session.len()));
-    for i in 0..n {
+    for (i, odo) in odometry.iter().enumerate().take(n) {
         tick();
         let stamp = session.scans[i].stamp_ns;
-        if let OdometryEvent::Rejected(issue) = l.on_odometry(stamp, &odometry[i]) {
+        if let OdometryEvent::Rejected(issue) = l.on_odometry(stamp, odo) {
             *run.odometry_rejected
                 .entry(odometry_issue_name(&issue).into())
                 .or_default() += 1;
