@@ -13,7 +13,7 @@ pub mod stats;
 use crate::dataset::{DatasetError, Session};
 use crate::geometry::{Pose, planar_error, pose_from_xy_yaw, yaw_of};
 use crate::localizer::{
-    Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, SkipReason, Status,
+    FixSource, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, SkipReason, Status,
 };
 use crate::map::MapError;
 use crate::mcl::MapNodes;
@@ -278,7 +278,10 @@ pub fn replay_session(
         };
         iteration += 1;
         let truth = &session.ground_truth[i];
-        let coarse = ScoredPose::score(&fix.pose, truth);
+        // The filter's estimate is the coarse pose; a fine fix's pose is the refined one.
+        let est = &fix.estimate;
+        let coarse = ScoredPose::score(&pose_from_xy_yaw(est.x, est.y, est.yaw), truth);
+        let fine = (fix.source == FixSource::Fine).then(|| ScoredPose::score(&fix.pose, truth));
         run.records.push(UpdateRecord {
             session: session.name.clone(),
             update: run.records.len() + 1,
@@ -287,7 +290,7 @@ pub fn replay_session(
             stamp_ns: stamp,
             truth: [truth.translation.x, truth.translation.y, yaw_of(truth)],
             coarse,
-            fine: None,
+            fine,
             status: fix.status,
             indoor: session.segments.as_ref().and_then(|s| s.get(i).copied()),
             truth_to_map_m: nodes
