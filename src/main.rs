@@ -29,6 +29,10 @@ enum Command {
     Describe(cli::describe::DescribeArgs),
     /// Network weights: `init` (Kaiming, seeded) and `info`.
     Weights(cli::weights::WeightsArgs),
+    /// Localization maps: build one from mapping drives, print its info, plot it.
+    Map(cli::map::MapArgs),
+    /// Replay query drives through the localizer and score them against ground truth (the paper's tables).
+    Eval(cli::eval::EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -48,6 +52,8 @@ fn main() -> ExitCode {
         Command::Simulate(args) => cli::simulate::run(args),
         Command::Describe(args) => cli::describe::run(args),
         Command::Weights(args) => cli::weights::run(args),
+        Command::Map(args) => cli::map::run(args),
+        Command::Eval(args) => cli::eval::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,7 +1,9 @@
 //! One module per subcommand: its clap arguments and its `run`. Library code does the work.
 
 pub mod describe;
+pub mod eval;
 pub mod inspect;
+pub mod map;
 pub mod register;
 pub mod simulate;
 pub mod train;
