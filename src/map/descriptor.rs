@@ -106,21 +106,27 @@ pub fn build_descriptor(
                 kind: "scancontext".into(),
                 reason: e.to_string(),
             })?;
-            let spectrum =
-                ScanContextSpectrum::new(sc, SPECTRUM_HARMONICS).map_err(|e| MapError::Descriptor {
+            let spectrum = ScanContextSpectrum::new(sc, SPECTRUM_HARMONICS).map_err(|e| {
+                MapError::Descriptor {
                     kind: "scancontext".into(),
                     reason: e.to_string(),
-                })?;
+                }
+            })?;
             Ok((Arc::new(spectrum), scancontext_id(&config)))
         }
-        // The MinkUNeXt arm is wired when the network lands (net branch): load `weights`, id = its hash.
-        DescriptorKind::Minkunext => Err(MapError::Descriptor {
-            kind: "minkunext".into(),
-            reason: match weights {
-                None => "needs --weights W.safetensors".into(),
-                Some(_) => "the MinkUNeXt network is not part of this build yet; use --descriptor scancontext".into(),
-            },
-        }),
+        DescriptorKind::Minkunext => {
+            let w = weights.ok_or_else(|| MapError::Descriptor {
+                kind: "minkunext".into(),
+                reason: "needs --weights W.safetensors".into(),
+            })?;
+            let fail = |e: NetError| MapError::Descriptor {
+                kind: "minkunext".into(),
+                reason: e.to_string(),
+            };
+            let (model, _) = crate::net::weights::load_any(w).map_err(fail)?;
+            let id = crate::net::weights::weights_id(w).map_err(fail)?;
+            Ok((Arc::new(crate::net::MinkUNeXtDescriptor::new(model)), id))
+        }
     }
 }
 

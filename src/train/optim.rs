@@ -144,14 +144,16 @@ impl AdamW {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = (g * scale)?;
-            self.m[i] = ((&self.m[i] * p.beta1)? + (&g * (1.0 - p.beta1))?)?;
-            self.v[i] = ((&self.v[i] * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
+            // Gradients from `backward` still reference the forward graph: detach them, or the moment estimates
+            // would keep every step's graph alive (unbounded memory).
+            let g = (g.detach() * scale)?;
+            self.m[i] = ((&self.m[i] * p.beta1)? + (&g * (1.0 - p.beta1))?)?.detach();
+            self.v[i] = ((&self.v[i] * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?.detach();
             let m_hat = (&self.m[i] / bc1)?;
             let v_hat = (&self.v[i] / bc2)?;
             let update = m_hat.div(&(v_hat.sqrt()? + p.eps)?)?;
-            let decayed = (var.as_tensor() * (1.0 - lr * p.weight_decay))?;
-            var.set(&(decayed - (update * lr)?)?)?;
+            let decayed = (var.as_tensor().detach() * (1.0 - lr * p.weight_decay))?;
+            var.set(&(decayed - (update * lr)?)?.detach())?;
         }
         Ok(StepInfo { grad_norm, lr })
     }
