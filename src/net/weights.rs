@@ -144,6 +144,22 @@ pub fn load_any(path: &Path) -> Result<(MinkUNeXt, WeightsInfo), NetError> {
     Ok((model, info))
 }
 
+/// A stable id of a weights file: `minkunext-<config>-<FNV-1a 64 of the file bytes, hex>`. Maps record it and the
+/// daemon refuses a map built with other weights.
+pub fn weights_id(path: &Path) -> Result<String, NetError> {
+    let bytes = std::fs::read(path).map_err(|source| NetError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let (info, _) = read(path)?;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in &bytes {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    Ok(format!("minkunext-{}-{h:016x}", info.config))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -169,20 +185,4 @@ mod tests {
             Err(NetError::BadWeights { .. })
         ));
     }
-}
-
-/// A stable id of a weights file: `minkunext-<config>-<FNV-1a 64 of the file bytes, hex>`. Maps record it and the
-/// daemon refuses a map built with other weights.
-pub fn weights_id(path: &Path) -> Result<String, NetError> {
-    let bytes = std::fs::read(path).map_err(|source| NetError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let (info, _) = read(path)?;
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in &bytes {
-        h ^= *b as u64;
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    Ok(format!("minkunext-{}-{h:016x}", info.config))
 }
