@@ -1,0 +1,1 @@
+"""mcl-dlf Python client package: the wire protocol mirror (`proto`); the IPC client comes in a later issue."""
