@@ -19,6 +19,8 @@ enum Command {
     Inspect(cli::inspect::InspectArgs),
     /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
     Simulate(cli::simulate::SimulateArgs),
+    /// The localization daemon: one resident map, many robots over iceoryx2 shared memory.
+    Serve(cli::serve::ServeArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +35,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Simulate(args) => cli::simulate::run(args),
+        Command::Serve(args) => cli::serve::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -98,7 +98,7 @@ impl core::fmt::Display for RobotIdError {
 impl std::error::Error for RobotIdError {}
 
 /// A robot id: 1 to 31 bytes of `[A-Za-z0-9_-]`, NUL-padded to [`ROBOT_ID_LEN`] bytes.
-#[derive(Clone, Copy, PartialEq, Eq, Hash, ZeroCopySend)]
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, ZeroCopySend)]
 #[repr(C)]
 #[type_name("mcl_dlf::RobotId::v1")]
 pub struct RobotId {

@@ -1,0 +1,370 @@
+//! `mcl-dlf-replay --dataset DIR --session S --robot R [--rate 1.0|max] --out REPORT [--json]`: streams a
+//! recorded drive (NCLT, KITTI or UMH layout) into the running daemon over iceoryx2 — odometry at its own rate
+//! (NCLT's 100 Hz file when present, else one message per scan), scans written straight into loaned shared
+//! memory — collects the poses the daemon publishes, and writes `results.csv` (one row per fix) and
+//! `summary.json` into REPORT. Argument handling, streaming and reporting only.
+
+use clap::Parser;
+use mcl_dlf::dataset::{self, Session, nclt};
+use mcl_dlf::geometry::{
+    Pose, StampNs, Trajectory, planar_error, pose_from_xy_yaw, quat_xyzw, yaw_of,
+};
+use mcl_dlf_client::Client;
+use mcl_dlf_proto::{LidarPoint, PoseEstimate, PoseSource, WirePose, WireStatus};
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+/// Streams a recorded drive into the mcl-dlf daemon and reports the poses it publishes.
+#[derive(Parser, Debug)]
+#[command(name = "mcl-dlf-replay", version, about)]
+struct Args {
+    /// Dataset folder (NCLT root, KITTI root, UMH folder) or the session folder itself.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Session inside the dataset (NCLT date, KITTI sequence, UMH trajectory); empty: --dataset is the session.
+    #[arg(long, default_value = "")]
+    session: String,
+    /// Robot id to localize as (registered if the daemon does not know it yet).
+    #[arg(long)]
+    robot: String,
+    /// Playback speed: a factor of real time (1.0 = as recorded) or `max` (no waiting).
+    #[arg(long, default_value = "1.0")]
+    rate: String,
+    /// Report folder (results.csv, summary.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Print the summary as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Initial-pose hint x,y,yaw (m, m, rad) sent before streaming.
+    #[arg(long, value_delimiter = ',', num_args = 3, allow_hyphen_values = true)]
+    hint: Option<Vec<f64>>,
+    /// Reset the robot to global localization before streaming (a kidnapped start).
+    #[arg(long)]
+    reset: bool,
+    /// Only the first N scans.
+    #[arg(long)]
+    max_scans: Option<usize>,
+    /// Seconds to wait after the last scan for the daemon's last fixes.
+    #[arg(long, default_value_t = 3.0)]
+    settle_s: f64,
+}
+
+/// One message of the stream, in time order.
+enum Event {
+    Odometry(StampNs, Pose),
+    Scan(usize),
+}
+
+fn wire(p: &Pose) -> WirePose {
+    let q = quat_xyzw(p);
+    WirePose {
+        position: [p.translation.x, p.translation.y, p.translation.z],
+        orientation: q,
+    }
+}
+
+fn pose_of(e: &PoseEstimate) -> Option<Pose> {
+    let [x, y, z, w] = e.pose.orientation;
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+    let t = nalgebra::Translation3::new(e.pose.position[0], e.pose.position[1], e.pose.position[2]);
+    let p = Pose::from_parts(t, q);
+    p.translation
+        .vector
+        .iter()
+        .all(|v| v.is_finite())
+        .then_some(p)
+}
+
+fn open_session(args: &Args) -> anyhow::Result<Session> {
+    let mut candidates = vec![];
+    if args.session.is_empty() {
+        candidates.push(args.dataset.clone());
+    } else {
+        candidates.push(args.dataset.join(&args.session));
+        candidates.push(args.dataset.join("sequences").join(&args.session));
+    }
+    let mut last_err = None;
+    for c in &candidates {
+        if c.is_dir() {
+            match dataset::open(c) {
+                Ok(s) => return Ok(s),
+                Err(e) => last_err = Some(e),
+            }
+        }
+    }
+    match last_err {
+        Some(e) => Err(e.into()),
+        None => anyhow::bail!(
+            "session {:?} not found; tried {}",
+            args.session,
+            candidates
+                .iter()
+                .map(|c| c.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+/// The odometry stream: NCLT's full-rate file when there is one, else the per-scan odometry.
+fn odometry_stream(
+    session: &Session,
+    span: (StampNs, StampNs),
+) -> anyhow::Result<Vec<(StampNs, Pose)>> {
+    let mut files = nclt::odometry_candidates(&session.root, &session.name);
+    if let Some((root, date)) = nclt::locate(&session.root).ok().flatten() {
+        files.extend(nclt::odometry_candidates(&root, &date));
+    }
+    if session.kind == dataset::DatasetKind::Nclt
+        && let Some(file) = files.into_iter().find(|p| p.is_file())
+    {
+        let (traj, _): (Trajectory, usize) = nclt::read_pose_csv(&file, true)?;
+        let out: Vec<(StampNs, Pose)> = traj
+            .stamps()
+            .iter()
+            .zip(traj.poses())
+            .filter(|(t, _)| **t >= span.0 && **t <= span.1)
+            .map(|(t, p)| (*t, *p))
+            .collect();
+        if !out.is_empty() {
+            return Ok(out);
+        }
+    }
+    match &session.odometry {
+        Some(odo) => Ok(session
+            .scans
+            .iter()
+            .map(|s| s.stamp_ns)
+            .zip(odo.iter().copied())
+            .collect()),
+        None => anyhow::bail!("{}: the session has no odometry", session.root.display()),
+    }
+}
+
+#[derive(Default, Debug, serde::Serialize)]
+struct Summary {
+    robot: String,
+    session: String,
+    scans_sent: usize,
+    odometry_sent: usize,
+    poses_received: usize,
+    fixes: usize,
+    rejections: usize,
+    final_status: String,
+    first_tracking_s: Option<f64>,
+    final_error_m: Option<f64>,
+    final_yaw_error_deg: Option<f64>,
+    median_error_tracking_m: Option<f64>,
+    p90_error_tracking_m: Option<f64>,
+    tracking_fixes: usize,
+    wall_s: f64,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> Option<f64> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted.get(i).copied()
+}
+
+fn status_name(v: u32) -> &'static str {
+    WireStatus::from_u32(v).map_or("unknown", |s| s.as_str())
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let speed: Option<f64> = match args.rate.as_str() {
+        "max" => None,
+        r => {
+            let v: f64 = r
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--rate must be a number or `max`, got {r:?}"))?;
+            anyhow::ensure!(v.is_finite() && v > 0.0, "--rate must be positive");
+            Some(v)
+        }
+    };
+    let session = open_session(&args)?;
+    let n_scans = args.max_scans.unwrap_or(session.len()).min(session.len());
+    anyhow::ensure!(n_scans > 0, "the session has no scans");
+    let span = (
+        session.scans[0].stamp_ns,
+        session.scans[n_scans - 1].stamp_ns,
+    );
+    let odometry = odometry_stream(&session, span)?;
+    let mut events: Vec<(StampNs, u8, Event)> = odometry
+        .into_iter()
+        .map(|(t, p)| (t, 0, Event::Odometry(t, p)))
+        .collect();
+    events.extend((0..n_scans).map(|i| (session.scans[i].stamp_ns, 1, Event::Scan(i))));
+    events.sort_by_key(|(t, order, _)| (*t, *order));
+    let scan_index: HashMap<StampNs, usize> = (0..n_scans)
+        .map(|i| (session.scans[i].stamp_ns, i))
+        .collect();
+
+    let mut client = Client::connect(&args.robot)?;
+    client.register()?;
+    if args.reset {
+        client.reset_global()?;
+    }
+    if let Some(h) = &args.hint {
+        client.set_pose_hint(&wire(&pose_from_xy_yaw(h[0], h[1], h[2])), 3.0, 0.5)?;
+    }
+    std::fs::create_dir_all(&args.out)?;
+    let mut poses: Vec<PoseEstimate> = Vec::new();
+    let t_wall = Instant::now();
+    let t0 = events[0].0;
+    let mut summary = Summary {
+        robot: args.robot.clone(),
+        session: session.name.clone(),
+        ..Default::default()
+    };
+    for (stamp, _, ev) in &events {
+        if let Some(s) = speed {
+            let due = Duration::from_secs_f64((stamp - t0) as f64 * 1e-9 / s);
+            if let Some(wait) = due.checked_sub(t_wall.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        match ev {
+            Event::Odometry(t, p) => {
+                client.publish_odometry(*t, &wire(p))?;
+                summary.odometry_sent += 1;
+            }
+            Event::Scan(i) => {
+                let cloud = session.read_scan(*i)?;
+                let pts = &cloud.points;
+                let intensity = cloud.intensity.as_deref();
+                client.publish_scan(*stamp, pts.len(), &WirePose::IDENTITY, |k| LidarPoint {
+                    x: pts[k].x,
+                    y: pts[k].y,
+                    z: pts[k].z,
+                    intensity: intensity.map_or(0.0, |v| v[k]),
+                })?;
+                summary.scans_sent += 1;
+            }
+        }
+        poses.extend(client.receive_poses()?);
+    }
+    let settle = Instant::now();
+    while settle.elapsed().as_secs_f64() < args.settle_s {
+        std::thread::sleep(Duration::from_millis(20));
+        poses.extend(client.receive_poses()?);
+    }
+    summary.wall_s = t_wall.elapsed().as_secs_f64();
+    summary.poses_received = poses.len();
+
+    let mut csv = std::io::BufWriter::new(std::fs::File::create(args.out.join("results.csv"))?);
+    writeln!(
+        csv,
+        "stamp_ns,source,status,x,y,yaw,gt_x,gt_y,gt_yaw,error_m,error_yaw_deg,particle_spread_m"
+    )?;
+    let mut tracking_errors = Vec::new();
+    let mut last_fix: Option<(PoseEstimate, Pose, Pose)> = None;
+    for e in &poses {
+        if e.source == PoseSource::Rejection as u32 {
+            summary.rejections += 1;
+            continue;
+        }
+        if e.source != PoseSource::Coarse as u32 && e.source != PoseSource::Fine as u32 {
+            continue;
+        }
+        summary.fixes += 1;
+        let (Some(p), Some(&i)) = (pose_of(e), scan_index.get(&e.stamp_ns)) else {
+            continue;
+        };
+        let Some(gt) = session.ground_truth_at(i) else {
+            continue;
+        };
+        let err = planar_error(&p, gt);
+        writeln!(
+            csv,
+            "{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3}",
+            e.stamp_ns,
+            if e.source == PoseSource::Fine as u32 {
+                "fine"
+            } else {
+                "coarse"
+            },
+            status_name(e.status),
+            p.translation.x,
+            p.translation.y,
+            yaw_of(&p),
+            gt.translation.x,
+            gt.translation.y,
+            yaw_of(gt),
+            err.position_m,
+            err.yaw_deg,
+            e.quality.particle_spread_m
+        )?;
+        if e.status == WireStatus::Tracking as u32 {
+            tracking_errors.push(err.position_m);
+            if summary.first_tracking_s.is_none() {
+                summary.first_tracking_s = Some((e.stamp_ns - t0) as f64 * 1e-9);
+            }
+        }
+        last_fix = Some((*e, p, *gt));
+    }
+    csv.flush()?;
+    summary.tracking_fixes = tracking_errors.len();
+    tracking_errors.sort_by(f64::total_cmp);
+    summary.median_error_tracking_m = percentile(&tracking_errors, 0.5);
+    summary.p90_error_tracking_m = percentile(&tracking_errors, 0.9);
+    if let Some((e, p, gt)) = last_fix {
+        let err = planar_error(&p, &gt);
+        summary.final_status = status_name(e.status).to_string();
+        summary.final_error_m = Some(err.position_m);
+        summary.final_yaw_error_deg = Some(err.yaw_deg);
+    } else {
+        summary.final_status = "none".into();
+    }
+    let json = serde_json::to_string_pretty(&summary)?;
+    std::fs::write(args.out.join("summary.json"), &json)?;
+    if args.json {
+        println!("{json}");
+    } else {
+        print_table(&summary, &args.out);
+    }
+    Ok(())
+}
+
+fn print_table(s: &Summary, out: &Path) {
+    let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
+    println!("robot {} · session {}", s.robot, s.session);
+    println!(
+        "  sent         {} scans, {} odometry",
+        s.scans_sent, s.odometry_sent
+    );
+    println!(
+        "  received     {} poses, {} fixes, {} rejections",
+        s.poses_received, s.fixes, s.rejections
+    );
+    println!(
+        "  final        {} (error {} m, {} deg)",
+        s.final_status,
+        f(s.final_error_m),
+        f(s.final_yaw_error_deg)
+    );
+    println!(
+        "  tracking     from {} s, median {} m, p90 {} m over {} fixes",
+        f(s.first_tracking_s),
+        f(s.median_error_tracking_m),
+        f(s.p90_error_tracking_m),
+        s.tracking_fixes
+    );
+    println!("  report       {}", out.display());
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,83 @@
+//! The localization daemon (`mcl-dlf serve`): one resident map shared by many robots, fed over iceoryx2.
+//!
+//! - [`config`]: the TOML configuration with documented defaults.
+//! - [`shared_map`]: loading the map and descriptor once ([`shared_map::load_map_and_descriptor`]).
+//! - [`wire`]: wire ↔ library conversions and the input checks (pure).
+//! - [`robot`]: one robot's localizer, inbox and worker on the compute pool.
+//! - [`daemon`]: the IPC thread: a WaitSet on the wake-up event, the control server, per-robot ports.
+//!
+//! Nothing outside `service` imports it; it uses the localizer and never the other way round. It must never
+//! panic or exit on client input: every bad input is answered with an `ErrorCode`.
+
+pub mod config;
+pub mod daemon;
+pub mod robot;
+pub mod shared_map;
+pub mod wire;
+
+use std::path::PathBuf;
+use thiserror::Error;
+
+/// The iceoryx2 service flavour of the daemon: inter-process, with thread-safe ports (workers publish poses).
+/// Clients may use plain `ipc::Service`; both meet on the same shared-memory services.
+pub type Svc = iceoryx2::service::ipc_threadsafe::Service;
+
+/// Errors that stop the daemon from starting or running (client input never produces one).
+#[derive(Debug, Error)]
+pub enum ServiceError {
+    /// A file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The config file is not valid.
+    #[error("{path}: invalid configuration: {reason}")]
+    Config {
+        /// The config file.
+        path: PathBuf,
+        /// What is wrong, naming the key.
+        reason: String,
+    },
+    /// No map was configured.
+    #[error("no map: set map.path in the config file or pass --map")]
+    NoMap,
+    /// The map path does not exist.
+    #[error("{0}: map not found")]
+    MapNotFound(PathBuf),
+    /// The map could not be loaded.
+    #[error("{path}: cannot load the map: {reason}")]
+    Map {
+        /// The map path.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A feature this build of the daemon does not have yet.
+    #[error("unsupported: {0}")]
+    Unsupported(String),
+    /// An iceoryx2 call failed (creating the node, a service, a port or the WaitSet).
+    #[error("iceoryx2: {what}: {reason}")]
+    Ipc {
+        /// What was being done.
+        what: String,
+        /// The iceoryx2 error.
+        reason: String,
+    },
+    /// The compute pool could not be built.
+    #[error("worker pool: {0}")]
+    Pool(String),
+}
+
+impl ServiceError {
+    /// Shorthand for an iceoryx2 failure.
+    pub fn ipc(what: impl Into<String>, e: impl std::fmt::Debug) -> Self {
+        Self::Ipc {
+            what: what.into(),
+            reason: format!("{e:?}"),
+        }
+    }
+}

@@ -1,0 +1,425 @@
+//! One robot inside the daemon: its localizer, the inbox the IPC thread fills (latest-wins scan slot, odometry
+//! queue, control commands), the worker that drains it on the compute pool, and the pose publisher both write to.
+//!
+//! The IPC thread only takes short locks here (inbox, published state); the localizer lock is held by the worker
+//! alone, so a slow update never stalls odometry handling or other robots. This module must not read IPC ports.
+
+use super::Svc;
+use super::shared_map::SharedMap;
+use super::wire::{covariance_to_wire, pose_to_wire, source_to_wire, status_to_wire};
+use crate::cloud::PointCloud;
+use crate::geometry::{Pose, StampNs};
+use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, Status};
+use iceoryx2::port::publisher::Publisher;
+use mcl_dlf_proto::{
+    ErrorCode, PROTOCOL_VERSION, PoseEstimate, PoseSource, RobotId, RobotStatus, WireQuality,
+};
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+/// A control command for the worker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    /// Back to global localization.
+    ResetGlobal,
+    /// Start from a pose hint in the map.
+    Hint {
+        /// `T_map_base`.
+        pose: Pose,
+        /// Position σ, metres.
+        sigma_xy: f64,
+        /// Yaw σ, radians.
+        sigma_yaw: f64,
+    },
+}
+
+/// A checked scan waiting for the worker.
+#[derive(Debug, Clone)]
+pub struct ScanJob {
+    /// Points in `base_link`.
+    pub cloud: PointCloud,
+    /// Acquisition stamp.
+    pub stamp_ns: StampNs,
+    /// The header's seq.
+    pub seq: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct OdomJob {
+    stamp_ns: StampNs,
+    seq: u64,
+    pose: Pose,
+}
+
+#[derive(Default)]
+struct Inbox {
+    scan: Option<ScanJob>,
+    odometry: VecDeque<OdomJob>,
+    commands: Vec<Command>,
+}
+
+/// Counters of one robot (read by status requests).
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Scans received.
+    pub scans_received: AtomicU64,
+    /// Scans replaced by a newer one before the worker took them.
+    pub scans_dropped: AtomicU64,
+    /// Scans rejected as bad input.
+    pub scans_rejected: AtomicU64,
+    /// Odometry messages received.
+    pub odometry_received: AtomicU64,
+    /// Odometry messages rejected.
+    pub odometry_rejected: AtomicU64,
+    /// Pose estimates published.
+    pub poses_published: AtomicU64,
+    /// Error code of the latest rejected input.
+    pub last_error: AtomicU32,
+}
+
+/// What the published estimates are built from; guarded together with the publisher so estimates go out in
+/// seq order.
+struct Published {
+    publisher: Publisher<Svc, PoseEstimate, ()>,
+    seq: u64,
+    t_map_odom: Pose,
+    status: Status,
+    fix_stamp_ns: StampNs,
+    covariance: [f64; 36],
+    quality: WireQuality,
+    last_pose: Pose,
+    updates: u64,
+}
+
+/// One robot served by the daemon.
+pub struct Robot {
+    id: RobotId,
+    localizer: Mutex<Localizer>,
+    inbox: Mutex<Inbox>,
+    scheduled: AtomicBool,
+    published: Mutex<Published>,
+    /// Counters.
+    pub counters: Counters,
+}
+
+/// Locks a mutex, recovering the data if a panicking thread poisoned it (the state stays usable: every critical
+/// section leaves it consistent).
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn wide_covariance() -> [f64; 36] {
+    let mut c = [0.0; 36];
+    for (i, v) in [1e4, 1e4, 1e2, 1.0, 1.0, 10.0].into_iter().enumerate() {
+        c[i * 6 + i] = v;
+    }
+    c
+}
+
+impl Robot {
+    /// A robot in global localization, publishing on `publisher`.
+    pub fn new(
+        id: RobotId,
+        map: &SharedMap,
+        config: LocalizerConfig,
+        publisher: Publisher<Svc, PoseEstimate, ()>,
+    ) -> Self {
+        Self {
+            id,
+            localizer: Mutex::new(Localizer::new(
+                map.nodes.clone(),
+                map.descriptor.clone(),
+                config,
+            )),
+            inbox: Mutex::new(Inbox::default()),
+            scheduled: AtomicBool::new(false),
+            published: Mutex::new(Published {
+                publisher,
+                seq: 0,
+                t_map_odom: Pose::identity(),
+                status: Status::Initializing,
+                fix_stamp_ns: 0,
+                covariance: wide_covariance(),
+                quality: WireQuality::default(),
+                last_pose: Pose::identity(),
+                updates: 0,
+            }),
+            counters: Counters::default(),
+        }
+    }
+
+    /// The robot's id.
+    pub fn id(&self) -> &RobotId {
+        &self.id
+    }
+
+    /// Current status.
+    pub fn status(&self) -> Status {
+        lock(&self.published).status
+    }
+
+    fn publish(
+        &self,
+        p: &mut Published,
+        source: PoseSource,
+        error: ErrorCode,
+        stamp_ns: StampNs,
+        input_seq: u64,
+        pose: Pose,
+    ) {
+        p.seq += 1;
+        let est = PoseEstimate {
+            protocol_version: PROTOCOL_VERSION,
+            status: status_to_wire(p.status) as u32,
+            source: source as u32,
+            error: error as u32,
+            robot_id: self.id,
+            seq: p.seq,
+            input_seq,
+            stamp_ns,
+            fix_stamp_ns: p.fix_stamp_ns,
+            pose: pose_to_wire(&pose),
+            covariance: p.covariance,
+            quality: p.quality,
+        };
+        match p.publisher.send_copy(est) {
+            Ok(_) => {
+                self.counters
+                    .poses_published
+                    .fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => tracing::warn!(robot = self.id.as_str(), "publishing a pose failed: {e:?}"),
+        }
+    }
+
+    /// IPC thread: a checked odometry message. Publishes the fused pose `T_map_odom · T_odom_base` and queues the
+    /// message for the worker (schedule it afterwards: odometry is applied even while no scan comes).
+    pub fn on_odometry(&self, stamp_ns: StampNs, seq: u64, t_odom_base: Pose) {
+        self.counters
+            .odometry_received
+            .fetch_add(1, Ordering::Relaxed);
+        {
+            let mut p = lock(&self.published);
+            let fused = p.t_map_odom * t_odom_base;
+            p.last_pose = fused;
+            self.publish(
+                &mut p,
+                PoseSource::Odometry,
+                ErrorCode::Ok,
+                stamp_ns,
+                seq,
+                fused,
+            );
+        }
+        lock(&self.inbox).odometry.push_back(OdomJob {
+            stamp_ns,
+            seq,
+            pose: t_odom_base,
+        });
+    }
+
+    /// IPC thread: a checked scan. Replaces a pending one (counted as dropped).
+    pub fn on_scan(&self, job: ScanJob) {
+        self.counters.scans_received.fetch_add(1, Ordering::Relaxed);
+        let mut inbox = lock(&self.inbox);
+        if inbox.scan.replace(job).is_some() {
+            self.counters.scans_dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// A rejected input: counted and answered with a `rejection` estimate carrying the error code.
+    pub fn reject(&self, error: ErrorCode, is_scan: bool, stamp_ns: StampNs, input_seq: u64) {
+        if is_scan {
+            self.counters.scans_received.fetch_add(1, Ordering::Relaxed);
+            self.counters.scans_rejected.fetch_add(1, Ordering::Relaxed);
+        } else {
+            self.counters
+                .odometry_received
+                .fetch_add(1, Ordering::Relaxed);
+            self.counters
+                .odometry_rejected
+                .fetch_add(1, Ordering::Relaxed);
+        }
+        self.counters
+            .last_error
+            .store(error as u32, Ordering::Relaxed);
+        let mut p = lock(&self.published);
+        let pose = p.last_pose;
+        self.publish(
+            &mut p,
+            PoseSource::Rejection,
+            error,
+            stamp_ns,
+            input_seq,
+            pose,
+        );
+    }
+
+    /// Queues a control command; the status changes at once so a status request right after sees it.
+    pub fn command(&self, cmd: Command) {
+        {
+            let mut p = lock(&self.published);
+            p.status = match cmd {
+                Command::ResetGlobal => Status::Initializing,
+                Command::Hint { .. } => Status::Converging,
+            };
+        }
+        lock(&self.inbox).commands.push(cmd);
+    }
+
+    /// Makes sure a worker task will drain the inbox (at most one task per robot runs at a time).
+    pub fn schedule(self: &Arc<Self>, pool: &rayon::ThreadPool) {
+        if !self.scheduled.swap(true, Ordering::AcqRel) {
+            let me = Arc::clone(self);
+            pool.spawn(move || me.work());
+        }
+    }
+
+    /// Worker: drains the inbox until it is empty.
+    fn work(&self) {
+        loop {
+            let (commands, odometry, scan) = {
+                let mut inbox = lock(&self.inbox);
+                let scan = inbox.scan.take();
+                let cut = match &scan {
+                    // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
+                    Some(s) => inbox.odometry.partition_point(|o| o.stamp_ns <= s.stamp_ns),
+                    None => inbox.odometry.len(),
+                };
+                let odometry: Vec<OdomJob> = inbox.odometry.drain(..cut).collect();
+                let commands = std::mem::take(&mut inbox.commands);
+                if scan.is_none() && odometry.is_empty() && commands.is_empty() {
+                    self.scheduled.store(false, Ordering::Release);
+                    // A message may have arrived between the check and the store; take it if no one else does.
+                    let pending = inbox.scan.is_some()
+                        || !inbox.commands.is_empty()
+                        || !inbox.odometry.is_empty();
+                    drop(inbox);
+                    if pending && !self.scheduled.swap(true, Ordering::AcqRel) {
+                        continue;
+                    }
+                    return;
+                }
+                (commands, odometry, scan)
+            };
+            let mut loc = lock(&self.localizer);
+            for cmd in commands {
+                match cmd {
+                    Command::ResetGlobal => loc.reset_global(),
+                    Command::Hint {
+                        pose,
+                        sigma_xy,
+                        sigma_yaw,
+                    } => loc.set_pose_hint(&pose, sigma_xy, sigma_yaw),
+                }
+            }
+            for o in odometry {
+                match loc.on_odometry(o.stamp_ns, &o.pose) {
+                    OdometryEvent::First | OdometryEvent::Applied => {}
+                    OdometryEvent::Rejected(OdometryIssue::Gap { dt_s }) => {
+                        tracing::debug!(robot = self.id.as_str(), "odometry gap of {dt_s:.2} s");
+                    }
+                    OdometryEvent::Rejected(OdometryIssue::Jump { distance_m, dt_s }) => {
+                        tracing::debug!(
+                            robot = self.id.as_str(),
+                            "odometry jump of {distance_m:.2} m in {dt_s:.3} s"
+                        );
+                        self.reject_late(ErrorCode::OdometryJump, o);
+                    }
+                    OdometryEvent::Rejected(OdometryIssue::TimeNotIncreasing { .. }) => {
+                        self.reject_late(ErrorCode::TimestampBackwards, o);
+                    }
+                    OdometryEvent::Rejected(OdometryIssue::NonFinite) => {
+                        self.reject_late(ErrorCode::InvalidPose, o);
+                    }
+                }
+            }
+            if let Some(scan) = scan {
+                match loc.on_scan(scan.stamp_ns, &scan.cloud) {
+                    Ok(fix) => self.publish_fix(&fix, scan.seq, loc.updates() as u64),
+                    Err(skip) => {
+                        tracing::trace!(
+                            robot = self.id.as_str(),
+                            "scan {} skipped: {skip:?}",
+                            scan.seq
+                        )
+                    }
+                }
+            }
+            drop(loc);
+        }
+    }
+
+    /// An odometry message the localizer refused after the IPC thread had accepted (and counted) it.
+    fn reject_late(&self, error: ErrorCode, o: OdomJob) {
+        self.counters
+            .odometry_rejected
+            .fetch_add(1, Ordering::Relaxed);
+        self.counters
+            .last_error
+            .store(error as u32, Ordering::Relaxed);
+        let mut p = lock(&self.published);
+        let pose = p.last_pose;
+        self.publish(
+            &mut p,
+            PoseSource::Rejection,
+            error,
+            o.stamp_ns,
+            o.seq,
+            pose,
+        );
+    }
+
+    fn publish_fix(&self, fix: &Fix, scan_seq: u64, updates: u64) {
+        let mut p = lock(&self.published);
+        // A reset or hint queued while this update ran keeps its status until the worker applies it.
+        let command_pending = !lock(&self.inbox).commands.is_empty();
+        if !command_pending {
+            p.status = fix.status;
+        }
+        p.t_map_odom = fix.t_map_odom;
+        p.fix_stamp_ns = fix.stamp_ns;
+        p.covariance = covariance_to_wire(&fix.covariance);
+        p.quality = WireQuality {
+            particle_spread_m: fix.quality.spread_m,
+            global_spread_m: fix.quality.global_spread_m,
+            cluster_weight: fix.quality.cluster_weight,
+            n_eff: fix.quality.n_eff,
+            fitness: 0.0,
+            inlier_rmse_m: 0.0,
+            inliers: 0,
+            nearest_node: u32::try_from(fix.quality.nearest_node).unwrap_or(u32::MAX),
+        };
+        p.last_pose = fix.pose;
+        p.updates = updates;
+        self.publish(
+            &mut p,
+            source_to_wire(fix.source),
+            ErrorCode::Ok,
+            fix.stamp_ns,
+            scan_seq,
+            fix.pose,
+        );
+    }
+
+    /// The robot's entry of a status response.
+    pub fn snapshot(&self) -> RobotStatus {
+        let p = lock(&self.published);
+        let c = &self.counters;
+        RobotStatus {
+            robot_id: self.id,
+            status: status_to_wire(p.status) as u32,
+            last_error: c.last_error.load(Ordering::Relaxed),
+            updates: p.updates,
+            scans_received: c.scans_received.load(Ordering::Relaxed),
+            scans_dropped: c.scans_dropped.load(Ordering::Relaxed),
+            scans_rejected: c.scans_rejected.load(Ordering::Relaxed),
+            odometry_received: c.odometry_received.load(Ordering::Relaxed),
+            odometry_rejected: c.odometry_rejected.load(Ordering::Relaxed),
+            poses_published: c.poses_published.load(Ordering::Relaxed),
+            last_fix_stamp_ns: p.fix_stamp_ns,
+            pose: pose_to_wire(&p.last_pose),
+        }
+    }
+}

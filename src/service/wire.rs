@@ -1,0 +1,290 @@
+//! Conversions between the wire types of `mcl-dlf-proto` and the library's types, and the checks every input
+//! passes before it reaches a robot's localizer. Pure functions: no IPC, no state beyond what is passed in.
+
+use crate::cloud::PointCloud;
+use crate::geometry::{Pose, StampNs};
+use crate::localizer::{FixSource, Status};
+use mcl_dlf_proto::{
+    ErrorCode, Header, LidarPoint, ODOM_HAS_COVARIANCE, ODOM_HAS_TWIST, Odometry, PROTOCOL_VERSION,
+    PoseSource, RobotId, ScanHeader, WirePose, WireStatus,
+};
+use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion};
+
+/// A wire pose as an isometry (the quaternion is normalised); `None` when it is not finite or degenerate.
+pub fn pose_from_wire(p: &WirePose) -> Option<Pose> {
+    if !p.is_valid() {
+        return None;
+    }
+    let [x, y, z, w] = p.orientation;
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
+    Some(Pose::from_parts(
+        Translation3::new(p.position[0], p.position[1], p.position[2]),
+        q,
+    ))
+}
+
+/// An isometry as a wire pose.
+pub fn pose_to_wire(p: &Pose) -> WirePose {
+    let q = p.rotation.coords; // (i, j, k, w) = (x, y, z, w)
+    WirePose {
+        position: [p.translation.x, p.translation.y, p.translation.z],
+        orientation: [q[0], q[1], q[2], q[3]],
+    }
+}
+
+/// The wire value of a localizer status.
+pub fn status_to_wire(s: Status) -> WireStatus {
+    match s {
+        Status::Initializing => WireStatus::Initializing,
+        Status::Converging => WireStatus::Converging,
+        Status::Tracking => WireStatus::Tracking,
+        Status::Lost => WireStatus::Lost,
+    }
+}
+
+/// The wire value of a fix source.
+pub fn source_to_wire(s: FixSource) -> PoseSource {
+    match s {
+        FixSource::Coarse => PoseSource::Coarse,
+        FixSource::Fine => PoseSource::Fine,
+    }
+}
+
+/// A 6×6 matrix as the row-major wire array.
+pub fn covariance_to_wire(c: &[[f64; 6]; 6]) -> [f64; 36] {
+    let mut out = [0.0; 36];
+    for (i, row) in c.iter().enumerate() {
+        out[i * 6..i * 6 + 6].copy_from_slice(row);
+    }
+    out
+}
+
+/// Where the previous accepted message of one stream (a robot's scans, or its odometry) stood.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StreamCursor {
+    /// `(seq, stamp)` of the last accepted message, if any.
+    pub last: Option<(u64, StampNs)>,
+}
+
+impl StreamCursor {
+    /// Checks the order of a new message against the last accepted one (does not advance).
+    pub fn check(&self, seq: u64, stamp: StampNs) -> Result<(), ErrorCode> {
+        if let Some((last_seq, last_stamp)) = self.last {
+            if seq <= last_seq {
+                return Err(ErrorCode::DuplicateSeq);
+            }
+            if stamp < last_stamp {
+                return Err(ErrorCode::TimestampBackwards);
+            }
+        }
+        Ok(())
+    }
+
+    /// Records an accepted message.
+    pub fn advance(&mut self, seq: u64, stamp: StampNs) {
+        self.last = Some((seq, stamp));
+    }
+}
+
+/// Checks a header: protocol version, reserved bits, robot id bytes, that it is the robot of the service, and
+/// the stream order.
+pub fn check_header(h: &Header, robot: &RobotId, cursor: &StreamCursor) -> Result<(), ErrorCode> {
+    if h.protocol_version != PROTOCOL_VERSION {
+        return Err(ErrorCode::ProtocolVersionMismatch);
+    }
+    if h.reserved != 0 {
+        return Err(ErrorCode::MalformedMessage);
+    }
+    if h.robot_id.validate().is_err() {
+        return Err(ErrorCode::InvalidRobotId);
+    }
+    if h.robot_id != *robot {
+        return Err(ErrorCode::RobotMismatch);
+    }
+    cursor.check(h.seq, h.stamp_ns)
+}
+
+/// Checks a scan (header, sensor pose, point count and values); on success gives the sensor pose in `base_link`.
+pub fn check_scan(
+    header: &ScanHeader,
+    points: &[LidarPoint],
+    robot: &RobotId,
+    cursor: &StreamCursor,
+    max_points: usize,
+) -> Result<Pose, ErrorCode> {
+    check_header(&header.header, robot, cursor)?;
+    let sensor = pose_from_wire(&header.sensor_pose).ok_or(ErrorCode::InvalidPose)?;
+    if points.is_empty() {
+        return Err(ErrorCode::EmptyScan);
+    }
+    if points.len() > max_points {
+        return Err(ErrorCode::TooManyPoints);
+    }
+    let finite = points
+        .iter()
+        .all(|p| p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.intensity.is_finite());
+    if !finite {
+        return Err(ErrorCode::NonFinitePoint);
+    }
+    Ok(sensor)
+}
+
+/// Checks an odometry message; on success gives `T_odom_base`.
+pub fn check_odometry(
+    odom: &Odometry,
+    robot: &RobotId,
+    cursor: &StreamCursor,
+) -> Result<Pose, ErrorCode> {
+    check_header(&odom.header, robot, cursor)?;
+    if odom.reserved != 0 || odom.flags & !(ODOM_HAS_TWIST | ODOM_HAS_COVARIANCE) != 0 {
+        return Err(ErrorCode::MalformedMessage);
+    }
+    if odom.flags & ODOM_HAS_TWIST != 0 && odom.twist.iter().any(|v| !v.is_finite()) {
+        return Err(ErrorCode::InvalidArgument);
+    }
+    if odom.flags & ODOM_HAS_COVARIANCE != 0 && odom.covariance.iter().any(|v| !v.is_finite()) {
+        return Err(ErrorCode::InvalidArgument);
+    }
+    pose_from_wire(&odom.pose).ok_or(ErrorCode::InvalidPose)
+}
+
+/// The points of a checked scan in `base_link` (the one copy the daemon makes of a scan; the localizer then
+/// downsamples it).
+pub fn scan_to_cloud(points: &[LidarPoint], sensor_in_base: &Pose) -> PointCloud {
+    let identity = *sensor_in_base == Pose::identity();
+    let m = sensor_in_base.to_homogeneous().cast::<f32>();
+    let pts = points
+        .iter()
+        .map(|p| {
+            let q = Point3::new(p.x, p.y, p.z);
+            if identity { q } else { m.transform_point(&q) }
+        })
+        .collect();
+    let mut cloud = PointCloud::from_points(pts);
+    cloud.intensity = Some(points.iter().map(|p| p.intensity).collect());
+    cloud
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose_from_xyz_rpy;
+
+    fn header(seq: u64, stamp: i64) -> Header {
+        Header::new(RobotId::new("r1").unwrap(), seq, stamp)
+    }
+
+    #[test]
+    fn poses_round_trip_and_bad_ones_are_refused() {
+        let p = pose_from_xyz_rpy(1.0, -2.0, 0.5, 0.1, -0.2, 2.5);
+        let back = pose_from_wire(&pose_to_wire(&p)).unwrap();
+        assert!((back.translation.vector - p.translation.vector).norm() < 1e-12);
+        assert!(back.rotation.angle_to(&p.rotation) < 1e-12);
+        let mut w = pose_to_wire(&p);
+        w.orientation[3] = f64::INFINITY;
+        assert!(pose_from_wire(&w).is_none());
+    }
+
+    #[test]
+    fn stream_order_is_enforced() {
+        let mut c = StreamCursor::default();
+        assert_eq!(c.check(5, 100), Ok(()));
+        c.advance(5, 100);
+        assert_eq!(c.check(5, 200), Err(ErrorCode::DuplicateSeq));
+        assert_eq!(c.check(4, 200), Err(ErrorCode::DuplicateSeq));
+        assert_eq!(c.check(6, 99), Err(ErrorCode::TimestampBackwards));
+        assert_eq!(c.check(6, 100), Ok(()));
+    }
+
+    #[test]
+    fn scans_get_their_specific_error() {
+        let r1 = RobotId::new("r1").unwrap();
+        let cur = StreamCursor::default();
+        let ok_pts = vec![
+            LidarPoint {
+                x: 1.0,
+                y: 2.0,
+                z: 0.5,
+                intensity: 3.0
+            };
+            10
+        ];
+        let mut h = ScanHeader {
+            header: header(1, 10),
+            sensor_pose: WirePose::IDENTITY,
+        };
+        assert!(check_scan(&h, &ok_pts, &r1, &cur, 100).is_ok());
+        assert_eq!(
+            check_scan(&h, &[], &r1, &cur, 100),
+            Err(ErrorCode::EmptyScan)
+        );
+        assert_eq!(
+            check_scan(&h, &ok_pts, &r1, &cur, 5),
+            Err(ErrorCode::TooManyPoints)
+        );
+        let mut nan = ok_pts.clone();
+        nan[3].y = f32::NAN;
+        assert_eq!(
+            check_scan(&h, &nan, &r1, &cur, 100),
+            Err(ErrorCode::NonFinitePoint)
+        );
+        h.header.protocol_version = 99;
+        assert_eq!(
+            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            Err(ErrorCode::ProtocolVersionMismatch)
+        );
+        h.header.protocol_version = PROTOCOL_VERSION;
+        h.header.robot_id = RobotId::new("r2").unwrap();
+        assert_eq!(
+            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            Err(ErrorCode::RobotMismatch)
+        );
+        h.header.robot_id.bytes = [0xaa; 32];
+        assert_eq!(
+            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            Err(ErrorCode::InvalidRobotId)
+        );
+        h.header.robot_id = r1;
+        h.sensor_pose.orientation = [0.0; 4];
+        assert_eq!(
+            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            Err(ErrorCode::InvalidPose)
+        );
+    }
+
+    #[test]
+    fn odometry_flags_and_values_are_checked() {
+        let r1 = RobotId::new("r1").unwrap();
+        let cur = StreamCursor::default();
+        let mut o = Odometry::new(header(1, 10), WirePose::IDENTITY);
+        assert!(check_odometry(&o, &r1, &cur).is_ok());
+        o.flags = 8;
+        assert_eq!(
+            check_odometry(&o, &r1, &cur),
+            Err(ErrorCode::MalformedMessage)
+        );
+        o.flags = ODOM_HAS_TWIST;
+        o.twist[2] = f64::NAN;
+        assert_eq!(
+            check_odometry(&o, &r1, &cur),
+            Err(ErrorCode::InvalidArgument)
+        );
+        o.flags = 0;
+        o.pose.position[0] = f64::NAN;
+        assert_eq!(check_odometry(&o, &r1, &cur), Err(ErrorCode::InvalidPose));
+    }
+
+    #[test]
+    fn scans_are_moved_into_base_link() {
+        let pts = [LidarPoint {
+            x: 1.0,
+            y: 0.0,
+            z: 0.0,
+            intensity: 7.0,
+        }];
+        let mount = pose_from_xyz_rpy(0.0, 0.0, 1.0, 0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let c = scan_to_cloud(&pts, &mount);
+        assert!((c.points[0] - Point3::new(0.0, 1.0, 1.0)).norm() < 1e-6);
+        assert_eq!(c.intensity.as_deref(), Some(&[7.0][..]));
+    }
+}

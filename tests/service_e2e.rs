@@ -1,0 +1,378 @@
+//! The daemon with real processes over real iceoryx2 services: `mcl-dlf serve` on a tiny simulated world (map from
+//! one drive), `mcl-dlf-replay` streaming the other drive as robot `r1`, and — at the same time, from this test
+//! process — a burst of bad input for robot `bad` and garbage control requests. Each bad input must be answered
+//! with its specific error code, the replayed robot must reach `tracking` within 3 m of the ground truth, and the
+//! daemon must still be running and answering afterwards.
+//!
+//! iceoryx2 service names are machine-wide, so everything runs in one test function.
+
+use mcl_dlf_client::{Client, ClientError};
+use mcl_dlf_proto::{
+    ControlRequest, ErrorCode, Header, LidarPoint, Odometry, PROTOCOL_VERSION, PoseSource,
+    RequestKind, RobotId, ScanHeader, WirePose,
+};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+const MAP_SESSION: &str = "2025-01-15";
+const LIVE_SESSION: &str = "2025-02-04";
+
+/// The tiny world, generated once per target directory.
+fn world() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("service-e2e-tiny-s1");
+    let marker = dir.join(".complete");
+    if marker.is_file() {
+        return dir;
+    }
+    let status = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
+        .args([
+            "simulate", "--world", "tiny", "--seed", "1", "--drives", "2",
+        ])
+        .args(["--scan-spacing", "1", "--force", "--out"])
+        .arg(&dir)
+        .status()
+        .expect("simulate runs");
+    assert!(status.success(), "simulate failed");
+    std::fs::write(&marker, "").unwrap();
+    dir
+}
+
+/// The replay binary, built on demand (it belongs to the `mcl-dlf-client` package).
+fn replay_binary() -> PathBuf {
+    let daemon = Path::new(env!("CARGO_BIN_EXE_mcl-dlf"));
+    let mut cmd = Command::new(env!("CARGO"));
+    cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
+        "build",
+        "-q",
+        "-p",
+        "mcl-dlf-client",
+        "--bin",
+        "mcl-dlf-replay",
+    ]);
+    if daemon.components().any(|c| c.as_os_str() == "release") {
+        cmd.arg("--release");
+    }
+    let status = cmd.status().expect("cargo build runs");
+    assert!(status.success(), "building mcl-dlf-replay failed");
+    daemon.with_file_name("mcl-dlf-replay")
+}
+
+/// A child process killed when the test ends, whatever happens.
+struct Guard(Option<Child>);
+
+impl Guard {
+    fn child(&mut self) -> &mut Child {
+        self.0.as_mut().expect("child still owned")
+    }
+
+    fn take(mut self) -> Child {
+        self.0.take().expect("child still owned")
+    }
+}
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Some(c) = self.0.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn start_daemon(world: &Path, work: &Path) -> (Guard, Arc<Mutex<Vec<String>>>) {
+    let config = work.join("daemon.toml");
+    std::fs::write(
+        &config,
+        "workers = 2\n[ipc]\nmax_points = 100000\nhousekeeping_s = 0.5\n",
+    )
+    .unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
+        .arg("serve")
+        .arg("--config")
+        .arg(&config)
+        .arg("--map")
+        .arg(world.join(MAP_SESSION))
+        .arg("--state-dir")
+        .arg(work.join("state"))
+        .env("RUST_LOG", "info")
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("daemon starts");
+    let log = Arc::new(Mutex::new(Vec::new()));
+    let stderr = child.stderr.take().unwrap();
+    let sink = log.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            sink.lock().unwrap().push(line);
+        }
+    });
+    let mut guard = Guard(Some(child));
+    let t0 = Instant::now();
+    loop {
+        if log.lock().unwrap().iter().any(|l| l.contains("serving")) {
+            break;
+        }
+        if let Ok(Some(status)) = guard.child().try_wait() {
+            panic!("daemon exited early ({status}): {:?}", log.lock().unwrap());
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(300),
+            "daemon not ready: {:?}",
+            log.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    (guard, log)
+}
+
+/// Waits for a rejection estimate with `code`.
+fn expect_rejection(client: &mut Client, code: ErrorCode) {
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(10) {
+        for p in client.receive_poses().unwrap() {
+            if p.source == PoseSource::Rejection as u32 && p.error == code as u32 {
+                return;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    panic!("no rejection with {code:?}");
+}
+
+fn point(i: usize) -> LidarPoint {
+    let a = i as f32 * 0.01;
+    LidarPoint {
+        x: 10.0 * a.cos(),
+        y: 10.0 * a.sin(),
+        z: 0.5,
+        intensity: 1.0,
+    }
+}
+
+fn bad_input_burst() {
+    let mut c = Client::connect("bad").unwrap();
+    c.register().unwrap();
+    let id = *c.robot();
+    // Odometry first, so later checks have a reference.
+    let s1 = c
+        .publish_odometry(1_000_000_000, &WirePose::IDENTITY)
+        .unwrap();
+    assert!(s1 > 0);
+    // NaN point.
+    c.publish_scan(1_000_000_000, 500, &WirePose::IDENTITY, |i| {
+        let mut p = point(i);
+        if i == 77 {
+            p.z = f32::NAN;
+        }
+        p
+    })
+    .unwrap();
+    expect_rejection(&mut c, ErrorCode::NonFinitePoint);
+    // Infinite point.
+    c.publish_scan(1_000_000_001, 500, &WirePose::IDENTITY, |i| {
+        let mut p = point(i);
+        if i == 3 {
+            p.x = f32::INFINITY;
+        }
+        p
+    })
+    .unwrap();
+    expect_rejection(&mut c, ErrorCode::NonFinitePoint);
+    // Empty scan.
+    c.publish_scan(1_000_000_002, 0, &WirePose::IDENTITY, point)
+        .unwrap();
+    expect_rejection(&mut c, ErrorCode::EmptyScan);
+    // Over max_points (100000 in the test config).
+    c.publish_scan(1_000_000_003, 100_001, &WirePose::IDENTITY, point)
+        .unwrap();
+    expect_rejection(&mut c, ErrorCode::TooManyPoints);
+    // Protocol version mismatch.
+    let mut h = ScanHeader {
+        header: Header::new(id, 1000, 1_000_000_004),
+        sensor_pose: WirePose::IDENTITY,
+    };
+    h.header.protocol_version = PROTOCOL_VERSION + 7;
+    c.publish_scan_with_header(h, 100, point).unwrap();
+    expect_rejection(&mut c, ErrorCode::ProtocolVersionMismatch);
+    // Another robot's id on this robot's service.
+    let mut h2 = h;
+    h2.header.protocol_version = PROTOCOL_VERSION;
+    h2.header.robot_id = RobotId::new("r1").unwrap();
+    c.publish_scan_with_header(h2, 100, point).unwrap();
+    expect_rejection(&mut c, ErrorCode::RobotMismatch);
+    // Timestamps backwards.
+    c.publish_odometry(500_000_000, &WirePose::IDENTITY)
+        .unwrap();
+    expect_rejection(&mut c, ErrorCode::TimestampBackwards);
+    // Duplicated seq.
+    let dup = Odometry::new(Header::new(id, s1, 2_000_000_000), WirePose::IDENTITY);
+    c.publish_odometry_msg(&dup).unwrap();
+    expect_rejection(&mut c, ErrorCode::DuplicateSeq);
+    // Non-finite odometry pose.
+    let mut nan = WirePose::IDENTITY;
+    nan.position[0] = f64::NAN;
+    c.publish_odometry(2_100_000_000, &nan).unwrap();
+    expect_rejection(&mut c, ErrorCode::InvalidPose);
+    // Odometry jump: 100 m in 0.1 s (detected by the worker).
+    c.publish_odometry(2_200_000_000, &WirePose::IDENTITY)
+        .unwrap();
+    let mut far = WirePose::IDENTITY;
+    far.position[0] = 100.0;
+    c.publish_odometry(2_300_000_000, &far).unwrap();
+    expect_rejection(&mut c, ErrorCode::OdometryJump);
+
+    // Control: unknown robot, garbage bytes, bad kind, bad id bytes, bad hint.
+    let mut ghost = Client::connect("ghost").unwrap();
+    match ghost.status() {
+        Err(ClientError::Refused { code, .. }) => assert_eq!(code, Some(ErrorCode::UnknownRobot)),
+        other => panic!("status of an unknown robot: {other:?}"),
+    }
+    match ghost.reset_global() {
+        Err(ClientError::Refused { code, .. }) => assert_eq!(code, Some(ErrorCode::UnknownRobot)),
+        other => panic!("reset of an unknown robot: {other:?}"),
+    }
+    let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+    for _ in 0..20 {
+        let mut bytes = [0u8; size_of::<ControlRequest>()];
+        for b in bytes.iter_mut() {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            *b = seed as u8;
+        }
+        // SAFETY: ControlRequest holds only integers and floats, so every byte pattern is a valid value.
+        let garbage: ControlRequest = unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast()) };
+        let r = c.request_raw(garbage).unwrap();
+        assert_eq!(r.error, ErrorCode::ProtocolVersionMismatch as u32);
+    }
+    let mut req = ControlRequest::new(RequestKind::Status, id, 0);
+    req.kind = 0xdead_beef;
+    assert_eq!(
+        c.request(req).unwrap().error,
+        ErrorCode::UnknownRequest as u32
+    );
+    let mut req = ControlRequest::new(RequestKind::ResetGlobal, id, 0);
+    req.robot_id.bytes = [0xfe; 32];
+    assert_eq!(
+        c.request(req).unwrap().error,
+        ErrorCode::InvalidRobotId as u32
+    );
+    let mut hint = ControlRequest::new(RequestKind::SetPoseHint, id, 0);
+    hint.sigma_xy = -1.0;
+    hint.sigma_yaw = 0.5;
+    assert_eq!(
+        c.request(hint).unwrap().error,
+        ErrorCode::InvalidArgument as u32
+    );
+    hint.sigma_xy = 1.0;
+    hint.pose.orientation = [0.0; 4];
+    assert_eq!(
+        c.request(hint).unwrap().error,
+        ErrorCode::InvalidPose as u32
+    );
+
+    // The daemon counted it all and still answers.
+    let st = c.status().unwrap();
+    let me = st.robot_entries()[0];
+    assert_eq!(me.robot_id, id);
+    assert!(me.scans_rejected >= 6, "{me:?}");
+    assert!(me.odometry_rejected >= 4, "{me:?}");
+    assert!(st.inputs_rejected >= 34, "{st:?}");
+    assert_eq!(c.unregister().unwrap().error, ErrorCode::Ok as u32);
+    match c.status() {
+        Err(ClientError::Refused { code, .. }) => assert_eq!(code, Some(ErrorCode::UnknownRobot)),
+        other => panic!("status after unregister: {other:?}"),
+    }
+}
+
+#[test]
+fn daemon_localizes_a_replayed_drive_and_survives_bad_input() {
+    let world = world();
+    let replay = replay_binary();
+    let work = tempfile::tempdir().unwrap();
+    let (mut daemon, log) = start_daemon(&world, work.path());
+
+    let report = work.path().join("report");
+    let replay_child = Command::new(&replay)
+        .arg("--dataset")
+        .arg(&world)
+        .args([
+            "--session",
+            LIVE_SESSION,
+            "--robot",
+            "r1",
+            "--rate",
+            "6",
+            "--json",
+        ])
+        .arg("--out")
+        .arg(&report)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("replay starts");
+    let replay_child = Guard(Some(replay_child));
+
+    bad_input_burst();
+
+    let out = replay_child.take().wait_with_output().unwrap();
+    let log_text = log.lock().unwrap().join("\n");
+    assert!(
+        out.status.success(),
+        "replay failed: {}\n--- daemon log ---\n{log_text}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let on_disk: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary, on_disk);
+    assert!(report.join("results.csv").is_file());
+    assert_eq!(summary["final_status"], "tracking", "{summary}");
+    let err = summary["final_error_m"].as_f64().unwrap();
+    assert!(err < 3.0, "final error {err} m: {summary}");
+    assert!(summary["rejections"].as_u64() == Some(0), "{summary}");
+
+    // Still serving after everything.
+    assert!(
+        daemon.child().try_wait().unwrap().is_none(),
+        "daemon died:\n{log_text}"
+    );
+    let mut c = Client::connect("r1").unwrap();
+    let st = c.status_all().unwrap();
+    assert_eq!(st.error, ErrorCode::Ok as u32);
+    let r1 = st
+        .robot_entries()
+        .iter()
+        .find(|r| r.robot_id.as_str() == "r1")
+        .copied()
+        .unwrap();
+    assert!(r1.updates > 10, "{r1:?}");
+    assert!(st.map_id_str().contains(MAP_SESSION), "{}", st.map_id_str());
+    assert!(!log_text.contains("panicked"), "{log_text}");
+
+    // SIGTERM ends it with status 0.
+    let pid = daemon.child().id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = daemon.child().try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "daemon ignores SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "exit status {status}");
+}
