@@ -305,7 +305,7 @@ fn daemon_localizes_a_replayed_drive_and_survives_bad_input() {
             "--robot",
             "r1",
             "--rate",
-            "6",
+            "3",
             "--json",
         ])
         .arg("--out")

@@ -31,7 +31,7 @@ use std::time::Duration;
 /// Slots of a robot's scan subscriber: a second scan can arrive while the first is being checked.
 const SCAN_BUFFER: usize = 2;
 /// Slots of each pose subscriber (clients read poses at their own pace; older ones are overwritten).
-const POSE_BUFFER: usize = 64;
+const POSE_BUFFER: usize = 1024;
 /// Most subscribers of one robot's poses.
 const MAX_POSE_SUBSCRIBERS: usize = 8;
 
