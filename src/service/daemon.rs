@@ -57,11 +57,14 @@ struct RobotPorts {
     odom: OdomSubscriber,
     scan_cursor: StreamCursor,
     odom_cursor: StreamCursor,
-    _services: (
-        publish_subscribe::PortFactory<Svc, [LidarPoint], ScanHeader>,
-        publish_subscribe::PortFactory<Svc, Odometry, ()>,
-        publish_subscribe::PortFactory<Svc, PoseEstimate, ()>,
-    ),
+    _services: RobotServices,
+}
+
+/// A robot's three services, kept open as long as the robot is registered.
+struct RobotServices {
+    _scan: publish_subscribe::PortFactory<Svc, [LidarPoint], ScanHeader>,
+    _odom: publish_subscribe::PortFactory<Svc, Odometry, ()>,
+    _pose: publish_subscribe::PortFactory<Svc, PoseEstimate, ()>,
 }
 
 /// Everything the event loop mutates.
@@ -303,7 +306,11 @@ impl State {
                 odom,
                 scan_cursor: StreamCursor::default(),
                 odom_cursor: StreamCursor::default(),
-                _services: (scan_service, odom_service, pose_service),
+                _services: RobotServices {
+                    _scan: scan_service,
+                    _odom: odom_service,
+                    _pose: pose_service,
+                },
             },
         );
         Ok(())
