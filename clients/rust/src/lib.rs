@@ -380,3 +380,20 @@ impl Client {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bad_robot_id_is_refused_before_any_ipc() {
+        assert!(matches!(
+            Client::connect("no/slashes"),
+            Err(ClientError::RobotId(RobotIdError::BadByte(2)))
+        ));
+        assert!(matches!(
+            Client::connect(""),
+            Err(ClientError::RobotId(RobotIdError::Empty))
+        ));
+    }
+}
