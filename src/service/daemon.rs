@@ -357,8 +357,8 @@ impl State {
                             ports
                                 .odom_cursor
                                 .advance(msg.header.seq, msg.header.stamp_ns);
-                            robot.on_odometry(msg.header.stamp_ns, msg.header.seq, pose);
-                            schedule = true;
+                            schedule |=
+                                robot.on_odometry(msg.header.stamp_ns, msg.header.seq, pose);
                         }
                         Err(code) => {
                             robot.reject(code, false, msg.header.stamp_ns, msg.header.seq);
@@ -572,6 +572,11 @@ impl State {
     }
 
     fn housekeeping(&mut self) {
+        for ports in self.robots.values() {
+            if ports.robot.has_pending() {
+                ports.robot.schedule(&self.pool);
+            }
+        }
         let cleaned = self.node.try_cleanup_dead_nodes();
         if cleaned.cleanups > 0 {
             tracing::info!(

@@ -18,6 +18,9 @@ use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
+/// Odometry messages queued before the IPC thread wakes the worker for them alone.
+pub const ODOMETRY_BATCH: usize = 32;
+
 /// A control command for the worker.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Command {
@@ -194,8 +197,9 @@ impl Robot {
     }
 
     /// IPC thread: a checked odometry message. Publishes the fused pose `T_map_odom · T_odom_base` and queues the
-    /// message for the worker (schedule it afterwards: odometry is applied even while no scan comes).
-    pub fn on_odometry(&self, stamp_ns: StampNs, seq: u64, t_odom_base: Pose) {
+    /// message for the worker; returns true when [`ODOMETRY_BATCH`] messages wait (schedule the worker then; a
+    /// scan or the housekeeping tick drains smaller batches, so the workers do not wake per message).
+    pub fn on_odometry(&self, stamp_ns: StampNs, seq: u64, t_odom_base: Pose) -> bool {
         self.counters
             .odometry_received
             .fetch_add(1, Ordering::Relaxed);
@@ -212,11 +216,19 @@ impl Robot {
                 fused,
             );
         }
-        lock(&self.inbox).odometry.push_back(OdomJob {
+        let mut inbox = lock(&self.inbox);
+        inbox.odometry.push_back(OdomJob {
             stamp_ns,
             seq,
             pose: t_odom_base,
         });
+        inbox.odometry.len() >= ODOMETRY_BATCH
+    }
+
+    /// True when odometry, a scan or a command waits for the worker.
+    pub fn has_pending(&self) -> bool {
+        let inbox = lock(&self.inbox);
+        inbox.scan.is_some() || !inbox.odometry.is_empty() || !inbox.commands.is_empty()
     }
 
     /// IPC thread: a checked scan. Replaces a pending one (counted as dropped).
