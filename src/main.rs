@@ -33,6 +33,8 @@ enum Command {
     Map(cli::map::MapArgs),
     /// Replay query drives through the localizer and score them against ground truth (the paper's tables).
     Eval(cli::eval::EvalArgs),
+    /// The localization daemon: one resident map, many robots over iceoryx2 shared memory.
+    Serve(cli::serve::ServeArgs),
 }
 
 fn main() -> ExitCode {
@@ -54,6 +56,7 @@ fn main() -> ExitCode {
         Command::Weights(args) => cli::weights::run(args),
         Command::Map(args) => cli::map::run(args),
         Command::Eval(args) => cli::eval::run(args),
+        Command::Serve(args) => cli::serve::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -5,6 +5,7 @@ pub mod eval;
 pub mod inspect;
 pub mod map;
 pub mod register;
+pub mod serve;
 pub mod simulate;
 pub mod train;
 pub mod weights;
