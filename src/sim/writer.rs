@@ -151,14 +151,10 @@ pub fn generate(
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
+    // A missing parent is created (as `mkdir -p` would); one that cannot be (a file in the way, no permission)
+    // is the error.
     if !parent.is_dir() {
-        return Err(SimError::io(
-            &parent,
-            std::io::Error::new(
-                std::io::ErrorKind::NotFound,
-                "parent of the output folder does not exist",
-            ),
-        ));
+        std::fs::create_dir_all(&parent).map_err(|e| SimError::io(&parent, e))?;
     }
     let tmp = parent.join(format!(
         ".{}.partial-{}",
