@@ -6,6 +6,7 @@ pub mod cloud;
 pub mod dataset;
 pub mod eval;
 pub mod geometry;
+pub mod linalg;
 pub mod localizer;
 pub mod map;
 pub mod mcl;

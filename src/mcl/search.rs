@@ -9,45 +9,7 @@ pub struct DescriptorMatrix {
     sq_norms: Vec<f32>,
 }
 
-/// `dst (m×n) = a (m×k) · bᵀ` with `b` given row-major as `n×k`, computed by the `gemm` crate on both cores.
-pub fn matmul_abt(a: &[f32], b: &[f32], m: usize, n: usize, k: usize, dst: &mut [f32]) {
-    assert!(
-        a.len() >= m * k && b.len() >= n * k && dst.len() >= m * n,
-        "matmul_abt: buffer too small"
-    );
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        dst[..m * n].fill(0.0);
-        return;
-    }
-    // SAFETY: the asserts above bound every index gemm touches: dst is m×n row-major (row stride n, column
-    // stride 1), a is m×k row-major, and bᵀ is read as k×n with row stride 1 and column stride k.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            k as isize,
-            1,
-            0.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            gemm::Parallelism::Rayon(0),
-        );
-    }
-}
+use crate::linalg::matmul_abt;
 
 impl DescriptorMatrix {
     /// Wraps `rows × dim` row-major descriptors.
@@ -92,7 +54,7 @@ impl DescriptorMatrix {
         let q = queries.len() / self.dim;
         let n = self.rows();
         let mut dots = vec![0.0f32; q * n];
-        matmul_abt(queries, &self.data, q, n, self.dim, &mut dots);
+        matmul_abt(queries, &self.data, q, n, self.dim, &mut dots, true);
         for (qi, qrow) in queries.chunks_exact(self.dim).enumerate() {
             let qn: f32 = qrow.iter().map(|v| v * v).sum();
             for (j, d) in dots[qi * n..(qi + 1) * n].iter_mut().enumerate() {

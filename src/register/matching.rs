@@ -78,34 +78,9 @@ fn sq_norms(f: &Features) -> Vec<f32> {
         .collect()
 }
 
-/// `out[i·nb + j] = a_i · b_j` for row-major `a` (na × d) and `b` (nb × d).
+/// `out[i·nb + j] = a_i · b_j` for row-major `a` (na × d) and `b` (nb × d); blocks run in parallel already.
 fn dots(a: &[f32], na: usize, b: &[f32], nb: usize, d: usize, out: &mut [f32]) {
-    debug_assert!(a.len() >= na * d && b.len() >= nb * d && out.len() >= na * nb);
-    // SAFETY: the slices hold at least na·d, nb·d and na·nb values (checked by the callers' block arithmetic and
-    // the debug assertion); the strides describe exactly those row-major layouts, `out` does not alias the inputs.
-    unsafe {
-        gemm::gemm(
-            na,
-            nb,
-            d,
-            out.as_mut_ptr(),
-            1,
-            nb as isize,
-            false,
-            a.as_ptr(),
-            1,
-            d as isize,
-            b.as_ptr(),
-            d as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
+    crate::linalg::matmul_abt(a, b, na, nb, d, out, false);
 }
 
 /// Matches `source` rows to `target` rows (see the module documentation). Returns matches sorted by source row.
