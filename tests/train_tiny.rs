@@ -120,3 +120,68 @@ fn fine_tunes_imported_official_weights_and_rejects_mismatches() {
     let root = world().0.path().join("tiny");
     assert!(dataset::open(&root.join("2030-01-01")).is_err());
 }
+
+#[test]
+fn extra_sites_add_scans_but_never_positives_across_sites() {
+    use mcl_dlf::train::trainer::{ScanSet, train_sites};
+    use mcl_dlf::train::tuples::{TrainingTuples, TupleRadii};
+    let names = &world().1;
+    // The same drives listed as a second site: identical coordinates, but a different site's frame.
+    let mut train_s = sessions(&names[..1]);
+    train_s.extend(sessions(&names[..1]));
+    let sites = [0, 1];
+    let set = ScanSet::along_sites(&train_s, &sites, 4.0);
+    let tuples = TrainingTuples::build(&set.xy, TupleRadii::default());
+    let half = set.len() / 2;
+    for (i, pos) in tuples.positives.iter().enumerate() {
+        for &p in pos {
+            assert_eq!(
+                i < half,
+                (p as usize) < half,
+                "scan {i} has a positive {p} at the other site"
+            );
+        }
+        // Every scan of the other site is a negative.
+        assert!(
+            tuples.non_negatives[i]
+                .iter()
+                .all(|&n| (i < half) == ((n as usize) < half))
+        );
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("w.safetensors");
+    let model = MinkUNeXt::init(MinkConfig::Tiny, 2).unwrap();
+    let opts = TrainOptions {
+        epochs: 1,
+        max_batches_per_epoch: 2,
+        ..quick_options()
+    };
+    let val_s = sessions(&names[2..3]);
+    let report = train_sites(
+        &model,
+        &train_s,
+        &sites,
+        &val_s,
+        &opts,
+        &RunPaths::beside(&out),
+        false,
+        "test",
+        |_, _, _, _| {},
+    )
+    .unwrap();
+    assert_eq!(report.extra_site_scans, report.train_scans / 2);
+    // Without a session of the target site there is no validation database: a specific error.
+    let err = train_sites(
+        &model,
+        &train_s,
+        &[1, 1],
+        &val_s,
+        &opts,
+        &RunPaths::beside(&out),
+        false,
+        "test",
+        |_, _, _, _| {},
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("target site"), "{err}");
+}

@@ -9,7 +9,9 @@ use mcl_dlf::net::descriptor::PlaceDescriptor;
 use mcl_dlf::net::scancontext::ScanContext;
 use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor, weights};
 use mcl_dlf::train::evaluate::recall_of;
-use mcl_dlf::train::trainer::{EpochRecord, LossKind, RunPaths, ScanSet, TrainOptions, train};
+use mcl_dlf::train::trainer::{
+    EpochRecord, LossKind, RunPaths, ScanSet, TrainOptions, train_sites,
+};
 use mcl_dlf::train::tuples::TupleRadii;
 use std::path::{Path, PathBuf};
 
@@ -31,6 +33,11 @@ pub struct TrainArgs {
     /// Training (mapping) sessions, comma-separated.
     #[arg(long, value_delimiter = ',', required = true)]
     pub sessions: Vec<String>,
+    /// Drives of another site added to the training data (pretraining data: more places and months), as
+    /// `DIR` (every session under DIR) or `DIR:S1,S2`; repeatable. Scans of different sites are never positives.
+    /// Validation still uses the --dataset drives only.
+    #[arg(long = "extra-site", value_name = "DIR[:SESSIONS]")]
+    pub extra_sites: Vec<String>,
     /// Validation session (queries against the training sessions after every epoch).
     #[arg(long)]
     pub val_session: String,
@@ -98,6 +105,38 @@ fn open_sessions(root: &Path, names: &[String]) -> Result<Vec<Session>> {
         .collect()
 }
 
+/// The sessions of an `--extra-site` argument: `DIR` (every folder under DIR with a `velodyne_sync` folder,
+/// sorted) or `DIR:S1,S2`.
+fn extra_site_sessions(arg: &str) -> Result<Vec<Session>> {
+    let (dir, names) = match arg.split_once(':') {
+        Some((d, list)) => (
+            PathBuf::from(d),
+            list.split(',')
+                .filter(|s| !s.is_empty())
+                .map(str::to_owned)
+                .collect::<Vec<_>>(),
+        ),
+        None => {
+            let dir = PathBuf::from(arg);
+            let mut names = Vec::new();
+            for e in std::fs::read_dir(&dir).with_context(|| {
+                format!("--extra-site {}: cannot list the folder", dir.display())
+            })? {
+                let e = e?;
+                if e.path().join("velodyne_sync").is_dir() {
+                    names.push(e.file_name().to_string_lossy().into_owned());
+                }
+            }
+            names.sort();
+            (dir, names)
+        }
+    };
+    if names.is_empty() {
+        bail!("--extra-site {arg}: no sessions (folders with velodyne_sync) found");
+    }
+    open_sessions(&dir, &names).with_context(|| format!("--extra-site {arg}"))
+}
+
 fn write_history(paths: &RunPaths, out: &Path, history: &[EpochRecord]) -> Result<()> {
     let csv = PathBuf::from(format!("{}.history.csv", out.display()));
     let mut text = String::from("epoch,loss,recall_at_1,recall_at_1pct,lr,seconds\n");
@@ -117,7 +156,13 @@ fn write_history(paths: &RunPaths, out: &Path, history: &[EpochRecord]) -> Resul
 
 /// Runs `train`.
 pub fn run_train(args: TrainArgs) -> Result<()> {
-    let train_sessions = open_sessions(&args.dataset, &args.sessions)?;
+    let mut train_sessions = open_sessions(&args.dataset, &args.sessions)?;
+    let mut sites = vec![0usize; train_sessions.len()];
+    for (k, extra) in args.extra_sites.iter().enumerate() {
+        let more = extra_site_sessions(extra)?;
+        sites.extend(std::iter::repeat_n(k + 1, more.len()));
+        train_sessions.extend(more);
+    }
     let val_sessions = open_sessions(&args.dataset, std::slice::from_ref(&args.val_session))
         .context("the validation session is required")?;
     let model = match &args.init {
@@ -164,9 +209,10 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "minkunext".into());
-    let report = train(
+    let report = train_sites(
         &model,
         &train_sessions,
+        &sites,
         &val_sessions,
         &opts,
         &paths,
@@ -195,8 +241,9 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             );
         }
         println!(
-            "{} training scans ({} without positives), {} validation queries ({} skipped: no map scan within {} m)",
+            "{} training scans ({} from extra sites, {} without positives), {} validation queries ({} skipped: no map scan within {} m)",
             report.train_scans,
+            report.extra_site_scans,
             report.scans_without_positive,
             report.val_queries,
             report.val_skipped,

@@ -84,6 +84,9 @@ impl Default for TrainOptions {
     }
 }
 
+/// Shift between the position frames of two training sites, metres (far beyond any negative radius).
+pub const SITE_OFFSET_M: f64 = 1.0e7;
+
 /// Scans chosen from several sessions, with their planar ground-truth positions and drive ids.
 #[derive(Debug, Clone, Default)]
 pub struct ScanSet {
@@ -98,20 +101,46 @@ pub struct ScanSet {
 impl ScanSet {
     /// Scans of `sessions` at least `spacing` metres apart along each drive's ground truth.
     pub fn along(sessions: &[Session], spacing: f64) -> Self {
+        Self::along_sites(sessions, &vec![0; sessions.len()], spacing)
+    }
+
+    /// As [`ScanSet::along`] for sessions recorded at several sites (`site_of_session[i]` = site of session
+    /// `i`). Each site's ground-truth frame is its own, so positions of site `k` are shifted by
+    /// `k ·` [`SITE_OFFSET_M`]: scans of different sites are never positives and always negatives of each other.
+    pub fn along_sites(sessions: &[Session], site_of_session: &[usize], spacing: f64) -> Self {
+        assert_eq!(
+            sessions.len(),
+            site_of_session.len(),
+            "one site per session"
+        );
         let mut set = Self::default();
         for (si, s) in sessions.iter().enumerate() {
+            let shift = site_of_session[si] as f64 * SITE_OFFSET_M;
             let mut last: Option<[f64; 2]> = None;
             for (i, p) in s.ground_truth.iter().enumerate() {
                 let xy = [p.translation.x, p.translation.y];
                 if last.is_none_or(|l| (l[0] - xy[0]).hypot(l[1] - xy[1]) >= spacing) {
                     set.items.push((si, i));
-                    set.xy.push(xy);
+                    set.xy.push([xy[0] + shift, xy[1]]);
                     set.drive.push(si);
                     last = Some(xy);
                 }
             }
         }
         set
+    }
+
+    /// The scans whose session satisfies `keep`.
+    pub fn filter_sessions(&self, keep: impl Fn(usize) -> bool) -> Self {
+        let mut out = Self::default();
+        for k in 0..self.len() {
+            if keep(self.items[k].0) {
+                out.items.push(self.items[k]);
+                out.xy.push(self.xy[k]);
+                out.drive.push(self.drive[k]);
+            }
+        }
+        out
     }
 
     /// Number of scans.
@@ -147,8 +176,10 @@ pub struct EpochRecord {
 pub struct TrainReport {
     /// Per-epoch history, epoch 0 = the initial weights.
     pub history: Vec<EpochRecord>,
-    /// Training scans used.
+    /// Training scans used (all sites).
     pub train_scans: usize,
+    /// Training scans from extra sites (pretraining data), included in `train_scans`.
+    pub extra_site_scans: usize,
     /// Training scans without any positive (never anchors), counted.
     pub scans_without_positive: usize,
     /// Validation queries evaluated / skipped for lack of a database scan within the radius.
@@ -238,7 +269,8 @@ impl RunPaths {
     }
 }
 
-/// Trains `model` in place. `on_batch(epoch, batch, batches, loss)` reports progress; returns the report.
+/// Trains `model` in place on the drives of one site. `on_batch(epoch, batch, batches, loss)` reports progress;
+/// returns the report.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     model: &MinkUNeXt,
@@ -248,10 +280,51 @@ pub fn train(
     paths: &RunPaths,
     resume: bool,
     name: &str,
+    on_batch: impl FnMut(usize, usize, usize, f64),
+) -> Result<TrainReport, TrainError> {
+    let sites = vec![0; train_sessions.len()];
+    train_sites(
+        model,
+        train_sessions,
+        &sites,
+        val_sessions,
+        opts,
+        paths,
+        resume,
+        name,
+        on_batch,
+    )
+}
+
+/// Trains `model` in place on drives of several sites: `site_of_session[i]` is the site of
+/// `train_sessions[i]`; site 0 is the target site, whose drives are the validation database (the validation
+/// session is recorded there too). Drives of other sites add places and conditions (pretraining data).
+#[allow(clippy::too_many_arguments)]
+pub fn train_sites(
+    model: &MinkUNeXt,
+    train_sessions: &[Session],
+    site_of_session: &[usize],
+    val_sessions: &[Session],
+    opts: &TrainOptions,
+    paths: &RunPaths,
+    resume: bool,
+    name: &str,
     mut on_batch: impl FnMut(usize, usize, usize, f64),
 ) -> Result<TrainReport, TrainError> {
+    if site_of_session.len() != train_sessions.len() {
+        return Err(TrainError::Data(format!(
+            "{} sites for {} training sessions",
+            site_of_session.len(),
+            train_sessions.len()
+        )));
+    }
+    if !site_of_session.contains(&0) {
+        return Err(TrainError::Data(
+            "no training session of the target site (site 0)".into(),
+        ));
+    }
     let pre = GlobalPreprocess::default();
-    let set = ScanSet::along(train_sessions, opts.scan_spacing_m);
+    let set = ScanSet::along_sites(train_sessions, site_of_session, opts.scan_spacing_m);
     if set.len() < opts.batch_size.max(4) {
         return Err(TrainError::Data(format!(
             "only {} training scans",
@@ -260,8 +333,10 @@ pub fn train(
     }
     let tuples = TrainingTuples::build(&set.xy, opts.radii);
     let scans_without_positive = tuples.positives.iter().filter(|p| p.is_empty()).count();
-    // The database is every training scan; queries are thinned to `val_spacing_m` to bound validation time.
-    let db = set.clone();
+    // The database is every training scan of the target site; queries are thinned to `val_spacing_m` to bound
+    // validation time.
+    let db = set.filter_sessions(|si| site_of_session[si] == 0);
+    let extra_site_scans = set.len() - db.len();
     let queries = ScanSet::along(val_sessions, opts.val_spacing_m);
     let vars: Vec<(String, candle_core::Var)> = {
         let data = model
@@ -423,6 +498,7 @@ pub fn train(
     Ok(TrainReport {
         history,
         train_scans: set.len(),
+        extra_site_scans,
         scans_without_positive,
         val_queries: last_val.queries,
         val_skipped: last_val.skipped_no_positive,
