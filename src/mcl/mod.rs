@@ -45,7 +45,18 @@ pub struct MapNodes {
     xy: Vec<[f64; 2]>,
     descriptors: DescriptorMatrix,
     tree: ImmutableKdTree<f64, 2>,
+    /// Node `i`'s neighbours (nearest first, `i` included) are `neighbours[offsets[i]..offsets[i + 1]]`.
+    neighbour_offsets: Vec<u32>,
+    neighbours: Vec<u32>,
+    /// Every node within `reach[i]` metres of node `i` is in its neighbour list.
+    reach: Vec<f64>,
 }
+
+/// Radius of the per-node neighbour lists the motion step snaps with, metres: a particle that moved less than
+/// half of it from its previous node finds its nearest node in that node's list.
+pub const NEIGHBOUR_RADIUS_M: f64 = 4.0;
+/// Most neighbours kept per node (dense junctions of many drives); the node's reach shrinks accordingly.
+pub const MAX_NEIGHBOURS: usize = 64;
 
 impl std::fmt::Debug for MapNodes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -69,11 +80,69 @@ impl MapNodes {
             });
         }
         let tree = ImmutableKdTree::new_from_slice(&xy).map_err(|_| MclError::EmptyMap)?;
+        let lists: Vec<(Vec<u32>, f64)> = xy
+            .par_iter()
+            .map(|p| {
+                let mut near: Vec<(f64, u32)> = tree
+                    .query(p)
+                    .within::<SquaredEuclidean<f64>>(NEIGHBOUR_RADIUS_M * NEIGHBOUR_RADIUS_M)
+                    .unsorted()
+                    .execute()
+                    .into_iter()
+                    .map(|n| (n.distance, n.item as u32))
+                    .collect();
+                near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                let reach = if near.len() > MAX_NEIGHBOURS {
+                    // Everything strictly nearer than the first dropped node is kept.
+                    let r = near[MAX_NEIGHBOURS].0.sqrt();
+                    near.truncate(MAX_NEIGHBOURS);
+                    r
+                } else {
+                    NEIGHBOUR_RADIUS_M
+                };
+                (near.into_iter().map(|n| n.1).collect(), reach)
+            })
+            .collect();
+        let mut neighbour_offsets = Vec::with_capacity(xy.len() + 1);
+        let mut neighbours = Vec::new();
+        let mut reach = Vec::with_capacity(xy.len());
+        neighbour_offsets.push(0u32);
+        for (list, r) in lists {
+            neighbours.extend(list);
+            neighbour_offsets.push(neighbours.len() as u32);
+            reach.push(r);
+        }
         Ok(Self {
             xy,
             descriptors,
             tree,
+            neighbour_offsets,
+            neighbours,
+            reach,
         })
+    }
+
+    /// Nearest node to `p` for a particle previously associated with node `hint`: searched in the hint's
+    /// neighbour list when that provably contains the answer (the nearest node m satisfies
+    /// |m − hint| ≤ |m − p| + |p − hint| ≤ 2 |p − hint|), else in the k-d tree. Same distance as
+    /// [`MapNodes::nearest_node`].
+    pub fn nearest_node_from(&self, p: [f64; 2], hint: usize) -> (usize, f64) {
+        let [hx, hy] = self.xy[hint];
+        let d0 = (p[0] - hx).hypot(p[1] - hy);
+        if 2.0 * d0 > self.reach[hint] {
+            return self.nearest_node(p);
+        }
+        let list = &self.neighbours
+            [self.neighbour_offsets[hint] as usize..self.neighbour_offsets[hint + 1] as usize];
+        let mut best = (hint, d0 * d0);
+        for &j in list {
+            let [x, y] = self.xy[j as usize];
+            let d2 = (p[0] - x).powi(2) + (p[1] - y).powi(2);
+            if d2 < best.1 {
+                best = (j as usize, d2);
+            }
+        }
+        (best.0, best.1.sqrt())
     }
 
     /// Number of nodes.
@@ -318,6 +387,12 @@ pub struct UpdateStats {
     pub resampled: bool,
 }
 
+/// Position factors of the observation model are skipped beyond this many σ_position (exp(−18) ≈ 1.5e−8).
+const POSITION_CUTOFF: f64 = 6.0;
+
+/// Particles per motion-noise stream (and per parallel task) in the motion step.
+const MOTION_CHUNK: usize = 4096;
+
 /// The topological particle filter.
 pub struct ParticleFilter {
     nodes: std::sync::Arc<MapNodes>,
@@ -421,59 +496,84 @@ impl ParticleFilter {
             noise.rotation_frac * delta.dyaw.abs() + noise.rotation_deg_per_m.to_radians() * dist;
         let nt = Normal::new(0.0, sd_t.max(0.0)).expect("finite sigma");
         let nr = Normal::new(0.0, sd_r.max(0.0)).expect("finite sigma");
-        // Noise is drawn sequentially (one seeded stream), the geometry and node lookups run in parallel.
+        // Noise comes from one seeded stream per fixed-size chunk of particles, so the result does not depend on
+        // the number of threads.
         let noisy = sd_t > 0.0 || sd_r > 0.0;
-        let increments: Vec<(f64, f64, f64)> = (0..self.particles.len())
-            .map(|_| {
-                if noisy {
-                    let (a, b, c) = (
-                        nt.sample(&mut self.rng),
-                        nt.sample(&mut self.rng),
-                        nr.sample(&mut self.rng),
-                    );
-                    (delta.dx + a, delta.dy + b, delta.dyaw + c)
-                } else {
-                    (delta.dx, delta.dy, delta.dyaw)
-                }
-            })
-            .collect();
+        let base_seed: u64 = self.rng.random();
         let nodes = &self.nodes;
         let snap = self.params.snap;
         self.particles
-            .par_iter_mut()
-            .zip(increments.par_iter())
-            .for_each(|(p, &(dx, dy, dyaw))| {
-                let (c, s) = (p.theta.cos(), p.theta.sin());
-                p.x += c * dx - s * dy;
-                p.y += s * dx + c * dy;
-                p.theta = crate::geometry::wrap_angle(p.theta + dyaw);
-                match snap {
-                    SnapMode::Associate => p.node = nodes.nearest_node([p.x, p.y]).0 as u32,
-                    SnapMode::Nearest => {
-                        let (n, _) = nodes.nearest_node([p.x, p.y]);
-                        [p.x, p.y] = nodes.xy[n];
-                        p.node = n as u32;
-                    }
-                    SnapMode::ReferenceNextNode => {
-                        let near = nodes.nearest_nodes([p.x, p.y], 2);
-                        let n = if near[0] as u32 == p.node && near.len() > 1 {
-                            near[1]
-                        } else {
-                            near[0]
-                        };
-                        [p.x, p.y] = nodes.xy[n];
-                        p.node = n as u32;
+            .par_chunks_mut(MOTION_CHUNK)
+            .enumerate()
+            .for_each(|(chunk, ps)| {
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    base_seed ^ (chunk as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                );
+                for p in ps {
+                    let (dx, dy, dyaw) = if noisy {
+                        (
+                            delta.dx + nt.sample(&mut rng),
+                            delta.dy + nt.sample(&mut rng),
+                            delta.dyaw + nr.sample(&mut rng),
+                        )
+                    } else {
+                        (delta.dx, delta.dy, delta.dyaw)
+                    };
+                    let (s, c) = p.theta.sin_cos();
+                    p.x += c * dx - s * dy;
+                    p.y += s * dx + c * dy;
+                    p.theta = crate::geometry::wrap_angle(p.theta + dyaw);
+                    match snap {
+                        SnapMode::Associate => {
+                            p.node = nodes.nearest_node_from([p.x, p.y], p.node as usize).0 as u32
+                        }
+                        SnapMode::Nearest => {
+                            let (n, _) = nodes.nearest_node_from([p.x, p.y], p.node as usize);
+                            [p.x, p.y] = nodes.xy[n];
+                            p.node = n as u32;
+                        }
+                        SnapMode::ReferenceNextNode => {
+                            let near = nodes.nearest_nodes([p.x, p.y], 2);
+                            let n = if near[0] as u32 == p.node && near.len() > 1 {
+                                near[1]
+                            } else {
+                                near[0]
+                            };
+                            [p.x, p.y] = nodes.xy[n];
+                            p.node = n as u32;
+                        }
                     }
                 }
             });
         Ok(())
     }
 
-    /// Likelihood of a node given the retrieved candidates.
+    /// The relative model's descriptor factor of each candidate, exp(−h_j²/2σ_m²) with h_j = d_j/d_1 − 1
+    /// (empty for the reference model, whose factor depends on the node).
+    fn descriptor_terms(&self, cand: &[(usize, f32)]) -> Vec<f64> {
+        match self.params.observation {
+            ObservationModel::Relative => {
+                let best = cand.first().map_or(1.0, |c| c.1.max(1e-12) as f64);
+                let two_sm2 = 2.0 * self.params.sigma_descriptor * self.params.sigma_descriptor;
+                cand.iter()
+                    .map(|&(_, dj)| {
+                        let h = dj as f64 / best - 1.0;
+                        (-h * h / two_sm2).exp()
+                    })
+                    .collect()
+            }
+            ObservationModel::Reference => vec![],
+        }
+    }
+
+    /// Likelihood of a node given the retrieved candidates. `desc_terms[j]` is candidate j's descriptor factor in
+    /// the relative model (it does not depend on the node); position factors below `exp(-POSITION_CUTOFF²/2)` are
+    /// skipped (they cannot move a weight that also gets the likelihood floor).
     fn node_likelihood(
         &self,
         node: usize,
         cand: &[(usize, f32)],
+        desc_terms: &[f64],
         cand_desc_dist_to_node: Option<&[f32]>,
     ) -> f64 {
         let [nx, ny] = self.nodes.xy[node];
@@ -481,25 +581,30 @@ impl ParticleFilter {
         let mut w = 0.0;
         match p.observation {
             ObservationModel::Relative => {
-                let best = cand[0].1.max(1e-12) as f64;
                 let two_sl2 = 2.0 * p.sigma_position * p.sigma_position;
-                let two_sm2 = 2.0 * p.sigma_descriptor * p.sigma_descriptor;
-                for &(j, dj) in cand {
+                let cutoff2 =
+                    POSITION_CUTOFF * POSITION_CUTOFF * p.sigma_position * p.sigma_position;
+                for (&(j, _), &dt) in cand.iter().zip(desc_terms) {
                     let [jx, jy] = self.nodes.xy[j];
                     let v2 = (nx - jx).powi(2) + (ny - jy).powi(2);
-                    let h = dj as f64 / best - 1.0;
-                    w += (-v2 / two_sl2).exp() * (-h * h / two_sm2).exp();
+                    if v2 <= cutoff2 {
+                        w += (-v2 / two_sl2).exp() * dt;
+                    }
                 }
             }
             ObservationModel::Reference => {
                 let d = cand_desc_dist_to_node
                     .expect("reference model needs node-to-candidate distances");
                 let sum: f64 = d.iter().map(|&v| v as f64).sum::<f64>().max(1e-12);
+                // exp(-v²/σ) below exp(-POSITION_CUTOFF²/2) is skipped, as in the relative model.
+                let cutoff2 = 0.5 * POSITION_CUTOFF * POSITION_CUTOFF * p.sigma_position;
                 for (k, &(j, _)) in cand.iter().enumerate() {
                     let [jx, jy] = self.nodes.xy[j];
                     let v2 = (nx - jx).powi(2) + (ny - jy).powi(2);
-                    let h = d[k] as f64 / sum;
-                    w += (-v2 / p.sigma_position).exp() * (-h * h / p.sigma_descriptor).exp();
+                    if v2 <= cutoff2 {
+                        let h = d[k] as f64 / sum;
+                        w += (-v2 / p.sigma_position).exp() * (-h * h / p.sigma_descriptor).exp();
+                    }
                 }
             }
         }
@@ -519,10 +624,15 @@ impl ParticleFilter {
             return Err(MclError::NonFinite("query descriptor"));
         }
         let cand = dm.nearest(query, self.params.b_closest.max(1));
-        // One likelihood per distinct node, not per particle.
-        let mut distinct: Vec<u32> = self.particles.iter().map(|p| p.node).collect();
-        distinct.sort_unstable();
-        distinct.dedup();
+        // One likelihood per distinct node, not per particle (marks, not a sort: O(particles + nodes)).
+        let mut marked = vec![false; self.nodes.len()];
+        for p in &self.particles {
+            marked[p.node as usize] = true;
+        }
+        let distinct: Vec<u32> = (0..self.nodes.len() as u32)
+            .filter(|&n| marked[n as usize])
+            .collect();
+        let desc_terms = self.descriptor_terms(&cand);
         let node_to_cand: Option<Vec<f32>> = match self.params.observation {
             ObservationModel::Relative => None,
             ObservationModel::Reference => {
@@ -550,7 +660,7 @@ impl ParticleFilter {
             .enumerate()
             .map(|(k, &n)| {
                 let d = node_to_cand.as_ref().map(|v| &v[k * b..(k + 1) * b]);
-                self.node_likelihood(n as usize, &cand, d)
+                self.node_likelihood(n as usize, &cand, &desc_terms, d)
             })
             .collect();
         let floor =

@@ -11,6 +11,27 @@ pub struct DescriptorMatrix {
 
 use crate::linalg::matmul_abt;
 
+/// Rows per parallel block of [`DescriptorMatrix::nearest`].
+const NEAREST_BLOCK_ROWS: usize = 2048;
+
+/// Dot product with eight independent accumulators (vectorisable, no reduction-order dependence on threads).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 impl DescriptorMatrix {
     /// Wraps `rows × dim` row-major descriptors.
     pub fn new(data: Vec<f32>, dim: usize) -> Self {
@@ -65,17 +86,46 @@ impl DescriptorMatrix {
     }
 
     /// Indices and Euclidean distances of the `b` rows nearest to `query`, nearest first (ties by index).
+    ///
+    /// One query against the matrix is a matrix–vector product bound by memory bandwidth (36k × 512 f32 is
+    /// 74 MB): rows are streamed once, in parallel blocks, each block keeping its own best `b`, so no distance
+    /// vector is materialised.
     pub fn nearest(&self, query: &[f32], b: usize) -> Vec<(usize, f32)> {
-        let d2 = self.squared_distances(query);
-        let mut idx: Vec<(f32, usize)> = d2.into_iter().enumerate().map(|(i, d)| (d, i)).collect();
-        let b = b.min(idx.len());
-        if b == 0 {
+        use rayon::prelude::*;
+        let n = self.rows();
+        let b = b.min(n);
+        if b == 0 || query.len() != self.dim {
             return vec![];
         }
-        idx.select_nth_unstable_by(b - 1, |x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-        idx.truncate(b);
-        idx.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-        idx.into_iter().map(|(d, i)| (i, d.sqrt())).collect()
+        let qn: f32 = query.iter().map(|v| v * v).sum();
+        let cmp = |x: &(f32, usize), y: &(f32, usize)| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1));
+        let mut best: Vec<(f32, usize)> = self
+            .data
+            .par_chunks(NEAREST_BLOCK_ROWS * self.dim)
+            .enumerate()
+            .flat_map_iter(|(blk, rows)| {
+                let first = blk * NEAREST_BLOCK_ROWS;
+                let mut local: Vec<(f32, usize)> = rows
+                    .chunks_exact(self.dim)
+                    .enumerate()
+                    .map(|(r, row)| {
+                        let j = first + r;
+                        ((qn + self.sq_norms[j] - 2.0 * dot(query, row)).max(0.0), j)
+                    })
+                    .collect();
+                if local.len() > b {
+                    local.select_nth_unstable_by(b - 1, cmp);
+                    local.truncate(b);
+                }
+                local
+            })
+            .collect();
+        if best.len() > b {
+            best.select_nth_unstable_by(b - 1, cmp);
+            best.truncate(b);
+        }
+        best.sort_by(cmp);
+        best.into_iter().map(|(d, i)| (i, d.sqrt())).collect()
     }
 }
 

@@ -51,8 +51,8 @@ fn relative_weight_formula_by_hand() {
     let h: f64 = 0.6 / 0.4 - 1.0;
     let expect0 = 1.0 + (-25.0f64 / 50.0).exp() * (-(h * h) / 0.5).exp();
     let expect1 = (-25.0f64 / 50.0).exp() + (-(h * h) / 0.5).exp();
-    assert!((f.node_likelihood(0, &cand, None) - expect0).abs() < 1e-6);
-    assert!((f.node_likelihood(1, &cand, None) - expect1).abs() < 1e-6);
+    assert!((f.node_likelihood(0, &cand, &f.descriptor_terms(&cand), None) - expect0).abs() < 1e-6);
+    assert!((f.node_likelihood(1, &cand, &f.descriptor_terms(&cand), None) - expect1).abs() < 1e-6);
 }
 
 #[test]
@@ -67,7 +67,7 @@ fn reference_weight_formula_by_hand() {
     let f = ParticleFilter::new(nodes.clone(), params);
     let cand = vec![(0usize, 0.0f32), (1usize, 5.0f32)];
     // Node 0: d = (0, 5), h = (0, 1); w = exp(0)·exp(0) + exp(−1/10)·exp(−1/10).
-    let w = f.node_likelihood(0, &cand, Some(&[0.0, 5.0]));
+    let w = f.node_likelihood(0, &cand, &[], Some(&[0.0, 5.0]));
     assert!((w - (1.0 + (-0.2f64).exp())).abs() < 1e-9, "{w}");
 }
 
@@ -200,4 +200,37 @@ fn bad_inputs_are_specific_errors() {
             descriptors: 2
         }
     );
+}
+
+#[test]
+fn neighbour_snap_finds_the_same_distance_as_the_tree() {
+    // Dense crossing drives (more than MAX_NEIGHBOURS nodes within the radius at the junction) and a sparse arm.
+    let mut xy = Vec::new();
+    for d in 0..12 {
+        let a = d as f64 * 0.26;
+        for i in -30..30 {
+            xy.push([i as f64 * 0.5 * a.cos(), i as f64 * 0.5 * a.sin()]);
+        }
+    }
+    for i in 0..40 {
+        xy.push([20.0 + i as f64 * 3.0, 5.0]);
+    }
+    let n = xy.len();
+    let nodes = MapNodes::new(xy, DescriptorMatrix::new(vec![0.0; n], 1)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..5000 {
+        let hint = rng.random_range(0..n);
+        let [hx, hy] = nodes.position(hint);
+        let r = rng.random_range(0.0..6.0);
+        let a = rng.random_range(0.0..std::f64::consts::TAU);
+        let p = [hx + r * a.cos(), hy + r * a.sin()];
+        let (_, want) = nodes.nearest_node(p);
+        let (got_i, got) = nodes.nearest_node_from(p, hint);
+        assert!(
+            (got - want).abs() < 1e-9,
+            "hint {hint} p {p:?}: {got} vs {want}"
+        );
+        let q = nodes.position(got_i);
+        assert!(((p[0] - q[0]).hypot(p[1] - q[1]) - got).abs() < 1e-9);
+    }
 }
