@@ -89,7 +89,7 @@ impl MapNodes {
                     .unsorted()
                     .execute()
                     .into_iter()
-                    .map(|n| (n.distance, n.item as u32))
+                    .map(|n| (n.distance, n.item))
                     .collect();
                 near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                 let reach = if near.len() > MAX_NEIGHBOURS {
