@@ -6,10 +6,12 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mcl_dlf::eval::plots::{plot_error_cdf, plot_snapshots, plot_trajectories};
 use mcl_dlf::eval::report::{summary_json, write_report};
-use mcl_dlf::eval::{Protocol, replay_session};
-use mcl_dlf::localizer::LocalizerConfig;
+use mcl_dlf::eval::{FineEval, Protocol, replay_session_fine};
+use mcl_dlf::localizer::{FineMethod, FineStage, LocalizerConfig};
 use mcl_dlf::map::Map;
 use mcl_dlf::map::descriptor::{build_descriptor, parse_kind};
+use mcl_dlf::net::MinkUNeXtDescriptor;
+use mcl_dlf::net::descriptor::DescriptorKind;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -28,12 +30,14 @@ pub struct EvalArgs {
     /// Descriptor (default: the map's).
     #[arg(long)]
     pub descriptor: Option<String>,
-    /// Network weights for minkunext; must be the ones the map was built with.
+    /// Network weights: the global descriptor of a minkunext map (must be the ones it was built with) and the
+    /// local features of dlf / dlf+icp (with a scancontext map they serve the local features only).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Fine registration: none (dlf, icp, dlf+icp arrive with the registration stage).
-    #[arg(long, default_value = "none")]
-    pub fine: String,
+    /// Fine registration: none, or a comma-separated list of icp, dlf, dlf+icp, fpfh, fpfh+icp, each evaluated
+    /// on the same coarse updates (settings from the config's [fine] table).
+    #[arg(long, value_delimiter = ',', default_value = "none")]
+    pub fine: Vec<FineMethod>,
     /// Re-initialise the particles on all nodes every N updates (the paper: 20); 0 = continuous operation.
     #[arg(long, default_value_t = 20)]
     pub reinit_every: usize,
@@ -56,18 +60,20 @@ pub struct EvalArgs {
 
 /// Runs `eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
-    if a.fine != "none" {
-        bail!(
-            "invalid option --fine: {:?} is not available in this build (only none until the registration stage lands)",
-            a.fine
-        );
+    let methods: Vec<_> = a.fine.iter().filter_map(|m| m.method()).collect();
+    if methods.len() < a.fine.len() && !methods.is_empty() {
+        bail!("invalid option --fine: none cannot be combined with other methods");
     }
-    let map = Map::open(&a.map)?;
+    let map = Arc::new(Map::open(&a.map)?);
     let kind = match &a.descriptor {
         Some(d) => parse_kind(d)?,
         None => map.meta().descriptor_kind,
     };
-    let (descriptor, weights_id) = build_descriptor(kind, a.weights.as_deref())?;
+    let global_weights = match kind {
+        DescriptorKind::Minkunext => a.weights.as_deref(),
+        DescriptorKind::Scancontext => None,
+    };
+    let (descriptor, weights_id) = build_descriptor(kind, global_weights)?;
     map.check_descriptor(kind, &weights_id)?;
     let nodes = Arc::new(map.nodes_for_mcl()?);
     let mut config = match &a.config {
@@ -80,6 +86,27 @@ pub fn run(a: EvalArgs) -> Result<()> {
         None => LocalizerConfig::default(),
     };
     config.mcl.seed = a.seed;
+    let fine = if methods.is_empty() {
+        None
+    } else {
+        let local = if methods.iter().any(|m| m.needs_network()) {
+            let w = a.weights.as_deref().ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--fine dlf / dlf+icp needs --weights W (the local-feature network)"
+                )
+            })?;
+            let (model, _) = mcl_dlf::net::weights::load_any(w)?;
+            Some(Arc::new(MinkUNeXtDescriptor::new(model)))
+        } else {
+            None
+        };
+        config.fine.method = FineMethod::Register(methods[0]);
+        let stage = Arc::new(FineStage::new(map.clone(), local, config.fine)?);
+        Some(FineEval {
+            stage,
+            methods: methods.clone(),
+        })
+    };
     let protocol = Protocol {
         reinit_every: a.reinit_every,
         max_scans: a.max_scans,
@@ -97,12 +124,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
             "{msg} {bar:30} {pos}/{len} scans [{elapsed_precise}<{eta}]",
         )?);
         bar.set_message(name.clone());
-        let run = replay_session(
+        let run = replay_session_fine(
             &session,
             nodes.clone(),
             descriptor.clone(),
             config,
             &protocol,
+            fine.as_ref(),
             &|| bar.inc(1),
         )?;
         bar.finish_and_clear();
@@ -114,11 +142,19 @@ pub fn run(a: EvalArgs) -> Result<()> {
         truth.push(run.truth_path.clone());
         records.extend(run.records);
     }
+    let fine_names: Vec<&str> = a.fine.iter().map(|m| m.name()).collect();
+    let cache = fine.as_ref().map(|f| f.stage.cache_stats());
     let extra = serde_json::json!({
-        "map": a.map, "weights_id": weights_id, "fine": a.fine, "reinit_every": a.reinit_every,
-        "seed": a.seed, "skipped": skipped, "odometry_rejected": rejected,
+        "map": a.map, "weights_id": weights_id, "fine": fine_names.join(","), "reinit_every": a.reinit_every,
+        "seed": a.seed, "skipped": skipped, "odometry_rejected": rejected, "fine_config": config.fine,
+        "fine_cache": cache,
     });
-    let summary = write_report(&a.out, &records, "MCL-DLF coarse localization", extra)?;
+    let title = if methods.is_empty() {
+        "MCL-DLF coarse localization".to_string()
+    } else {
+        format!("MCL-DLF localization (fine: {})", fine_names.join(", "))
+    };
+    let summary = write_report(&a.out, &records, &title, extra)?;
     plot_trajectories(&a.out.join("trajectory.png"), &map, &truth, &records)?;
     plot_error_cdf(&a.out.join("error_cdf.png"), &records)?;
     if let Some(s) = first_snapshots {

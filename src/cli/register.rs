@@ -1,4 +1,5 @@
-//! `mcl-dlf register SOURCE TARGET --method icp|fpfh|fpfh+icp [--init x,y,z,yaw_deg] [--voxel V] [--json]`:
+//! `mcl-dlf register SOURCE TARGET --method icp|fpfh|fpfh+icp|dlf|dlf+icp [--weights W] [--init x,y,z,yaw_deg]
+//! [--voxel V] [--json]`:
 //! registers two scan files and prints `T_target_source`, fitness, RMSE, inliers and time. Argument parsing and
 //! printing only; `mcl_dlf::register` does the work.
 
@@ -6,7 +7,12 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use mcl_dlf::cloud::{CloudFormat, read_cloud};
 use mcl_dlf::geometry::{pose_from_xyz_rpy, pose_to_4x4};
-use mcl_dlf::register::{Method, PipelineConfig, register_clouds};
+use mcl_dlf::localizer::fine::LocalLayer;
+use mcl_dlf::net::MinkUNeXtDescriptor;
+use mcl_dlf::register::{
+    Features, IcpSource, IcpTargets, Method, PipelineConfig, Polish, Registration, register_clouds,
+    register_features,
+};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -18,9 +24,15 @@ pub struct RegisterArgs {
     pub source: PathBuf,
     /// The scan to align to.
     pub target: PathBuf,
-    /// Variant: icp (needs --init), fpfh, fpfh+icp (dlf and dlf+icp need the network and are not available here).
+    /// Variant: icp (identity guess without --init), fpfh, fpfh+icp, dlf, dlf+icp (the last two need --weights).
     #[arg(long, default_value = "fpfh+icp")]
     pub method: Method,
+    /// MinkUNeXt weights (safetensors) whose local features dlf / dlf+icp match.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Network layer of the local features.
+    #[arg(long, default_value = "convtr5p8s2")]
+    pub layer: LocalLayer,
     /// Initial guess of T_target_source as x,y,z (metres) and yaw (degrees); icp uses identity without it.
     #[arg(long, value_parser = parse_init, allow_hyphen_values = true)]
     pub init: Option<[f64; 4]>,
@@ -48,6 +60,39 @@ fn parse_init(s: &str) -> Result<[f64; 4], String> {
     }
 }
 
+/// `dlf` / `dlf+icp`: the network's local features of both clouds, mutual matching, RANSAC and (dlf+icp) the ICP
+/// polish on the downsampled clouds.
+fn register_dlf(
+    net: &MinkUNeXtDescriptor,
+    source: &mcl_dlf::cloud::PointCloud,
+    target: &mcl_dlf::cloud::PointCloud,
+    method: Method,
+    layer: LocalLayer,
+    cfg: &PipelineConfig,
+) -> Result<Registration> {
+    let t0 = Instant::now();
+    let features = |c: &mcl_dlf::cloud::PointCloud, what: &'static str| -> Result<Features> {
+        let lf = net.local_features(&c.without_non_finite().0, layer.name())?;
+        Ok(Features::new(what, lf.coords_m, lf.features, lf.dim)?)
+    };
+    let fs = features(source, "source local features")?;
+    let ft = features(target, "target local features")?;
+    let features_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = Instant::now();
+    let prepared = if method.uses_icp() {
+        Some((IcpSource::new(source, cfg)?, IcpTargets::new(target, cfg)?))
+    } else {
+        None
+    };
+    let preprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let polish = prepared.as_ref().map(|(s, t)| Polish::prepared(s, t, cfg));
+    let mut r = register_features(&fs, &ft, &cfg.matching, &cfg.ransac, polish)?;
+    r.timings.features_ms = features_ms;
+    r.timings.preprocess_ms = preprocess_ms;
+    r.timings.total_ms = t0.elapsed().as_secs_f64() * 1e3;
+    Ok(r)
+}
+
 /// Runs `register`.
 pub fn run(args: RegisterArgs) -> Result<()> {
     if args.voxel.is_nan() || args.voxel <= 0.0 {
@@ -66,15 +111,34 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         .map(|[x, y, z, yaw]| pose_from_xyz_rpy(x, y, z, 0.0, 0.0, yaw.to_radians()))
         .or_else(|| (args.method == Method::Icp).then(nalgebra::Isometry3::identity));
     let cfg = PipelineConfig::for_voxel(args.voxel);
-    let r =
-        register_clouds(&source, &target, args.method, init.as_ref(), &cfg).with_context(|| {
-            format!(
-                "{} {} → {}",
-                args.method,
-                args.source.display(),
-                args.target.display()
-            )
-        })?;
+    let context = || {
+        format!(
+            "{} {} → {}",
+            args.method,
+            args.source.display(),
+            args.target.display()
+        )
+    };
+    let r = if args.method.needs_network() {
+        let Some(w) = &args.weights else {
+            bail!(
+                "--method {} needs --weights W (the MinkUNeXt network for local features)",
+                args.method
+            );
+        };
+        let (model, _) = mcl_dlf::net::weights::load_any(w)
+            .with_context(|| format!("loading weights {}", w.display()))?;
+        let net = MinkUNeXtDescriptor::new(model);
+        register_dlf(&net, &source, &target, args.method, args.layer, &cfg).with_context(context)?
+    } else {
+        if args.weights.is_some() {
+            bail!(
+                "--weights is only used by dlf and dlf+icp, not {}",
+                args.method
+            );
+        }
+        register_clouds(&source, &target, args.method, init.as_ref(), &cfg).with_context(context)?
+    };
     let m = pose_to_4x4(&r.transform);
     if args.json {
         let out = json!({

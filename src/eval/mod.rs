@@ -13,11 +13,13 @@ pub mod stats;
 use crate::dataset::{DatasetError, Session};
 use crate::geometry::{Pose, planar_error, pose_from_xy_yaw, yaw_of};
 use crate::localizer::{
-    FixSource, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, SkipReason, Status,
+    FineOutcome, FineStage, FixSource, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue,
+    SkipReason, Status,
 };
 use crate::map::MapError;
 use crate::mcl::MapNodes;
 use crate::net::descriptor::PlaceDescriptor;
+use crate::register::Method;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -98,6 +100,55 @@ pub struct RecordTiming {
     pub fine_ms: Option<f64>,
 }
 
+/// One fine method's result on one update.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FineRecord {
+    /// The method (`icp`, `dlf`, `dlf+icp`, `fpfh`, `fpfh+icp`).
+    pub method: String,
+    /// The pose the localizer outputs with this method: the fine pose when accepted, else the coarse one.
+    pub output: ScoredPose,
+    /// Whether the fine pose was accepted.
+    pub accepted: bool,
+    /// The fine pose, when the registration produced one (accepted or not).
+    pub fine: Option<ScoredPose>,
+    /// Why it was rejected (short name, see `FineRejection::name`), when it was.
+    pub rejection: Option<String>,
+    /// Fitness of the last stage.
+    pub fitness: f64,
+    /// RMSE of the last stage, metres.
+    pub rmse: f64,
+    /// Inliers of the last stage.
+    pub inliers: usize,
+    /// Wall time of this method's refinement, milliseconds.
+    pub ms: f64,
+    /// Of which matching + RANSAC + ICP (the fine step without the network and preprocessing), milliseconds.
+    pub register_ms: f64,
+}
+
+impl FineRecord {
+    /// Scores an outcome against `truth`; `coarse` is the update's scored coarse pose.
+    pub fn of(o: &FineOutcome, coarse: ScoredPose, truth: &Pose) -> Self {
+        let fine = o.pose.map(|p| ScoredPose::score(&p, truth));
+        let accepted = o.accepted();
+        Self {
+            method: o.method.name().to_string(),
+            output: if accepted {
+                fine.unwrap_or(coarse)
+            } else {
+                coarse
+            },
+            accepted,
+            fine,
+            rejection: o.rejection.as_ref().map(|r| r.name().to_string()),
+            fitness: o.fitness,
+            rmse: o.rmse,
+            inliers: o.inliers,
+            ms: o.timing.total_ms,
+            register_ms: o.timing.matching_ms + o.timing.ransac_ms + o.timing.icp_ms,
+        }
+    }
+}
+
 /// One scored localization update.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct UpdateRecord {
@@ -129,6 +180,18 @@ pub struct UpdateRecord {
     pub n_eff: f64,
     /// Timings.
     pub timing: RecordTiming,
+    /// Every evaluated fine method's result, in the order of the run's method list (empty without a fine stage).
+    #[serde(default)]
+    pub fine_methods: Vec<FineRecord>,
+}
+
+/// The fine methods an evaluation runs on every update, all on the same coarse filter.
+#[derive(Debug, Clone)]
+pub struct FineEval {
+    /// The shared fine stage (its settings, cache and network).
+    pub stage: Arc<FineStage>,
+    /// Methods, in report order; the first one fills the records' `fine` pose.
+    pub methods: Vec<Method>,
 }
 
 /// The replay protocol.
@@ -221,13 +284,27 @@ fn snapshot(
     }
 }
 
-/// Replays one query drive through a fresh localizer; `tick` is called once per scan.
+/// Replays one query drive through a fresh localizer (coarse only); `tick` is called once per scan.
 pub fn replay_session(
     session: &Session,
     nodes: Arc<MapNodes>,
     descriptor: Arc<dyn PlaceDescriptor>,
     config: LocalizerConfig,
     protocol: &Protocol,
+    tick: &dyn Fn(),
+) -> Result<SessionRun, EvalError> {
+    replay_session_fine(session, nodes, descriptor, config, protocol, None, tick)
+}
+
+/// Replays one query drive; with `fine`, every update is also refined by each of its methods (the localizer
+/// itself stays coarse, so every method sees the same coarse updates). `tick` is called once per scan.
+pub fn replay_session_fine(
+    session: &Session,
+    nodes: Arc<MapNodes>,
+    descriptor: Arc<dyn PlaceDescriptor>,
+    config: LocalizerConfig,
+    protocol: &Protocol,
+    fine: Option<&FineEval>,
     tick: &dyn Fn(),
 ) -> Result<SessionRun, EvalError> {
     let odometry = session
@@ -237,6 +314,7 @@ pub fn replay_session(
     if session.ground_truth.len() != session.len() {
         return Err(EvalError::NoGroundTruth(session.name.clone()));
     }
+    let fine_ref = fine;
     let mut l = Localizer::new(nodes.clone(), descriptor, config);
     let mut run = SessionRun {
         truth_path: session
@@ -281,7 +359,25 @@ pub fn replay_session(
         // The filter's estimate is the coarse pose; a fine fix's pose is the refined one.
         let est = &fix.estimate;
         let coarse = ScoredPose::score(&pose_from_xy_yaw(est.x, est.y, est.yaw), truth);
-        let fine = (fix.source == FixSource::Fine).then(|| ScoredPose::score(&fix.pose, truth));
+        let mut fine = (fix.source == FixSource::Fine).then(|| ScoredPose::score(&fix.pose, truth));
+        let mut fine_ms = None;
+        let mut fine_methods = Vec::new();
+        if let Some(fe) = fine_ref.filter(|f| !f.methods.is_empty())
+            && (fix.status == Status::Tracking || !fe.stage.config().only_when_tracking)
+        {
+            let (clean, _) = cloud.without_non_finite();
+            let outcomes = fe.stage.refine_many(&fe.methods, &clean, &fix.fine_guess());
+            fine_methods = outcomes
+                .iter()
+                .map(|o| FineRecord::of(o, coarse, truth))
+                .collect();
+            if let Some(o) = outcomes.first() {
+                fine_ms = Some(o.timing.total_ms);
+                fine = fine_methods
+                    .first()
+                    .and_then(|r| r.accepted.then_some(r.fine).flatten());
+            }
+        }
         run.records.push(UpdateRecord {
             session: session.name.clone(),
             update: run.records.len() + 1,
@@ -301,8 +397,9 @@ pub fn replay_session(
             timing: RecordTiming {
                 descriptor_ms: fix.timing.descriptor_ms,
                 mcl_ms: fix.timing.mcl_ms,
-                fine_ms: None,
+                fine_ms,
             },
+            fine_methods,
         });
         if first_cycle && snap_at.contains(&iteration) {
             run.snapshots
@@ -358,6 +455,7 @@ pub(crate) mod tests {
                 mcl_ms: 1.0,
                 fine_ms: None,
             },
+            fine_methods: Vec::new(),
         }
     }
 }

@@ -2,7 +2,7 @@
 //! ([`Summary`]) and `tables.md` (the paper's Tables 6–7 layout, plus indoor/outdoor rows like Tables 9–10).
 //! Writers only; the statistics are in [`super::stats`].
 
-use super::stats::{GroupSummary, Summary, summarize};
+use super::stats::{GroupSummary, MethodGroup, Summary, fine_method_names, summarize};
 use super::{EvalError, UpdateRecord};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -20,9 +20,37 @@ fn status_name(s: crate::localizer::Status) -> &'static str {
     }
 }
 
-/// The CSV text of the records (header + one row each; empty fields for absent fine poses / flags).
+/// Columns appended to `results.csv` for each evaluated fine method, after `<slug>_` (the method name with `+`
+/// written `_`, e.g. `fpfh_icp_error_m`).
+pub const FINE_METHOD_COLUMNS: [&str; 11] = [
+    "x",
+    "y",
+    "yaw",
+    "error_m",
+    "error_deg",
+    "accepted",
+    "rejection",
+    "fitness",
+    "rmse",
+    "inliers",
+    "ms",
+];
+
+/// A method name as a column prefix (`dlf+icp` → `dlf_icp`).
+pub fn method_slug(m: &str) -> String {
+    m.replace('+', "_")
+}
+
+/// The CSV text of the records (header + one row each; empty fields for absent fine poses / flags). The first
+/// columns are [`RESULTS_HEADER`]; each fine method of the run appends [`FINE_METHOD_COLUMNS`].
 pub fn results_csv(records: &[UpdateRecord]) -> String {
+    let methods = fine_method_names(records);
     let mut s = String::from(RESULTS_HEADER);
+    for m in &methods {
+        for c in FINE_METHOD_COLUMNS {
+            let _ = write!(s, ",{}_{c}", method_slug(m));
+        }
+    }
     s.push('\n');
     let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
     for r in records {
@@ -57,7 +85,140 @@ pub fn results_csv(records: &[UpdateRecord]) -> String {
             r.timing.mcl_ms,
             opt(r.timing.fine_ms),
         );
+        s.pop();
+        for m in &methods {
+            match r.fine_methods.iter().find(|f| &f.method == m) {
+                Some(f) => {
+                    let _ = write!(
+                        s,
+                        ",{:.4},{:.4},{:.5},{:.4},{:.3},{},{},{:.4},{:.4},{},{:.3}",
+                        f.output.x,
+                        f.output.y,
+                        f.output.yaw,
+                        f.output.error_m,
+                        f.output.error_deg,
+                        u8::from(f.accepted),
+                        f.rejection.as_deref().unwrap_or(""),
+                        f.fitness,
+                        f.rmse,
+                        f.inliers,
+                        f.ms
+                    );
+                }
+                None => s.push_str(&",".repeat(FINE_METHOD_COLUMNS.len())),
+            }
+        }
+        s.push('\n');
     }
+    s
+}
+
+/// The paper's name of a fine method's row (`dlf+icp` → `MCL-DLF+ICP`).
+pub fn paper_name(method: &str) -> String {
+    format!("MCL-{}", method.to_uppercase())
+}
+
+fn method_row(s: &mut String, drive: &str, name: &str, g: &MethodGroup) {
+    let pe = |e: Option<super::stats::PoseErrors>| match e {
+        Some(e) => format!(
+            "{:.2} / {:.2} | {:.2} / {:.2}",
+            e.position_m.median, e.position_m.mean, e.yaw_deg.median, e.yaw_deg.mean
+        ),
+        None => "– | –".into(),
+    };
+    let _ = writeln!(
+        s,
+        "| {drive} | {name} | {} | {:.0} % | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} |",
+        g.updates,
+        100.0 * g.accepted,
+        pe(g.output),
+        pe(g.tracking),
+        g.time_ms.median,
+        g.time_ms.mean,
+        g.register_ms.median,
+        g.register_ms.mean
+    );
+}
+
+/// The fine section (the paper's Tables 6–7 with one row per method): per drive, the coarse filter (MCL) and each
+/// method's output pose (fine when accepted, coarse otherwise); empty for coarse-only runs.
+pub fn fine_tables_md(summary: &Summary, records: &[UpdateRecord]) -> String {
+    let methods = fine_method_names(records);
+    if methods.is_empty() {
+        return String::new();
+    }
+    let mut s = String::from("\n## Fine localization (the paper's Tables 6–7)\n\n");
+    s.push_str(
+        "Output pose per method (the fine pose when accepted, else the coarse one), median / mean; \"tracking\" \
+         restricts to updates whose filter had converged. MCL is the coarse filter alone.\n\n",
+    );
+    s.push_str("| Drive | Method | Updates | Accepted | Position m | Yaw deg | Tracking position m | Tracking yaw deg | Fine ms | Match+RANSAC+ICP ms |\n");
+    s.push_str("|---|---|---:|---:|---|---|---|---|---:|---:|\n");
+    let coarse_row = |s: &mut String, drive: &str, g: &GroupSummary, rs: &[&UpdateRecord]| {
+        let tracking: Vec<&UpdateRecord> = rs
+            .iter()
+            .copied()
+            .filter(|r| r.status == crate::localizer::Status::Tracking)
+            .collect();
+        let t = GroupSummary::of(tracking.iter().copied());
+        let _ = writeln!(
+            s,
+            "| {drive} | MCL | {} | – | {} | {} | – | – |",
+            g.updates,
+            cell(Some(g), false),
+            cell(Some(&t), false)
+        );
+    };
+    let mut drives: Vec<(&str, &GroupSummary)> = summary
+        .sessions
+        .iter()
+        .map(|(k, v)| (k.as_str(), &v.all))
+        .collect();
+    drives.push(("**Overall**", &summary.overall.all));
+    for (drive, g) in drives {
+        let rs: Vec<&UpdateRecord> = records
+            .iter()
+            .filter(|r| drive == "**Overall**" || r.session == drive)
+            .collect();
+        coarse_row(&mut s, drive, g, &rs);
+        for m in &methods {
+            let Some(ms) = summary.fine_methods.get(m) else {
+                continue;
+            };
+            let mg = if drive == "**Overall**" {
+                Some(&ms.overall)
+            } else {
+                ms.sessions.get(drive)
+            };
+            if let Some(mg) = mg {
+                method_row(&mut s, drive, &paper_name(m), mg);
+            }
+        }
+    }
+    s.push_str("\nRejections (overall): ");
+    let parts: Vec<String> = methods
+        .iter()
+        .filter_map(|m| summary.fine_methods.get(m).map(|ms| (m, ms)))
+        .map(|(m, ms)| {
+            let r: Vec<String> = ms
+                .overall
+                .rejections
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect();
+            format!(
+                "{} {}",
+                paper_name(m),
+                if r.is_empty() {
+                    "none".into()
+                } else {
+                    r.join(", ")
+                }
+            )
+        })
+        .collect();
+    s.push_str(&parts.join("; "));
+    s.push_str(".\n");
     s
 }
 
@@ -174,7 +335,9 @@ pub fn write_report(
         &dir.join("summary.json"),
         &serde_json::to_string_pretty(&json).unwrap_or_default(),
     )?;
-    write(&dir.join("tables.md"), &tables_md(&summary, title))?;
+    let mut md = tables_md(&summary, title);
+    md.push_str(&fine_tables_md(&summary, records));
+    write(&dir.join("tables.md"), &md)?;
     Ok(summary)
 }
 

@@ -159,6 +159,105 @@ impl SessionSummary {
     }
 }
 
+/// One fine method's results over a group of updates.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct MethodGroup {
+    /// Updates refined with the method.
+    pub updates: usize,
+    /// Share of them whose fine pose was accepted.
+    pub accepted: f64,
+    /// Errors of the output pose (fine when accepted, else coarse): what the localizer reports with this method.
+    pub output: Option<PoseErrors>,
+    /// Errors of the accepted fine poses only.
+    pub accepted_only: Option<PoseErrors>,
+    /// Output errors over the updates whose status is tracking (the filter converged).
+    pub tracking: Option<PoseErrors>,
+    /// Rejections by reason.
+    pub rejections: BTreeMap<String, usize>,
+    /// Wall time of the method per update, milliseconds.
+    pub time_ms: ErrorStats,
+    /// Of which matching + RANSAC + ICP, milliseconds.
+    pub register_ms: ErrorStats,
+}
+
+impl MethodGroup {
+    fn of(rs: &[&UpdateRecord], method: &str) -> Self {
+        let pairs: Vec<(&UpdateRecord, &super::FineRecord)> = rs
+            .iter()
+            .filter_map(|r| {
+                r.fine_methods
+                    .iter()
+                    .find(|f| f.method == method)
+                    .map(|f| (*r, f))
+            })
+            .collect();
+        let errors = |it: Vec<(f64, f64)>| {
+            (!it.is_empty()).then(|| PoseErrors {
+                position_m: ErrorStats::of(it.iter().map(|p| p.0)),
+                yaw_deg: ErrorStats::of(it.iter().map(|p| p.1)),
+            })
+        };
+        let mut rejections = BTreeMap::new();
+        for (_, f) in &pairs {
+            if let Some(r) = &f.rejection {
+                *rejections.entry(r.clone()).or_default() += 1;
+            }
+        }
+        let n = pairs.len();
+        Self {
+            updates: n,
+            accepted: if n == 0 {
+                0.0
+            } else {
+                pairs.iter().filter(|(_, f)| f.accepted).count() as f64 / n as f64
+            },
+            output: errors(
+                pairs
+                    .iter()
+                    .map(|(_, f)| (f.output.error_m, f.output.error_deg))
+                    .collect(),
+            ),
+            accepted_only: errors(
+                pairs
+                    .iter()
+                    .filter(|(_, f)| f.accepted)
+                    .filter_map(|(_, f)| f.fine.map(|p| (p.error_m, p.error_deg)))
+                    .collect(),
+            ),
+            tracking: errors(
+                pairs
+                    .iter()
+                    .filter(|(r, _)| r.status == crate::localizer::Status::Tracking)
+                    .map(|(_, f)| (f.output.error_m, f.output.error_deg))
+                    .collect(),
+            ),
+            rejections,
+            time_ms: ErrorStats::of(pairs.iter().map(|(_, f)| f.ms)),
+            register_ms: ErrorStats::of(pairs.iter().map(|(_, f)| f.register_ms)),
+        }
+    }
+}
+
+/// One fine method's summary per drive and overall.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct MethodSummary {
+    /// Per drive, by name.
+    pub sessions: BTreeMap<String, MethodGroup>,
+    /// Over every update of every drive.
+    pub overall: MethodGroup,
+}
+
+/// The fine methods of the records, in the order of their first appearance.
+pub fn fine_method_names(records: &[UpdateRecord]) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for f in records.iter().flat_map(|r| &r.fine_methods) {
+        if !out.contains(&f.method) {
+            out.push(f.method.clone());
+        }
+    }
+    out
+}
+
 /// Mean and median of the per-update timings, milliseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct TimingSummary {
@@ -181,6 +280,9 @@ pub struct Summary {
     pub updates: usize,
     /// Timings.
     pub timing_ms: TimingSummary,
+    /// Each evaluated fine method (`eval --fine a,b`), by name; empty for coarse-only runs.
+    #[serde(default)]
+    pub fine_methods: BTreeMap<String, MethodSummary>,
 }
 
 /// Summarises per-update records (any order; grouped by `session`).
@@ -202,6 +304,19 @@ pub fn summarize(records: &[UpdateRecord]) -> Summary {
             mcl: ErrorStats::of(records.iter().map(|r| r.timing.mcl_ms)),
             fine: ErrorStats::of(records.iter().filter_map(|r| r.timing.fine_ms)),
         },
+        fine_methods: fine_method_names(records)
+            .into_iter()
+            .map(|m| {
+                let s = MethodSummary {
+                    sessions: by
+                        .iter()
+                        .map(|(k, v)| (k.clone(), MethodGroup::of(v, &m)))
+                        .collect(),
+                    overall: MethodGroup::of(&all, &m),
+                };
+                (m, s)
+            })
+            .collect(),
     }
 }
 

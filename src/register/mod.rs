@@ -18,7 +18,10 @@ pub mod matching;
 pub mod pipeline;
 pub mod ransac;
 
-pub use pipeline::{Method, PipelineConfig, register_clouds, register_features};
+pub use pipeline::{
+    IcpSource, IcpTargets, Method, PipelineConfig, Polish, register_clouds, register_features,
+    register_icp,
+};
 
 use nalgebra::{Isometry3, Point3};
 use serde::Serialize;

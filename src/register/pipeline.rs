@@ -200,6 +200,104 @@ fn run_icp(
     point_to_plane(p.source, p.target, &start, p.params)
 }
 
+/// The source side of ICP prepared once: the cloud downsampled to the ICP grid and, when the schedule has a coarse
+/// stage, to the coarse grid.
+#[derive(Debug, Clone)]
+pub struct IcpSource {
+    /// Points on the ICP grid.
+    pub fine: Vec<Point3<f32>>,
+    /// Points on the coarse-stage grid.
+    pub coarse: Option<Vec<Point3<f32>>>,
+}
+
+impl IcpSource {
+    /// Downsamples `cloud` (non-finite points dropped) as `cfg` says.
+    pub fn new(cloud: &PointCloud, cfg: &PipelineConfig) -> Result<Self, RegistrationError> {
+        let fine = downsample(cloud, cfg.icp_voxel).points;
+        check_points("downsampled source", &fine, 3)?;
+        let coarse = match &cfg.coarse {
+            Some(c) => {
+                let cs = downsample(cloud, c.voxel).points;
+                check_points("coarse source", &cs, 3)?;
+                Some(cs)
+            }
+            None => None,
+        };
+        Ok(Self { fine, coarse })
+    }
+}
+
+/// The target side of ICP prepared once (a map node's, reused for every query): normals and k-d trees of the
+/// ICP grid and of the coarse-stage grid.
+#[derive(Debug)]
+pub struct IcpTargets {
+    /// Target on the ICP grid.
+    pub fine: IcpTarget,
+    /// Coarse-stage target and settings.
+    pub coarse: Option<(IcpTarget, IcpParams)>,
+}
+
+impl IcpTargets {
+    /// Downsamples `cloud` and estimates normals as `cfg` says.
+    pub fn new(cloud: &PointCloud, cfg: &PipelineConfig) -> Result<Self, RegistrationError> {
+        let fine = IcpTarget::new(&downsample(cloud, cfg.icp_voxel), &cfg.icp.normals)?;
+        let coarse = match &cfg.coarse {
+            Some(c) => {
+                let params = c.params(&cfg.icp);
+                Some((
+                    IcpTarget::new(&downsample(cloud, c.voxel), &params.normals)?,
+                    params,
+                ))
+            }
+            None => None,
+        };
+        Ok(Self { fine, coarse })
+    }
+}
+
+impl<'a> Polish<'a> {
+    /// The polish of prepared source and target with `cfg`'s ICP settings; a coarse stage runs only when both
+    /// sides have one.
+    pub fn prepared(
+        source: &'a IcpSource,
+        target: &'a IcpTargets,
+        cfg: &'a PipelineConfig,
+    ) -> Self {
+        Self {
+            source: &source.fine,
+            target: &target.fine,
+            params: &cfg.icp,
+            coarse: match (&source.coarse, &target.coarse) {
+                (Some(s), Some((t, p))) => Some((s.as_slice(), t, *p)),
+                _ => None,
+            },
+        }
+    }
+}
+
+/// ICP alone on prepared inputs from `init` (`T_target_source` guess); timings cover the ICP stages only.
+pub fn register_icp(
+    polish: &Polish<'_>,
+    init: &Isometry3<f64>,
+) -> Result<Registration, RegistrationError> {
+    let t = Instant::now();
+    let r = run_icp(polish, init)?;
+    let ms = ms_since(t);
+    Ok(Registration {
+        transform: r.transform,
+        fitness: r.fitness,
+        rmse: r.rmse,
+        inliers: r.inliers,
+        iterations: r.iterations,
+        correspondences: 0,
+        timings: StageTimings {
+            icp_ms: ms,
+            total_ms: ms,
+            ..StageTimings::default()
+        },
+    })
+}
+
 /// Caller's features → mutual matching → RANSAC → optional ICP polish. Stage timings cover matching, RANSAC and
 /// ICP only (features and preprocessing are the caller's).
 pub fn register_features(
@@ -286,32 +384,14 @@ pub fn register_clouds(
     let mut timings = StageTimings::default();
     let prepared = if method.uses_icp() {
         let t = Instant::now();
-        let src = downsample(source, cfg.icp_voxel);
-        check_points("downsampled source", &src.points, 3)?;
-        let tgt = IcpTarget::new(&downsample(target, cfg.icp_voxel), &cfg.icp.normals)?;
-        let coarse = match &cfg.coarse {
-            Some(c) => {
-                let cs = downsample(source, c.voxel);
-                check_points("coarse source", &cs.points, 3)?;
-                let params = c.params(&cfg.icp);
-                let ct = IcpTarget::new(&downsample(target, c.voxel), &params.normals)?;
-                Some((cs, ct, params))
-            }
-            None => None,
-        };
+        let src = IcpSource::new(source, cfg)?;
+        let tgt = IcpTargets::new(target, cfg)?;
         timings.preprocess_ms = ms_since(t);
-        Some((src, tgt, coarse))
+        Some((src, tgt))
     } else {
         None
     };
-    let polish = prepared.as_ref().map(|(s, t, c)| Polish {
-        source: &s.points,
-        target: t,
-        params: &cfg.icp,
-        coarse: c
-            .as_ref()
-            .map(|(cs, ct, cp)| (cs.points.as_slice(), ct, *cp)),
-    });
+    let polish = prepared.as_ref().map(|(s, t)| Polish::prepared(s, t, cfg));
     let mut out = match method {
         Method::Icp => {
             let p = polish.ok_or(RegistrationError::MissingInput {
@@ -319,18 +399,9 @@ pub fn register_clouds(
                 what: "a prepared target",
             })?;
             let guess = init.copied().unwrap_or_else(Isometry3::identity);
-            let t = Instant::now();
-            let r = run_icp(&p, &guess)?;
-            timings.icp_ms = ms_since(t);
-            Registration {
-                transform: r.transform,
-                fitness: r.fitness,
-                rmse: r.rmse,
-                inliers: r.inliers,
-                iterations: r.iterations,
-                correspondences: 0,
-                timings,
-            }
+            let mut r = register_icp(&p, &guess)?;
+            r.timings.preprocess_ms = timings.preprocess_ms;
+            r
         }
         _ => {
             let t = Instant::now();

@@ -1,11 +1,16 @@
 //! The coarse-to-fine pipeline for **one** robot: odometry in, scans in, map-frame pose estimates out.
 //!
 //! It composes three parts and nothing else: a [`PlaceDescriptor`] (scan → global descriptor), the topological
-//! [`ParticleFilter`] over the map's nodes, and (from the fine-registration stage) a refinement of the coarse
-//! estimate. It does no I/O and knows nothing of IPC, files or other robots; the daemon and `eval` drive it.
+//! [`ParticleFilter`] over the map's nodes, and an optional [`fine::FineStage`] that registers the scan against the
+//! nearest map node and replaces the coarse pose by `T_map_node · T_node_query` (the fine pose is never fed back
+//! into the particles, as in the paper). It does no I/O and knows nothing of IPC, files or other robots; the daemon and `eval` drive it.
 //!
 //! Frames follow REP-105: the localizer keeps `T_map_odom`, so every odometry pose can be turned into a fused
 //! map pose `T_map_odom · T_odom_base` between fixes.
+
+pub mod fine;
+
+pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
 
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs, pose_from_xy_yaw, wrap_angle, yaw_of};
@@ -35,6 +40,8 @@ pub struct LocalizerConfig {
     pub reinit_when_lost: bool,
     /// The particle filter.
     pub mcl: MclParams,
+    /// The fine stage (`[localizer.fine]`); used when a [`FineStage`] is attached with [`Localizer::with_fine`].
+    pub fine: FineConfig,
 }
 
 impl Default for LocalizerConfig {
@@ -48,6 +55,7 @@ impl Default for LocalizerConfig {
             lost_after_updates: 5,
             reinit_when_lost: true,
             mcl: MclParams::default(),
+            fine: FineConfig::default(),
         }
     }
 }
@@ -137,6 +145,8 @@ pub struct UpdateTiming {
     pub descriptor_ms: f64,
     /// Motion + observation + resampling + estimate.
     pub mcl_ms: f64,
+    /// Fine registration (0 when it did not run).
+    pub fine_ms: f64,
 }
 
 /// One localization fix.
@@ -162,6 +172,22 @@ pub struct Fix {
     pub update_index: usize,
     /// Timings.
     pub timing: UpdateTiming,
+    /// The yaw of the heading between the previous and this coarse position, corrected by the odometry's direction
+    /// of travel (the paper's initial guess for ICP); `None` after a (re-)initialisation or without enough travel.
+    pub heading_yaw: Option<f64>,
+    /// The fine stage's outcome (accepted, or why the fix stayed coarse); `None` when it did not run.
+    pub fine: Option<FineOutcome>,
+}
+
+impl Fix {
+    /// The input of a fine refinement of this fix: the coarse pose, the heading yaw and the nearest node.
+    pub fn fine_guess(&self) -> FineGuess {
+        FineGuess {
+            coarse: pose_from_xy_yaw(self.estimate.x, self.estimate.y, self.estimate.yaw),
+            heading_yaw: self.heading_yaw,
+            node: self.quality.nearest_node,
+        }
+    }
 }
 
 /// The per-robot pipeline.
@@ -177,6 +203,24 @@ pub struct Localizer {
     status: Status,
     updates: usize,
     not_converged_streak: usize,
+    fine: Option<Arc<FineStage>>,
+    /// The previous update's coarse (x, y), cleared by (re-)initialisation.
+    prev_coarse: Option<[f64; 2]>,
+}
+
+/// Travel below which consecutive coarse positions or an odometry increment do not define a heading, metres.
+const MIN_HEADING_TRAVEL_M: f64 = 0.3;
+
+/// The robot's yaw from the direction between consecutive coarse positions (`from` → `to`, map frame) and the
+/// odometry increment `inc` over the same interval (`T_prev_base⁻¹ · T_base`): the travel direction in the map
+/// minus its direction in the previous base frame gives the previous yaw, plus the increment's turn.
+pub fn heading_yaw(from: [f64; 2], to: [f64; 2], inc: &Pose) -> Option<f64> {
+    let (dx, dy) = (to[0] - from[0], to[1] - from[1]);
+    let (ox, oy) = (inc.translation.x, inc.translation.y);
+    if dx.hypot(dy) < MIN_HEADING_TRAVEL_M || ox.hypot(oy) < MIN_HEADING_TRAVEL_M {
+        return None;
+    }
+    Some(wrap_angle(dy.atan2(dx) - oy.atan2(ox) + yaw_of(inc)))
 }
 
 fn planar(p: &Pose) -> (f64, f64, f64) {
@@ -203,7 +247,20 @@ impl Localizer {
             status: Status::Initializing,
             updates: 0,
             not_converged_streak: 0,
+            fine: None,
+            prev_coarse: None,
         }
+    }
+
+    /// Attaches the shared fine stage: every update is then refined with its method (see [`FineConfig`]).
+    pub fn with_fine(mut self, fine: Arc<FineStage>) -> Self {
+        self.fine = Some(fine);
+        self
+    }
+
+    /// The attached fine stage.
+    pub fn fine_stage(&self) -> Option<&Arc<FineStage>> {
+        self.fine.as_ref()
     }
 
     /// Current status.
@@ -245,6 +302,7 @@ impl Localizer {
         self.filter.init_global();
         self.status = Status::Initializing;
         self.not_converged_streak = 0;
+        self.prev_coarse = None;
     }
 
     /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map.
@@ -255,6 +313,7 @@ impl Localizer {
             .init_around(x, y, yaw, sigma_xy, sigma_yaw, count);
         self.status = Status::Converging;
         self.not_converged_streak = 0;
+        self.prev_coarse = None;
     }
 
     /// Feeds one odometry pose `T_odom_base`; implausible increments are reported and not applied.
@@ -330,6 +389,7 @@ impl Localizer {
         self.filter
             .predict(&OdometryDelta { dx, dy, dyaw })
             .map_err(|e: MclError| SkipReason::Filter(e.to_string()))?;
+        let increment = self.pending;
         self.pending = Pose::identity();
         self.travelled = 0.0;
         let stats = self
@@ -343,7 +403,11 @@ impl Localizer {
         let pose = pose_from_xy_yaw(est.x, est.y, est.yaw);
         self.t_map_odom = pose * t_odom_base.inverse();
         let nearest_node = self.nodes.nearest_node([est.x, est.y]).0;
-        let fix = Fix {
+        let heading = self
+            .prev_coarse
+            .and_then(|from| heading_yaw(from, [est.x, est.y], &increment));
+        self.prev_coarse = Some([est.x, est.y]);
+        let mut fix = Fix {
             stamp_ns: stamp,
             pose,
             t_map_odom: self.t_map_odom,
@@ -362,8 +426,21 @@ impl Localizer {
             timing: UpdateTiming {
                 descriptor_ms,
                 mcl_ms,
+                fine_ms: 0.0,
             },
+            heading_yaw: heading,
+            fine: None,
         };
+        if let Some(stage) = &self.fine
+            && (self.status == Status::Tracking || !stage.config().only_when_tracking)
+        {
+            let t = Instant::now();
+            if let Some(outcome) = stage.refine(&clean, &fix.fine_guess()) {
+                fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
+                apply_fine(&mut fix, outcome, &t_odom_base);
+                self.t_map_odom = fix.t_map_odom;
+            }
+        }
         if self.status == Status::Lost && self.config.reinit_when_lost {
             self.filter.init_global();
             self.not_converged_streak = 0;
@@ -387,6 +464,17 @@ impl Localizer {
             _ => Status::Converging,
         }
     }
+}
+
+/// Records a fine outcome in a fix: when accepted, the fix's pose becomes the fine pose, its source `Fine` and its
+/// `t_map_odom` follows from the fine pose; otherwise the fix stays coarse and carries the reason.
+pub fn apply_fine(fix: &mut Fix, outcome: FineOutcome, t_odom_base: &Pose) {
+    if let (true, Some(pose)) = (outcome.accepted(), outcome.pose) {
+        fix.pose = pose;
+        fix.source = FixSource::Fine;
+        fix.t_map_odom = pose * t_odom_base.inverse();
+    }
+    fix.fine = Some(outcome);
 }
 
 /// The planar (x, y, yaw) covariance of the estimate embedded in 6×6 over (x, y, z, roll, pitch, yaw); z, roll
@@ -516,5 +604,27 @@ mod tests {
         assert!((fused.translation.vector - last.pose.translation.vector).norm() < 1e-9);
         l.reset_global();
         assert_eq!(l.status(), Status::Initializing);
+    }
+}
+
+#[cfg(test)]
+mod heading_tests {
+    use super::*;
+    use crate::geometry::pose_from_xyz_rpy;
+
+    #[test]
+    fn heading_yaw_from_coarse_travel_and_odometry() {
+        // The robot at yaw 30° drives 1 m forward while turning by 10°: map travel along 30°.
+        let a = 30f64.to_radians();
+        let inc = pose_from_xyz_rpy(1.0, 0.0, 0.0, 0.0, 0.0, 10f64.to_radians());
+        let h = heading_yaw([2.0, 3.0], [2.0 + a.cos(), 3.0 + a.sin()], &inc).expect("heading");
+        assert!((h - 40f64.to_radians()).abs() < 1e-9, "{}", h.to_degrees());
+        // Driving backwards along the same map direction: the robot faces the other way.
+        let back = pose_from_xyz_rpy(-1.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let h = heading_yaw([2.0, 3.0], [2.0 + a.cos(), 3.0 + a.sin()], &back).expect("heading");
+        assert!((wrap_angle(h - a - std::f64::consts::PI)).abs() < 1e-9);
+        // Too little travel: no heading.
+        assert_eq!(heading_yaw([0.0, 0.0], [0.1, 0.0], &inc), None);
+        assert_eq!(heading_yaw([0.0, 0.0], [1.0, 0.0], &Pose::identity()), None);
     }
 }

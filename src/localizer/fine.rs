@@ -1,0 +1,1027 @@
+//! The fine stage of the localizer: registers a query scan against the map node nearest to the coarse estimate
+//! and composes the result into a full 6-DoF map pose, `T_map_query = T_map_node · T_node_query`.
+//!
+//! [`FineConfig`] holds every setting (each defaulted, read from `[localizer.fine]`); [`FineStage`] is shared by
+//! every robot (`Arc`, `Send + Sync`) and keeps a bounded cache of the per-node registration targets (ICP
+//! normals and k-d trees, FPFH and network local features), because a robot revisits the same few nodes.
+//! It only composes `register/` and the map's node clouds: no particle filter, no I/O beyond the mapped map, no
+//! per-robot state (the caller supplies the initial guess), and it never feeds the fine pose back anywhere.
+
+use crate::cloud::PointCloud;
+use crate::geometry::{Pose, pose_from_xyz_rpy, yaw_of};
+use crate::map::Map;
+use crate::map::builder::preprocess_cloud;
+use crate::net::MinkUNeXtDescriptor;
+use crate::register::pipeline::fpfh_features;
+use crate::register::{
+    FailureReason, Features, IcpSource, IcpTargets, Method, PipelineConfig, Polish, Registration,
+    RegistrationError, register_features, register_icp,
+};
+use std::collections::HashMap;
+use std::fmt;
+use std::str::FromStr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Instant;
+
+/// Which registration refines the coarse estimate (`none` keeps it coarse).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum FineMethod {
+    /// No fine stage.
+    None,
+    /// A registration variant.
+    Register(Method),
+}
+
+impl FineMethod {
+    /// The registration variant, `None` for `none`.
+    pub fn method(self) -> Option<Method> {
+        match self {
+            Self::None => None,
+            Self::Register(m) => Some(m),
+        }
+    }
+
+    /// The config / CLI name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Register(m) => m.name(),
+        }
+    }
+}
+
+impl fmt::Display for FineMethod {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for FineMethod {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s.trim().eq_ignore_ascii_case("none") {
+            return Ok(Self::None);
+        }
+        s.parse::<Method>().map(Self::Register).map_err(|_| {
+            format!("unknown fine method {s:?}; expected none, icp, dlf, dlf+icp, fpfh or fpfh+icp")
+        })
+    }
+}
+
+impl TryFrom<String> for FineMethod {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, Self::Error> {
+        s.parse()
+    }
+}
+
+impl From<FineMethod> for String {
+    fn from(m: FineMethod) -> Self {
+        m.name().to_string()
+    }
+}
+
+/// Where the `icp` variant's initial yaw comes from (x and y are always the coarse estimate's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitialGuess {
+    /// The paper: the heading between the previous and the current coarse position (corrected by the odometry's
+    /// direction of travel); the particles' yaw when the robot did not move enough to tell.
+    Heading,
+    /// The particle filter's yaw.
+    Particles,
+}
+
+/// A network layer whose output serves as local features, checked against the network's layer names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(into = "String")]
+pub struct LocalLayer(&'static str);
+
+impl<'de> serde::Deserialize<'de> for LocalLayer {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl LocalLayer {
+    /// The layer name.
+    pub fn name(self) -> &'static str {
+        self.0
+    }
+}
+
+impl Default for LocalLayer {
+    /// `convtr5p8s2`, the layer the MCL-DLF reference hooks.
+    fn default() -> Self {
+        Self("convtr5p8s2")
+    }
+}
+
+impl FromStr for LocalLayer {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        crate::net::minkunext::LAYERS
+            .iter()
+            .find(|(n, _)| *n == s.trim())
+            .map(|(n, _)| Self(n))
+            .filter(|l| !matches!(l.0, "descriptor" | "gem_input"))
+            .ok_or_else(|| {
+                format!(
+                    "unknown local-feature layer {s:?} (a MinkUNeXt layer before the GeM pooling)"
+                )
+            })
+    }
+}
+
+impl From<LocalLayer> for String {
+    fn from(l: LocalLayer) -> Self {
+        l.0.to_string()
+    }
+}
+
+/// Fine-stage settings (`[localizer.fine]`); every field has a default.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct FineConfig {
+    /// `none`, `icp`, `dlf`, `dlf+icp`, `fpfh` or `fpfh+icp`.
+    pub method: FineMethod,
+    /// ICP voxel size, metres (features use 1.5 × this).
+    pub voxel: f32,
+    /// ICP maximum correspondence distance of the fine stage, metres.
+    pub icp_max_correspondence_m: f64,
+    /// RANSAC inlier threshold, metres; unset: 1.5 × the feature voxel.
+    pub ransac_threshold_m: Option<f64>,
+    /// RANSAC hypothesis limit (adaptive stopping usually ends far earlier).
+    pub ransac_iterations: usize,
+    /// RANSAC seed.
+    pub ransac_seed: u64,
+    /// Initial yaw of the `icp` variant.
+    pub initial_guess: InitialGuess,
+    /// Network layer of the deep local features (`dlf`, `dlf+icp`).
+    pub layer: LocalLayer,
+    /// Fewest ICP inliers / source points accepted (methods ending with ICP).
+    pub min_fitness: f64,
+    /// Fewest inliers of the last stage accepted.
+    pub min_inliers: usize,
+    /// A fine pose farther than this from the coarse one is rejected, metres.
+    pub max_correction_m: f64,
+    /// Refine only updates whose status is `tracking` (default: every update after initialisation).
+    pub only_when_tracking: bool,
+    /// Map nodes whose prepared targets are cached.
+    pub cache_nodes: usize,
+}
+
+impl Default for FineConfig {
+    fn default() -> Self {
+        let p = PipelineConfig::default();
+        Self {
+            method: FineMethod::Register(Method::DlfIcp),
+            voxel: p.icp_voxel,
+            icp_max_correspondence_m: p.icp.max_correspondence_distance,
+            ransac_threshold_m: None,
+            ransac_iterations: p.ransac.max_iterations,
+            ransac_seed: 0,
+            initial_guess: InitialGuess::Heading,
+            layer: LocalLayer::default(),
+            min_fitness: 0.3,
+            min_inliers: 20,
+            max_correction_m: 5.0,
+            only_when_tracking: false,
+            cache_nodes: 64,
+        }
+    }
+}
+
+impl FineConfig {
+    /// The registration pipeline these settings describe.
+    pub fn pipeline(&self) -> PipelineConfig {
+        let mut p = PipelineConfig::for_voxel(self.voxel);
+        p.icp.max_correspondence_distance = self.icp_max_correspondence_m;
+        if let Some(t) = self.ransac_threshold_m {
+            p.ransac.inlier_threshold = t;
+        }
+        p.ransac.max_iterations = self.ransac_iterations;
+        p.ransac.seed = self.ransac_seed;
+        p
+    }
+
+    fn validate(&self) -> Result<(), FineError> {
+        let bad =
+            |name: &'static str, reason: String| Err(FineError::InvalidConfig { name, reason });
+        if !(self.voxel.is_finite() && self.voxel > 0.0) {
+            return bad("voxel", format!("{} is not a positive size", self.voxel));
+        }
+        if !(self.icp_max_correspondence_m.is_finite() && self.icp_max_correspondence_m > 0.0) {
+            return bad(
+                "icp_max_correspondence_m",
+                format!(
+                    "{} is not a positive distance",
+                    self.icp_max_correspondence_m
+                ),
+            );
+        }
+        if let Some(t) = self.ransac_threshold_m
+            && !(t.is_finite() && t > 0.0)
+        {
+            return bad(
+                "ransac_threshold_m",
+                format!("{t} is not a positive distance"),
+            );
+        }
+        if self.ransac_iterations == 0 {
+            return bad("ransac_iterations", "must be at least 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.min_fitness) {
+            return bad(
+                "min_fitness",
+                format!("{} is not in [0, 1]", self.min_fitness),
+            );
+        }
+        if self.max_correction_m.is_nan() || self.max_correction_m <= 0.0 {
+            return bad(
+                "max_correction_m",
+                format!("{} is not positive", self.max_correction_m),
+            );
+        }
+        if self.cache_nodes == 0 {
+            return bad("cache_nodes", "must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Errors building a [`FineStage`].
+#[derive(Debug, thiserror::Error)]
+pub enum FineError {
+    /// `dlf` / `dlf+icp` without a local-feature network.
+    #[error("fine method {method} needs the MinkUNeXt network for local features (give --weights)")]
+    NeedsNetwork {
+        /// The method.
+        method: &'static str,
+    },
+    /// A setting is out of range.
+    #[error("invalid [localizer.fine] {name}: {reason}")]
+    InvalidConfig {
+        /// The setting.
+        name: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Why a fine result was not used (the fix stays coarse).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub enum FineRejection {
+    /// The registration ran on valid input but found no transform.
+    Failed(FailureReason),
+    /// The registration or the network refused the input (message).
+    Error(String),
+    /// The last ICP stage matched too few source points.
+    LowFitness {
+        /// Fitness reached.
+        got: f64,
+        /// Fitness required.
+        need: f64,
+    },
+    /// The last stage had too few inliers.
+    TooFewInliers {
+        /// Inliers found.
+        got: usize,
+        /// Inliers required.
+        need: usize,
+    },
+    /// The fine pose is implausibly far from the coarse one.
+    TooFarFromCoarse {
+        /// Planar distance between the two, metres.
+        distance_m: f64,
+        /// The limit, metres.
+        max_m: f64,
+    },
+}
+
+impl FineRejection {
+    /// A short name (`failed`, `error`, `low_fitness`, `too_few_inliers`, `too_far`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Failed(_) => "failed",
+            Self::Error(_) => "error",
+            Self::LowFitness { .. } => "low_fitness",
+            Self::TooFewInliers { .. } => "too_few_inliers",
+            Self::TooFarFromCoarse { .. } => "too_far",
+        }
+    }
+}
+
+impl fmt::Display for FineRejection {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Failed(r) => write!(f, "registration failed: {r}"),
+            Self::Error(e) => f.write_str(e),
+            Self::LowFitness { got, need } => write!(f, "ICP fitness {got:.3} below {need:.3}"),
+            Self::TooFewInliers { got, need } => write!(f, "{got} inliers, at least {need} needed"),
+            Self::TooFarFromCoarse { distance_m, max_m } => write!(
+                f,
+                "fine pose {distance_m:.2} m from the coarse one (limit {max_m:.2} m)"
+            ),
+        }
+    }
+}
+
+impl From<RegistrationError> for FineRejection {
+    fn from(e: RegistrationError) -> Self {
+        match e {
+            RegistrationError::Failed { reason } => Self::Failed(reason),
+            other => Self::Error(other.to_string()),
+        }
+    }
+}
+
+/// Wall time of the fine stage's parts, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct FineTiming {
+    /// Query preprocessing (map preprocessing, downsampling) plus target preparation on a cache miss.
+    pub preprocess_ms: f64,
+    /// Query features (FPFH or network) plus target features on a cache miss.
+    pub features_ms: f64,
+    /// Feature matching.
+    pub matching_ms: f64,
+    /// RANSAC.
+    pub ransac_ms: f64,
+    /// ICP.
+    pub icp_ms: f64,
+    /// The whole refinement of this method (shared query preparation counted in the first method that used it).
+    pub total_ms: f64,
+}
+
+/// The result of refining one update with one method.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FineOutcome {
+    /// The registration variant.
+    pub method: Method,
+    /// The map node registered against.
+    pub node: usize,
+    /// `T_node_query` from the registration, when it produced one.
+    pub t_node_query: Option<Pose>,
+    /// The fine map pose `T_map_node · T_node_query`, when it produced one (also when rejected).
+    pub pose: Option<Pose>,
+    /// Fitness of the last stage.
+    pub fitness: f64,
+    /// RMSE of the last stage, metres.
+    pub rmse: f64,
+    /// Inliers of the last stage.
+    pub inliers: usize,
+    /// Feature correspondences fed to RANSAC (0 for `icp`).
+    pub correspondences: usize,
+    /// Why the result was not used; `None` when accepted.
+    pub rejection: Option<FineRejection>,
+    /// Timings.
+    pub timing: FineTiming,
+}
+
+impl FineOutcome {
+    /// True when the fine pose replaces the coarse one.
+    pub fn accepted(&self) -> bool {
+        self.rejection.is_none() && self.pose.is_some()
+    }
+}
+
+/// What the caller knows about the update being refined.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FineGuess {
+    /// The coarse map pose (x, y and the particles' yaw).
+    pub coarse: Pose,
+    /// The yaw of the heading between consecutive coarse positions, when the robot moved enough to tell.
+    pub heading_yaw: Option<f64>,
+    /// The map node to register against (nearest to the coarse estimate).
+    pub node: usize,
+}
+
+/// Cache counters of a [`FineStage`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct CacheStats {
+    /// Prepared targets found in the cache.
+    pub hits: u64,
+    /// Prepared targets computed.
+    pub misses: u64,
+    /// Nodes dropped to respect the bound.
+    pub evictions: u64,
+    /// Nodes held now.
+    pub nodes: usize,
+}
+
+type Prepared<T> = OnceLock<Result<Arc<T>, FineRejection>>;
+
+/// The prepared registration targets of one node, each computed on first use.
+#[derive(Default)]
+struct NodeTargets {
+    icp: Prepared<IcpTargets>,
+    fpfh: Prepared<Features>,
+    dlf: Prepared<Features>,
+}
+
+struct Cache {
+    nodes: HashMap<usize, (Arc<NodeTargets>, u64)>,
+    clock: u64,
+}
+
+/// The query side, prepared lazily once per update and shared by every method refining it.
+struct Query<'a> {
+    scan: &'a PointCloud,
+    cloud: Option<PointCloud>,
+    icp: Option<Result<IcpSource, FineRejection>>,
+    fpfh: Option<Result<Features, FineRejection>>,
+    dlf: Option<Result<Features, FineRejection>>,
+}
+
+/// The fine stage, shared by every robot of a map.
+pub struct FineStage {
+    map: Arc<Map>,
+    local: Option<Arc<MinkUNeXtDescriptor>>,
+    config: FineConfig,
+    pipeline: PipelineConfig,
+    cache: Mutex<Cache>,
+    hits: AtomicU64,
+    misses: AtomicU64,
+    evictions: AtomicU64,
+}
+
+impl fmt::Debug for FineStage {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("FineStage")
+            .field("map", &self.map)
+            .field("network", &self.local.is_some())
+            .field("config", &self.config)
+            .finish()
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn net_features(
+    net: &MinkUNeXtDescriptor,
+    cloud: &PointCloud,
+    layer: LocalLayer,
+    what: &'static str,
+) -> Result<Features, FineRejection> {
+    let lf = net
+        .local_features(cloud, layer.name())
+        .map_err(|e| FineRejection::Error(format!("{what}: {e}")))?;
+    Ok(Features::new(what, lf.coords_m, lf.features, lf.dim)?)
+}
+
+impl FineStage {
+    /// A fine stage over `map`; `local` is the network for `dlf` / `dlf+icp` (refused without it).
+    pub fn new(
+        map: Arc<Map>,
+        local: Option<Arc<MinkUNeXtDescriptor>>,
+        config: FineConfig,
+    ) -> Result<Self, FineError> {
+        config.validate()?;
+        if let Some(m) = config.method.method()
+            && m.needs_network()
+            && local.is_none()
+        {
+            return Err(FineError::NeedsNetwork { method: m.name() });
+        }
+        Ok(Self {
+            map,
+            local,
+            pipeline: config.pipeline(),
+            config,
+            cache: Mutex::new(Cache {
+                nodes: HashMap::new(),
+                clock: 0,
+            }),
+            hits: AtomicU64::new(0),
+            misses: AtomicU64::new(0),
+            evictions: AtomicU64::new(0),
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &FineConfig {
+        &self.config
+    }
+
+    /// The map.
+    pub fn map(&self) -> &Map {
+        &self.map
+    }
+
+    /// True when a local-feature network is available (`dlf` variants can run).
+    pub fn has_network(&self) -> bool {
+        self.local.is_some()
+    }
+
+    /// The cache counters.
+    pub fn cache_stats(&self) -> CacheStats {
+        let nodes = self.cache.lock().map_or(0, |c| c.nodes.len());
+        CacheStats {
+            hits: self.hits.load(Ordering::Relaxed),
+            misses: self.misses.load(Ordering::Relaxed),
+            evictions: self.evictions.load(Ordering::Relaxed),
+            nodes,
+        }
+    }
+
+    /// Refines one update with the configured method; `None` when the method is `none`.
+    pub fn refine(&self, scan: &PointCloud, guess: &FineGuess) -> Option<FineOutcome> {
+        let m = self.config.method.method()?;
+        self.refine_many(&[m], scan, guess).pop()
+    }
+
+    /// Refines one update with each of `methods` (the query is preprocessed once), in order.
+    pub fn refine_many(
+        &self,
+        methods: &[Method],
+        scan: &PointCloud,
+        guess: &FineGuess,
+    ) -> Vec<FineOutcome> {
+        let mut q = Query {
+            scan,
+            cloud: None,
+            icp: None,
+            fpfh: None,
+            dlf: None,
+        };
+        methods
+            .iter()
+            .map(|&m| {
+                let t0 = Instant::now();
+                let mut timing = FineTiming::default();
+                let mut out = FineOutcome {
+                    method: m,
+                    node: guess.node,
+                    t_node_query: None,
+                    pose: None,
+                    fitness: 0.0,
+                    rmse: 0.0,
+                    inliers: 0,
+                    correspondences: 0,
+                    rejection: None,
+                    timing,
+                };
+                match self.register(m, &mut q, guess, &mut timing) {
+                    Ok(r) => self.judge(&mut out, &r, guess),
+                    Err(e) => out.rejection = Some(e),
+                }
+                timing.total_ms = ms(t0);
+                out.timing = timing;
+                out
+            })
+            .collect()
+    }
+
+    /// Accepts or rejects a registration and fills the outcome.
+    fn judge(&self, out: &mut FineOutcome, r: &Registration, guess: &FineGuess) {
+        let node_pose = self.node_pose(guess.node);
+        let pose = node_pose * r.transform;
+        out.t_node_query = Some(r.transform);
+        out.pose = Some(pose);
+        out.fitness = r.fitness;
+        out.rmse = r.rmse;
+        out.inliers = r.inliers;
+        out.correspondences = r.correspondences;
+        let c = &self.config;
+        let dist = (pose.translation.vector - guess.coarse.translation.vector)
+            .xy()
+            .norm();
+        out.rejection = if out.method.uses_icp() && r.fitness < c.min_fitness {
+            Some(FineRejection::LowFitness {
+                got: r.fitness,
+                need: c.min_fitness,
+            })
+        } else if r.inliers < c.min_inliers {
+            Some(FineRejection::TooFewInliers {
+                got: r.inliers,
+                need: c.min_inliers,
+            })
+        } else if dist > c.max_correction_m {
+            Some(FineRejection::TooFarFromCoarse {
+                distance_m: dist,
+                max_m: c.max_correction_m,
+            })
+        } else {
+            None
+        };
+    }
+
+    fn node_pose(&self, node: usize) -> Pose {
+        self.map
+            .nodes()
+            .get(node)
+            .map_or_else(Pose::identity, |n| n.pose())
+    }
+
+    /// The initial `T_node_query` of the `icp` variant.
+    fn icp_guess(&self, guess: &FineGuess) -> Pose {
+        let c = &guess.coarse;
+        let yaw = match (self.config.initial_guess, guess.heading_yaw) {
+            (InitialGuess::Heading, Some(h)) => h,
+            _ => yaw_of(c),
+        };
+        let node = self.node_pose(guess.node);
+        let map_query = pose_from_xyz_rpy(
+            c.translation.x,
+            c.translation.y,
+            node.translation.z,
+            0.0,
+            0.0,
+            yaw,
+        );
+        node.inverse() * map_query
+    }
+
+    fn register(
+        &self,
+        m: Method,
+        q: &mut Query<'_>,
+        guess: &FineGuess,
+        timing: &mut FineTiming,
+    ) -> Result<Registration, FineRejection> {
+        if m.needs_network() && self.local.is_none() {
+            return Err(FineRejection::Error(format!(
+                "{m} needs the local-feature network"
+            )));
+        }
+        if q.cloud.is_none() {
+            let t = Instant::now();
+            q.cloud = Some(preprocess_cloud(q.scan, &self.map.meta().preprocess));
+            timing.preprocess_ms += ms(t);
+        }
+        let cloud = q
+            .cloud
+            .as_ref()
+            .ok_or_else(|| FineRejection::Error("no query".into()))?;
+        let entry = self.entry(guess.node)?;
+        let icp = if m.uses_icp() {
+            if q.icp.is_none() {
+                let t = Instant::now();
+                q.icp = Some(IcpSource::new(cloud, &self.pipeline).map_err(FineRejection::from));
+                timing.preprocess_ms += ms(t);
+            }
+            let t = Instant::now();
+            let tgt = self.prepared(&entry.icp, guess.node, |c| {
+                Ok(IcpTargets::new(c, &self.pipeline)?)
+            })?;
+            timing.preprocess_ms += ms(t);
+            Some(tgt)
+        } else {
+            None
+        };
+        let src = match (&q.icp, m.uses_icp()) {
+            (Some(Ok(s)), true) => Some(s),
+            (Some(Err(e)), true) => return Err(e.clone()),
+            _ => None,
+        };
+        let polish = match (src, &icp) {
+            (Some(s), Some(t)) => Some(Polish::prepared(s, t, &self.pipeline)),
+            _ => None,
+        };
+        let (slot, target_slot) = match m {
+            Method::Icp => {
+                let p = polish.ok_or_else(|| FineRejection::Error("no ICP inputs".into()))?;
+                let r = register_icp(&p, &self.icp_guess(guess))?;
+                timing.icp_ms += r.timings.icp_ms;
+                return Ok(r);
+            }
+            Method::Fpfh | Method::FpfhIcp => (&mut q.fpfh, &entry.fpfh),
+            Method::Dlf | Method::DlfIcp => (&mut q.dlf, &entry.dlf),
+        };
+        let t = Instant::now();
+        let dlf = m.needs_network();
+        let compute = |c: &PointCloud, what: &'static str| -> Result<Features, FineRejection> {
+            match (&self.local, dlf) {
+                (Some(net), true) => net_features(net, c, self.config.layer, what),
+                _ => Ok(fpfh_features(c, &self.pipeline)?),
+            }
+        };
+        if slot.is_none() {
+            *slot = Some(compute(cloud, "query features"));
+        }
+        let target = self.prepared(target_slot, guess.node, |c| compute(c, "node features"))?;
+        timing.features_ms += ms(t);
+        let source = match slot {
+            Some(Ok(f)) => &*f,
+            Some(Err(e)) => return Err(e.clone()),
+            None => return Err(FineRejection::Error("no query features".into())),
+        };
+        let r = register_features(
+            source,
+            &target,
+            &self.pipeline.matching,
+            &self.pipeline.ransac,
+            polish,
+        )?;
+        timing.matching_ms += r.timings.matching_ms;
+        timing.ransac_ms += r.timings.ransac_ms;
+        timing.icp_ms += r.timings.icp_ms;
+        Ok(r)
+    }
+
+    /// The cache entry of a node (created, and the least recently used one evicted, as needed).
+    fn entry(&self, node: usize) -> Result<Arc<NodeTargets>, FineRejection> {
+        if node >= self.map.len() {
+            return Err(FineRejection::Error(format!(
+                "node {node} is not in the map ({} nodes)",
+                self.map.len()
+            )));
+        }
+        let mut c = self
+            .cache
+            .lock()
+            .map_err(|_| FineRejection::Error("fine cache poisoned".into()))?;
+        c.clock += 1;
+        let now = c.clock;
+        if let Some((e, used)) = c.nodes.get_mut(&node) {
+            *used = now;
+            return Ok(e.clone());
+        }
+        while c.nodes.len() >= self.config.cache_nodes {
+            let Some(oldest) = c.nodes.iter().min_by_key(|(_, (_, u))| *u).map(|(k, _)| *k) else {
+                break;
+            };
+            c.nodes.remove(&oldest);
+            self.evictions.fetch_add(1, Ordering::Relaxed);
+        }
+        let e = Arc::new(NodeTargets::default());
+        c.nodes.insert(node, (e.clone(), now));
+        Ok(e)
+    }
+
+    /// A prepared target from its slot, computing it from the node's cloud on first use.
+    fn prepared<T>(
+        &self,
+        slot: &Prepared<T>,
+        node: usize,
+        make: impl FnOnce(&PointCloud) -> Result<T, FineRejection>,
+    ) -> Result<Arc<T>, FineRejection> {
+        if let Some(r) = slot.get() {
+            self.hits.fetch_add(1, Ordering::Relaxed);
+            return r.clone();
+        }
+        self.misses.fetch_add(1, Ordering::Relaxed);
+        slot.get_or_init(|| {
+            let cloud = self
+                .map
+                .node_cloud(node)
+                .map_err(|e| FineRejection::Error(e.to_string()))?;
+            make(&cloud).map(Arc::new)
+        })
+        .clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::format::write_map;
+    use crate::map::{MapData, MapMeta, MapNode, Preprocess, encode_cloud};
+    use crate::net::descriptor::DescriptorKind;
+    use nalgebra::Point3;
+
+    /// A structured scene seen from the origin: a 30 m × 20 m room (walls 4 m high), pillars and boxes.
+    pub(crate) fn scene() -> PointCloud {
+        let mut pts = Vec::new();
+        let mut add = |x: f64, y: f64, z: f64| pts.push(Point3::new(x as f32, y as f32, z as f32));
+        for i in 0..=150 {
+            let t = i as f64 * 0.2;
+            for k in 0..=10 {
+                let z = k as f64 * 0.4 - 1.0;
+                add(t - 12.0, -8.0, z);
+                add(t - 12.0, 12.0, z);
+            }
+        }
+        for i in 0..=100 {
+            let t = i as f64 * 0.2;
+            for k in 0..=10 {
+                let z = k as f64 * 0.4 - 1.0;
+                add(-12.0, t - 8.0, z);
+                add(18.0, t - 8.0, z);
+            }
+        }
+        for (cx, cy, r) in [
+            (4.0, 3.0, 0.5),
+            (-6.0, -3.0, 0.8),
+            (10.0, -5.0, 0.3),
+            (-3.0, 7.0, 0.6),
+        ] {
+            for a in 0..40 {
+                let a = a as f64 * std::f64::consts::TAU / 40.0;
+                for k in 0..15 {
+                    add(cx + r * a.cos(), cy + r * a.sin(), k as f64 * 0.25 - 1.0);
+                }
+            }
+        }
+        // A box 2 × 1 × 1.5 m with its faces sampled.
+        for i in 0..=20 {
+            for j in 0..=15 {
+                let (u, v) = (i as f64 * 0.1, j as f64 * 0.1);
+                add(7.0 + u, 6.0, v - 1.0);
+                add(7.0 + u, 7.0, v - 1.0);
+                add(7.0, 6.0 + (u / 2.0), v - 1.0);
+                add(9.0, 6.0 + (u / 2.0), v - 1.0);
+            }
+        }
+        PointCloud::from_points(pts)
+    }
+
+    /// A one-node map whose node sits at `node_pose` and stores `cloud`; no ground removal.
+    pub(crate) fn one_node_map(
+        dir: &std::path::Path,
+        node: MapNode,
+        cloud: &PointCloud,
+    ) -> Arc<Map> {
+        let (cm, _) = encode_cloud(cloud);
+        let data = MapData {
+            meta: MapMeta {
+                weights_id: "test".into(),
+                descriptor_kind: DescriptorKind::Scancontext,
+                spacing: 1.0,
+                preprocess: Preprocess {
+                    ground_threshold: 0.0,
+                    ..Preprocess::default()
+                },
+                drives: vec!["d".into()],
+            },
+            nodes: vec![node],
+            descriptor_dim: 2,
+            descriptors: vec![0.0, 1.0],
+            cloud_offsets: vec![0, (cm.len() / 3) as u64],
+            cloud_points: cm,
+        };
+        let path = dir.join("one.map.safetensors");
+        write_map(&path, &data).expect("write map");
+        Arc::new(Map::open(&path).expect("open map"))
+    }
+
+    fn node() -> MapNode {
+        MapNode {
+            x: 40.0,
+            y: -15.0,
+            z: 0.5,
+            yaw: 0.6,
+            drive: 0,
+            stamp_ns: 0,
+        }
+    }
+
+    #[test]
+    fn fine_pose_is_map_node_times_node_query() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let node = node();
+        let map = one_node_map(dir.path(), node, &scene());
+        // The query robot stands 1.2 m ahead and 0.7 m left of the node, turned by 12°, slightly tilted.
+        let t_node_query = pose_from_xyz_rpy(1.2, 0.7, 0.05, 0.01, -0.005, 12f64.to_radians());
+        let query = scene().transformed(&t_node_query.inverse());
+        let truth = node.pose() * t_node_query;
+        // Coarse: 1 m off and 8° off in yaw.
+        let coarse = pose_from_xyz_rpy(
+            truth.translation.x + 0.8,
+            truth.translation.y - 0.6,
+            0.0,
+            0.0,
+            0.0,
+            yaw_of(&truth) - 8f64.to_radians(),
+        );
+        for method in [Method::Icp, Method::FpfhIcp, Method::Fpfh] {
+            let cfg = FineConfig {
+                method: FineMethod::Register(method),
+                initial_guess: InitialGuess::Particles,
+                ..FineConfig::default()
+            };
+            let stage = FineStage::new(map.clone(), None, cfg).expect("stage");
+            let guess = FineGuess {
+                coarse,
+                heading_yaw: None,
+                node: 0,
+            };
+            let o = stage.refine(&query, &guess).expect("a method");
+            assert!(o.accepted(), "{method}: {:?}", o.rejection);
+            let pose = o.pose.expect("pose");
+            let e = pose.inverse() * truth;
+            let (tol_m, tol_deg) = if method == Method::Fpfh {
+                (0.2, 2.0)
+            } else {
+                (0.02, 0.2)
+            };
+            assert!(
+                e.translation.vector.norm() < tol_m && e.rotation.angle().to_degrees() < tol_deg,
+                "{method}: {} m / {}°",
+                e.translation.vector.norm(),
+                e.rotation.angle().to_degrees()
+            );
+            // T_node_query is what registration returned; composing it with the node's pose gives the fix.
+            let tnq = o.t_node_query.expect("t_node_query");
+            assert!(
+                ((node.pose() * tnq).translation.vector - pose.translation.vector).norm() < 1e-9
+            );
+            // A second call hits the cache.
+            let before = stage.cache_stats();
+            stage.refine(&query, &guess).expect("again");
+            let after = stage.cache_stats();
+            assert!(
+                after.hits > before.hits && after.misses == before.misses,
+                "{after:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn rejections_and_config_errors() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let map = one_node_map(dir.path(), node(), &scene());
+        assert!(matches!(
+            FineStage::new(map.clone(), None, FineConfig::default()),
+            Err(FineError::NeedsNetwork { method: "dlf+icp" })
+        ));
+        assert!(matches!(
+            FineStage::new(
+                map.clone(),
+                None,
+                FineConfig {
+                    voxel: -1.0,
+                    method: FineMethod::Register(Method::Icp),
+                    ..FineConfig::default()
+                }
+            ),
+            Err(FineError::InvalidConfig { name: "voxel", .. })
+        ));
+        let icp = FineConfig {
+            method: FineMethod::Register(Method::Icp),
+            initial_guess: InitialGuess::Particles,
+            max_correction_m: 0.5,
+            ..FineConfig::default()
+        };
+        let stage = FineStage::new(map.clone(), None, icp).expect("stage");
+        let truth = node().pose();
+        // The coarse estimate is 0.8 m off: ICP recovers the truth, which is farther than 0.5 m from it.
+        let coarse = pose_from_xyz_rpy(
+            truth.translation.x + 0.8,
+            truth.translation.y,
+            0.0,
+            0.0,
+            0.0,
+            yaw_of(&truth),
+        );
+        let g = FineGuess {
+            coarse,
+            heading_yaw: None,
+            node: 0,
+        };
+        let o = stage.refine(&scene(), &g).expect("outcome");
+        assert!(
+            matches!(o.rejection, Some(FineRejection::TooFarFromCoarse { .. })),
+            "{:?}",
+            o.rejection
+        );
+        assert!(!o.accepted() && o.pose.is_some());
+        // A scan of a few collinear points registers to nothing: a specific reason, no pose.
+        let line = PointCloud::from_points(
+            (0..300)
+                .map(|i| Point3::new(2.0 + i as f32 * 0.05, 0.0, 0.0))
+                .collect(),
+        );
+        for m in [Method::Icp, Method::Fpfh, Method::FpfhIcp] {
+            let o = stage.refine_many(&[m], &line, &g).pop().expect("outcome");
+            assert!(!o.accepted(), "{m}: {o:?}");
+            assert!(o.rejection.is_some());
+        }
+        // A node index outside the map.
+        let bad = FineGuess { node: 7, ..g };
+        let o = stage.refine(&scene(), &bad).expect("outcome");
+        assert!(matches!(o.rejection, Some(FineRejection::Error(_))));
+        // dlf without a network in refine_many is a rejection, not a panic.
+        let o = stage
+            .refine_many(&[Method::Dlf], &scene(), &g)
+            .pop()
+            .expect("outcome");
+        assert!(matches!(o.rejection, Some(FineRejection::Error(_))));
+    }
+
+    #[test]
+    fn config_parses_from_toml_with_defaults() {
+        let c: FineConfig = toml::from_str(
+            "method = \"fpfh+icp\"\nlayer = \"bntr5\"\ninitial_guess = \"particles\"",
+        )
+        .expect("toml");
+        assert_eq!(c.method, FineMethod::Register(Method::FpfhIcp));
+        assert_eq!(c.layer.name(), "bntr5");
+        assert_eq!(c.initial_guess, InitialGuess::Particles);
+        assert_eq!(c.max_correction_m, FineConfig::default().max_correction_m);
+        assert!(toml::from_str::<FineConfig>("layer = \"nope\"").is_err());
+        assert!(toml::from_str::<FineConfig>("method = \"gicp\"").is_err());
+        let none: FineConfig = toml::from_str("method = \"none\"").expect("toml");
+        assert_eq!(none.method.method(), None);
+        let text = toml::to_string(&FineConfig::default()).expect("serialise");
+        assert_eq!(
+            toml::from_str::<FineConfig>(&text).expect("round trip"),
+            FineConfig::default()
+        );
+    }
+}
