@@ -1,0 +1,238 @@
+//! The fine stage on the simulator's `tiny` world (seed 1, 2 m scan spacing, generated once per test binary): a
+//! Scan Context map of the three mapping drives, the query drive replayed with `icp` and `fpfh+icp` on the same
+//! coarse updates, the localizer's own fine path (`with_fine`), `dlf+icp` end to end with Kaiming weights, and
+//! scans that register to nothing. About 40 s in the dev profile on 2 loaded cores.
+
+use mcl_dlf::cloud::PointCloud;
+use mcl_dlf::eval::{FineEval, Protocol, replay_session_fine};
+use mcl_dlf::localizer::{
+    FineConfig, FineMethod, FineStage, FixSource, Localizer, LocalizerConfig, SkipReason,
+};
+use mcl_dlf::map::Map;
+use mcl_dlf::map::builder::{BuildOptions, build_map};
+use mcl_dlf::map::descriptor::build_descriptor;
+use mcl_dlf::map::format::write_map;
+use mcl_dlf::net::descriptor::DescriptorKind;
+use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor};
+use mcl_dlf::register::Method;
+use mcl_dlf::sim::{self, SimOptions, WorldPreset};
+use nalgebra::Point3;
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+
+const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
+const QUERY: &str = "2025-06-15";
+
+struct World {
+    _dir: tempfile::TempDir,
+    data: PathBuf,
+    map: PathBuf,
+}
+
+fn world() -> &'static World {
+    static W: OnceLock<World> = OnceLock::new();
+    W.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("tiny");
+        let opts = SimOptions {
+            scan_spacing: 2.0,
+            ..SimOptions::default()
+        };
+        sim::generate(WorldPreset::Tiny, 1, &opts, &data).unwrap();
+        let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+        let sessions: Vec<String> = MAPPING.iter().map(|s| s.to_string()).collect();
+        let m = build_map(
+            &data,
+            &sessions,
+            d.as_ref(),
+            &id,
+            &BuildOptions::default(),
+            &|| {},
+        )
+        .unwrap();
+        let map = dir.path().join("tiny.map.safetensors");
+        write_map(&map, &m).unwrap();
+        World {
+            _dir: dir,
+            data,
+            map,
+        }
+    })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    assert!(!v.is_empty());
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn stage(map: &Arc<Map>, method: Method) -> Arc<FineStage> {
+    let cfg = FineConfig {
+        method: FineMethod::Register(method),
+        ..FineConfig::default()
+    };
+    Arc::new(FineStage::new(map.clone(), None, cfg).unwrap())
+}
+
+#[test]
+fn icp_and_fpfh_icp_bring_the_error_well_below_the_coarse_one() {
+    let w = world();
+    let map = Arc::new(Map::open(&w.map).unwrap());
+    let (d, _) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let fine = FineEval {
+        stage: stage(&map, Method::Icp),
+        methods: vec![Method::Icp, Method::FpfhIcp],
+    };
+    let run = replay_session_fine(
+        &session,
+        Arc::new(map.nodes_for_mcl().unwrap()),
+        d,
+        LocalizerConfig::default(),
+        &Protocol {
+            max_scans: Some(100),
+            ..Protocol::default()
+        },
+        Some(&fine),
+        &|| {},
+    )
+    .unwrap();
+    // Converged updates: the filter says tracking and the coarse estimate is on the right place (< 3 m).
+    let conv: Vec<_> = run
+        .records
+        .iter()
+        .filter(|r| r.status == mcl_dlf::localizer::Status::Tracking && r.coarse.error_m < 3.0)
+        .collect();
+    assert!(conv.len() >= 15, "{} converged updates", conv.len());
+    let coarse = median(conv.iter().map(|r| r.coarse.error_m).collect());
+    for (k, name) in ["icp", "fpfh+icp"].iter().enumerate() {
+        assert!(conv.iter().all(|r| r.fine_methods[k].method == *name));
+        let fine = median(
+            conv.iter()
+                .map(|r| r.fine_methods[k].output.error_m)
+                .collect(),
+        );
+        let yaw = median(
+            conv.iter()
+                .map(|r| r.fine_methods[k].output.error_deg)
+                .collect(),
+        );
+        let accepted = conv.iter().filter(|r| r.fine_methods[k].accepted).count();
+        assert!(
+            fine < 0.25 * coarse && fine < 0.3,
+            "{name}: median {fine:.3} m vs coarse {coarse:.3} m"
+        );
+        assert!(yaw < 1.0, "{name}: median yaw {yaw:.2}°");
+        assert!(
+            accepted * 2 > conv.len(),
+            "{name}: {accepted} of {} accepted",
+            conv.len()
+        );
+    }
+    // The first method fills the record's fine pose and timing; the cache served revisited nodes.
+    let r = conv.iter().find(|r| r.fine_methods[0].accepted).unwrap();
+    assert_eq!(r.fine, r.fine_methods[0].fine);
+    assert!(r.timing.fine_ms.unwrap() > 0.0);
+    let c = fine.stage.cache_stats();
+    assert!(c.hits > 0 && c.misses > 0, "{c:?}");
+    // The report carries the per-method rows and columns.
+    let dir = tempfile::tempdir().unwrap();
+    let s =
+        mcl_dlf::eval::report::write_report(dir.path(), &run.records, "t", serde_json::json!({}))
+            .unwrap();
+    assert!(s.fine_methods["fpfh+icp"].overall.output.is_some());
+    let md = std::fs::read_to_string(dir.path().join("tables.md")).unwrap();
+    assert!(
+        md.contains("| MCL-ICP |") && md.contains("| MCL-FPFH+ICP |"),
+        "{md}"
+    );
+    let csv = std::fs::read_to_string(dir.path().join("results.csv")).unwrap();
+    let header = csv.lines().next().unwrap();
+    assert!(header.starts_with(mcl_dlf::eval::report::RESULTS_HEADER));
+    assert!(header.contains(",icp_error_m,") && header.contains(",fpfh_icp_accepted,"));
+    let cols = header.split(',').count();
+    assert!(csv.lines().all(|l| l.split(',').count() == cols));
+}
+
+#[test]
+fn the_localizer_publishes_fine_fixes_and_keeps_coarse_with_the_reason() {
+    let w = world();
+    let map = Arc::new(Map::open(&w.map).unwrap());
+    let (d, _) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let odo = session.odometry.as_ref().unwrap();
+    let mut l = Localizer::new(
+        Arc::new(map.nodes_for_mcl().unwrap()),
+        d,
+        LocalizerConfig::default(),
+    )
+    .with_fine(stage(&map, Method::FpfhIcp));
+    let mut fine = 0;
+    let mut last_odom = None;
+    for i in 0..40 {
+        let stamp = session.scans[i].stamp_ns;
+        l.on_odometry(stamp, &odo[i]);
+        last_odom = Some((stamp, odo[i]));
+        if !l.update_due() {
+            continue;
+        }
+        let fix = match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
+            Ok(f) => f,
+            Err(SkipReason::NotDue { .. }) => continue,
+            Err(e) => panic!("{e:?}"),
+        };
+        let o = fix.fine.as_ref().expect("fine ran on every update");
+        if fix.source == FixSource::Fine {
+            fine += 1;
+            assert!(o.accepted());
+            assert_eq!(Some(fix.pose), o.pose);
+            // t_map_odom follows the fine pose: the fused pose of this scan's odometry is the fix pose.
+            let fused = l.fused_pose(&odo[i]);
+            assert!((fused.translation.vector - fix.pose.translation.vector).norm() < 1e-9);
+            assert!(fix.timing.fine_ms > 0.0);
+        } else {
+            assert!(o.rejection.is_some(), "coarse fix without a reason: {o:?}");
+        }
+    }
+    assert!(fine >= 5, "{fine} fine fixes");
+    // A scan that registers to nothing (points on one line): the fix stays coarse and says why.
+    let (stamp, pose) = last_odom.unwrap();
+    let mut moved = pose;
+    moved.translation.x += 1.5;
+    l.on_odometry(stamp + 500_000_000, &moved);
+    let line = PointCloud::from_points(
+        (0..400)
+            .map(|i| Point3::new(3.0 + i as f32 * 0.05, 0.0, 0.5))
+            .collect(),
+    );
+    let fix = l.on_scan(stamp + 500_000_000, &line).unwrap();
+    assert_eq!(fix.source, FixSource::Coarse);
+    let o = fix.fine.expect("fine ran");
+    assert!(!o.accepted() && o.rejection.is_some(), "{o:?}");
+}
+
+#[test]
+fn dlf_runs_end_to_end_with_kaiming_weights() {
+    let w = world();
+    let map = Arc::new(Map::open(&w.map).unwrap());
+    let net = Arc::new(MinkUNeXtDescriptor::new(
+        MinkUNeXt::init(MinkConfig::Tiny, 3).unwrap(),
+    ));
+    let cfg = FineConfig::default();
+    assert_eq!(cfg.method, FineMethod::Register(Method::DlfIcp));
+    let stage = FineStage::new(map.clone(), Some(net), cfg).unwrap();
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let scan = session.read_scan(0).unwrap();
+    let truth = session.ground_truth[0];
+    let node = map.nearest_node(truth.translation.x, truth.translation.y);
+    let guess = mcl_dlf::localizer::FineGuess {
+        coarse: truth,
+        heading_yaw: None,
+        node,
+    };
+    // Untrained features need not align the scans: a result or a specific rejection, never a panic.
+    for o in stage.refine_many(&[Method::Dlf, Method::DlfIcp], &scan, &guess) {
+        assert!(o.accepted() || o.rejection.is_some());
+        assert!(o.timing.features_ms > 0.0, "{o:?}");
+    }
+}
