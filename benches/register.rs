@@ -2,7 +2,7 @@
 //! of `benches/peers/register_peers.py` (Open3D point-to-plane ICP, Open3D correspondence RANSAC on **our**
 //! correspondences, small_gicp point-to-plane ICP, KISS-ICP) on the same clouds in the same run, plus the fine step
 //! without the network (matching + RANSAC + ICP) on ~5k-point clouds.
-//! `cargo bench --bench register [-- --repeat N] [--no-peer]`; prints Markdown tables. Timings are medians of N runs
+//! `cargo bench --bench register [-- --repeat N] [--no-peer] [--fine-only]`; prints Markdown tables. Timings are medians of N runs
 //! after one warm-up; never used in pass/fail tests.
 
 use mcl_dlf::cloud::filters::voxel_downsample;
@@ -34,6 +34,35 @@ fn median_ms<T>(repeat: usize, mut f: impl FnMut() -> T) -> (f64, T) {
     }
     times.sort_by(f64::total_cmp);
     (times[times.len() / 2], out)
+}
+
+/// CPU time (user + system, all threads) of this process so far, milliseconds, from `/proc/self/stat` (clock
+/// ticks of 10 ms); NaN where unavailable.
+fn cpu_ms() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name: state is field 3, utime 14, stime 15.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<f64> = rest
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    if f.len() == 2 {
+        (f[0] + f[1]) * 10.0
+    } else {
+        f64::NAN
+    }
+}
+
+/// Mean CPU time per call of `f` over `calls` calls, milliseconds (wall time on a loaded machine overstates the
+/// work; CPU time summed over threads is what an idle 2-core machine would spread over its cores).
+fn cpu_per_call<T>(calls: usize, mut f: impl FnMut() -> T) -> f64 {
+    let c0 = cpu_ms();
+    for _ in 0..calls {
+        std::hint::black_box(f());
+    }
+    (cpu_ms() - c0) / calls as f64
 }
 
 fn err(est: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
@@ -121,6 +150,10 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .and_then(|s| s.parse().ok())
         .unwrap_or(5usize);
+    if args.iter().any(|a| a == "--fine-only") {
+        fine_step(repeat);
+        return;
+    }
     let work = PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/target/register-bench"
@@ -407,11 +440,26 @@ fn fine_step(repeat: usize) {
         fs.len(),
         ft.len()
     );
+    let cpu = cpu_per_call(20, || {
+        register_features(
+            &fs,
+            &ft,
+            &cfg.matching,
+            &cfg.ransac,
+            Some(Polish {
+                source: &sd.points,
+                target: &target,
+                params: &icp,
+                coarse: None,
+            }),
+        )
+    });
     println!("| stage | ms |\n|---|---:|");
     if let Ok(r) = &r {
         let (et, er) = err(&r.transform, &truth);
         println!(
-            "| matching | {:.1} |\n| RANSAC | {:.1} |\n| ICP | {:.1} |\n| total (median of {repeat}) | {ms:.1} |",
+            "| matching | {:.1} |\n| RANSAC | {:.1} |\n| ICP | {:.1} |\n| total (median of {repeat}) | {ms:.1} |\n\
+             | CPU time per call, both threads (mean of 20) | {cpu:.1} |",
             r.timings.matching_ms, r.timings.ransac_ms, r.timings.icp_ms
         );
         println!(
@@ -444,4 +492,56 @@ fn fine_step(repeat: usize) {
         let (ms, _) = median_ms(repeat, || match_features(&a, &b, &MatchParams::default()));
         println!("\nmutual matching of {n} × {n} 192-d features: {ms:.1} ms");
     }
+    // The matcher's variants on the FPFH features, same run: the fused one-pass argmins with the default blocks,
+    // with the previous default blocks (256 × 2048), and the ratio-test path (best two per row, scalar).
+    println!(
+        "\n| matching of the FPFH features | wall ms (median) | CPU ms per call (mean of 20) |\n|---|---:|---:|"
+    );
+    for (label, p) in [
+        ("fused, blocks 256 × 2048 (default)", MatchParams::default()),
+        (
+            "fused, blocks 128 × 1024",
+            MatchParams {
+                block_rows: 128,
+                block_cols: 1024,
+                ..MatchParams::default()
+            },
+        ),
+        (
+            "fused, blocks 64 × 512",
+            MatchParams {
+                block_rows: 64,
+                block_cols: 512,
+                ..MatchParams::default()
+            },
+        ),
+        (
+            "fused, blocks 32 × 4096",
+            MatchParams {
+                block_rows: 32,
+                block_cols: 4096,
+                ..MatchParams::default()
+            },
+        ),
+        (
+            "ratio test 0.999 (scalar best-two pass)",
+            MatchParams {
+                ratio: 0.999,
+                ..MatchParams::default()
+            },
+        ),
+    ] {
+        let (ms, _) = median_ms(repeat, || match_features(&fs, &ft, &p));
+        let cpu = cpu_per_call(20, || match_features(&fs, &ft, &p));
+        println!("| {label} | {ms:.1} | {cpu:.1} |");
+    }
+    let (n, m, d) = (fs.len(), ft.len(), fs.dim());
+    let mut out = vec![0.0f32; n * m];
+    let (ms, _) = median_ms(repeat, || {
+        mcl_dlf::linalg::matmul_abt(fs.data(), ft.data(), n, m, d, &mut out, true)
+    });
+    let cpu = cpu_per_call(20, || {
+        mcl_dlf::linalg::matmul_abt(fs.data(), ft.data(), n, m, d, &mut out, true)
+    });
+    println!("| the {n} × {m} × {d} product alone (one parallel GEMM) | {ms:.1} | {cpu:.1} |");
 }

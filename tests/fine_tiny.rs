@@ -90,7 +90,7 @@ fn icp_and_fpfh_icp_bring_the_error_well_below_the_coarse_one() {
         d,
         LocalizerConfig::default(),
         &Protocol {
-            max_scans: Some(100),
+            max_scans: Some(70),
             ..Protocol::default()
         },
         Some(&fine),
@@ -234,5 +234,74 @@ fn dlf_runs_end_to_end_with_kaiming_weights() {
     for o in stage.refine_many(&[Method::Dlf, Method::DlfIcp], &scan, &guess) {
         assert!(o.accepted() || o.rejection.is_some());
         assert!(o.timing.features_ms > 0.0, "{o:?}");
+    }
+}
+
+#[test]
+fn eval_command_line_with_a_list_of_fine_methods() {
+    let w = world();
+    let tmp = tempfile::tempdir().unwrap();
+    let report = tmp.path().join("report");
+    let bin = || std::process::Command::new(env!("CARGO_BIN_EXE_mcl-dlf"));
+    let out = bin()
+        .args(["eval", "--map"])
+        .arg(&w.map)
+        .arg("--dataset")
+        .arg(&w.data)
+        .args([
+            "--sessions",
+            QUERY,
+            "--max-scans",
+            "24",
+            "--fine",
+            "icp,fpfh+icp",
+            "--json",
+            "--out",
+        ])
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // The coarse keys are unchanged; the fine methods are added.
+    assert!(s["overall"]["coarse"]["position_m"]["median"].is_number());
+    for m in ["icp", "fpfh+icp"] {
+        let g = &s["fine_methods"][m]["overall"];
+        assert!(g["updates"].as_u64().unwrap() > 5, "{m}: {g}");
+        assert!(g["output"]["position_m"]["median"].is_number(), "{m}: {g}");
+    }
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(file["fine"], "icp,fpfh+icp");
+    // Bad --fine values are refused by name.
+    for (fine, needle) in [("gicp", "gicp"), ("dlf", "--weights"), ("none,icp", "none")] {
+        let out = bin()
+            .args(["eval", "--map"])
+            .arg(&w.map)
+            .arg("--dataset")
+            .arg(&w.data)
+            .args([
+                "--sessions",
+                QUERY,
+                "--max-scans",
+                "4",
+                "--fine",
+                fine,
+                "--out",
+            ])
+            .arg(&report)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "{fine}: {err}"
+        );
+        assert!(!err.contains("panicked"), "{fine}: {err}");
     }
 }

@@ -140,3 +140,73 @@ fn bad_input_fails_with_a_message() {
         assert!(err.contains(needle), "{args:?}: {err}");
     }
 }
+
+#[test]
+fn dlf_and_dlf_icp_run_with_weights() {
+    // Kaiming-initialised weights: the pipeline must run end to end; untrained features need not align the pair,
+    // so the answer is either a transform (JSON keys) or a specific registration failure.
+    let tmp = tempfile::tempdir().expect("tmp");
+    let w = tmp.path().join("w.safetensors");
+    let out = bin()
+        .args(["weights", "init", "--config", "tiny", "--out"])
+        .arg(&w)
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let dir = Path::new(REAL).join("small_gicp");
+    for method in ["dlf", "dlf+icp"] {
+        let out = bin()
+            .args(["register", "--json", "--method", method, "--weights"])
+            .arg(&w)
+            .arg(dir.join("source.ply"))
+            .arg(dir.join("target.ply"))
+            .output()
+            .expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{method}: {err}");
+        if out.status.success() {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+            assert_eq!(v["method"], method);
+            assert_eq!(v["transform"].as_array().map(|a| a.len()), Some(16));
+            assert!(
+                v["timings"]["features_ms"].as_f64().unwrap_or(0.0) > 0.0,
+                "{v}"
+            );
+        } else {
+            assert!(
+                err.contains("registration failed") || err.contains("inliers"),
+                "{method}: {err}"
+            );
+        }
+    }
+    // --weights with a method that does not use it, and a bad layer name, are refused by name.
+    let out = bin()
+        .args(["register", "--method", "fpfh", "--weights"])
+        .arg(&w)
+        .arg(dir.join("source.ply"))
+        .arg(dir.join("target.ply"))
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--weights"));
+    let out = bin()
+        .args([
+            "register",
+            "--method",
+            "dlf",
+            "--layer",
+            "relu99",
+            "--weights",
+        ])
+        .arg(&w)
+        .arg(dir.join("source.ply"))
+        .arg(dir.join("target.ply"))
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("relu99"));
+}

@@ -144,7 +144,7 @@ impl From<LocalLayer> for String {
 
 /// Fine-stage settings (`[localizer.fine]`); every field has a default.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct FineConfig {
     /// `none`, `icp`, `dlf`, `dlf+icp`, `fpfh` or `fpfh+icp`.
     pub method: FineMethod,

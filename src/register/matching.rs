@@ -1,6 +1,7 @@
 //! Feature matching: mutual nearest neighbours in Euclidean feature space, with squared distances
 //! `‖a‖² + ‖b‖² − 2 a·b` computed block by block with the `gemm` crate (memory stays bounded by the block sizes,
-//! whatever the cloud sizes), and an optional Lowe ratio test on the source side. Works for any dimension
+//! whatever the cloud sizes; a block's products stay in cache), both argmins (per row and per column) taken in one
+//! vectorised pass over each block, and an optional Lowe ratio test on the source side. Works for any dimension
 //! (33 for FPFH, 48–192 for network features); ties go to the lowest index, as numpy's argmin.
 //!
 //! Only matches features: no geometry, no outlier rejection beyond the ratio test.
@@ -83,6 +84,86 @@ fn dots(a: &[f32], na: usize, b: &[f32], nb: usize, d: usize, out: &mut [f32]) {
     crate::linalg::matmul_abt(a, b, na, nb, d, out, false);
 }
 
+/// Lanes of the fused pass (one AVX2 register of f32).
+const LANES: usize = 8;
+
+/// One row of a block in one pass over its dot products: squared distances, the column minima (`cd`, `ci`, row
+/// index `gi`) and the row's own minimum (value, column within the block; ties to the lower column). Written
+/// lane-wise with selects so the compiler vectorises it.
+#[inline]
+fn fused_pass(
+    line: &[f32],
+    ai: f32,
+    nb: &[f32],
+    cd: &mut [f32],
+    ci: &mut [u32],
+    gi: u32,
+) -> (f32, usize) {
+    let mut best = [f32::INFINITY; LANES];
+    let mut bidx = [0u32; LANES];
+    let full = line.len() / LANES * LANES;
+    for (k, (((v, b), dj), ij)) in line[..full]
+        .chunks_exact(LANES)
+        .zip(nb[..full].chunks_exact(LANES))
+        .zip(cd[..full].chunks_exact_mut(LANES))
+        .zip(ci[..full].chunks_exact_mut(LANES))
+        .enumerate()
+    {
+        let base = (k * LANES) as u32;
+        for l in 0..LANES {
+            let dist = (ai + b[l] - 2.0 * v[l]).max(0.0);
+            let col = dist < dj[l];
+            dj[l] = if col { dist } else { dj[l] };
+            ij[l] = if col { gi } else { ij[l] };
+            let row = dist < best[l];
+            best[l] = if row { dist } else { best[l] };
+            bidx[l] = if row { base + l as u32 } else { bidx[l] };
+        }
+    }
+    let mut out = (f32::INFINITY, usize::MAX);
+    for l in 0..LANES {
+        let j = bidx[l] as usize;
+        if best[l] < out.0 || (best[l] == out.0 && j < out.1) {
+            out = (best[l], j);
+        }
+    }
+    for j in full..line.len() {
+        let dist = (ai + nb[j] - 2.0 * line[j]).max(0.0);
+        if dist < cd[j] {
+            cd[j] = dist;
+            ci[j] = gi;
+        }
+        if dist < out.0 {
+            out = (dist, j);
+        }
+    }
+    out
+}
+
+/// The ratio-test variant of [`fused_pass`]: also keeps the second-best distance of the row.
+#[allow(clippy::too_many_arguments)]
+fn second_pass(
+    line: &[f32],
+    ai: f32,
+    nb: &[f32],
+    cd: &mut [f32],
+    ci: &mut [u32],
+    gi: u32,
+    c0: usize,
+    rb: &mut Best2,
+) {
+    for (j, &v) in line.iter().enumerate() {
+        let dist = (ai + nb[j] - 2.0 * v).max(0.0);
+        if dist < cd[j] {
+            cd[j] = dist;
+            ci[j] = gi;
+        }
+        if dist < rb.d2 {
+            rb.push(dist, (c0 + j) as u32);
+        }
+    }
+}
+
 /// Matches `source` rows to `target` rows (see the module documentation). Returns matches sorted by source row.
 pub fn match_features(
     source: &Features,
@@ -114,7 +195,8 @@ pub fn match_features(
     let na = sq_norms(source);
     let nb = sq_norms(target);
     let (br, bc) = (params.block_rows, params.block_cols);
-    // Each source block: best two per source row over all targets, and best source row per target column.
+    let need_second = params.ratio < 1.0;
+    // Each source block: best (two) per source row over all targets, and best source row per target column.
     let blocks: Vec<(Vec<Best2>, Vec<f32>, Vec<u32>)> = (0..n.div_ceil(br))
         .into_par_iter()
         .map(|bi| {
@@ -131,22 +213,17 @@ pub fn match_features(
                 dots(a, rows, b, cols, d, &mut buf[..rows * cols]);
                 let nbb = &nb[c0..c0 + cols];
                 let (cd, ci) = (&mut col_d[c0..c0 + cols], &mut col_i[c0..c0 + cols]);
-                for (i, line) in buf[..rows * cols].chunks_exact_mut(cols).enumerate() {
-                    let ai = na[r0 + i];
-                    // Branch-free passes the compiler vectorises: distances, then column minima.
-                    for (v, &bj) in line.iter_mut().zip(nbb) {
-                        *v = (ai + bj - 2.0 * *v).max(0.0);
-                    }
+                for (i, line) in buf[..rows * cols].chunks_exact(cols).enumerate() {
                     let gi = (r0 + i) as u32;
-                    for ((dj, ij), &v) in cd.iter_mut().zip(ci.iter_mut()).zip(line.iter()) {
-                        let better = v < *dj;
-                        *dj = if better { v } else { *dj };
-                        *ij = if better { gi } else { *ij };
-                    }
+                    let ai = na[r0 + i];
                     let rb = &mut row_best[i];
-                    for (j, &v) in line.iter().enumerate() {
-                        if v < rb.d2 {
-                            rb.push(v, (c0 + j) as u32);
+                    if need_second {
+                        second_pass(line, ai, nbb, cd, ci, gi, c0, rb);
+                    } else {
+                        let (bd, bj) = fused_pass(line, ai, nbb, cd, ci, gi);
+                        if bd < rb.d1 {
+                            rb.d1 = bd;
+                            rb.i1 = (c0 + bj) as u32;
                         }
                     }
                 }
