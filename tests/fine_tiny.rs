@@ -169,10 +169,10 @@ fn the_localizer_publishes_fine_fixes_and_keeps_coarse_with_the_reason() {
     .with_fine(stage(&map, Method::FpfhIcp));
     let mut fine = 0;
     let mut last_odom = None;
-    for i in 0..40 {
+    for (i, pose) in odo.iter().enumerate().take(40) {
         let stamp = session.scans[i].stamp_ns;
-        l.on_odometry(stamp, &odo[i]);
-        last_odom = Some((stamp, odo[i]));
+        l.on_odometry(stamp, pose);
+        last_odom = Some((stamp, *pose));
         if !l.update_due() {
             continue;
         }
@@ -187,7 +187,7 @@ fn the_localizer_publishes_fine_fixes_and_keeps_coarse_with_the_reason() {
             assert!(o.accepted());
             assert_eq!(Some(fix.pose), o.pose);
             // t_map_odom follows the fine pose: the fused pose of this scan's odometry is the fix pose.
-            let fused = l.fused_pose(&odo[i]);
+            let fused = l.fused_pose(pose);
             assert!((fused.translation.vector - fix.pose.translation.vector).norm() < 1e-9);
             assert!(fix.timing.fine_ms > 0.0);
         } else {
