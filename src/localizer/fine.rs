@@ -1005,6 +1005,13 @@ mod tests {
     }
 
     #[test]
+    fn the_stage_is_shareable_between_robots() {
+        fn shareable<T: Send + Sync>() {}
+        shareable::<FineStage>();
+        shareable::<Arc<FineStage>>();
+    }
+
+    #[test]
     fn config_parses_from_toml_with_defaults() {
         let c: FineConfig = toml::from_str(
             "method = \"fpfh+icp\"\nlayer = \"bntr5\"\ninitial_guess = \"particles\"",
