@@ -36,6 +36,13 @@ pub struct LocalizerConfig {
     pub max_yaw_rate: f64,
     /// Consecutive non-converged updates after which a tracking robot counts as lost.
     pub lost_after_updates: usize,
+    /// Consecutive tracking updates without support after which the robot counts as lost (a kidnapped robot's
+    /// particles stay converged around the old place, so convergence alone cannot tell); 0 disables. Support is
+    /// an accepted fine registration when a fine stage runs, else a map node among the query's B best
+    /// descriptor matches within `support_radius_m` of the estimate.
+    pub lost_after_unsupported: usize,
+    /// See `lost_after_unsupported`, metres.
+    pub support_radius_m: f64,
     /// Re-initialise globally when the robot becomes lost.
     pub reinit_when_lost: bool,
     /// The particle filter.
@@ -53,6 +60,8 @@ impl Default for LocalizerConfig {
             max_speed: 10.0,
             max_yaw_rate: 4.0,
             lost_after_updates: 5,
+            lost_after_unsupported: 6,
+            support_radius_m: 10.0,
             reinit_when_lost: true,
             mcl: MclParams::default(),
             fine: FineConfig::default(),
@@ -203,6 +212,7 @@ pub struct Localizer {
     status: Status,
     updates: usize,
     not_converged_streak: usize,
+    unsupported_streak: usize,
     fine: Option<Arc<FineStage>>,
     /// The previous update's coarse (x, y), cleared by (re-)initialisation.
     prev_coarse: Option<[f64; 2]>,
@@ -247,6 +257,7 @@ impl Localizer {
             status: Status::Initializing,
             updates: 0,
             not_converged_streak: 0,
+            unsupported_streak: 0,
             fine: None,
             prev_coarse: None,
         }
@@ -302,6 +313,7 @@ impl Localizer {
         self.filter.init_global();
         self.status = Status::Initializing;
         self.not_converged_streak = 0;
+        self.unsupported_streak = 0;
         self.prev_coarse = None;
     }
 
@@ -313,6 +325,7 @@ impl Localizer {
             .init_around(x, y, yaw, sigma_xy, sigma_yaw, count);
         self.status = Status::Converging;
         self.not_converged_streak = 0;
+        self.unsupported_streak = 0;
         self.prev_coarse = None;
     }
 
@@ -441,9 +454,31 @@ impl Localizer {
                 self.t_map_odom = fix.t_map_odom;
             }
         }
+        let supported = match &fix.fine {
+            Some(outcome) => outcome.accepted(),
+            None => {
+                let r2 = self.config.support_radius_m.powi(2);
+                stats.candidates.iter().any(|&(j, _)| {
+                    let [x, y] = self.nodes.position(j);
+                    (x - est.x).powi(2) + (y - est.y).powi(2) <= r2
+                })
+            }
+        };
+        if self.status == Status::Tracking && !supported {
+            self.unsupported_streak += 1;
+        } else {
+            self.unsupported_streak = 0;
+        }
+        if self.config.lost_after_unsupported > 0
+            && self.unsupported_streak >= self.config.lost_after_unsupported
+        {
+            self.status = Status::Lost;
+            fix.status = Status::Lost;
+        }
         if self.status == Status::Lost && self.config.reinit_when_lost {
             self.filter.init_global();
             self.not_converged_streak = 0;
+            self.unsupported_streak = 0;
         }
         Ok(fix)
     }
