@@ -15,10 +15,10 @@ pub struct ServeArgs {
     /// Config file (TOML, every key documented in config/mcl-dlf.toml). Without it the defaults apply.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// The map: a recorded session folder (overrides map.path).
+    /// The map: a map file from `mcl-dlf map build`, or a recorded session folder (overrides map.path).
     #[arg(long)]
     pub map: Option<PathBuf>,
-    /// Network weights (overrides `weights`).
+    /// MinkUNeXt weights the map was built with (overrides `weights`; Scan Context maps take none).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Folder for state files (overrides `state_dir`).

@@ -46,10 +46,10 @@ impl Default for ServiceConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MapConfig {
-    /// A recorded session folder (NCLT, KITTI or UMH layout) whose ground-truth poses become the map nodes.
-    /// (Map files built by `mcl-dlf map build` are loaded here once that format lands.)
+    /// A map file built by `mcl-dlf map build` (memory-mapped), or a recorded session folder (NCLT, KITTI or UMH
+    /// layout) whose ground-truth poses become Scan Context map nodes in memory.
     pub path: Option<PathBuf>,
-    /// Spacing of map nodes along the session's trajectory, metres.
+    /// Spacing of map nodes along a session folder's trajectory, metres (map files carry their own).
     pub node_spacing_m: f64,
 }
 

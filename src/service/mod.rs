@@ -56,6 +56,41 @@ pub enum ServiceError {
         /// Why.
         reason: String,
     },
+    /// The map file is corrupt, truncated or of another format version.
+    #[error("cannot load the map file: {0}")]
+    MapFile(#[source] crate::map::MapError),
+    /// The map and the descriptor do not belong together (family, weights id or size).
+    #[error("the map does not match the descriptor: {0}")]
+    Mismatch(String),
+    /// The map was built with MinkUNeXt and no weights were given.
+    #[error(
+        "{path}: the map was built with MinkUNeXt weights {weights_id}; pass them with --weights"
+    )]
+    NeedsWeights {
+        /// The map file.
+        path: PathBuf,
+        /// The weights id recorded in the map.
+        weights_id: String,
+    },
+    /// The weights file does not exist.
+    #[error("{0}: weights not found")]
+    WeightsNotFound(PathBuf),
+    /// The weights file could not be loaded.
+    #[error("{path}: cannot load the weights: {reason}")]
+    Weights {
+        /// The weights file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A state file could not be written or read.
+    #[error("{path}: state file: {reason}")]
+    State {
+        /// The state file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
     /// A feature this build of the daemon does not have yet.
     #[error("unsupported: {0}")]
     Unsupported(String),
