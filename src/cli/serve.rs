@@ -1,12 +1,10 @@
 //! `mcl-dlf serve --config FILE [--map MAP] [--weights W] [--state-dir DIR]`: the localization daemon. Flags
 //! override the config file; without a config file the documented defaults apply. Argument handling only: the
-//! library's `service` module does the work.
+//! library's `service::supervisor` does the work.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
-use mcl_dlf::service::config::ServiceConfig;
-use mcl_dlf::service::daemon::{Daemon, RunExit};
-use mcl_dlf::service::shared_map::load_map_and_descriptor;
+use mcl_dlf::service::supervisor::{Overrides, serve};
 use std::path::PathBuf;
 
 /// Arguments of `serve`.
@@ -21,38 +19,19 @@ pub struct ServeArgs {
     /// MinkUNeXt weights the map was built with (overrides `weights`; Scan Context maps take none).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Folder for state files (overrides `state_dir`).
+    /// Folder for the state file of saved robot poses (overrides `state_dir`).
     #[arg(long)]
     pub state_dir: Option<PathBuf>,
 }
 
-/// Runs the daemon until SIGTERM or SIGINT.
+/// Runs the daemon until SIGTERM or SIGINT (SIGHUP reloads); exits 0 after saving the robots' poses.
 pub fn run(args: ServeArgs) -> Result<()> {
-    let mut config = ServiceConfig::load(args.config.as_deref())?;
-    if let Some(m) = args.map {
-        config.map.path = Some(m);
-    }
-    if let Some(w) = args.weights {
-        config.weights = Some(w);
-    }
-    if let Some(s) = args.state_dir {
-        config.state_dir = s;
-    }
-    config
-        .validate()
-        .map_err(|reason| anyhow::anyhow!("invalid configuration: {reason}"))?;
-    let t0 = std::time::Instant::now();
-    let map = load_map_and_descriptor(&config)?;
-    tracing::info!(
-        nodes = map.nodes.len(),
-        map = map.map_id.as_str(),
-        "map loaded in {:.1} s",
-        t0.elapsed().as_secs_f64()
-    );
-    let mut daemon = Daemon::new(config, map).context("starting the daemon")?;
-    let exit = daemon.run()?;
-    tracing::info!("stopping: {exit:?}");
-    match exit {
-        RunExit::Terminated | RunExit::Interrupted | RunExit::Stopped => Ok(()),
-    }
+    let overrides = Overrides {
+        map: args.map,
+        weights: args.weights,
+        state_dir: args.state_dir,
+    };
+    let exit = serve(args.config, overrides)?;
+    tracing::info!("stopped: {exit:?}");
+    Ok(())
 }

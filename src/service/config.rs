@@ -26,6 +26,61 @@ pub struct ServiceConfig {
     pub robots: Vec<RobotConfig>,
     /// Per-robot localizer settings.
     pub localizer: LocalizerConfig,
+    /// Resuming robots from the state file at start.
+    pub resume: ResumeConfig,
+    /// The optional Prometheus endpoint.
+    pub metrics: MetricsConfig,
+}
+
+/// How saved poses are used at start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ResumeConfig {
+    /// Start robots from the poses saved at the last shutdown (when the map is the same).
+    pub enabled: bool,
+    /// Position standard deviation of a saved pose used as a prior, metres.
+    pub sigma_xy: f64,
+    /// Yaw standard deviation of a saved pose used as a prior, radians.
+    pub sigma_yaw: f64,
+    /// Seconds the drain at shutdown waits for running updates before the poses are saved.
+    pub drain_timeout_s: f64,
+}
+
+impl Default for ResumeConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            sigma_xy: 2.0,
+            sigma_yaw: 0.3,
+            drain_timeout_s: 5.0,
+        }
+    }
+}
+
+/// The Prometheus metrics endpoint.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// `address:port` to serve `GET /metrics` on; must be a loopback address. Not set: no endpoint.
+    pub listen: Option<String>,
+}
+
+impl MetricsConfig {
+    /// The socket address, checked to be loopback.
+    pub fn address(&self) -> Result<Option<std::net::SocketAddr>, String> {
+        let Some(s) = &self.listen else {
+            return Ok(None);
+        };
+        let a: std::net::SocketAddr = s
+            .parse()
+            .map_err(|e| format!("metrics.listen {s:?}: {e} (expected e.g. 127.0.0.1:9464)"))?;
+        if !a.ip().is_loopback() {
+            return Err(format!(
+                "metrics.listen {s:?}: only loopback addresses are served"
+            ));
+        }
+        Ok(Some(a))
+    }
 }
 
 impl Default for ServiceConfig {
@@ -38,6 +93,8 @@ impl Default for ServiceConfig {
             workers: 0,
             robots: Vec::new(),
             localizer: LocalizerConfig::default(),
+            resume: ResumeConfig::default(),
+            metrics: MetricsConfig::default(),
         }
     }
 }
@@ -156,6 +213,18 @@ impl ServiceConfig {
         if !(self.map.node_spacing_m.is_finite() && self.map.node_spacing_m > 0.0) {
             return Err("map.node_spacing_m must be a positive number".into());
         }
+        let r = &self.resume;
+        if !(r.sigma_xy.is_finite()
+            && r.sigma_xy > 0.0
+            && r.sigma_yaw.is_finite()
+            && r.sigma_yaw > 0.0)
+        {
+            return Err("resume.sigma_xy and resume.sigma_yaw must be positive numbers".into());
+        }
+        if !(r.drain_timeout_s.is_finite() && r.drain_timeout_s >= 0.0) {
+            return Err("resume.drain_timeout_s must be a number >= 0".into());
+        }
+        self.metrics.address()?;
         if self.robots.len() > self.ipc.max_robots {
             return Err(format!(
                 "{} robots configured but ipc.max_robots is {}",
@@ -206,5 +275,17 @@ mod tests {
         let e = ServiceConfig::load(Some(&p)).unwrap_err().to_string();
         assert!(e.contains("max_pointz"), "{e}");
         assert!(ServiceConfig::load(None).is_ok());
+        std::fs::write(&p, "[metrics]\nlisten = \"0.0.0.0:9464\"\n").unwrap();
+        let e = ServiceConfig::load(Some(&p)).unwrap_err().to_string();
+        assert!(
+            e.contains("metrics.listen") && e.contains("loopback"),
+            "{e}"
+        );
+        std::fs::write(&p, "[metrics]\nlisten = \"127.0.0.1:9464\"\n").unwrap();
+        let c = ServiceConfig::load(Some(&p)).unwrap();
+        assert_eq!(c.metrics.address().unwrap().unwrap().port(), 9464);
+        std::fs::write(&p, "[resume]\nsigma_xy = -1.0\n").unwrap();
+        let e = ServiceConfig::load(Some(&p)).unwrap_err().to_string();
+        assert!(e.contains("resume.sigma_xy"), "{e}");
     }
 }

@@ -5,14 +5,23 @@
 //! Every wake-up drains the control server and every robot's subscribers without blocking; inputs are checked
 //! ([`super::wire`]) and bad ones answered with their error code, logged once per robot and code. Compute is handed
 //! to the robots' workers on a rayon pool; this thread never waits for it. It must not panic on any input.
+//!
+//! Signals are not handled here: the control plane ([`super::supervisor`]) owns them and talks to this thread
+//! through a [`ControlHandle`] (stop and reload requests, a heartbeat for the watchdog), waking the WaitSet with a
+//! notification on the same wake-up event. [`Daemon::save_state`] and [`Daemon::new`] write and read the state
+//! file (saved poses) around a restart.
 
 use super::config::{RobotConfig, ServiceConfig};
+use super::metrics::Metrics;
 use super::robot::{Command, Robot, ScanJob};
 use super::shared_map::SharedMap;
+use super::state::{STATE_VERSION, SavedRobot, SavedState, read_state, write_state};
 use super::wire::{StreamCursor, check_odometry, check_scan, pose_from_wire, scan_to_cloud};
 use super::{ServiceError, Svc};
 use crate::geometry::pose_from_xy_yaw;
+use crate::localizer::Status;
 use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -24,9 +33,10 @@ use mcl_dlf_proto::{
     WAKE_EVENT_SERVICE, pack_id_string, robot_service_name,
 };
 use std::collections::{BTreeMap, HashSet};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 /// Slots of a robot's scan subscriber: a second scan can arrive while the first is being checked.
 const SCAN_BUFFER: usize = 2;
@@ -42,8 +52,117 @@ pub enum RunExit {
     Terminated,
     /// SIGINT.
     Interrupted,
-    /// The stop flag was set.
+    /// A stop was requested through the [`ControlHandle`] for another reason.
     Stopped,
+}
+
+impl RunExit {
+    fn code(self) -> u8 {
+        match self {
+            RunExit::Terminated => 1,
+            RunExit::Interrupted => 2,
+            RunExit::Stopped => 3,
+        }
+    }
+
+    fn from_code(c: u8) -> Option<Self> {
+        match c {
+            1 => Some(RunExit::Terminated),
+            2 => Some(RunExit::Interrupted),
+            3 => Some(RunExit::Stopped),
+            _ => None,
+        }
+    }
+}
+
+/// A new configuration and map, loaded by the control plane, for the IPC thread to apply.
+#[derive(Debug)]
+pub struct Reload {
+    /// The configuration.
+    pub config: ServiceConfig,
+    /// The map and descriptor it names.
+    pub map: SharedMap,
+}
+
+/// The IPC thread's side of the control plane: requests in (stop, reload), liveness and a status line out.
+/// Shared between threads; every method is short and non-blocking.
+pub struct ControlHandle {
+    stop: AtomicU8,
+    started: Instant,
+    heartbeat_ms: AtomicU64,
+    reload: Mutex<Option<Reload>>,
+    summary: Mutex<String>,
+    robots: Mutex<Vec<Arc<Robot>>>,
+    metrics: Metrics,
+    waker: Notifier<Svc>,
+}
+
+impl std::fmt::Debug for ControlHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ControlHandle")
+            .field("stop", &self.stop.load(Ordering::Relaxed))
+            .field("heartbeat_age", &self.heartbeat_age())
+            .finish()
+    }
+}
+
+impl ControlHandle {
+    fn wake(&self) {
+        if let Err(e) = self.waker.notify() {
+            tracing::warn!("waking the IPC thread failed: {e:?}");
+        }
+    }
+
+    /// Asks the IPC loop to return `exit` at its next wake-up (caused at once).
+    pub fn request_stop(&self, exit: RunExit) {
+        let _ = self
+            .stop
+            .compare_exchange(0, exit.code(), Ordering::AcqRel, Ordering::Acquire);
+        self.wake();
+    }
+
+    /// The stop requested so far, if any.
+    pub fn stop_requested(&self) -> Option<RunExit> {
+        RunExit::from_code(self.stop.load(Ordering::Acquire))
+    }
+
+    /// Hands a reloaded configuration and map to the IPC thread (a later one replaces one not yet applied).
+    pub fn request_reload(&self, reload: Reload) {
+        *self.reload.lock().unwrap_or_else(|e| e.into_inner()) = Some(reload);
+        self.wake();
+    }
+
+    /// Time since the IPC loop last ran (it runs at least every housekeeping tick while alive).
+    pub fn heartbeat_age(&self) -> Duration {
+        let now = self.started.elapsed().as_millis() as u64;
+        Duration::from_millis(now.saturating_sub(self.heartbeat_ms.load(Ordering::Relaxed)))
+    }
+
+    fn beat(&self) {
+        self.heartbeat_ms
+            .store(self.started.elapsed().as_millis() as u64, Ordering::Relaxed);
+    }
+
+    /// A one-line summary of the robots (for systemd's STATUS), refreshed every housekeeping tick.
+    pub fn summary(&self) -> String {
+        self.summary
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// The live metrics (update-latency histograms).
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
+    }
+
+    /// The robots being served (for the metrics endpoint).
+    pub fn robots(&self) -> Vec<Arc<Robot>> {
+        self.robots
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
 }
 
 type ScanSubscriber = Subscriber<Svc, [LidarPoint], ScanHeader>;
@@ -78,7 +197,7 @@ struct State {
     warned: HashSet<(RobotId, u32)>,
     requests_served: u64,
     inputs_rejected: u64,
-    stop: Arc<AtomicBool>,
+    control: Arc<ControlHandle>,
 }
 
 /// The daemon: construct with [`Daemon::new`], then [`Daemon::run`] on the thread that should be the IPC thread.
@@ -101,7 +220,7 @@ impl Daemon {
             NodeName::new("mcl-dlf-daemon").map_err(|e| ServiceError::ipc("node name", e))?;
         let node = NodeBuilder::new()
             .name(&node_name)
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
             .map_err(|e| ServiceError::ipc("creating the node", e))?;
         let cleaned = node.try_cleanup_dead_nodes();
@@ -123,6 +242,10 @@ impl Daemon {
             .listener_builder()
             .create()
             .map_err(|e| ServiceError::ipc("wake-up listener", e))?;
+        let waker = wake
+            .notifier_builder()
+            .create()
+            .map_err(|e| ServiceError::ipc("wake-up notifier of the control plane", e))?;
         let control = node
             .service_builder(&service_name(CONTROL_SERVICE)?)
             .request_response::<ControlRequest, ControlResponse>()
@@ -156,7 +279,16 @@ impl Daemon {
             warned: HashSet::new(),
             requests_served: 0,
             inputs_rejected: 0,
-            stop: Arc::new(AtomicBool::new(false)),
+            control: Arc::new(ControlHandle {
+                stop: AtomicU8::new(0),
+                started: Instant::now(),
+                heartbeat_ms: AtomicU64::new(0),
+                reload: Mutex::new(None),
+                summary: Mutex::new(String::new()),
+                robots: Mutex::new(Vec::new()),
+                metrics: Metrics::default(),
+                waker,
+            }),
         };
         for r in robots_cfg {
             let id = RobotId::new(&r.id).map_err(|e| ServiceError::Config {
@@ -175,6 +307,8 @@ impl Daemon {
                 ports.robot.schedule(&state.pool);
             }
         }
+        state.resume();
+        state.refresh_summary();
         Ok(Self {
             state,
             listener,
@@ -183,9 +317,63 @@ impl Daemon {
         })
     }
 
-    /// A flag that makes [`Daemon::run`] return [`RunExit::Stopped`] at its next wake-up (tick at the latest).
-    pub fn stop_flag(&self) -> Arc<AtomicBool> {
-        self.state.stop.clone()
+    /// The handle the control plane uses to stop, reload and watch the IPC loop.
+    pub fn control(&self) -> Arc<ControlHandle> {
+        self.state.control.clone()
+    }
+
+    /// Id of the map being served.
+    pub fn map_id(&self) -> &str {
+        &self.state.map.map_id
+    }
+
+    /// Waits (up to `timeout`) until no robot's worker is queued or running, so the poses saved next include
+    /// the updates in flight. Returns whether every worker finished.
+    pub fn drain_workers(&self, timeout: Duration) -> bool {
+        let t0 = Instant::now();
+        loop {
+            if self.state.robots.values().all(|p| !p.robot.busy()) {
+                return true;
+            }
+            if t0.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Each robot's last pose, as the state file keeps it.
+    pub fn saved_state(&self) -> SavedState {
+        let robots = self
+            .state
+            .robots
+            .iter()
+            .map(|(id, p)| {
+                let (pose, stamp_ns, status, updates) = p.robot.last_state();
+                let w = pose_to_wire_arr(&pose);
+                SavedRobot {
+                    id: id.as_str().to_string(),
+                    status: super::wire::status_to_wire(status).as_str().to_string(),
+                    pose: w,
+                    stamp_ns,
+                    updates,
+                }
+            })
+            .collect();
+        SavedState {
+            version: STATE_VERSION,
+            map_id: self.state.map.map_id.clone(),
+            weights_id: self.state.map.weights_id.clone(),
+            saved_unix_ns: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)),
+            robots,
+        }
+    }
+
+    /// Writes [`Daemon::saved_state`] atomically into the state folder; returns the file written.
+    pub fn save_state(&self) -> Result<PathBuf, ServiceError> {
+        write_state(&self.state.config.state_dir, &self.saved_state())
     }
 
     /// Ids of the robots being served.
@@ -197,10 +385,10 @@ impl Daemon {
             .collect()
     }
 
-    /// Runs the event loop until SIGTERM, SIGINT or the stop flag.
+    /// Runs the event loop until a stop is requested through the [`ControlHandle`].
     pub fn run(&mut self) -> Result<RunExit, ServiceError> {
         let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
             .map_err(|e| ServiceError::ipc("creating the WaitSet", e))?;
         let wake_guard = waitset
@@ -219,30 +407,54 @@ impl Daemon {
             map = state.map.map_id.as_str(),
             "serving"
         );
-        let result = waitset
-            .wait_and_process(|id| {
-                if id.has_event_from(&wake_guard) {
-                    if let Err(e) = listener.try_wait(|_| {}) {
-                        tracing::warn!("reading wake-up events failed: {e:?}");
+        loop {
+            let result = waitset
+                .wait_and_process(|id| {
+                    state.control.beat();
+                    if id.has_event_from(&wake_guard) {
+                        if let Err(e) = listener.try_wait(|_| {}) {
+                            tracing::warn!("reading wake-up events failed: {e:?}");
+                        }
+                        state.apply_reload();
+                        state.drain();
+                    } else if id.has_event_from(&tick_guard) {
+                        state.housekeeping();
+                        state.apply_reload();
+                        state.drain();
                     }
-                    state.drain();
-                } else if id.has_event_from(&tick_guard) {
-                    state.housekeeping();
-                    state.drain();
+                    if state.control.stop_requested().is_some() {
+                        CallbackProgression::Stop
+                    } else {
+                        CallbackProgression::Continue
+                    }
+                })
+                .map_err(|e| ServiceError::ipc("waiting on the WaitSet", e))?;
+            if let Some(exit) = state.control.stop_requested() {
+                return Ok(exit);
+            }
+            match result {
+                // Signals belong to the control plane: an interrupted wait (EINTR) just waits again.
+                WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => continue,
+                WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => {
+                    return Ok(RunExit::Stopped);
                 }
-                if state.stop.load(Ordering::Relaxed) {
-                    CallbackProgression::Stop
-                } else {
-                    CallbackProgression::Continue
-                }
-            })
-            .map_err(|e| ServiceError::ipc("waiting on the WaitSet", e))?;
-        Ok(match result {
-            WaitSetRunResult::TerminationRequest => RunExit::Terminated,
-            WaitSetRunResult::Interrupt => RunExit::Interrupted,
-            WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => RunExit::Stopped,
-        })
+            }
+        }
     }
+}
+
+/// A pose as the state file's `[x, y, z, qx, qy, qz, qw]`.
+fn pose_to_wire_arr(p: &crate::geometry::Pose) -> [f64; 7] {
+    let w = super::wire::pose_to_wire(p);
+    [
+        w.position[0],
+        w.position[1],
+        w.position[2],
+        w.orientation[0],
+        w.orientation[1],
+        w.orientation[2],
+        w.orientation[3],
+    ]
 }
 
 impl State {
@@ -296,8 +508,19 @@ impl State {
             .publisher_builder()
             .create()
             .map_err(|e| ServiceError::ipc("pose publisher", e))?;
-        let robot = Arc::new(Robot::new(id, &self.map, self.config.localizer, publisher));
+        let robot = Arc::new(Robot::new(
+            id,
+            &self.map,
+            self.config.localizer,
+            publisher,
+            self.control.metrics.update_latency(id.as_str()),
+        ));
         tracing::info!(robot = id.as_str(), "robot registered");
+        self.control
+            .robots
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(robot.clone());
         self.robots.insert(
             id,
             RobotPorts {
@@ -477,6 +700,12 @@ impl State {
             }
             RequestKind::Unregister => match self.robots.remove(&id) {
                 Some(_) => {
+                    self.control
+                        .robots
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .retain(|r| *r.id() != id);
+                    self.control.metrics.remove(id.as_str());
                     tracing::info!(robot = id.as_str(), "robot unregistered");
                     ErrorCode::Ok
                 }
@@ -571,7 +800,159 @@ impl State {
         r
     }
 
+    /// Registers the robots of the state file and starts those that were tracking on this same map from their
+    /// saved pose. A missing, unreadable or foreign state file is logged and otherwise ignored.
+    fn resume(&mut self) {
+        if !self.config.resume.enabled {
+            return;
+        }
+        let saved = match read_state(&self.config.state_dir) {
+            Ok(Some(s)) => s,
+            Ok(None) => return,
+            Err(e) => {
+                tracing::warn!("not resuming robots: {e}");
+                return;
+            }
+        };
+        if saved.map_id != self.map.map_id {
+            tracing::warn!(
+                "not resuming robots: the state file is for map {}, serving {}",
+                saved.map_id,
+                self.map.map_id
+            );
+            return;
+        }
+        let (sx, syaw) = (self.config.resume.sigma_xy, self.config.resume.sigma_yaw);
+        for r in saved.robots {
+            let Ok(id) = RobotId::new(&r.id) else {
+                tracing::warn!("state file: invalid robot id {:?} skipped", r.id);
+                continue;
+            };
+            if !self.robots.contains_key(&id) {
+                if self.robots.len() >= self.config.ipc.max_robots {
+                    tracing::warn!(
+                        robot = r.id.as_str(),
+                        "state file: too many robots, not resumed"
+                    );
+                    continue;
+                }
+                if let Err(e) = self.register(id) {
+                    tracing::warn!(robot = r.id.as_str(), "state file: registering failed: {e}");
+                    continue;
+                }
+            }
+            let [x, y, z, qx, qy, qz, qw] = r.pose;
+            let wire = mcl_dlf_proto::WirePose {
+                position: [x, y, z],
+                orientation: [qx, qy, qz, qw],
+            };
+            match (
+                r.status.as_str(),
+                pose_from_wire(&wire),
+                self.robots.get(&id),
+            ) {
+                ("tracking", Some(pose), Some(ports)) => {
+                    ports.robot.command(Command::Hint {
+                        pose,
+                        sigma_xy: sx,
+                        sigma_yaw: syaw,
+                    });
+                    ports.robot.schedule(&self.pool);
+                    tracing::info!(
+                        robot = r.id.as_str(),
+                        "resumed from the saved pose ({x:.1}, {y:.1}); converging until confirmed"
+                    );
+                }
+                _ => tracing::info!(
+                    robot = r.id.as_str(),
+                    "re-registered; saved status {} gives no prior",
+                    r.status
+                ),
+            }
+        }
+    }
+
+    /// Applies a configuration and map handed over by the control plane. The same map keeps every robot's
+    /// filter; another map restarts them in global localization on it. Robots stay registered either way, and
+    /// robots new in the configuration are added. Port sizes of existing robots keep their old values.
+    fn apply_reload(&mut self) {
+        let Some(reload) = self
+            .control
+            .reload
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+        else {
+            return;
+        };
+        let same_map = reload.map.map_id == self.map.map_id;
+        if !same_map {
+            for ports in self.robots.values() {
+                ports
+                    .robot
+                    .replace_map(&reload.map, reload.config.localizer);
+                ports.robot.schedule(&self.pool);
+            }
+        }
+        let old_id = std::mem::replace(&mut self.map.map_id, String::new());
+        self.map = reload.map;
+        self.config = reload.config;
+        for r in self.config.robots.clone() {
+            if let Ok(id) = RobotId::new(&r.id)
+                && !self.robots.contains_key(&id)
+                && self.robots.len() < self.config.ipc.max_robots
+                && let Err(e) = self.register(id)
+            {
+                tracing::warn!(
+                    robot = r.id.as_str(),
+                    "registering after reload failed: {e}"
+                );
+            }
+        }
+        if same_map {
+            tracing::info!(
+                map = self.map.map_id.as_str(),
+                "reloaded; same map, robots keep their state"
+            );
+        } else {
+            tracing::info!(
+                map = self.map.map_id.as_str(),
+                previous = old_id.as_str(),
+                "reloaded with another map; robots restart global localization"
+            );
+        }
+        self.refresh_summary();
+    }
+
+    fn refresh_summary(&self) {
+        let mut counts = [0usize; 4];
+        for p in self.robots.values() {
+            let i = match p.robot.status() {
+                Status::Initializing => 0,
+                Status::Converging => 1,
+                Status::Tracking => 2,
+                Status::Lost => 3,
+            };
+            counts[i] += 1;
+        }
+        let line = format!(
+            "serving {} robots ({} tracking, {} converging, {} initializing, {} lost) on {}",
+            self.robots.len(),
+            counts[2],
+            counts[1],
+            counts[0],
+            counts[3],
+            self.map.map_id
+        );
+        *self
+            .control
+            .summary
+            .lock()
+            .unwrap_or_else(|e| e.into_inner()) = line;
+    }
+
     fn housekeeping(&mut self) {
+        self.refresh_summary();
         for ports in self.robots.values() {
             if ports.robot.has_pending() {
                 ports.robot.schedule(&self.pool);

@@ -5,14 +5,20 @@
 //! - [`wire`]: wire ↔ library conversions and the input checks (pure).
 //! - [`robot`]: one robot's localizer, inbox and worker on the compute pool.
 //! - [`daemon`]: the IPC thread: a WaitSet on the wake-up event, the control server, per-robot ports.
+//! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
+//! - [`state`]: the state file of saved robot poses; [`notify`]: systemd notifications; [`metrics`]: Prometheus.
 //!
 //! Nothing outside `service` imports it; it uses the localizer and never the other way round. It must never
 //! panic or exit on client input: every bad input is answered with an `ErrorCode`.
 
 pub mod config;
 pub mod daemon;
+pub mod metrics;
+pub mod notify;
 pub mod robot;
 pub mod shared_map;
+pub mod state;
+pub mod supervisor;
 pub mod wire;
 
 use std::path::PathBuf;

@@ -14,6 +14,7 @@ use iceoryx2::port::publisher::Publisher;
 use mcl_dlf_proto::{
     ErrorCode, PROTOCOL_VERSION, PoseEstimate, PoseSource, RobotId, RobotStatus, WireQuality,
 };
+use prometheus_client::metrics::histogram::Histogram;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -57,6 +58,8 @@ struct OdomJob {
 
 #[derive(Default)]
 struct Inbox {
+    /// A localizer on a reloaded map, swapped in by the worker before anything else.
+    replacement: Option<Localizer>,
     scan: Option<ScanJob>,
     odometry: VecDeque<OdomJob>,
     commands: Vec<Command>,
@@ -92,6 +95,7 @@ struct Published {
     covariance: [f64; 36],
     quality: WireQuality,
     last_pose: Pose,
+    last_stamp_ns: StampNs,
     updates: u64,
 }
 
@@ -104,6 +108,8 @@ pub struct Robot {
     published: Mutex<Published>,
     /// Counters.
     pub counters: Counters,
+    /// Wall time of each localization update, seconds (exported by the metrics endpoint).
+    update_latency: Histogram,
 }
 
 /// Locks a mutex, recovering the data if a panicking thread poisoned it (the state stays usable: every critical
@@ -121,12 +127,13 @@ fn wide_covariance() -> [f64; 36] {
 }
 
 impl Robot {
-    /// A robot in global localization, publishing on `publisher`.
+    /// A robot in global localization, publishing on `publisher` and timing its updates into `update_latency`.
     pub fn new(
         id: RobotId,
         map: &SharedMap,
         config: LocalizerConfig,
         publisher: Publisher<Svc, PoseEstimate, ()>,
+        update_latency: Histogram,
     ) -> Self {
         Self {
             id,
@@ -146,9 +153,11 @@ impl Robot {
                 covariance: wide_covariance(),
                 quality: WireQuality::default(),
                 last_pose: Pose::identity(),
+                last_stamp_ns: 0,
                 updates: 0,
             }),
             counters: Counters::default(),
+            update_latency,
         }
     }
 
@@ -207,6 +216,7 @@ impl Robot {
             let mut p = lock(&self.published);
             let fused = p.t_map_odom * t_odom_base;
             p.last_pose = fused;
+            p.last_stamp_ns = stamp_ns;
             self.publish(
                 &mut p,
                 PoseSource::Odometry,
@@ -228,7 +238,37 @@ impl Robot {
     /// True when odometry, a scan or a command waits for the worker.
     pub fn has_pending(&self) -> bool {
         let inbox = lock(&self.inbox);
-        inbox.scan.is_some() || !inbox.odometry.is_empty() || !inbox.commands.is_empty()
+        inbox.scan.is_some()
+            || !inbox.odometry.is_empty()
+            || !inbox.commands.is_empty()
+            || inbox.replacement.is_some()
+    }
+
+    /// Whether a worker task is queued or running for this robot (the drain at shutdown waits for none).
+    pub fn busy(&self) -> bool {
+        self.scheduled.load(Ordering::Acquire)
+    }
+
+    /// IPC thread, on a reload with another map: the worker swaps in a localizer on the new map (global
+    /// localization) before its next input; odometry keeps being fused with identity until the first fix.
+    pub fn replace_map(&self, map: &SharedMap, config: LocalizerConfig) {
+        let fresh = Localizer::new(map.nodes.clone(), map.descriptor.clone(), config);
+        {
+            let mut p = lock(&self.published);
+            p.status = Status::Initializing;
+            p.t_map_odom = Pose::identity();
+            p.covariance = wide_covariance();
+            p.quality = WireQuality::default();
+        }
+        let mut inbox = lock(&self.inbox);
+        inbox.commands.clear();
+        inbox.replacement = Some(fresh);
+    }
+
+    /// The last published pose, its input stamp, status and update count (what the state file keeps).
+    pub fn last_state(&self) -> (Pose, StampNs, Status, u64) {
+        let p = lock(&self.published);
+        (p.last_pose, p.last_stamp_ns, p.status, p.updates)
     }
 
     /// IPC thread: a checked scan. Replaces a pending one (counted as dropped).
@@ -291,8 +331,9 @@ impl Robot {
     /// Worker: drains the inbox until it is empty.
     fn work(&self) {
         loop {
-            let (commands, odometry, scan) = {
+            let (replacement, commands, odometry, scan) = {
                 let mut inbox = lock(&self.inbox);
+                let replacement = inbox.replacement.take();
                 let scan = inbox.scan.take();
                 let cut = match &scan {
                     // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
@@ -301,21 +342,29 @@ impl Robot {
                 };
                 let odometry: Vec<OdomJob> = inbox.odometry.drain(..cut).collect();
                 let commands = std::mem::take(&mut inbox.commands);
-                if scan.is_none() && odometry.is_empty() && commands.is_empty() {
+                if replacement.is_none()
+                    && scan.is_none()
+                    && odometry.is_empty()
+                    && commands.is_empty()
+                {
                     self.scheduled.store(false, Ordering::Release);
                     // A message may have arrived between the check and the store; take it if no one else does.
                     let pending = inbox.scan.is_some()
                         || !inbox.commands.is_empty()
-                        || !inbox.odometry.is_empty();
+                        || !inbox.odometry.is_empty()
+                        || inbox.replacement.is_some();
                     drop(inbox);
                     if pending && !self.scheduled.swap(true, Ordering::AcqRel) {
                         continue;
                     }
                     return;
                 }
-                (commands, odometry, scan)
+                (replacement, commands, odometry, scan)
             };
             let mut loc = lock(&self.localizer);
+            if let Some(fresh) = replacement {
+                *loc = fresh;
+            }
             for cmd in commands {
                 match cmd {
                     Command::ResetGlobal => loc.reset_global(),
@@ -348,8 +397,12 @@ impl Robot {
                 }
             }
             if let Some(scan) = scan {
+                let t0 = std::time::Instant::now();
                 match loc.on_scan(scan.stamp_ns, &scan.cloud) {
-                    Ok(fix) => self.publish_fix(&fix, scan.seq, loc.updates() as u64),
+                    Ok(fix) => {
+                        self.publish_fix(&fix, scan.seq, loc.updates() as u64);
+                        self.update_latency.observe(t0.elapsed().as_secs_f64());
+                    }
                     Err(skip) => {
                         tracing::trace!(
                             robot = self.id.as_str(),
@@ -404,6 +457,7 @@ impl Robot {
             nearest_node: u32::try_from(fix.quality.nearest_node).unwrap_or(u32::MAX),
         };
         p.last_pose = fix.pose;
+        p.last_stamp_ns = fix.stamp_ns;
         p.updates = updates;
         self.publish(
             &mut p,

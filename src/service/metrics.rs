@@ -1,0 +1,162 @@
+//! The optional Prometheus endpoint (`[metrics] listen = "127.0.0.1:9464"`, off by default): per-robot update
+//! latency histograms kept live, and counters read from the robots at each scrape, in the text exposition format
+//! of the `prometheus-client` crate. Served by the control plane's tokio runtime on a loopback address only.
+//!
+//! This module formats and serves metrics; it must not change any robot's state.
+
+use super::robot::Robot;
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+
+/// Label set of per-robot metrics: `robot="<id>"`.
+pub type RobotLabels = Vec<(String, String)>;
+
+type HistogramFamily = Family<RobotLabels, Histogram, fn() -> Histogram>;
+
+fn update_histogram() -> Histogram {
+    // 1 ms … ~16 s.
+    Histogram::new(exponential_buckets(0.001, 2.0, 15))
+}
+
+/// The live metrics the robots write into.
+#[derive(Debug, Clone)]
+pub struct Metrics {
+    update_latency: HistogramFamily,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self {
+            update_latency: Family::new_with_constructor(update_histogram),
+        }
+    }
+}
+
+fn labels(robot: &str) -> RobotLabels {
+    vec![("robot".to_string(), robot.to_string())]
+}
+
+impl Metrics {
+    /// The update-latency histogram of one robot (a shared handle: observations land in the family).
+    pub fn update_latency(&self, robot: &str) -> Histogram {
+        self.update_latency.get_or_create_owned(&labels(robot))
+    }
+
+    /// Drops a robot's series (on unregister).
+    pub fn remove(&self, robot: &str) {
+        self.update_latency.remove(&labels(robot));
+    }
+
+    /// The text exposition of every metric for these robots.
+    pub fn render(&self, robots: &[Arc<Robot>]) -> Result<String, std::fmt::Error> {
+        let mut reg = Registry::with_prefix("mcl_dlf");
+        reg.register(
+            "update_latency_seconds",
+            "Wall time of one localization update (scan to published fix)",
+            self.update_latency.clone(),
+        );
+        let gauge = Gauge::<i64>::default();
+        gauge.set(robots.len() as i64);
+        reg.register("robots", "Robots being served", gauge);
+        type CounterFamily = Family<RobotLabels, Counter>;
+        let counters: [(&str, &str, fn(&Robot) -> u64); 6] = [
+            ("scans_received", "Scans received", |r| {
+                r.counters.scans_received.load(Ordering::Relaxed)
+            }),
+            (
+                "scans_dropped",
+                "Scans replaced by a newer one before the worker took them",
+                |r| r.counters.scans_dropped.load(Ordering::Relaxed),
+            ),
+            ("scans_rejected", "Scans rejected as bad input", |r| {
+                r.counters.scans_rejected.load(Ordering::Relaxed)
+            }),
+            ("odometry_received", "Odometry messages received", |r| {
+                r.counters.odometry_received.load(Ordering::Relaxed)
+            }),
+            ("odometry_rejected", "Odometry messages rejected", |r| {
+                r.counters.odometry_rejected.load(Ordering::Relaxed)
+            }),
+            ("poses_published", "Pose estimates published", |r| {
+                r.counters.poses_published.load(Ordering::Relaxed)
+            }),
+        ];
+        for (name, help, read) in counters {
+            let fam = CounterFamily::default();
+            for r in robots {
+                fam.get_or_create(&labels(r.id().as_str())).inc_by(read(r));
+            }
+            reg.register(name, help, fam);
+        }
+        let mut out = String::new();
+        encode(&mut out, &reg)?;
+        Ok(out)
+    }
+}
+
+/// The HTTP answer to one request line: `GET /metrics` gets the exposition, anything else 404 or 405.
+pub fn http_response(request_head: &str, body: impl FnOnce() -> Option<String>) -> String {
+    let mut words = request_head.split_whitespace();
+    let (method, target) = (words.next().unwrap_or(""), words.next().unwrap_or(""));
+    let reply = |status: &str, ctype: &str, text: &str| {
+        format!(
+            "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{text}",
+            text.len()
+        )
+    };
+    if method != "GET" {
+        return reply("405 Method Not Allowed", "text/plain", "only GET\n");
+    }
+    if target != "/metrics" {
+        return reply("404 Not Found", "text/plain", "try /metrics\n");
+    }
+    match body() {
+        Some(text) => reply(
+            "200 OK",
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+            &text,
+        ),
+        None => reply(
+            "500 Internal Server Error",
+            "text/plain",
+            "encoding failed\n",
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latency_observations_and_requests_are_answered() {
+        let m = Metrics::default();
+        let h = m.update_latency("r1");
+        h.observe(0.003);
+        h.observe(0.2);
+        let text = m.render(&[]).unwrap();
+        assert!(
+            text.contains("mcl_dlf_update_latency_seconds_count{robot=\"r1\"} 2"),
+            "{text}"
+        );
+        assert!(text.contains("mcl_dlf_robots 0"), "{text}");
+        assert!(text.trim_end().ends_with("# EOF"), "{text}");
+        m.remove("r1");
+        assert!(!m.render(&[]).unwrap().contains("robot=\"r1\""));
+        let ok = http_response("GET /metrics HTTP/1.1", || Some("x 1\n".into()));
+        assert!(
+            ok.starts_with("HTTP/1.1 200 OK\r\n") && ok.ends_with("\r\n\r\nx 1\n"),
+            "{ok}"
+        );
+        assert!(http_response("GET / HTTP/1.1", || None).starts_with("HTTP/1.1 404"));
+        assert!(http_response("POST /metrics HTTP/1.1", || None).starts_with("HTTP/1.1 405"));
+        assert!(http_response("", || None).starts_with("HTTP/1.1 405"));
+        assert!(http_response("GET /metrics", || None).starts_with("HTTP/1.1 500"));
+    }
+}
