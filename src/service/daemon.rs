@@ -852,11 +852,7 @@ impl State {
                 self.robots.get(&id),
             ) {
                 ("tracking", Some(pose), Some(ports)) => {
-                    ports.robot.command(Command::Hint {
-                        pose,
-                        sigma_xy: sx,
-                        sigma_yaw: syaw,
-                    });
+                    ports.robot.resume(pose, sx, syaw);
                     ports.robot.schedule(&self.pool);
                     tracing::info!(
                         robot = r.id.as_str(),

@@ -97,6 +97,8 @@ struct Published {
     last_pose: Pose,
     last_stamp_ns: StampNs,
     updates: u64,
+    /// A saved map pose to anchor `T_map_odom` on at the next odometry message (resume after a restart).
+    anchor: Option<Pose>,
 }
 
 /// One robot served by the daemon.
@@ -155,6 +157,7 @@ impl Robot {
                 last_pose: Pose::identity(),
                 last_stamp_ns: 0,
                 updates: 0,
+                anchor: None,
             }),
             counters: Counters::default(),
             update_latency,
@@ -214,6 +217,9 @@ impl Robot {
             .fetch_add(1, Ordering::Relaxed);
         {
             let mut p = lock(&self.published);
+            if let Some(a) = p.anchor.take() {
+                p.t_map_odom = a * t_odom_base.inverse();
+            }
             let fused = p.t_map_odom * t_odom_base;
             p.last_pose = fused;
             p.last_stamp_ns = stamp_ns;
@@ -257,12 +263,27 @@ impl Robot {
             let mut p = lock(&self.published);
             p.status = Status::Initializing;
             p.t_map_odom = Pose::identity();
+            p.anchor = None;
             p.covariance = wide_covariance();
             p.quality = WireQuality::default();
         }
         let mut inbox = lock(&self.inbox);
         inbox.commands.clear();
         inbox.replacement = Some(fresh);
+    }
+
+    /// IPC thread, at start: the robot was at `pose` (map frame) when the daemon last stopped. The filter
+    /// starts around it (status `converging` until an update confirms it) and the next odometry message anchors
+    /// the fused pose there, so clients get a usable pose before the first fix.
+    pub fn resume(&self, pose: Pose, sigma_xy: f64, sigma_yaw: f64) {
+        self.command(Command::Hint {
+            pose,
+            sigma_xy,
+            sigma_yaw,
+        });
+        let mut p = lock(&self.published);
+        p.anchor = Some(pose);
+        p.last_pose = pose;
     }
 
     /// The last published pose, its input stamp, status and update count (what the state file keeps).
@@ -444,6 +465,7 @@ impl Robot {
             p.status = fix.status;
         }
         p.t_map_odom = fix.t_map_odom;
+        p.anchor = None;
         p.fix_stamp_ns = fix.stamp_ns;
         p.covariance = covariance_to_wire(&fix.covariance);
         p.quality = WireQuality {

@@ -40,14 +40,17 @@ struct Args {
     #[arg(long)]
     json: bool,
     /// Initial-pose hint x,y,yaw (m, m, rad) sent before streaming.
-    #[arg(long, value_delimiter = ',', num_args = 3, allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     hint: Option<Vec<f64>>,
     /// Reset the robot to global localization before streaming (a kidnapped start).
     #[arg(long)]
     reset: bool,
-    /// Only the first N scans.
+    /// Only N scans (from --start-scan on).
     #[arg(long)]
     max_scans: Option<usize>,
+    /// Index of the first scan streamed (a drive resumed mid-way, e.g. after a daemon restart).
+    #[arg(long, default_value_t = 0)]
+    start_scan: usize,
     /// Seconds to wait after the last scan for the daemon's last fixes.
     #[arg(long, default_value_t = 3.0)]
     settle_s: f64,
@@ -188,10 +191,19 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let session = open_session(&args)?;
-    let n_scans = args.max_scans.unwrap_or(session.len()).min(session.len());
-    anyhow::ensure!(n_scans > 0, "the session has no scans");
+    let first = args.start_scan;
+    anyhow::ensure!(
+        first < session.len(),
+        "--start-scan {first}: the session has {} scans",
+        session.len()
+    );
+    let n_scans = args
+        .max_scans
+        .map_or(session.len(), |m| first.saturating_add(m))
+        .min(session.len());
+    anyhow::ensure!(n_scans > first, "no scans to stream");
     let span = (
-        session.scans[0].stamp_ns,
+        session.scans[first].stamp_ns,
         session.scans[n_scans - 1].stamp_ns,
     );
     let odometry = odometry_stream(&session, span)?;
@@ -199,9 +211,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         .into_iter()
         .map(|(t, p)| (t, 0, Event::Odometry(t, p)))
         .collect();
-    events.extend((0..n_scans).map(|i| (session.scans[i].stamp_ns, 1, Event::Scan(i))));
+    events.extend((first..n_scans).map(|i| (session.scans[i].stamp_ns, 1, Event::Scan(i))));
     events.sort_by_key(|(t, order, _)| (*t, *order));
-    let scan_index: HashMap<StampNs, usize> = (0..n_scans)
+    let scan_index: HashMap<StampNs, usize> = (first..n_scans)
         .map(|i| (session.scans[i].stamp_ns, i))
         .collect();
 
@@ -211,6 +223,11 @@ fn run(args: Args) -> anyhow::Result<()> {
         client.reset_global()?;
     }
     if let Some(h) = &args.hint {
+        anyhow::ensure!(
+            h.len() == 3,
+            "--hint takes x,y,yaw (3 values), got {}",
+            h.len()
+        );
         client.set_pose_hint(&wire(&pose_from_xy_yaw(h[0], h[1], h[2])), 3.0, 0.5)?;
     }
     std::fs::create_dir_all(&args.out)?;
