@@ -890,7 +890,7 @@ impl State {
                 ports.robot.schedule(&self.pool);
             }
         }
-        let old_id = std::mem::replace(&mut self.map.map_id, String::new());
+        let old_id = std::mem::take(&mut self.map.map_id);
         self.map = reload.map;
         self.config = reload.config;
         for r in self.config.robots.clone() {

@@ -18,6 +18,8 @@ use std::sync::atomic::Ordering;
 pub type RobotLabels = Vec<(String, String)>;
 
 type HistogramFamily = Family<RobotLabels, Histogram, fn() -> Histogram>;
+/// A counter's name, help text and how to read it from a robot.
+type CounterSpec = (&'static str, &'static str, fn(&Robot) -> u64);
 
 fn update_histogram() -> Histogram {
     // 1 ms … ~16 s.
@@ -65,7 +67,7 @@ impl Metrics {
         gauge.set(robots.len() as i64);
         reg.register("robots", "Robots being served", gauge);
         type CounterFamily = Family<RobotLabels, Counter>;
-        let counters: [(&str, &str, fn(&Robot) -> u64); 6] = [
+        let counters: [CounterSpec; 6] = [
             ("scans_received", "Scans received", |r| {
                 r.counters.scans_received.load(Ordering::Relaxed)
             }),

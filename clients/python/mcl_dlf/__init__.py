@@ -1,1 +1,1 @@
-"""mcl-dlf Python client package: the wire protocol mirror (`proto`); the IPC client comes in a later issue."""
+"""mcl-dlf Python client package: the wire protocol mirror (`proto`) and the iceoryx2 IPC client (`client`)."""

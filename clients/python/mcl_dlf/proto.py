@@ -169,6 +169,16 @@ TYPE_NAMES = {
     "ControlResponse": "mcl_dlf::ControlResponse::v1",
 }
 
+def _attach_type_names():
+    """Gives each message type the `type_name()` classmethod the iceoryx2 Python bindings read, so services opened
+    from Python carry the same versioned type names as the Rust side (otherwise opening fails on a type mismatch)."""
+    for cls_name, type_name in TYPE_NAMES.items():
+        cls = globals()[cls_name]
+        cls.type_name = classmethod(lambda cls, n=type_name: n)
+
+
+_attach_type_names()
+
 ALL_TYPES = [RobotId, WirePose, LidarPoint, Header, ScanHeader, Odometry, WireQuality, PoseEstimate,
              ControlRequest, RobotStatus, ControlResponse]
 

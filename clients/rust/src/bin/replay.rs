@@ -51,6 +51,10 @@ struct Args {
     /// Index of the first scan streamed (a drive resumed mid-way, e.g. after a daemon restart).
     #[arg(long, default_value_t = 0)]
     start_scan: usize,
+    /// Write the stream into REPORT instead of sending it (`odometry.csv`, `scans.csv`, `scans/<i>.f32` with
+    /// n × 4 little-endian float32 x, y, z, intensity in base_link), for clients in other languages.
+    #[arg(long)]
+    dump: bool,
     /// Seconds to wait after the last scan for the daemon's last fixes.
     #[arg(long, default_value_t = 3.0)]
     settle_s: f64,
@@ -80,6 +84,45 @@ fn pose_of(e: &PoseEstimate) -> Option<Pose> {
         .iter()
         .all(|v| v.is_finite())
         .then_some(p)
+}
+
+/// Writes the stream (odometry in time order, scans with their ground truth) for other clients to replay.
+fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out.join("scans"))?;
+    let mut odo = std::io::BufWriter::new(std::fs::File::create(out.join("odometry.csv"))?);
+    let mut scans = std::io::BufWriter::new(std::fs::File::create(out.join("scans.csv"))?);
+    writeln!(odo, "stamp_ns,x,y,z,qx,qy,qz,qw")?;
+    writeln!(scans, "index,stamp_ns,points,gt_x,gt_y,gt_yaw")?;
+    for (stamp, _, ev) in events {
+        match ev {
+            Event::Odometry(t, p) => {
+                let w = wire(p);
+                let [x, y, z] = w.position;
+                let [qx, qy, qz, qw] = w.orientation;
+                writeln!(odo, "{t},{x},{y},{z},{qx},{qy},{qz},{qw}")?;
+            }
+            Event::Scan(i) => {
+                let cloud = session.read_scan(*i)?;
+                let intensity = cloud.intensity.as_deref();
+                let mut bytes = Vec::with_capacity(cloud.len() * 16);
+                for (k, p) in cloud.points.iter().enumerate() {
+                    for v in [p.x, p.y, p.z, intensity.map_or(0.0, |v| v[k])] {
+                        bytes.extend_from_slice(&v.to_le_bytes());
+                    }
+                }
+                std::fs::write(out.join("scans").join(format!("{i}.f32")), bytes)?;
+                let (gx, gy, gyaw) = session
+                    .ground_truth_at(*i)
+                    .map_or((f64::NAN, f64::NAN, f64::NAN), |g| {
+                        (g.translation.x, g.translation.y, yaw_of(g))
+                    });
+                writeln!(scans, "{i},{stamp},{},{gx},{gy},{gyaw}", cloud.len())?;
+            }
+        }
+    }
+    odo.flush()?;
+    scans.flush()?;
+    Ok(())
 }
 
 fn open_session(args: &Args) -> anyhow::Result<Session> {
@@ -217,6 +260,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         .map(|i| (session.scans[i].stamp_ns, i))
         .collect();
 
+    if args.dump {
+        return dump(&args.out, &session, &events);
+    }
     let mut client = Client::connect(&args.robot)?;
     client.register()?;
     if args.reset {

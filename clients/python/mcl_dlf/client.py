@@ -1,0 +1,213 @@
+"""IPC client of the mcl-dlf daemon on the iceoryx2 Python bindings (PyPI `iceoryx2`, same version as the Rust crate).
+
+`Client.connect(robot)` opens the daemon's wake-up event and control service; `register()` registers the robot and
+opens its scan / odometry / pose services. Scans are written straight into loaned shared memory (one memmove of a
+contiguous float32 array of shape (n, 4): x, y, z, intensity). Every message is followed by a notification on the
+`mcl-dlf/wake` event, as the daemon waits on it. This module only talks the protocol; it does no localization.
+"""
+
+import ctypes
+import time
+
+import iceoryx2 as iox2
+
+from . import proto
+
+
+class DaemonError(RuntimeError):
+    """The daemon refused a request; `code` is the error name (proto.ERROR_CODES)."""
+
+    def __init__(self, what, code):
+        super().__init__(f"{what}: {code}")
+        self.code = code
+
+
+def error_name(code):
+    """The name of a wire error code."""
+    return proto.ERROR_CODES[code] if 0 <= code < len(proto.ERROR_CODES) else f"error {code}"
+
+
+def _pose(x=0.0, y=0.0, z=0.0, qx=0.0, qy=0.0, qz=0.0, qw=1.0):
+    p = proto.WirePose()
+    p.position[:] = [x, y, z]
+    p.orientation[:] = [qx, qy, qz, qw]
+    return p
+
+
+def pose_from_xy_yaw(x, y, yaw):
+    """A planar pose as a `WirePose` (quaternion about z)."""
+    import math
+
+    return _pose(x, y, 0.0, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+class Client:
+    """One robot's connection to the daemon."""
+
+    def __init__(self, robot, node, notifier, control):
+        self.robot = robot
+        self._id = proto.RobotId.of(robot)
+        self._node = node
+        self._notifier = notifier
+        self._control = control
+        self._scan = self._odom = self._pose = None
+        self._scan_seq = self._odom_seq = self._request_id = 0
+        self.timeout_s = 5.0
+
+    @classmethod
+    def connect(cls, robot):
+        """Connects as `robot` (checks the id; does not register). Raises if the daemon is not running."""
+        proto.RobotId.of(robot)
+        node = (
+            iox2.NodeBuilder.new()
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+            .create(iox2.ServiceType.Ipc)
+        )
+        wake = node.service_builder(iox2.ServiceName.new(proto.WAKE_EVENT_SERVICE)).event().open()
+        notifier = wake.notifier_builder().create()
+        control = (
+            node.service_builder(iox2.ServiceName.new(proto.CONTROL_SERVICE))
+            .request_response(proto.ControlRequest, proto.ControlResponse)
+            .open()
+        )
+        return cls(robot, node, notifier, control.client_builder().create())
+
+    def _notify(self, event):
+        self._notifier.notify_with_custom_event_id(iox2.EventId.new(event))
+
+    def request(self, kind, pose=None, sigma_xy=0.0, sigma_yaw=0.0, robot_id=None):
+        """Sends a control request and waits for the `ControlResponse` (whatever its error code)."""
+        self._request_id += 1
+        req = proto.ControlRequest()
+        req.protocol_version = proto.PROTOCOL_VERSION
+        req.kind = kind
+        req.robot_id = self._id if robot_id is None else robot_id
+        req.request_id = self._request_id
+        req.pose = pose if pose is not None else _pose()
+        req.sigma_xy, req.sigma_yaw = sigma_xy, sigma_yaw
+        pending = self._control.send_copy(req)
+        self._notify(proto.WAKE_CONTROL)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < self.timeout_s:
+            r = pending.receive()
+            if r is not None:
+                out = proto.ControlResponse()
+                ctypes.memmove(ctypes.byref(out), r.payload(), ctypes.sizeof(out))
+                return out
+            time.sleep(0.0005)
+        raise TimeoutError(f"no answer from the daemon in {self.timeout_s} s")
+
+    def _checked(self, what, kind, ok_also=(), **kw):
+        r = self.request(kind, **kw)
+        name = error_name(r.error)
+        if name != "ok" and name not in ok_also:
+            raise DaemonError(what, name)
+        return r
+
+    def register(self):
+        """Registers the robot (an already registered one is fine) and opens its services."""
+        r = self._checked("register", proto.REQUEST_REGISTER, ok_also=("robot_exists",))
+        self.open_ports()
+        return r
+
+    def unregister(self):
+        """Unregisters the robot."""
+        return self._checked("unregister", proto.REQUEST_UNREGISTER)
+
+    def reset_global(self):
+        """Back to global localization (a kidnapped robot)."""
+        return self._checked("reset", proto.REQUEST_RESET_GLOBAL)
+
+    def set_pose_hint(self, x, y, yaw, sigma_xy=3.0, sigma_yaw=0.5):
+        """An initial-pose hint in the map frame."""
+        return self._checked(
+            "pose hint",
+            proto.REQUEST_SET_POSE_HINT,
+            pose=pose_from_xy_yaw(x, y, yaw),
+            sigma_xy=sigma_xy,
+            sigma_yaw=sigma_yaw,
+        )
+
+    def status(self):
+        """This robot's status: a dict with status, updates and counters."""
+        r = self._checked("status", proto.REQUEST_STATUS)
+        e = r.robots[0]
+        return {
+            "status": proto.STATUS.get(e.status, "?"),
+            "updates": e.updates,
+            "scans_received": e.scans_received,
+            "scans_dropped": e.scans_dropped,
+            "poses_published": e.poses_published,
+            "map_id": bytes(r.map_id).rstrip(b"\0").decode(),
+            "weights_id": bytes(r.weights_id).rstrip(b"\0").decode(),
+        }
+
+    def open_ports(self):
+        """Opens the robot's scan, odometry and pose services (done by `register`)."""
+        if self._scan is not None:
+            return
+        name = lambda topic: iox2.ServiceName.new(proto.robot_service_name(self.robot, topic))  # noqa: E731
+        scan = (
+            self._node.service_builder(name("scan"))
+            .publish_subscribe(iox2.Slice[proto.LidarPoint])
+            .user_header(proto.ScanHeader)
+            .open()
+        )
+        odom = self._node.service_builder(name("odom")).publish_subscribe(proto.Odometry).open()
+        pose = self._node.service_builder(name("pose")).publish_subscribe(proto.PoseEstimate).open()
+        self._scan = (
+            scan.publisher_builder()
+            .initial_max_slice_len(1 << 17)
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .create()
+        )
+        self._odom = odom.publisher_builder().create()
+        self._pose = pose.subscriber_builder().create()
+
+    def _header(self, seq, stamp_ns):
+        h = proto.Header()
+        h.protocol_version = proto.PROTOCOL_VERSION
+        h.robot_id = self._id
+        h.seq = seq
+        h.stamp_ns = stamp_ns
+        return h
+
+    def publish_scan(self, stamp_ns, points, sensor_pose=None):
+        """Publishes a scan: `points` is a C-contiguous float32 array of shape (n, 4) (x, y, z, intensity) in the
+        sensor frame, copied once into loaned shared memory. Returns the scan's seq."""
+        import numpy as np
+
+        pts = np.ascontiguousarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 4:
+            raise ValueError(f"points must have shape (n, 4), got {pts.shape}")
+        self._scan_seq += 1
+        sample = self._scan.loan_slice_uninit(len(pts))
+        hdr = sample.user_header().contents
+        hdr.header = self._header(self._scan_seq, stamp_ns)
+        hdr.sensor_pose = sensor_pose if sensor_pose is not None else _pose()
+        if len(pts):
+            ctypes.memmove(sample.payload().as_ptr(), pts.ctypes.data, pts.nbytes)
+        sample.assume_init().send()
+        self._notify(proto.WAKE_SCAN)
+        return self._scan_seq
+
+    def publish_odometry(self, stamp_ns, pose):
+        """Publishes `T_odom_base` (a `WirePose`) at `stamp_ns`; returns the message's seq."""
+        self._odom_seq += 1
+        msg = proto.Odometry()
+        msg.header = self._header(self._odom_seq, stamp_ns)
+        msg.pose = pose
+        self._odom.send_copy(msg)
+        self._notify(proto.WAKE_ODOMETRY)
+        return self._odom_seq
+
+    def receive_poses(self):
+        """Every `PoseEstimate` received since the last call, oldest first (copies)."""
+        out = []
+        while True:
+            s = self._pose.receive()
+            if s is None:
+                return out
+            e = proto.PoseEstimate()
+            ctypes.memmove(ctypes.byref(e), s.payload(), ctypes.sizeof(e))
+            out.append(e)

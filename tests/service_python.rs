@@ -1,0 +1,166 @@
+//! The Python client (`clients/python`, on the PyPI iceoryx2 bindings) against the real daemon: the tiny world's
+//! map drive served as a map file, 50 scans of the other drive dumped by `mcl-dlf-replay --dump`, and
+//! `tests/python/test_service_client.py` run by pytest in the venv of `scripts/pyenv-client.sh` (pinned versions).
+//! Skipped with a printed reason only when `python3` is absent. Wall time: about 25 s (plus the venv once).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// The tiny world (shared with the other service tests: same folder, generated once per target directory).
+fn world() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("service-e2e-tiny-s1");
+    if dir.join(".complete").is_file() {
+        return dir;
+    }
+    let status = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
+        .args([
+            "simulate", "--world", "tiny", "--seed", "1", "--drives", "2",
+        ])
+        .args(["--scan-spacing", "1", "--force", "--out"])
+        .arg(&dir)
+        .status()
+        .expect("simulate runs");
+    assert!(status.success(), "simulate failed");
+    std::fs::write(dir.join(".complete"), "").unwrap();
+    dir
+}
+
+fn replay_binary() -> PathBuf {
+    let daemon = Path::new(env!("CARGO_BIN_EXE_mcl-dlf"));
+    let mut cmd = Command::new(env!("CARGO"));
+    cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
+        "build",
+        "-q",
+        "-p",
+        "mcl-dlf-client",
+        "--bin",
+        "mcl-dlf-replay",
+    ]);
+    if daemon.components().any(|c| c.as_os_str() == "release") {
+        cmd.arg("--release");
+    }
+    assert!(cmd.status().expect("cargo build runs").success());
+    daemon.with_file_name("mcl-dlf-replay")
+}
+
+struct Guard(Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn the_python_client_localizes_a_robot_over_ipc() {
+    if Command::new("python3").arg("--version").output().is_err() {
+        println!("SKIPPED: python3 is not installed");
+        return;
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let venv = Command::new(root.join("scripts/pyenv-client.sh"))
+        .output()
+        .expect("pyenv-client.sh runs");
+    assert!(
+        venv.status.success(),
+        "creating the client venv failed: {}",
+        String::from_utf8_lossy(&venv.stderr)
+    );
+    let python = String::from_utf8(venv.stdout).unwrap().trim().to_string();
+
+    let world = world();
+    let work = tempfile::tempdir().unwrap();
+    let map = work.path().join("tiny.map.safetensors");
+    let built = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
+        .args(["map", "build", "--dataset"])
+        .arg(&world)
+        .args(["--sessions", "2025-01-15", "--spacing", "2", "--out"])
+        .arg(&map)
+        .output()
+        .unwrap();
+    assert!(
+        built.status.success(),
+        "{}",
+        String::from_utf8_lossy(&built.stderr)
+    );
+    let dump = work.path().join("drive");
+    let dumped = Command::new(replay_binary())
+        .arg("--dataset")
+        .arg(&world)
+        .args([
+            "--session",
+            "2025-02-04",
+            "--robot",
+            "py1",
+            "--max-scans",
+            "50",
+            "--dump",
+        ])
+        .arg("--out")
+        .arg(&dump)
+        .output()
+        .unwrap();
+    assert!(
+        dumped.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dumped.stderr)
+    );
+
+    let config = work.path().join("daemon.toml");
+    std::fs::write(&config, "workers = 2\n[ipc]\nhousekeeping_s = 0.5\n").unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
+        .arg("serve")
+        .arg("--config")
+        .arg(&config)
+        .arg("--map")
+        .arg(&map)
+        .arg("--state-dir")
+        .arg(work.path().join("state"))
+        .env("RUST_LOG", "info")
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("daemon starts");
+    let log = Arc::new(Mutex::new(Vec::<String>::new()));
+    let stderr = child.stderr.take().unwrap();
+    let sink = log.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            sink.lock().unwrap().push(line);
+        }
+    });
+    let mut daemon = Guard(child);
+    let t0 = Instant::now();
+    while !log.lock().unwrap().iter().any(|l| l.contains("serving")) {
+        assert!(
+            daemon.0.try_wait().unwrap().is_none(),
+            "daemon exited early"
+        );
+        assert!(t0.elapsed() < Duration::from_secs(60), "daemon not ready");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    let out = Command::new(&python)
+        .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
+        .arg(root.join("tests/python/test_service_client.py"))
+        .env("PYTHONPATH", root.join("clients/python"))
+        .env("MCL_DLF_DUMP", &dump)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    println!("{text}");
+    assert!(
+        out.status.success(),
+        "pytest failed:\n{text}\n--- daemon log ---\n{}",
+        log.lock().unwrap().join("\n")
+    );
+    assert!(text.contains("2 passed"), "{text}");
+    assert!(daemon.0.try_wait().unwrap().is_none(), "daemon died");
+}
