@@ -1,8 +1,9 @@
 //! The daemon with real processes over real iceoryx2 services: `mcl-dlf serve` on a tiny simulated world (map from
-//! one drive), `mcl-dlf-replay` streaming the other drive as robot `r1`, and — at the same time, from this test
-//! process — a burst of bad input for robot `bad` and garbage control requests. Each bad input must be answered
-//! with its specific error code, the replayed robot must reach `tracking` within 3 m of the ground truth, and the
-//! daemon must still be running and answering afterwards.
+//! one drive), three `mcl-dlf-replay` clients streaming the other drive at once (r1 from the start, r2 kidnapped
+//! mid-drive, r3 with a wrong initial-pose hint), a fourth client SIGKILLed mid-stream, and — at the same time,
+//! from this test process — a burst of bad input for robot `bad` and garbage control requests. Each bad input
+//! must be answered with its specific error code, every replayed robot must reach `tracking` within 3 m of the
+//! ground truth, and the daemon must still be running and answering afterwards.
 //!
 //! iceoryx2 service names are machine-wide, so everything runs in one test function.
 
@@ -295,46 +296,81 @@ fn daemon_localizes_a_replayed_drive_and_survives_bad_input() {
     let work = tempfile::tempdir().unwrap();
     let (mut daemon, log) = start_daemon(&world, work.path());
 
-    let report = work.path().join("report");
-    let replay_child = Command::new(&replay)
-        .arg("--dataset")
-        .arg(&world)
-        .args([
-            "--session",
-            LIVE_SESSION,
-            "--robot",
-            "r1",
-            "--rate",
-            "3",
-            "--json",
-        ])
-        .arg("--out")
-        .arg(&report)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("replay starts");
-    let replay_child = Guard(Some(replay_child));
+    // Three robots at once: r1 from the start, r2 kidnapped (mid-drive, reset to global), r3 with a wrong
+    // initial-pose hint 50 m off; plus a client SIGKILLed mid-stream and the bad-input burst.
+    let spawn = |robot: &str, extra: &[&str]| {
+        let child = Command::new(&replay)
+            .arg("--dataset")
+            .arg(&world)
+            .args([
+                "--session",
+                LIVE_SESSION,
+                "--robot",
+                robot,
+                "--rate",
+                "3",
+                "--json",
+            ])
+            .args(extra)
+            .arg("--out")
+            .arg(work.path().join(format!("report-{robot}")))
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("replay starts");
+        Guard(Some(child))
+    };
+    let r1 = spawn("r1", &["--max-scans", "110"]);
+    let r2 = spawn(
+        "r2",
+        &["--start-scan", "60", "--max-scans", "110", "--reset"],
+    );
+    let r3 = spawn("r3", &["--max-scans", "110", "--hint", "40,-30,1.0"]);
+    let mut victim = spawn("victim", &[]);
+    std::thread::sleep(Duration::from_secs(4));
+    victim.child().kill().unwrap();
+    let _ = victim.child().wait();
 
     bad_input_burst();
 
-    let out = replay_child.take().wait_with_output().unwrap();
+    // The killed client's robot can be served again by a new client.
+    let mut c = Client::connect("victim").unwrap();
+    c.register().unwrap();
+    c.publish_odometry(1, &WirePose::IDENTITY).unwrap();
+    let t0 = Instant::now();
+    while c.receive_poses().unwrap().is_empty() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no pose for the re-opened robot"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+
+    for (name, child) in [("r1", r1), ("r2", r2), ("r3", r3)] {
+        let out = child.take().wait_with_output().unwrap();
+        let log_text = log.lock().unwrap().join("\n");
+        assert!(
+            out.status.success(),
+            "{name} replay failed: {}\n--- daemon log ---\n{log_text}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let report = work.path().join(format!("report-{name}"));
+        let on_disk: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(summary, on_disk);
+        assert!(report.join("results.csv").is_file());
+        assert_eq!(
+            summary["final_status"], "tracking",
+            "{name}: {summary}\n{log_text}"
+        );
+        let err = summary["final_error_m"].as_f64().unwrap();
+        assert!(err < 3.0, "{name}: final error {err} m: {summary}");
+        assert!(summary["rejections"].as_u64() == Some(0), "{summary}");
+    }
     let log_text = log.lock().unwrap().join("\n");
-    assert!(
-        out.status.success(),
-        "replay failed: {}\n--- daemon log ---\n{log_text}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let on_disk: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
-            .unwrap();
-    assert_eq!(summary, on_disk);
-    assert!(report.join("results.csv").is_file());
-    assert_eq!(summary["final_status"], "tracking", "{summary}");
-    let err = summary["final_error_m"].as_f64().unwrap();
-    assert!(err < 3.0, "final error {err} m: {summary}");
-    assert!(summary["rejections"].as_u64() == Some(0), "{summary}");
+    assert!(log_text.contains("pose hint rejected"), "{log_text}");
 
     // Still serving after everything.
     assert!(

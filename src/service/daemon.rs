@@ -198,6 +198,9 @@ struct State {
     requests_served: u64,
     inputs_rejected: u64,
     control: Arc<ControlHandle>,
+    /// Entries of the state file robots were resumed from, kept until they have a fix of their own (a stop
+    /// before that saves the old entry again instead of losing the prior).
+    resumed: BTreeMap<RobotId, SavedRobot>,
 }
 
 /// The daemon: construct with [`Daemon::new`], then [`Daemon::run`] on the thread that should be the IPC thread.
@@ -289,6 +292,7 @@ impl Daemon {
                 metrics: Metrics::default(),
                 waker,
             }),
+            resumed: BTreeMap::new(),
         };
         for r in robots_cfg {
             let id = RobotId::new(&r.id).map_err(|e| ServiceError::Config {
@@ -350,6 +354,11 @@ impl Daemon {
             .iter()
             .map(|(id, p)| {
                 let (pose, stamp_ns, status, updates) = p.robot.last_state();
+                if updates == 0
+                    && let Some(old) = self.state.resumed.get(id)
+                {
+                    return old.clone();
+                }
                 let w = pose_to_wire_arr(&pose);
                 SavedRobot {
                     id: id.as_str().to_string(),
@@ -853,6 +862,7 @@ impl State {
             ) {
                 ("tracking", Some(pose), Some(ports)) => {
                     ports.robot.resume(pose, sx, syaw);
+                    self.resumed.insert(id, r.clone());
                     ports.robot.schedule(&self.pool);
                     tracing::info!(
                         robot = r.id.as_str(),
