@@ -22,6 +22,9 @@ pub struct ServiceConfig {
     pub ipc: IpcConfig,
     /// Compute threads for the per-robot workers (0 = one per core).
     pub workers: usize,
+    /// Nice value added to the worker threads (0..=19), so localization updates never delay the IPC thread's
+    /// odometry answers when the cores are busy.
+    pub worker_nice: i32,
     /// Robots served from the start (more can register at run time).
     pub robots: Vec<RobotConfig>,
     /// Per-robot localizer settings.
@@ -91,6 +94,7 @@ impl Default for ServiceConfig {
             state_dir: PathBuf::from("/var/lib/mcl-dlf"),
             ipc: IpcConfig::default(),
             workers: 0,
+            worker_nice: 5,
             robots: Vec::new(),
             localizer: LocalizerConfig::default(),
             resume: ResumeConfig::default(),
@@ -212,6 +216,9 @@ impl ServiceConfig {
         }
         if !(self.map.node_spacing_m.is_finite() && self.map.node_spacing_m > 0.0) {
             return Err("map.node_spacing_m must be a positive number".into());
+        }
+        if !(0..=19).contains(&self.worker_nice) {
+            return Err("worker_nice must be in 0..=19".into());
         }
         let r = &self.resume;
         if !(r.sigma_xy.is_finite()

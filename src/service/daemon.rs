@@ -266,9 +266,11 @@ impl Daemon {
         } else {
             config.workers
         };
+        let nice = config.worker_nice;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("mcl-dlf-worker-{i}"))
+            .start_handler(move |_| lower_thread_priority(nice))
             .build()
             .map_err(|e| ServiceError::Pool(e.to_string()))?;
         let robots_cfg: Vec<RobotConfig> = config.robots.clone();
@@ -449,6 +451,30 @@ impl Daemon {
                 }
             }
         }
+    }
+}
+
+unsafe extern "C" {
+    fn setpriority(which: i32, who: u32, prio: i32) -> i32;
+    fn getpriority(which: i32, who: u32) -> i32;
+    fn gettid() -> i32;
+}
+
+/// Raises the calling thread's nice value by `delta` (Linux keeps a nice value per thread), so compute on the
+/// workers never delays the IPC thread's odometry answers on a busy machine. A failure is logged and ignored.
+fn lower_thread_priority(delta: i32) {
+    if delta <= 0 {
+        return;
+    }
+    // SAFETY: gettid has no preconditions; get/setpriority(PRIO_PROCESS = 0, tid, ..) read and change only this
+    // thread's nice value and report failure through their return value.
+    let rc = unsafe {
+        let tid = gettid() as u32;
+        let current = getpriority(0, tid);
+        setpriority(0, tid, (current + delta).min(19))
+    };
+    if rc != 0 {
+        tracing::debug!("worker thread: setpriority({delta}) failed");
     }
 }
 

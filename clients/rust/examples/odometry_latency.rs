@@ -33,6 +33,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 eprintln!("no answer to odometry {seq}");
                 break;
             }
+            // Poll without starving the daemon of the CPU it needs to answer (2-core machines).
+            std::thread::yield_now();
         }
         let due = Duration::from_micros(5_000 * (i as u64 + 1));
         if let Some(w) = due.checked_sub(t0.elapsed()) {

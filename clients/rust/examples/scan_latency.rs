@@ -58,7 +58,7 @@ fn child(
     let mut sum = 0.0f32;
     // iceoryx2 phase: ping (1-byte equivalent: empty wake-up) first, then the sizes.
     for _ in 0..reps {
-        listener.blocking_wait_all(|_| {})?;
+        listener.blocking_wait(|_| {})?;
         ack.notify()?;
     }
     for _ in sizes {
@@ -69,7 +69,7 @@ fn child(
                     sum += p[0].x + p[p.len() - 1].y;
                     break;
                 }
-                listener.blocking_wait_all(|_| {})?;
+                listener.blocking_wait(|_| {})?;
             }
             ack.notify()?;
         }
@@ -162,7 +162,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for _ in 0..reps {
         let t = Instant::now();
         notifier.notify()?;
-        ack.blocking_wait_all(|_| {})?;
+        ack.blocking_wait(|_| {})?;
         ping.push(t.elapsed().as_secs_f64() * 1e6);
     }
     let (ping_iox, _) = quantiles(ping);
@@ -174,7 +174,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let t = Instant::now();
             sample.send()?;
             notifier.notify()?;
-            ack.blocking_wait_all(|_| {})?;
+            ack.blocking_wait(|_| {})?;
             lat.push(t.elapsed().as_secs_f64() * 1e6 - ping_iox);
         }
         rows.push(("iceoryx2", n, quantiles(lat)));
