@@ -5,14 +5,20 @@
 //! - [`wire`]: wire ↔ library conversions and the input checks (pure).
 //! - [`robot`]: one robot's localizer, inbox and worker on the compute pool.
 //! - [`daemon`]: the IPC thread: a WaitSet on the wake-up event, the control server, per-robot ports.
+//! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
+//! - [`state`]: the state file of saved robot poses; [`notify`]: systemd notifications; [`metrics`]: Prometheus.
 //!
 //! Nothing outside `service` imports it; it uses the localizer and never the other way round. It must never
 //! panic or exit on client input: every bad input is answered with an `ErrorCode`.
 
 pub mod config;
 pub mod daemon;
+pub mod metrics;
+pub mod notify;
 pub mod robot;
 pub mod shared_map;
+pub mod state;
+pub mod supervisor;
 pub mod wire;
 
 use std::path::PathBuf;
@@ -52,6 +58,41 @@ pub enum ServiceError {
     #[error("{path}: cannot load the map: {reason}")]
     Map {
         /// The map path.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// The map file is corrupt, truncated or of another format version.
+    #[error("cannot load the map file: {0}")]
+    MapFile(#[source] crate::map::MapError),
+    /// The map and the descriptor do not belong together (family, weights id or size).
+    #[error("the map does not match the descriptor: {0}")]
+    Mismatch(String),
+    /// The map was built with MinkUNeXt and no weights were given.
+    #[error(
+        "{path}: the map was built with MinkUNeXt weights {weights_id}; pass them with --weights"
+    )]
+    NeedsWeights {
+        /// The map file.
+        path: PathBuf,
+        /// The weights id recorded in the map.
+        weights_id: String,
+    },
+    /// The weights file does not exist.
+    #[error("{0}: weights not found")]
+    WeightsNotFound(PathBuf),
+    /// The weights file could not be loaded.
+    #[error("{path}: cannot load the weights: {reason}")]
+    Weights {
+        /// The weights file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A state file could not be written or read.
+    #[error("{path}: state file: {reason}")]
+    State {
+        /// The state file.
         path: PathBuf,
         /// Why.
         reason: String,

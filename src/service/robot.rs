@@ -10,13 +10,25 @@ use super::wire::{covariance_to_wire, pose_to_wire, source_to_wire, status_to_wi
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs};
 use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, Status};
+use crate::mcl::MapNodes;
+use crate::net::descriptor::PlaceDescriptor;
 use iceoryx2::port::publisher::Publisher;
 use mcl_dlf_proto::{
     ErrorCode, PROTOCOL_VERSION, PoseEstimate, PoseSource, RobotId, RobotStatus, WireQuality,
 };
+use prometheus_client::metrics::histogram::Histogram;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
+
+/// Fixes after a pose hint that are checked against global place recognition.
+pub const HINT_CHECKS: usize = 6;
+/// A hint is rejected when this many of its checked fixes have no top-[`HINT_TOP_K`] match nearby.
+pub const HINT_MISSES: usize = 4;
+/// Global matches consulted per checked fix.
+pub const HINT_TOP_K: usize = 5;
+/// A checked fix agrees with place recognition when a top match lies within this distance, metres.
+pub const HINT_RADIUS_M: f64 = 10.0;
 
 /// Odometry messages queued before the IPC thread wakes the worker for them alone.
 pub const ODOMETRY_BATCH: usize = 32;
@@ -55,8 +67,58 @@ struct OdomJob {
     pose: Pose,
 }
 
+/// Verification of a pose hint: a filter started around a wrong hint can only converge near it, so the first
+/// [`HINT_CHECKS`] fixes are compared with global place recognition (the scan's descriptor against every node);
+/// when [`HINT_MISSES`] of them have no good match near the estimate, the hint is dropped for global
+/// localization.
+#[derive(Debug, Clone, Copy, Default)]
+struct HintCheck {
+    checked: usize,
+    misses: usize,
+}
+
+/// What the worker owns: the localizer, the map it runs on, and an open hint check.
+struct Worker {
+    loc: Localizer,
+    nodes: Arc<MapNodes>,
+    descriptor: Arc<dyn PlaceDescriptor>,
+    hint_check: Option<HintCheck>,
+}
+
+impl Worker {
+    fn new(map: &SharedMap, config: LocalizerConfig) -> Self {
+        Self {
+            loc: Localizer::new(map.nodes.clone(), map.descriptor.clone(), config),
+            nodes: map.nodes.clone(),
+            descriptor: map.descriptor.clone(),
+            hint_check: None,
+        }
+    }
+
+    /// Whether a fix at `(x, y)` for `scan` agrees with global place recognition (errors count as agreement: the
+    /// check must never reject a hint because of itself).
+    fn agrees(&self, scan: &PointCloud, x: f64, y: f64) -> bool {
+        let Ok(query) = self.descriptor.describe(scan) else {
+            return true;
+        };
+        if query.len() != self.nodes.descriptors().dim() {
+            return true;
+        }
+        self.nodes
+            .descriptors()
+            .nearest(&query, HINT_TOP_K)
+            .iter()
+            .any(|&(i, _)| {
+                let [nx, ny] = self.nodes.position(i);
+                (nx - x).hypot(ny - y) <= HINT_RADIUS_M
+            })
+    }
+}
+
 #[derive(Default)]
 struct Inbox {
+    /// A localizer on a reloaded map, swapped in by the worker before anything else.
+    replacement: Option<Worker>,
     scan: Option<ScanJob>,
     odometry: VecDeque<OdomJob>,
     commands: Vec<Command>,
@@ -92,18 +154,23 @@ struct Published {
     covariance: [f64; 36],
     quality: WireQuality,
     last_pose: Pose,
+    last_stamp_ns: StampNs,
     updates: u64,
+    /// A saved map pose to anchor `T_map_odom` on at the next odometry message (resume after a restart).
+    anchor: Option<Pose>,
 }
 
 /// One robot served by the daemon.
 pub struct Robot {
     id: RobotId,
-    localizer: Mutex<Localizer>,
+    localizer: Mutex<Worker>,
     inbox: Mutex<Inbox>,
     scheduled: AtomicBool,
     published: Mutex<Published>,
     /// Counters.
     pub counters: Counters,
+    /// Wall time of each localization update, seconds (exported by the metrics endpoint).
+    update_latency: Histogram,
 }
 
 /// Locks a mutex, recovering the data if a panicking thread poisoned it (the state stays usable: every critical
@@ -121,20 +188,17 @@ fn wide_covariance() -> [f64; 36] {
 }
 
 impl Robot {
-    /// A robot in global localization, publishing on `publisher`.
+    /// A robot in global localization, publishing on `publisher` and timing its updates into `update_latency`.
     pub fn new(
         id: RobotId,
         map: &SharedMap,
         config: LocalizerConfig,
         publisher: Publisher<Svc, PoseEstimate, ()>,
+        update_latency: Histogram,
     ) -> Self {
         Self {
             id,
-            localizer: Mutex::new(Localizer::new(
-                map.nodes.clone(),
-                map.descriptor.clone(),
-                config,
-            )),
+            localizer: Mutex::new(Worker::new(map, config)),
             inbox: Mutex::new(Inbox::default()),
             scheduled: AtomicBool::new(false),
             published: Mutex::new(Published {
@@ -146,9 +210,12 @@ impl Robot {
                 covariance: wide_covariance(),
                 quality: WireQuality::default(),
                 last_pose: Pose::identity(),
+                last_stamp_ns: 0,
                 updates: 0,
+                anchor: None,
             }),
             counters: Counters::default(),
+            update_latency,
         }
     }
 
@@ -205,8 +272,12 @@ impl Robot {
             .fetch_add(1, Ordering::Relaxed);
         {
             let mut p = lock(&self.published);
+            if let Some(a) = p.anchor.take() {
+                p.t_map_odom = a * t_odom_base.inverse();
+            }
             let fused = p.t_map_odom * t_odom_base;
             p.last_pose = fused;
+            p.last_stamp_ns = stamp_ns;
             self.publish(
                 &mut p,
                 PoseSource::Odometry,
@@ -228,7 +299,52 @@ impl Robot {
     /// True when odometry, a scan or a command waits for the worker.
     pub fn has_pending(&self) -> bool {
         let inbox = lock(&self.inbox);
-        inbox.scan.is_some() || !inbox.odometry.is_empty() || !inbox.commands.is_empty()
+        inbox.scan.is_some()
+            || !inbox.odometry.is_empty()
+            || !inbox.commands.is_empty()
+            || inbox.replacement.is_some()
+    }
+
+    /// Whether a worker task is queued or running for this robot (the drain at shutdown waits for none).
+    pub fn busy(&self) -> bool {
+        self.scheduled.load(Ordering::Acquire)
+    }
+
+    /// IPC thread, on a reload with another map: the worker swaps in a localizer on the new map (global
+    /// localization) before its next input; odometry keeps being fused with identity until the first fix.
+    pub fn replace_map(&self, map: &SharedMap, config: LocalizerConfig) {
+        let fresh = Worker::new(map, config);
+        {
+            let mut p = lock(&self.published);
+            p.status = Status::Initializing;
+            p.t_map_odom = Pose::identity();
+            p.anchor = None;
+            p.covariance = wide_covariance();
+            p.quality = WireQuality::default();
+        }
+        let mut inbox = lock(&self.inbox);
+        inbox.commands.clear();
+        inbox.replacement = Some(fresh);
+    }
+
+    /// IPC thread, at start: the robot was at `pose` (map frame) when the daemon last stopped. The filter
+    /// starts around it (status `converging` until an update confirms it) and the next odometry message anchors
+    /// the fused pose there, so clients get a usable pose before the first fix.
+    pub fn resume(&self, pose: Pose, sigma_xy: f64, sigma_yaw: f64) {
+        self.command(Command::Hint {
+            pose,
+            sigma_xy,
+            sigma_yaw,
+        });
+        let mut p = lock(&self.published);
+        p.anchor = Some(pose);
+        p.last_pose = pose;
+    }
+
+    /// The last published pose, its input stamp, status and update count (what the state file keeps).
+    pub fn last_state(&self) -> (Pose, StampNs, Status, u64) {
+        let p = lock(&self.published);
+        (p.last_pose, p.last_stamp_ns, p.status, p.updates)
     }
 
     /// IPC thread: a checked scan. Replaces a pending one (counted as dropped).
@@ -291,8 +407,9 @@ impl Robot {
     /// Worker: drains the inbox until it is empty.
     fn work(&self) {
         loop {
-            let (commands, odometry, scan) = {
+            let (replacement, commands, odometry, scan) = {
                 let mut inbox = lock(&self.inbox);
+                let replacement = inbox.replacement.take();
                 let scan = inbox.scan.take();
                 let cut = match &scan {
                     // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
@@ -301,33 +418,48 @@ impl Robot {
                 };
                 let odometry: Vec<OdomJob> = inbox.odometry.drain(..cut).collect();
                 let commands = std::mem::take(&mut inbox.commands);
-                if scan.is_none() && odometry.is_empty() && commands.is_empty() {
+                if replacement.is_none()
+                    && scan.is_none()
+                    && odometry.is_empty()
+                    && commands.is_empty()
+                {
                     self.scheduled.store(false, Ordering::Release);
                     // A message may have arrived between the check and the store; take it if no one else does.
                     let pending = inbox.scan.is_some()
                         || !inbox.commands.is_empty()
-                        || !inbox.odometry.is_empty();
+                        || !inbox.odometry.is_empty()
+                        || inbox.replacement.is_some();
                     drop(inbox);
                     if pending && !self.scheduled.swap(true, Ordering::AcqRel) {
                         continue;
                     }
                     return;
                 }
-                (commands, odometry, scan)
+                (replacement, commands, odometry, scan)
             };
-            let mut loc = lock(&self.localizer);
+            let mut guard = lock(&self.localizer);
+            if let Some(fresh) = replacement {
+                *guard = fresh;
+            }
+            let w = &mut *guard;
             for cmd in commands {
                 match cmd {
-                    Command::ResetGlobal => loc.reset_global(),
+                    Command::ResetGlobal => {
+                        w.loc.reset_global();
+                        w.hint_check = None;
+                    }
                     Command::Hint {
                         pose,
                         sigma_xy,
                         sigma_yaw,
-                    } => loc.set_pose_hint(&pose, sigma_xy, sigma_yaw),
+                    } => {
+                        w.loc.set_pose_hint(&pose, sigma_xy, sigma_yaw);
+                        w.hint_check = Some(HintCheck::default());
+                    }
                 }
             }
             for o in odometry {
-                match loc.on_odometry(o.stamp_ns, &o.pose) {
+                match w.loc.on_odometry(o.stamp_ns, &o.pose) {
                     OdometryEvent::First | OdometryEvent::Applied => {}
                     OdometryEvent::Rejected(OdometryIssue::Gap { dt_s }) => {
                         tracing::debug!(robot = self.id.as_str(), "odometry gap of {dt_s:.2} s");
@@ -348,8 +480,15 @@ impl Robot {
                 }
             }
             if let Some(scan) = scan {
-                match loc.on_scan(scan.stamp_ns, &scan.cloud) {
-                    Ok(fix) => self.publish_fix(&fix, scan.seq, loc.updates() as u64),
+                let t0 = std::time::Instant::now();
+                match w.loc.on_scan(scan.stamp_ns, &scan.cloud) {
+                    Ok(fix) => {
+                        if self.hint_rejected(w, &fix, &scan.cloud) {
+                            continue;
+                        }
+                        self.publish_fix(&fix, scan.seq, w.loc.updates() as u64);
+                        self.update_latency.observe(t0.elapsed().as_secs_f64());
+                    }
                     Err(skip) => {
                         tracing::trace!(
                             robot = self.id.as_str(),
@@ -359,8 +498,38 @@ impl Robot {
                     }
                 }
             }
-            drop(loc);
+            drop(guard);
         }
+    }
+
+    /// Runs the open hint check on a fix; true when the hint was just rejected (the filter is back in global
+    /// localization and the fix must not be published).
+    fn hint_rejected(&self, w: &mut Worker, fix: &Fix, scan: &PointCloud) -> bool {
+        let Some(mut check) = w.hint_check else {
+            return false;
+        };
+        let (x, y) = (fix.pose.translation.x, fix.pose.translation.y);
+        check.checked += 1;
+        if !w.agrees(scan, x, y) {
+            check.misses += 1;
+        }
+        if check.misses >= HINT_MISSES {
+            tracing::warn!(
+                robot = self.id.as_str(),
+                "pose hint rejected: {} of {} fixes near ({x:.1}, {y:.1}) disagree with place recognition; \
+                 global localization",
+                check.misses,
+                check.checked
+            );
+            w.loc.reset_global();
+            w.hint_check = None;
+            let mut p = lock(&self.published);
+            p.status = Status::Initializing;
+            p.anchor = None;
+            return true;
+        }
+        w.hint_check = (check.checked < HINT_CHECKS).then_some(check);
+        false
     }
 
     /// An odometry message the localizer refused after the IPC thread had accepted (and counted) it.
@@ -391,6 +560,7 @@ impl Robot {
             p.status = fix.status;
         }
         p.t_map_odom = fix.t_map_odom;
+        p.anchor = None;
         p.fix_stamp_ns = fix.stamp_ns;
         p.covariance = covariance_to_wire(&fix.covariance);
         p.quality = WireQuality {
@@ -404,6 +574,7 @@ impl Robot {
             nearest_node: u32::try_from(fix.quality.nearest_node).unwrap_or(u32::MAX),
         };
         p.last_pose = fix.pose;
+        p.last_stamp_ns = fix.stamp_ns;
         p.updates = updates;
         self.publish(
             &mut p,
