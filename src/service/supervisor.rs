@@ -85,15 +85,6 @@ struct Plane {
 /// Runs the daemon until SIGTERM or SIGINT; returns how it ended after the state file was written.
 pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunExit, ServiceError> {
     let config = overrides.load(config_file.as_deref())?;
-    let t0 = std::time::Instant::now();
-    let map = load_map_and_descriptor(&config)?;
-    tracing::info!(
-        nodes = map.nodes.len(),
-        map = map.map_id.as_str(),
-        weights = map.weights_id.as_str(),
-        "map loaded in {:.1} s",
-        t0.elapsed().as_secs_f64()
-    );
     let metrics_addr = config
         .metrics
         .address()
@@ -108,7 +99,8 @@ pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunEx
         .enable_all()
         .build()
         .map_err(runtime_err)?;
-    // Signal handlers go in before the IPC services exist, so a signal never meets the default action.
+    // Signal handlers go in before the map loads and the IPC services exist, so a signal never meets the default
+    // action (one that arrives while loading is handled as soon as the daemon runs).
     let (sigterm, sigint, sighup, metrics) = {
         let _guard = rt.enter();
         let sig = |k| signal(k).map_err(runtime_err);
@@ -128,6 +120,15 @@ pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunEx
             listener,
         )
     };
+    let t0 = std::time::Instant::now();
+    let map = load_map_and_descriptor(&config)?;
+    tracing::info!(
+        nodes = map.nodes.len(),
+        map = map.map_id.as_str(),
+        weights = map.weights_id.as_str(),
+        "map loaded in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
     let mut daemon = Daemon::new(config, map)?;
     let control = daemon.control();
     let notify = Arc::new(SdNotify::from_env());
