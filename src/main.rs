@@ -35,17 +35,27 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// The localization daemon: one resident map, many robots over iceoryx2 shared memory.
     Serve(cli::serve::ServeArgs),
+    /// Stream a recorded drive into the running daemon over iceoryx2 and score the poses it publishes.
+    Replay(cli::replay::ReplayArgs),
+    /// The whole system on its embedded default: simulated campus → map → daemon → two robots over IPC → tables.
+    Demo(cli::demo::DemoArgs),
 }
 
 fn main() -> ExitCode {
+    let cli = Cli::parse();
+    // The demo draws its own progress; library logs below warnings would only break its lines.
+    let default_level = if matches!(cli.command, Command::Demo(_)) {
+        "warn"
+    } else {
+        "info"
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level)),
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Train(args) => cli::train::run_train(args),
@@ -57,6 +67,8 @@ fn main() -> ExitCode {
         Command::Map(args) => cli::map::run(args),
         Command::Eval(args) => cli::eval::run(args),
         Command::Serve(args) => cli::serve::run(args),
+        Command::Demo(args) => cli::demo::run(args),
+        Command::Replay(args) => return cli::replay::main_with(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

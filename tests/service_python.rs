@@ -28,22 +28,9 @@ fn world() -> PathBuf {
     dir
 }
 
+/// The replay binary (a binary of this package).
 fn replay_binary() -> PathBuf {
-    let daemon = Path::new(env!("CARGO_BIN_EXE_mcl-dlf"));
-    let mut cmd = Command::new(env!("CARGO"));
-    cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
-        "build",
-        "-q",
-        "-p",
-        "mcl-dlf-client",
-        "--bin",
-        "mcl-dlf-replay",
-    ]);
-    if daemon.components().any(|c| c.as_os_str() == "release") {
-        cmd.arg("--release");
-    }
-    assert!(cmd.status().expect("cargo build runs").success());
-    daemon.with_file_name("mcl-dlf-replay")
+    PathBuf::from(env!("CARGO_BIN_EXE_mcl-dlf-replay"))
 }
 
 struct Guard(Child);

@@ -88,7 +88,13 @@ struct Worker {
 impl Worker {
     fn new(map: &SharedMap, config: LocalizerConfig) -> Self {
         Self {
-            loc: Localizer::new(map.nodes.clone(), map.descriptor.clone(), config),
+            loc: {
+                let l = Localizer::new(map.nodes.clone(), map.descriptor.clone(), config);
+                match &map.fine {
+                    Some(stage) => l.with_fine(stage.clone()),
+                    None => l,
+                }
+            },
             nodes: map.nodes.clone(),
             descriptor: map.descriptor.clone(),
             hint_check: None,

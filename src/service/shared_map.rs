@@ -10,6 +10,7 @@
 use super::ServiceError;
 use super::config::ServiceConfig;
 use crate::dataset;
+use crate::localizer::FineStage;
 use crate::map::Map;
 use crate::map::descriptor::build_descriptor;
 use crate::mcl::MapNodes;
@@ -33,6 +34,9 @@ pub struct SharedMap {
     /// The MinkUNeXt network when the map uses it (its local features serve fine registration); `None` for
     /// Scan Context.
     pub network: Option<Arc<MinkUNeXtDescriptor>>,
+    /// The fine-registration stage every robot shares (node-feature cache included); `None` for a
+    /// session-folder map (no node clouds) or `[localizer.fine] method = "none"`.
+    pub fine: Option<Arc<FineStage>>,
     /// Identifies the map (reported in status responses, recorded in state files).
     pub map_id: String,
     /// Identifies the weights / descriptor (reported in status responses).
@@ -76,7 +80,28 @@ pub fn load_map_and_descriptor(cfg: &ServiceConfig) -> Result<SharedMap, Service
         }
         session_map(path, cfg.map.node_spacing_m)
     } else if path.is_file() {
-        map_file(path, cfg.weights.as_deref())
+        let mut shared = map_file(path, cfg.weights.as_deref())?;
+        let mut fine_cfg = cfg.localizer.fine;
+        if shared.network.is_none() && fine_cfg.method.method().is_some_and(|m| m.needs_network()) {
+            // The default pipeline needs the network; a Scan Context map without weights still gets the
+            // geometric polish rather than a daemon that refuses to start on a default setting.
+            tracing::warn!(
+                "[localizer.fine] method = \"{}\" needs MinkUNeXt weights (`weights`), none given: using \"icp\"",
+                fine_cfg.method
+            );
+            fine_cfg.method = crate::localizer::FineMethod::Register(crate::register::Method::Icp);
+        }
+        if let (Some(map), Some(_)) = (&shared.map, fine_cfg.method.method()) {
+            let stage =
+                FineStage::new(map.clone(), shared.network.clone(), fine_cfg).map_err(|e| {
+                    ServiceError::Unsupported(format!(
+                        "[localizer.fine] method = \"{}\": {e}",
+                        fine_cfg.method
+                    ))
+                })?;
+            shared.fine = Some(Arc::new(stage));
+        }
+        Ok(shared)
     } else {
         Err(ServiceError::MapNotFound(path.to_path_buf()))
     }
@@ -89,15 +114,20 @@ pub fn map_file(path: &Path, weights: Option<&Path>) -> Result<SharedMap, Servic
     let kind = map.meta().descriptor_kind;
     let (descriptor, network, weights_id): (Arc<dyn PlaceDescriptor>, _, String) = match kind {
         DescriptorKind::Scancontext => {
-            if let Some(w) = weights {
-                return Err(ServiceError::Mismatch(format!(
-                    "{}: the map was built with Scan Context, which takes no weights (got {})",
-                    path.display(),
-                    w.display()
-                )));
-            }
             let (d, id) = build_descriptor(kind, None).map_err(ServiceError::MapFile)?;
-            (d, None, id)
+            // Weights with a Scan Context map serve the fine stage's deep local features only.
+            let network = match weights {
+                Some(w) => {
+                    let (model, _) =
+                        crate::net::weights::load_any(w).map_err(|e| ServiceError::Weights {
+                            path: w.to_path_buf(),
+                            reason: e.to_string(),
+                        })?;
+                    Some(Arc::new(MinkUNeXtDescriptor::new(model)))
+                }
+                None => None,
+            };
+            (d, network, id)
         }
         DescriptorKind::Minkunext => {
             let Some(w) = weights else {
@@ -134,6 +164,7 @@ pub fn map_file(path: &Path, weights: Option<&Path>) -> Result<SharedMap, Servic
         descriptor,
         map: Some(Arc::new(map)),
         network,
+        fine: None,
         map_id,
         weights_id,
     })
@@ -217,6 +248,7 @@ pub fn session_map(path: &Path, spacing: f64) -> Result<SharedMap, ServiceError>
         descriptor: sc,
         map: None,
         network: None,
+        fine: None,
         map_id: format!("session:{}@{}m", session.name, spacing),
         weights_id: "scancontext".into(),
     })
@@ -304,8 +336,9 @@ mod tests {
             "{e}"
         );
 
+        // Weights with a Scan Context map feed the fine stage's local features: a map file is not weights.
         let e = load_map_and_descriptor(&cfg(&good, Some(&good))).unwrap_err();
-        assert!(matches!(e, ServiceError::Mismatch(_)), "{e}");
+        assert!(matches!(e, ServiceError::Weights { .. }), "{e}");
         let missing = dir.path().join("missing.safetensors");
         let e = load_map_and_descriptor(&cfg(&good, Some(&missing))).unwrap_err();
         assert!(matches!(e, ServiceError::WeightsNotFound(_)), "{e}");

@@ -90,6 +90,8 @@ fn plan_entries(preset: WorldPreset) -> Vec<PlanEntry> {
                 ((2025, 2, 4), Mapping),
                 ((2025, 2, 19), Mapping),
                 ((2025, 6, 15), Query),
+                // Appended last so the first four drives are unchanged: a second query month for the quick demo.
+                ((2025, 10, 28), Query),
             ],
         ),
         WorldPreset::Demo => (

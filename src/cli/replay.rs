@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 /// Streams a recorded drive into the mcl-dlf daemon and reports the poses it publishes.
 #[derive(Parser, Debug)]
 #[command(name = "mcl-dlf-replay", version, about)]
-struct Args {
+pub struct ReplayArgs {
     /// Dataset folder (NCLT root, KITTI root, UMH folder) or the session folder itself.
     #[arg(long)]
     dataset: PathBuf,
@@ -58,7 +58,21 @@ struct Args {
     /// Seconds to wait after the last scan for the daemon's last fixes.
     #[arg(long, default_value_t = 3.0)]
     settle_s: f64,
+    /// Kidnap the robot: after the fraction AT of the streamed scans, continue from the fraction TO of the drive
+    /// without telling the daemon (odometry stays continuous, time runs on), e.g. `0.35,0.65`.
+    #[arg(long, value_delimiter = ',', value_name = "AT,TO")]
+    kidnap: Option<Vec<f64>>,
+    /// Print one JSON line per received fix on stdout (`scan`, `scans`, `status`, `error_m`, `kidnapped`), for
+    /// a supervising process.
+    #[arg(long)]
+    progress: bool,
+    /// Keep trying to reach the daemon for this long before giving up, seconds.
+    #[arg(long, default_value_t = 0.0)]
+    wait_daemon_s: f64,
 }
+
+/// The stream: (stamp as sent, order within a stamp: odometry first, event).
+type Stream = Vec<(StampNs, u8, Event)>;
 
 /// One message of the stream, in time order.
 enum Event {
@@ -125,7 +139,7 @@ fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyho
     Ok(())
 }
 
-fn open_session(args: &Args) -> anyhow::Result<Session> {
+fn open_session(args: &ReplayArgs) -> anyhow::Result<Session> {
     let mut candidates = vec![];
     if args.session.is_empty() {
         candidates.push(args.dataset.clone());
@@ -222,7 +236,7 @@ fn status_name(v: u32) -> &'static str {
     WireStatus::from_u32(v).map_or("unknown", |s| s.as_str())
 }
 
-fn run(args: Args) -> anyhow::Result<()> {
+pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     let speed: Option<f64> = match args.rate.as_str() {
         "max" => None,
         r => {
@@ -256,15 +270,43 @@ fn run(args: Args) -> anyhow::Result<()> {
         .collect();
     events.extend((first..n_scans).map(|i| (session.scans[i].stamp_ns, 1, Event::Scan(i))));
     events.sort_by_key(|(t, order, _)| (*t, *order));
-    let scan_index: HashMap<StampNs, usize> = (first..n_scans)
-        .map(|i| (session.scans[i].stamp_ns, i))
-        .collect();
+    let mut kidnap_stamp: Option<StampNs> = None;
+    if let Some(k) = &args.kidnap {
+        anyhow::ensure!(
+            k.len() == 2,
+            "--kidnap takes AT,TO (2 values), got {}",
+            k.len()
+        );
+        let (events2, at) = kidnap_events(events, &session, first, n_scans, k[0], k[1])?;
+        events = events2;
+        kidnap_stamp = Some(at);
+    }
+    // Stamps as sent → scan index, and ground-truth travel along the streamed scans (the kidnap jump excluded).
+    let mut scan_index: HashMap<StampNs, usize> = HashMap::new();
+    let mut travel: HashMap<usize, f64> = HashMap::new();
+    let mut last_xy: Option<(f64, f64)> = None;
+    let mut travelled = 0.0;
+    for (t, _, ev) in &events {
+        if let Event::Scan(i) = ev {
+            scan_index.insert(*t, *i);
+            if let Some(g) = session.ground_truth_at(*i) {
+                let xy = (g.translation.x, g.translation.y);
+                if let Some(l) = last_xy
+                    && kidnap_stamp.is_none_or(|k| *t != k)
+                {
+                    travelled += (xy.0 - l.0).hypot(xy.1 - l.1);
+                }
+                last_xy = Some(xy);
+            }
+            travel.insert(*i, travelled);
+        }
+    }
+    let scans_to_send = scan_index.len();
 
     if args.dump {
         return dump(&args.out, &session, &events);
     }
-    let mut client = Client::connect(&args.robot)?;
-    client.register()?;
+    let mut client = connect(&args.robot, args.wait_daemon_s)?;
     if args.reset {
         client.reset_global()?;
     }
@@ -310,7 +352,30 @@ fn run(args: Args) -> anyhow::Result<()> {
                 summary.scans_sent += 1;
             }
         }
-        poses.extend(client.receive_poses()?);
+        let fresh = client.receive_poses()?;
+        if args.progress
+            && let Some(e) = fresh.iter().rev().find(|e| {
+                e.source == PoseSource::Coarse as u32 || e.source == PoseSource::Fine as u32
+            })
+        {
+            let error_m = match (pose_of(e), scan_index.get(&e.stamp_ns)) {
+                (Some(p), Some(&i)) => session
+                    .ground_truth_at(i)
+                    .map(|gt| planar_error(&p, gt).position_m),
+                _ => None,
+            };
+            println!(
+                "{}",
+                serde_json::json!({
+                    "scan": summary.scans_sent,
+                    "scans": scans_to_send,
+                    "status": status_name(e.status),
+                    "error_m": error_m,
+                    "kidnapped": kidnap_stamp.is_some_and(|k| e.stamp_ns >= k),
+                })
+            );
+        }
+        poses.extend(fresh);
     }
     let settle = Instant::now();
     while settle.elapsed().as_secs_f64() < args.settle_s {
@@ -323,7 +388,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let mut csv = std::io::BufWriter::new(std::fs::File::create(args.out.join("results.csv"))?);
     writeln!(
         csv,
-        "stamp_ns,source,status,x,y,yaw,gt_x,gt_y,gt_yaw,error_m,error_yaw_deg,particle_spread_m"
+        "stamp_ns,scan_index,source,status,x,y,yaw,gt_x,gt_y,gt_yaw,error_m,error_yaw_deg,particle_spread_m,travel_m,kidnapped"
     )?;
     let mut tracking_errors = Vec::new();
     let mut last_fix: Option<(PoseEstimate, Pose, Pose)> = None;
@@ -345,8 +410,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         let err = planar_error(&p, gt);
         writeln!(
             csv,
-            "{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3}",
+            "{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3},{:.2},{}",
             e.stamp_ns,
+            i,
             if e.source == PoseSource::Fine as u32 {
                 "fine"
             } else {
@@ -361,7 +427,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             yaw_of(gt),
             err.position_m,
             err.yaw_deg,
-            e.quality.particle_spread_m
+            e.quality.particle_spread_m,
+            travel.get(&i).copied().unwrap_or(0.0),
+            u8::from(kidnap_stamp.is_some_and(|k| e.stamp_ns >= k))
         )?;
         if e.status == WireStatus::Tracking as u32 {
             tracking_errors.push(err.position_m);
@@ -394,6 +462,83 @@ fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Connects and registers, retrying for up to `wait_s` seconds while the daemon is not there yet.
+fn connect(robot: &str, wait_s: f64) -> anyhow::Result<Client> {
+    let t = Instant::now();
+    loop {
+        let attempt = Client::connect(robot).and_then(|mut c| c.register().map(|_| c));
+        match attempt {
+            Ok(c) => return Ok(c),
+            Err(e) if t.elapsed().as_secs_f64() < wait_s => {
+                tracing_like_note(&e);
+                std::thread::sleep(Duration::from_millis(250));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+}
+
+fn tracing_like_note(e: &dyn std::fmt::Display) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| eprintln!("waiting for the daemon: {e}"));
+}
+
+/// The events of a kidnapped drive: everything before scan `at` of the streamed range, then everything from
+/// scan `to` on, shifted back in time to follow on directly and with odometry re-based so that it continues
+/// smoothly from where the robot was taken (the daemon sees no jump). Returns the events and the first stamp
+/// after the kidnapping.
+fn kidnap_events(
+    events: Stream,
+    session: &Session,
+    first: usize,
+    end: usize,
+    at: f64,
+    to: f64,
+) -> anyhow::Result<(Stream, StampNs)> {
+    anyhow::ensure!(
+        (0.0..1.0).contains(&at) && (0.0..1.0).contains(&to) && to > at,
+        "--kidnap AT,TO needs 0 ≤ AT < TO < 1, got {at},{to}"
+    );
+    let n = end - first;
+    let k = first + (at * n as f64) as usize;
+    let j = first + (to * n as f64) as usize;
+    anyhow::ensure!(
+        j > k + 1 && j < end,
+        "--kidnap {at},{to}: the drive is too short"
+    );
+    let (t_k, t_j) = (session.scans[k].stamp_ns, session.scans[j].stamp_ns);
+    let odo_at = |t: StampNs, before: bool| -> Option<Pose> {
+        let mut it = events.iter().filter_map(|(s, _, e)| match e {
+            Event::Odometry(_, p) => Some((*s, *p)),
+            Event::Scan(_) => None,
+        });
+        if before {
+            it.take_while(|(s, _)| *s <= t).last().map(|x| x.1)
+        } else {
+            it.find(|(s, _)| *s >= t).map(|x| x.1)
+        }
+    };
+    let (Some(o_k), Some(o_j)) = (odo_at(t_k, true), odo_at(t_j, false)) else {
+        anyhow::bail!("--kidnap: no odometry around the kidnapping");
+    };
+    let rebase = o_k * o_j.inverse();
+    // Time continues 100 ms after the last message before the kidnapping.
+    let shift = t_j - t_k - 100_000_000;
+    let mut out = Vec::with_capacity(events.len());
+    for (t, order, ev) in events {
+        if t < t_k {
+            out.push((t, order, ev));
+        } else if t >= t_j {
+            let ev = match ev {
+                Event::Odometry(s, p) => Event::Odometry(s - shift, rebase * p),
+                e => e,
+            };
+            out.push((t - shift, order, ev));
+        }
+    }
+    Ok((out, t_j - shift))
+}
+
 fn print_table(s: &Summary, out: &Path) {
     let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
     println!("robot {} · session {}", s.robot, s.session);
@@ -421,8 +566,8 @@ fn print_table(s: &Summary, out: &Path) {
     println!("  report       {}", out.display());
 }
 
-fn main() -> ExitCode {
-    let args = Args::parse();
+/// Runs `replay`, reporting the error as the CLI does.
+pub fn main_with(args: ReplayArgs) -> ExitCode {
     match run(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -1,0 +1,53 @@
+//! `mcl-dlf demo --quick` end to end, as a new user runs it: the tiny world, a map, the daemon as a child process,
+//! two replay clients over iceoryx2 (one kidnapped mid-drive), the offline comparison and the report.
+//! Wall time: about 90 s on 2 busy cores (dev profile).
+
+use std::path::Path;
+use std::process::Command;
+
+#[test]
+fn quick_demo_localizes_both_robots_and_recovers_the_kidnapped_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let output = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
+        .args(["demo", "--quick", "--out"])
+        .arg(&out)
+        .output()
+        .expect("the demo starts");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let log = |name: &str| std::fs::read_to_string(out.join("logs").join(name)).unwrap_or_default();
+    assert!(
+        output.status.success(),
+        "demo failed\n--- stdout ---\n{stdout}\n--- stderr ---\n{}\n--- daemon ---\n{}",
+        String::from_utf8_lossy(&output.stderr),
+        log("daemon.log")
+    );
+    for f in [
+        "report.md",
+        "summary.json",
+        "trajectories.png",
+        "error_over_distance.png",
+        "offline/tables.md",
+        "robots/alpha/results.csv",
+        "robots/bravo/results.csv",
+    ] {
+        assert!(Path::new(&out.join(f)).is_file(), "missing {f}");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let median = summary["online_overall"]["position_m"]["median"].as_f64().unwrap();
+    assert!(median <= 0.2, "online MCL-DLF+ICP median {median} m > 0.2 m");
+    let robots = summary["robots"].as_array().unwrap();
+    assert_eq!(robots.len(), 2);
+    for r in robots {
+        assert!(r["fixes"].as_u64().unwrap() >= 40, "{r}");
+        assert!(r["tracking_share"].as_f64().unwrap() >= 0.5, "{r}");
+    }
+    let bravo = &robots[1];
+    assert_eq!(bravo["kidnap_detected"], serde_json::json!(true), "{bravo}");
+    let recovery = bravo["kidnap_recovery_m"].as_f64().expect("the kidnapped robot recovers");
+    assert!(recovery <= 40.0, "recovery after {recovery} m");
+    // The same schema as `mcl-dlf eval --json`, plus the demo's entries.
+    assert!(summary.get("fine_methods").is_some(), "{summary}");
+    assert!(stdout.contains("demo finished"), "{stdout}");
+}
