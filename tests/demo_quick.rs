@@ -35,8 +35,13 @@ fn quick_demo_localizes_both_robots_and_recovers_the_kidnapped_one() {
     }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    let median = summary["online_overall"]["position_m"]["median"].as_f64().unwrap();
-    assert!(median <= 0.2, "online MCL-DLF+ICP median {median} m > 0.2 m");
+    let median = summary["online_overall"]["position_m"]["median"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        median <= 0.2,
+        "online MCL-DLF+ICP median {median} m > 0.2 m"
+    );
     let robots = summary["robots"].as_array().unwrap();
     assert_eq!(robots.len(), 2);
     for r in robots {
@@ -45,7 +50,9 @@ fn quick_demo_localizes_both_robots_and_recovers_the_kidnapped_one() {
     }
     let bravo = &robots[1];
     assert_eq!(bravo["kidnap_detected"], serde_json::json!(true), "{bravo}");
-    let recovery = bravo["kidnap_recovery_m"].as_f64().expect("the kidnapped robot recovers");
+    let recovery = bravo["kidnap_recovery_m"]
+        .as_f64()
+        .expect("the kidnapped robot recovers");
     assert!(recovery <= 40.0, "recovery after {recovery} m");
     // The same schema as `mcl-dlf eval --json`, plus the demo's entries.
     assert!(summary.get("fine_methods").is_some(), "{summary}");
