@@ -1,5 +1,5 @@
 //! One MCL update (motion + observation + resampling) on an NCLT-sized map: 36,000 nodes, 512-d descriptors,
-//! one particle per node (the state right after global initialisation, the most expensive one), against a
+//! `MclParams::default()` particles per node (the state right after global initialisation, the most expensive one), against a
 //! straightforward port of the reference code's per-particle loop timed in the same run.
 //!
 //! Run: `cargo bench --bench mcl_update` (prints a table; timings are medians of repeated runs).
@@ -120,7 +120,10 @@ fn main() {
         dy: 0.0,
         dyaw: 0.01,
     };
-    println!("MCL update, {NODES} nodes × {DIM}-d descriptors, 1 particle per node, B = {B}");
+    println!(
+        "MCL update, {NODES} nodes × {DIM}-d descriptors, {} particles per node (the default; the reference port: 1), B = {B}",
+        MclParams::default().particles_per_node
+    );
     println!("| variant | motion ms | observation+resampling ms | total ms | vs reference port |");
     println!("|---|---|---|---|---|");
     let reps = 7;
