@@ -47,6 +47,8 @@ fn quick_demo_localizes_both_robots_and_recovers_the_kidnapped_one() {
     for r in robots {
         assert!(r["fixes"].as_u64().unwrap() >= 40, "{r}");
         assert!(r["tracking_share"].as_f64().unwrap() >= 0.5, "{r}");
+        let tracking = r["position_tracking"]["median"].as_f64().unwrap();
+        assert!(tracking <= 0.2, "median while tracking {tracking} m: {r}");
     }
     let bravo = &robots[1];
     assert_eq!(bravo["kidnap_detected"], serde_json::json!(true), "{bravo}");

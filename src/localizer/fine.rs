@@ -766,14 +766,16 @@ impl FineStage {
             return r.clone();
         }
         self.misses.fetch_add(1, Ordering::Relaxed);
-        slot.get_or_init(|| {
-            let cloud = self
-                .map
-                .node_cloud(node)
-                .map_err(|e| FineRejection::Error(e.to_string()))?;
-            make(&cloud).map(Arc::new)
-        })
-        .clone()
+        // Computed outside the slot's lock: robots run on a rayon pool and `make` runs rayon work (the network),
+        // so blocking in `get_or_init` while another worker initialises the same node would deadlock the pool
+        // (the waiting thread cannot run the jobs the initialising one waits for). Two robots may compute the same
+        // node once each; the first value stored wins.
+        let computed = self
+            .map
+            .node_cloud(node)
+            .map_err(|e| FineRejection::Error(e.to_string()))
+            .and_then(|cloud| make(&cloud).map(Arc::new));
+        slot.get_or_init(|| computed).clone()
     }
 }
 
