@@ -80,6 +80,17 @@ pub struct TrainArgs {
     /// At most this many batches per epoch (0 = all).
     #[arg(long, default_value_t = 0)]
     pub max_batches: usize,
+    /// Cross-batch memory: rank each batch also against the embeddings of this many recent training scans
+    /// (constants; 0 = off, the reference's in-batch loss). A few thousand stands in for the reference's
+    /// 2,048-cloud batches.
+    #[arg(long, default_value_t = 0)]
+    pub memory: usize,
+    /// Smooth AP sigmoid temperature (the reference's 0.01).
+    #[arg(long, default_value_t = 0.01)]
+    pub tau: f64,
+    /// Triplet margin.
+    #[arg(long, default_value_t = 0.5)]
+    pub margin: f64,
     /// Turn off the full-circle yaw augmentation.
     #[arg(long)]
     pub no_yaw_augmentation: bool,
@@ -182,11 +193,14 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         },
         loss: match args.loss {
             LossArg::SmoothAp => LossKind::SmoothAp {
-                tau: 0.01,
+                tau: args.tau,
                 positives_per_query: 4,
             },
-            LossArg::Triplet => LossKind::Triplet { margin: 0.5 },
+            LossArg::Triplet => LossKind::Triplet {
+                margin: args.margin,
+            },
         },
+        memory: args.memory,
         scan_spacing_m: args.scan_spacing,
         val_spacing_m: args.val_spacing,
         max_batches_per_epoch: args.max_batches,
@@ -195,6 +209,10 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     };
     opts.adam.lr = args.lr;
     opts.augment.random_yaw = !args.no_yaw_augmentation;
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    if !(positive(args.tau) && positive(args.margin)) {
+        bail!("--tau and --margin must be positive");
+    }
     if args.pos_radius <= 0.0 || args.neg_radius < args.pos_radius {
         bail!("need 0 < --pos-radius <= --neg-radius");
     }

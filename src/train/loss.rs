@@ -2,7 +2,10 @@
 //! docs/minkunext.md §5) and a batch-hard triplet loss. Both are built from candle primitives that have correct
 //! gradients (no fused candle-nn ops), and are checked against finite differences.
 //!
-//! Masks are row-major `B × B` booleans: `pos[i*B + j]` says j is a positive of query i (never i itself).
+//! Masks are row-major `B × K` booleans: `pos[i*K + j]` says key j is a positive of query i (never i itself).
+//! The keys are the batch itself (`K = B`) or, with a cross-batch memory, the batch followed by detached
+//! embeddings of earlier batches: the reference ranks each query among 2,048 clouds per batch, which these CPUs
+//! cannot hold in one backward pass, and a memory of recent embeddings gives the ranking those candidates back.
 
 use super::TrainError;
 use candle_core::{D, DType, Device, Tensor};
@@ -10,9 +13,15 @@ use candle_core::{D, DType, Device, Tensor};
 /// Pairwise Euclidean distances `(B, B)` of the rows of `emb`, differentiable (a tiny floor inside the square
 /// root keeps the diagonal's gradient finite).
 pub fn pairwise_distances(emb: &Tensor) -> Result<Tensor, TrainError> {
-    let sq = emb.sqr()?.sum_keepdim(1)?; // (B,1)
-    let gram = emb.matmul(&emb.t()?)?;
-    let d2 = sq.broadcast_add(&sq.t()?)?.sub(&(gram * 2.0)?)?;
+    cross_distances(emb, emb)
+}
+
+/// Euclidean distances `(B, K)` from the rows of `q` to the rows of `keys`, differentiable in both.
+pub fn cross_distances(q: &Tensor, keys: &Tensor) -> Result<Tensor, TrainError> {
+    let sq_q = q.sqr()?.sum_keepdim(1)?; // (B,1)
+    let sq_k = keys.sqr()?.sum_keepdim(1)?; // (K,1)
+    let gram = q.matmul(&keys.t()?)?;
+    let d2 = sq_q.broadcast_add(&sq_k.t()?)?.sub(&(gram * 2.0)?)?;
     Ok(d2.clamp(1e-12, f64::INFINITY)?.sqrt()?)
 }
 
@@ -34,10 +43,10 @@ impl Default for SmoothApParams {
     }
 }
 
-fn check_masks(b: usize, pos: &[bool], neg: &[bool]) -> Result<(), TrainError> {
-    if pos.len() != b * b || neg.len() != b * b {
+fn check_masks(b: usize, k: usize, pos: &[bool], neg: &[bool]) -> Result<(), TrainError> {
+    if pos.len() != b * k || neg.len() != b * k {
         return Err(TrainError::Shape(format!(
-            "masks must be {b}×{b}, got {} and {} entries",
+            "masks must be {b}×{k}, got {} and {} entries",
             pos.len(),
             neg.len()
         )));
@@ -54,30 +63,42 @@ pub fn truncated_smooth_ap(
     neg: &[bool],
     params: &SmoothApParams,
 ) -> Result<Tensor, TrainError> {
-    let (b, _) = emb.dims2()?;
-    check_masks(b, pos, neg)?;
+    truncated_smooth_ap_against(emb, emb, pos, neg, params)
+}
+
+/// [`truncated_smooth_ap`] of the queries `q` (B,D) ranked among `keys` (K,D), masks `B × K`.
+pub fn truncated_smooth_ap_against(
+    q: &Tensor,
+    keys: &Tensor,
+    pos: &[bool],
+    neg: &[bool],
+    params: &SmoothApParams,
+) -> Result<Tensor, TrainError> {
+    let (b, _) = q.dims2()?;
+    let (nk, _) = keys.dims2()?;
+    check_masks(b, nk, pos, neg)?;
     let k = params.positives_per_query.max(1);
-    let dev = emb.device();
-    let dtype = emb.dtype();
-    let sim = pairwise_distances(emb)?.neg()?; // (B,B)
+    let dev = q.device();
+    let dtype = q.dtype();
+    let sim = cross_distances(q, keys)?.neg()?; // (B,K)
     let sim_vals: Vec<f64> = sim.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
 
     // The k most similar positives of each query (chosen on detached values, as the reference does).
     let mut closest = vec![0u32; b * k];
     let mut valid = vec![0f64; b * k];
-    let mut self_mask = vec![1f64; b * k * b];
+    let mut self_mask = vec![1f64; b * k * nk];
     let mut query_weight = vec![0f64; b];
     let mut n_valid_queries = 0usize;
     for q in 0..b {
-        let mut cand: Vec<usize> = (0..b).filter(|&j| pos[q * b + j]).collect();
-        cand.sort_by(|&x, &y| sim_vals[q * b + y].total_cmp(&sim_vals[q * b + x]));
+        let mut cand: Vec<usize> = (0..nk).filter(|&j| pos[q * nk + j]).collect();
+        cand.sort_by(|&x, &y| sim_vals[q * nk + y].total_cmp(&sim_vals[q * nk + x]));
         let n = cand.len().min(k);
         for j in 0..k {
             let idx = if j < n { cand[j] } else { q };
             closest[q * k + j] = idx as u32;
             if j < n {
                 valid[q * k + j] = 1.0;
-                self_mask[(q * k + j) * b + idx] = 0.0;
+                self_mask[(q * k + j) * nk + idx] = 0.0;
             }
         }
         if n > 0 {
@@ -95,13 +116,13 @@ pub fn truncated_smooth_ap(
     };
     let idx = Tensor::from_vec(closest, (b, k), dev)?;
     let s_pos = sim.gather(&idx, 1)?; // (B,k)
-    let diff = sim.unsqueeze(1)?.broadcast_sub(&s_pos.unsqueeze(2)?)?; // (B,k,B): s(q,z) − s(q,p)
+    let diff = sim.unsqueeze(1)?.broadcast_sub(&s_pos.unsqueeze(2)?)?; // (B,k,K): s(q,z) − s(q,p)
     let expo = (diff * (-1.0 / params.tau))?.clamp(-50.0, 50.0)?;
     let sig = (expo.exp()? + 1.0)?.recip()?;
     let posf: Vec<f64> = pos.iter().map(|&p| p as u8 as f64).collect();
     let negf: Vec<f64> = neg.iter().map(|&p| p as u8 as f64).collect();
-    let pos_w = to_t(posf, &[b, 1, b])?.broadcast_mul(&to_t(self_mask, &[b, k, b])?)?;
-    let neg_w = to_t(negf, &[b, 1, b])?;
+    let pos_w = to_t(posf, &[b, 1, nk])?.broadcast_mul(&to_t(self_mask, &[b, k, nk])?)?;
+    let neg_w = to_t(negf, &[b, 1, nk])?;
     let r_p = (sig.mul(&pos_w)?.sum(D::Minus1)? + 1.0)?; // (B,k)
     let r_all = r_p.add(&sig.broadcast_mul(&neg_w)?.sum(D::Minus1)?)?;
     let ratio = r_p.div(&r_all)?.mul(&to_t(valid, &[b, k])?)?;
@@ -118,18 +139,31 @@ pub fn batch_hard_triplet(
     neg: &[bool],
     margin: f64,
 ) -> Result<Tensor, TrainError> {
-    let (b, _) = emb.dims2()?;
-    check_masks(b, pos, neg)?;
-    let dist = pairwise_distances(emb)?;
+    batch_hard_triplet_against(emb, emb, pos, neg, margin)
+}
+
+/// [`batch_hard_triplet`] of the queries `q` (B,D) with their hardest positive and negative among `keys` (K,D),
+/// masks `B × K`.
+pub fn batch_hard_triplet_against(
+    q_emb: &Tensor,
+    keys: &Tensor,
+    pos: &[bool],
+    neg: &[bool],
+    margin: f64,
+) -> Result<Tensor, TrainError> {
+    let (b, _) = q_emb.dims2()?;
+    let (nk, _) = keys.dims2()?;
+    check_masks(b, nk, pos, neg)?;
+    let dist = cross_distances(q_emb, keys)?;
     let d: Vec<f64> = dist.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
     let (mut rows, mut hp, mut hn) = (Vec::new(), Vec::new(), Vec::new());
     for q in 0..b {
-        let p = (0..b)
-            .filter(|&j| pos[q * b + j])
-            .max_by(|&x, &y| d[q * b + x].total_cmp(&d[q * b + y]));
-        let n = (0..b)
-            .filter(|&j| neg[q * b + j])
-            .min_by(|&x, &y| d[q * b + x].total_cmp(&d[q * b + y]));
+        let p = (0..nk)
+            .filter(|&j| pos[q * nk + j])
+            .max_by(|&x, &y| d[q * nk + x].total_cmp(&d[q * nk + y]));
+        let n = (0..nk)
+            .filter(|&j| neg[q * nk + j])
+            .min_by(|&x, &y| d[q * nk + x].total_cmp(&d[q * nk + y]));
         if let (Some(p), Some(n)) = (p, n) {
             rows.push(q as u32);
             hp.push(p as u32);
@@ -140,7 +174,7 @@ pub fn batch_hard_triplet(
         return Err(TrainError::NoValidTuples);
     }
     let m = rows.len();
-    let dev = emb.device();
+    let dev = q_emb.device();
     let sel = dist.index_select(&Tensor::from_vec(rows, m, dev)?, 0)?; // (m,B)
     let dp = sel.gather(&Tensor::from_vec(hp, (m, 1), dev)?, 1)?;
     let dn = sel.gather(&Tensor::from_vec(hn, (m, 1), dev)?, 1)?;
@@ -217,6 +251,46 @@ mod tests {
             &emb,
             (8, 3),
         );
+    }
+
+    #[test]
+    fn losses_against_remembered_keys_match_finite_differences() {
+        // Queries: the first 4 of 8 scans (variables); keys: those 4 followed by the other 4 as constants.
+        let (emb, pos, neg) = setup(8, 3, 4);
+        let (b, k) = (4, 8);
+        let qpos: Vec<bool> = pos[..b * k].to_vec();
+        let qneg: Vec<bool> = neg[..b * k].to_vec();
+        let mem = Tensor::from_vec(emb[b * 3..].to_vec(), (k - b, 3), &Device::Cpu).unwrap();
+        let params = SmoothApParams {
+            tau: 0.5,
+            positives_per_query: 2,
+        };
+        let keys = |e: &Tensor| Tensor::cat(&[e, &mem], 0).unwrap();
+        finite_difference_check(
+            |e| truncated_smooth_ap_against(e, &keys(e), &qpos, &qneg, &params).unwrap(),
+            &emb[..b * 3],
+            (b, 3),
+        );
+        finite_difference_check(
+            |e| batch_hard_triplet_against(e, &keys(e), &qpos, &qneg, 2.0).unwrap(),
+            &emb[..b * 3],
+            (b, 3),
+        );
+        // With every key in the batch the two forms agree.
+        let all = Tensor::from_vec(emb.clone(), (8, 3), &Device::Cpu).unwrap();
+        let a = truncated_smooth_ap(&all, &pos, &neg, &params)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        let c = truncated_smooth_ap_against(&all, &all, &pos, &neg, &params)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        assert_eq!(a, c);
+        assert!(matches!(
+            truncated_smooth_ap_against(&all, &mem, &pos, &neg, &params),
+            Err(TrainError::Shape(_))
+        ));
     }
 
     #[test]

@@ -7,6 +7,7 @@
 pub mod augment;
 pub mod evaluate;
 pub mod loss;
+pub mod memory;
 pub mod optim;
 pub mod plot;
 pub mod recall;

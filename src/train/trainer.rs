@@ -4,7 +4,8 @@
 
 use super::TrainError;
 use super::augment::{AugmentParams, augment};
-use super::loss::{SmoothApParams, batch_hard_triplet, truncated_smooth_ap};
+use super::loss::{SmoothApParams, batch_hard_triplet_against, truncated_smooth_ap_against};
+use super::memory::CrossBatchMemory;
 use super::optim::{AdamW, AdamWParams, LrSchedule};
 use super::recall::{RecallReport, recall_euclidean};
 use super::sampler::pair_batches;
@@ -61,6 +62,9 @@ pub struct TrainOptions {
     pub max_batches_per_epoch: usize,
     /// Seed of sampling and augmentation.
     pub seed: u64,
+    /// Cross-batch memory: embeddings of this many recent training scans join each batch's ranking as
+    /// constants (0 = off, the reference's in-batch loss).
+    pub memory: usize,
 }
 
 impl Default for TrainOptions {
@@ -80,6 +84,7 @@ impl Default for TrainOptions {
             val_spacing_m: 2.0,
             max_batches_per_epoch: 0,
             seed: 0,
+            memory: 0,
         }
     }
 }
@@ -401,6 +406,8 @@ pub fn train_sites(
             seconds: 0.0,
         });
     }
+    // Filled afresh on resume: remembered embeddings are a cache of recent batches, not state to restore.
+    let mut memory = CrossBatchMemory::new(opts.memory, model.config.out_dim());
     for epoch in first_epoch..=opts.epochs {
         let t0 = Instant::now();
         let mut batches = pair_batches(
@@ -429,13 +436,14 @@ pub fn train_sites(
             let emb = model
                 .forward(&input, Mode::Train)
                 .map_err(|e| TrainError::Data(e.to_string()))?;
-            let (pos, neg) = tuples.batch_masks(batch);
+            let (keys, pos, neg) = memory.keys_and_masks(batch, &emb, &tuples)?;
             let loss = match opts.loss {
                 LossKind::SmoothAp {
                     tau,
                     positives_per_query,
-                } => truncated_smooth_ap(
+                } => truncated_smooth_ap_against(
                     &emb,
+                    &keys,
                     &pos,
                     &neg,
                     &SmoothApParams {
@@ -443,7 +451,9 @@ pub fn train_sites(
                         positives_per_query,
                     },
                 ),
-                LossKind::Triplet { margin } => batch_hard_triplet(&emb, &pos, &neg, margin),
+                LossKind::Triplet { margin } => {
+                    batch_hard_triplet_against(&emb, &keys, &pos, &neg, margin)
+                }
             };
             let loss = match loss {
                 Ok(l) => l,
@@ -452,6 +462,7 @@ pub fn train_sites(
             };
             let value = loss.to_scalar::<f32>()? as f64;
             let grads = loss.backward()?;
+            memory.push(batch, &emb)?;
             lr = schedule.rate(opts.adam.lr, opt.step);
             opt.step(&grads, lr)?;
             loss_sum += value;
