@@ -1,0 +1,81 @@
+#!/usr/bin/env bash
+# How many robots one daemon sustains on this machine: N robots streamed at once in real time (1.05–1.4 m/s,
+# one scan per metre, so one localization update per metre each), the shipped pipeline (Scan Context coarse,
+# deep-local-feature RANSAC + ICP fine with models/minkunext-tiny-sim.safetensors), for each N given.
+# A count is sustained when every robot gets an update for (nearly) every scan, none is dropped by the
+# latest-wins hand-off, and all end `tracking`.
+#
+#   cargo build --release && scripts/bench-capacity.sh 1 4 8 12 16
+#
+# Prints a Markdown table; WORK=DIR keeps the world and the reports there.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=target/release/mcl-dlf
+REPLAY=target/release/mcl-dlf-replay
+SCANS=${SCANS:-60}
+WEIGHTS=${WEIGHTS:-models/minkunext-tiny-sim.safetensors}
+PORT=${PORT:-9477}
+COUNTS=("$@")
+[ ${#COUNTS[@]} -gt 0 ] || COUNTS=(1 4 8 12 16)
+WORK=${WORK:-$(mktemp -d)}
+mkdir -p "$WORK"
+[ -x "$BIN" ] && [ -x "$REPLAY" ] || { echo "build first: cargo build --release" >&2; exit 2; }
+
+if [ ! -f "$WORK/world/.complete" ]; then
+  "$BIN" simulate --world tiny --seed 1 --drives 2 --scan-spacing 1 --force --out "$WORK/world" >/dev/null
+  touch "$WORK/world/.complete"
+fi
+[ -f "$WORK/map.safetensors" ] ||
+  "$BIN" map build --dataset "$WORK/world" --sessions 2025-01-15 --descriptor scancontext \
+    --out "$WORK/map.safetensors" >/dev/null 2>&1
+MAX=0; for n in "${COUNTS[@]}"; do [ "$n" -gt "$MAX" ] && MAX=$n; done
+cat >"$WORK/daemon.toml" <<TOML
+[ipc]
+max_robots = $((MAX + 1))
+[metrics]
+listen = "127.0.0.1:$PORT"
+[localizer.fine]
+method = "dlf+icp"
+TOML
+
+echo "| robots | scans sent | fixes | fixes/scan | scans dropped | update mean ms | tracking at end | load avg |"
+echo "|---:|---:|---:|---:|---:|---:|---:|---:|"
+for n in "${COUNTS[@]}"; do
+  rm -rf "$WORK/state" "$WORK/run-$n"
+  mkdir -p "$WORK/run-$n"
+  "$BIN" serve --config "$WORK/daemon.toml" --map "$WORK/map.safetensors" --weights "$WEIGHTS" \
+    --state-dir "$WORK/state" 2>"$WORK/run-$n/daemon.log" &
+  daemon=$!
+  for _ in $(seq 600); do grep -q serving "$WORK/run-$n/daemon.log" && break; sleep 0.1; done
+  pids=()
+  for i in $(seq 1 "$n"); do
+    # Staggered starts along the drive so the robots do not all ask for the same node at once.
+    "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "cap$i" --rate 1 \
+      --start-scan $(((i * 7) % 40)) --max-scans "$SCANS" --json --out "$WORK/run-$n/cap$i" \
+      >"$WORK/run-$n/cap$i.json" 2>"$WORK/run-$n/cap$i.log" &
+    pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait "$p" || true; done
+  load=$(cut -d' ' -f1 /proc/loadavg)
+  curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run-$n/metrics.txt" || true
+  kill -TERM "$daemon"; wait "$daemon" || true
+  python3 - "$WORK/run-$n" "$n" "$load" <<'PY'
+import json, re, sys, pathlib
+run, n, load = pathlib.Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+sent = fixes = tracking = 0
+for i in range(1, n + 1):
+    try:
+        s = json.loads((run / f"cap{i}.json").read_text())
+    except Exception:
+        continue
+    sent += s["scans_sent"]; fixes += s["fixes"]; tracking += s["final_status"] == "tracking"
+m = (run / "metrics.txt").read_text() if (run / "metrics.txt").exists() else ""
+def total(name):
+    return sum(float(v) for v in re.findall(rf'^mcl_dlf_{name}{{[^}}]*}} ([0-9.e+-]+)', m, re.M))
+dropped = total("scans_dropped")
+lat_sum, lat_n = total("update_latency_seconds_sum"), total("update_latency_seconds_count")
+mean_ms = 1000 * lat_sum / lat_n if lat_n else float("nan")
+ratio = fixes / sent if sent else float("nan")
+print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {int(dropped)} | {mean_ms:.0f} | {tracking}/{n} | {load} |")
+PY
+done
