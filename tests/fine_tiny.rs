@@ -305,3 +305,84 @@ fn eval_command_line_with_a_list_of_fine_methods() {
         assert!(!err.contains("panicked"), "{fine}: {err}");
     }
 }
+
+#[test]
+fn a_kidnapped_robot_is_reported_lost_and_found_again_within_20_m() {
+    let w = world();
+    let map = Arc::new(Map::open(&w.map).unwrap());
+    let (d, _) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let odo = session.odometry.as_ref().unwrap();
+    let mut l = Localizer::new(
+        Arc::new(map.nodes_for_mcl().unwrap()),
+        d,
+        LocalizerConfig::default(),
+    )
+    .with_fine(stage(&map, Method::FpfhIcp));
+    // Scans 0..KIDNAP_AT, then the robot is carried to scan RESUME (about 60 m on, still on the map) while its
+    // odometry runs on continuously from where it was.
+    const KIDNAP_AT: usize = 16;
+    const RESUME: usize = 46;
+    let rebase = odo[KIDNAP_AT - 1] * odo[RESUME].inverse();
+    let gt = |i: usize| *session.ground_truth_at(i).unwrap();
+    let mut tracking_before = false;
+    let mut updates_after = 0;
+    let (mut lost_at, mut found_at) = (None, None);
+    let mut travel = 0.0;
+    let mut prev_gt: Option<mcl_dlf::geometry::Pose> = None;
+    let mut stamp = session.scans[0].stamp_ns;
+    let indices = (0..KIDNAP_AT).chain(RESUME..session.len().min(RESUME + 30));
+    for i in indices {
+        let kidnapped = i >= RESUME;
+        let pose = if kidnapped { rebase * odo[i] } else { odo[i] };
+        stamp += 1_600_000_000; // 2 m per scan at 1.25 m/s
+        if kidnapped {
+            if let Some(p) = prev_gt {
+                travel += (gt(i).translation.vector - p.translation.vector)
+                    .xy()
+                    .norm();
+            }
+            prev_gt = Some(gt(i));
+        }
+        l.on_odometry(stamp, &pose);
+        if !l.update_due() {
+            continue;
+        }
+        let fix = match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
+            Ok(f) => f,
+            Err(SkipReason::NotDue { .. }) => continue,
+            Err(e) => panic!("{e:?}"),
+        };
+        let err = (fix.pose.translation.vector - gt(i).translation.vector)
+            .xy()
+            .norm();
+        use mcl_dlf::localizer::Status;
+        eprintln!(
+            "scan {i}: {:?} {:?} error {err:.2} m, travel after kidnapping {travel:.0} m",
+            fix.status, fix.source
+        );
+        if !kidnapped {
+            tracking_before |= fix.status == Status::Tracking && err < 3.0;
+            continue;
+        }
+        updates_after += 1;
+        if fix.status == Status::Lost && lost_at.is_none() {
+            lost_at = Some(updates_after);
+        }
+        if lost_at.is_some() && found_at.is_none() && fix.status == Status::Tracking {
+            assert!(err < 3.0, "tracking again, but {err:.1} m off");
+            found_at = Some(travel);
+        }
+    }
+    assert!(tracking_before, "never tracked before the kidnapping");
+    let lost = lost_at.expect("the kidnapping was never reported");
+    assert!(
+        lost <= 4,
+        "reported lost only at update {lost} after the kidnapping"
+    );
+    let found = found_at.expect("never tracking again after the kidnapping");
+    assert!(
+        found <= 20.0,
+        "tracking again only after {found:.1} m of travel"
+    );
+}

@@ -62,6 +62,61 @@ pub enum CoarseArg {
     Minkunext,
 }
 
+/// Mapped road the kidnapped robot must have ahead of it, metres.
+const KIDNAP_MAPPED_M: f64 = 15.0;
+
+/// The first fraction of `session`'s drive at or after `to` from which the next [`KIDNAP_MAPPED_M`] of
+/// ground-truth travel stay within 3 m of a map node (`to` itself when none does).
+fn mapped_kidnap_target(
+    map: &mcl_dlf::map::Map,
+    session: &mcl_dlf::dataset::Session,
+    to: f64,
+) -> f64 {
+    let nodes: Vec<[f64; 2]> = map
+        .nodes()
+        .iter()
+        .map(|n| {
+            let p = n.pose();
+            [p.translation.x, p.translation.y]
+        })
+        .collect();
+    let n = session.len();
+    let gt: Vec<Option<[f64; 2]>> = (0..n)
+        .map(|i| {
+            session
+                .ground_truth_at(i)
+                .map(|p| [p.translation.x, p.translation.y])
+        })
+        .collect();
+    let mapped = |q: [f64; 2]| {
+        nodes
+            .iter()
+            .any(|m| (m[0] - q[0]).powi(2) + (m[1] - q[1]).powi(2) <= 9.0)
+    };
+    let start = (to * n as f64) as usize;
+    for i in start..n {
+        let mut travel = 0.0;
+        let mut ok = true;
+        let mut j = i;
+        while travel < KIDNAP_MAPPED_M && j + 1 < n {
+            match (gt[j], gt[j + 1]) {
+                (Some(a), Some(b)) if mapped(b) => {
+                    travel += (b[0] - a[0]).hypot(b[1] - a[1]);
+                }
+                _ => {
+                    ok = false;
+                    break;
+                }
+            }
+            j += 1;
+        }
+        if ok && travel >= KIDNAP_MAPPED_M && gt[i].is_some_and(mapped) {
+            return ((i as f64 + 0.5) / n as f64).min(0.99);
+        }
+    }
+    to
+}
+
 /// One robot of the demo.
 #[derive(Debug, Clone, Serialize)]
 struct RobotPlan {
@@ -220,7 +275,7 @@ struct ProgressLine {
 /// Runs `demo`.
 pub fn run(args: DemoArgs) -> Result<()> {
     let t_start = Instant::now();
-    let plan = plan(args.quick);
+    let mut plan = plan(args.quick);
     let out = &args.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mp = MultiProgress::new();
@@ -330,6 +385,28 @@ pub fn run(args: DemoArgs) -> Result<()> {
             t.elapsed().as_secs_f64(),
             map_path.display()
         );
+    }
+
+    // The kidnapped robot is carried to a mapped place: a kidnapping into unmapped terrain measures how long
+    // the robot stays off the map, not how fast the localizer recovers.
+    {
+        let map = mcl_dlf::map::Map::open(&map_path)?;
+        for r in plan.robots.iter_mut() {
+            if let Some((at, to)) = r.kidnap {
+                let session = mcl_dlf::dataset::open(&world.join(&r.session))?;
+                let to2 = mapped_kidnap_target(&map, &session, to);
+                if (to2 - to).abs() > 1e-9 {
+                    println!(
+                        "[2/6] {}: kidnap target moved from {:.0} % to {:.1} % of the drive (the first place \
+                         with {KIDNAP_MAPPED_M:.0} m of mapped road ahead)",
+                        r.id,
+                        100.0 * to,
+                        100.0 * to2
+                    );
+                }
+                r.kidnap = Some((at, to2));
+            }
+        }
     }
 
     // 3. Daemon.

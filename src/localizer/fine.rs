@@ -162,7 +162,9 @@ pub struct FineConfig {
     pub initial_guess: InitialGuess,
     /// Network layer of the deep local features (`dlf`, `dlf+icp`).
     pub layer: LocalLayer,
-    /// Fewest ICP inliers / source points accepted (methods ending with ICP).
+    /// Fewest ICP inliers / source points accepted (methods ending with ICP). Scans registered at their true
+    /// place score 0.61–0.74 on the simulator, at a wrong place 30–90 m away 0.27–0.49: 0.3 let wrong places
+    /// confirm a track.
     pub min_fitness: f64,
     /// Fewest inliers of the last stage accepted.
     pub min_inliers: usize,
@@ -186,7 +188,7 @@ impl Default for FineConfig {
             ransac_seed: 0,
             initial_guess: InitialGuess::Heading,
             layer: LocalLayer::default(),
-            min_fitness: 0.3,
+            min_fitness: 0.5,
             min_inliers: 20,
             max_correction_m: 5.0,
             only_when_tracking: false,
@@ -436,6 +438,25 @@ struct Query<'a> {
     dlf: Option<Result<Features, FineRejection>>,
 }
 
+/// One query scan of a [`FineStage`], refined against one or more nodes (see [`FineStage::query`]).
+pub struct FineQuery<'a> {
+    stage: &'a FineStage,
+    q: Query<'a>,
+}
+
+impl FineQuery<'_> {
+    /// Refines with the stage's configured method; `None` when the method is `none`.
+    pub fn refine(&mut self, guess: &FineGuess) -> Option<FineOutcome> {
+        let m = self.stage.config.method.method()?;
+        Some(self.refine_with(m, guess))
+    }
+
+    /// Refines with `m`.
+    pub fn refine_with(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
+        self.stage.refine_one(m, &mut self.q, guess)
+    }
+}
+
 /// The fine stage, shared by every robot of a map.
 pub struct FineStage {
     map: Arc<Map>,
@@ -542,39 +563,56 @@ impl FineStage {
         scan: &PointCloud,
         guess: &FineGuess,
     ) -> Vec<FineOutcome> {
-        let mut q = Query {
-            scan,
-            cloud: None,
-            icp: None,
-            fpfh: None,
-            dlf: None,
+        let mut q = self.query(scan);
+        methods.iter().map(|&m| q.refine_with(m, guess)).collect()
+    }
+
+    /// A query scan prepared lazily (preprocessing, normals, features) and kept across refinements, so one
+    /// update can be registered against several nodes (the estimate's, then a relocalization candidate's)
+    /// while computing the query side once.
+    pub fn query<'a>(&'a self, scan: &'a PointCloud) -> FineQuery<'a> {
+        FineQuery {
+            stage: self,
+            q: Query {
+                scan,
+                cloud: None,
+                icp: None,
+                fpfh: None,
+                dlf: None,
+            },
+        }
+    }
+
+    fn refine_one(&self, m: Method, q: &mut Query<'_>, guess: &FineGuess) -> FineOutcome {
+        let t0 = Instant::now();
+        let mut timing = FineTiming::default();
+        let mut out = FineOutcome {
+            method: m,
+            node: guess.node,
+            t_node_query: None,
+            pose: None,
+            fitness: 0.0,
+            rmse: 0.0,
+            inliers: 0,
+            correspondences: 0,
+            rejection: None,
+            timing,
         };
-        methods
-            .iter()
-            .map(|&m| {
-                let t0 = Instant::now();
-                let mut timing = FineTiming::default();
-                let mut out = FineOutcome {
-                    method: m,
-                    node: guess.node,
-                    t_node_query: None,
-                    pose: None,
-                    fitness: 0.0,
-                    rmse: 0.0,
-                    inliers: 0,
-                    correspondences: 0,
-                    rejection: None,
-                    timing,
-                };
-                match self.register(m, &mut q, guess, &mut timing) {
-                    Ok(r) => self.judge(&mut out, &r, guess),
-                    Err(e) => out.rejection = Some(e),
-                }
-                timing.total_ms = ms(t0);
-                out.timing = timing;
-                out
-            })
-            .collect()
+        match self.register(m, q, guess, &mut timing) {
+            Ok(r) => self.judge(&mut out, &r, guess),
+            Err(e) => out.rejection = Some(e),
+        }
+        timing.total_ms = ms(t0);
+        out.timing = timing;
+        out
+    }
+
+    /// The map pose of a node (identity for an index outside the map).
+    pub fn node_pose(&self, node: usize) -> Pose {
+        self.map
+            .nodes()
+            .get(node)
+            .map_or_else(Pose::identity, |n| n.pose())
     }
 
     /// Accepts or rejects a registration and fills the outcome.
@@ -609,13 +647,6 @@ impl FineStage {
         } else {
             None
         };
-    }
-
-    fn node_pose(&self, node: usize) -> Pose {
-        self.map
-            .nodes()
-            .get(node)
-            .map_or_else(Pose::identity, |n| n.pose())
     }
 
     /// The initial `T_node_query` of the `icp` variant.

@@ -38,13 +38,34 @@ pub struct LocalizerConfig {
     pub lost_after_updates: usize,
     /// Consecutive tracking updates without support after which the robot counts as lost (a kidnapped robot's
     /// particles stay converged around the old place, so convergence alone cannot tell); 0 disables. Support is
-    /// an accepted fine registration when a fine stage runs, else a map node among the query's B best
-    /// descriptor matches within `support_radius_m` of the estimate.
+    /// an accepted fine registration, or a map node among the query's `support_candidates` best descriptor
+    /// matches within `support_radius_m` of the estimate.
     pub lost_after_unsupported: usize,
     /// See `lost_after_unsupported`, metres.
     pub support_radius_m: f64,
+    /// How many of the best descriptor matches count for support (the best one by default: the B matches
+    /// of the observation model spread over similar-looking places, and on a small map some always fall near
+    /// a kidnapped robot's old estimate).
+    pub support_candidates: usize,
     /// Re-initialise globally when the robot becomes lost.
     pub reinit_when_lost: bool,
+    /// Consecutive accepted fine registrations, each agreeing with the previous one moved by odometry, that
+    /// count as convergence even while the particle cloud is still wide (0: only the particle spread decides).
+    /// The registration checks the hypothesis geometrically, which the spread of a cloud shaped by motion
+    /// noise cannot, so a re-localized robot reports `tracking` a few metres after its first correct fix.
+    pub confirm_tracking_after: usize,
+    /// While tracking without support, or not yet tracking, and the fine registration at the estimate failed,
+    /// also register the scan against the best place-recognition candidate away from the estimate (needs a
+    /// global fine method: dlf, dlf+icp, fpfh, fpfh+icp). After `relocalize_after` such registrations, accepted
+    /// and agreeing with each other through odometry, the particles are re-seeded at the verified place (a
+    /// tracked robot reports `lost` for that fix: its old track is dropped). A kidnapped robot is found again
+    /// within a few updates instead of waiting out `lost_after_unsupported` and a global search that an
+    /// aliased map can send to the wrong place.
+    pub relocalize_after: usize,
+    /// Spread of the particles re-seeded at a verified place: position (m) and yaw (rad) standard deviations.
+    pub relocalize_sigma_xy: f64,
+    /// See `relocalize_sigma_xy`, radians.
+    pub relocalize_sigma_yaw: f64,
     /// The particle filter.
     pub mcl: MclParams,
     /// The fine stage (`[localizer.fine]`); used when a [`FineStage`] is attached with [`Localizer::with_fine`].
@@ -60,9 +81,14 @@ impl Default for LocalizerConfig {
             max_speed: 10.0,
             max_yaw_rate: 4.0,
             lost_after_updates: 5,
-            lost_after_unsupported: 6,
+            lost_after_unsupported: 3,
             support_radius_m: 10.0,
+            support_candidates: 1,
             reinit_when_lost: true,
+            confirm_tracking_after: 2,
+            relocalize_after: 2,
+            relocalize_sigma_xy: 1.0,
+            relocalize_sigma_yaw: 0.15,
             mcl: MclParams::default(),
             fine: FineConfig::default(),
         }
@@ -213,9 +239,24 @@ pub struct Localizer {
     updates: usize,
     not_converged_streak: usize,
     unsupported_streak: usize,
+    /// Consecutive accepted fine fixes, each consistent with the previous one through odometry.
+    fine_streak: usize,
+    /// The map pose of the last accepted fine fix (cleared by any update without one).
+    last_fine_pose: Option<Pose>,
+    /// A verified place away from the estimate (map pose of the scan there) and how many consecutive
+    /// unsupported updates confirmed it.
+    relocalization: Option<(Pose, usize)>,
     fine: Option<Arc<FineStage>>,
     /// The previous update's coarse (x, y), cleared by (re-)initialisation.
     prev_coarse: Option<[f64; 2]>,
+}
+
+/// Two map poses of the robot agree: within 1.5 m and 0.2 rad (odometry drift over an update plus the fine
+/// stage's error, with margin; a wrong place is metres or a large turn away).
+fn poses_agree(a: &Pose, b: &Pose) -> bool {
+    let (ax, ay, ayaw) = planar(a);
+    let (bx, by, byaw) = planar(b);
+    (ax - bx).hypot(ay - by) <= 1.5 && wrap_angle(ayaw - byaw).abs() <= 0.2
 }
 
 /// Travel below which consecutive coarse positions or an odometry increment do not define a heading, metres.
@@ -258,6 +299,9 @@ impl Localizer {
             updates: 0,
             not_converged_streak: 0,
             unsupported_streak: 0,
+            fine_streak: 0,
+            last_fine_pose: None,
+            relocalization: None,
             fine: None,
             prev_coarse: None,
         }
@@ -312,8 +356,16 @@ impl Localizer {
     pub fn reset_global(&mut self) {
         self.filter.init_global();
         self.status = Status::Initializing;
+        self.forget_track();
+    }
+
+    /// Clears everything that belongs to the current track (after a re-initialisation of the particles).
+    fn forget_track(&mut self) {
         self.not_converged_streak = 0;
         self.unsupported_streak = 0;
+        self.fine_streak = 0;
+        self.last_fine_pose = None;
+        self.relocalization = None;
         self.prev_coarse = None;
     }
 
@@ -324,9 +376,7 @@ impl Localizer {
         self.filter
             .init_around(x, y, yaw, sigma_xy, sigma_yaw, count);
         self.status = Status::Converging;
-        self.not_converged_streak = 0;
-        self.unsupported_streak = 0;
-        self.prev_coarse = None;
+        self.forget_track();
     }
 
     /// Feeds one odometry pose `T_odom_base`; implausible increments are reported and not applied.
@@ -412,7 +462,6 @@ impl Localizer {
         let est = self.filter.estimate();
         let mcl_ms = t1.elapsed().as_secs_f64() * 1e3;
         self.updates += 1;
-        self.status = self.next_status(&est);
         let pose = pose_from_xy_yaw(est.x, est.y, est.yaw);
         self.t_map_odom = pose * t_odom_base.inverse();
         let nearest_node = self.nodes.nearest_node([est.x, est.y]).0;
@@ -420,6 +469,7 @@ impl Localizer {
             .prev_coarse
             .and_then(|from| heading_yaw(from, [est.x, est.y], &increment));
         self.prev_coarse = Some([est.x, est.y]);
+        let was_tracking = self.status == Status::Tracking;
         let mut fix = Fix {
             stamp_ns: stamp,
             pose,
@@ -444,30 +494,141 @@ impl Localizer {
             heading_yaw: heading,
             fine: None,
         };
-        if let Some(stage) = &self.fine
-            && (self.status == Status::Tracking || !stage.config().only_when_tracking)
+        let stage = self.fine.clone();
+        let mut query = stage.as_ref().map(|s| s.query(&clean));
+        if let (Some(stage), Some(q)) = (&stage, query.as_mut())
+            && (was_tracking || est.converged || !stage.config().only_when_tracking)
         {
             let t = Instant::now();
-            if let Some(outcome) = stage.refine(&clean, &fix.fine_guess()) {
+            if let Some(outcome) = q.refine(&fix.fine_guess()) {
                 fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
                 apply_fine(&mut fix, outcome, &t_odom_base);
                 self.t_map_odom = fix.t_map_odom;
             }
         }
-        let supported = match &fix.fine {
-            Some(outcome) => outcome.accepted(),
-            None => {
-                let r2 = self.config.support_radius_m.powi(2);
-                stats.candidates.iter().any(|&(j, _)| {
-                    let [x, y] = self.nodes.position(j);
-                    (x - est.x).powi(2) + (y - est.y).powi(2) <= r2
-                })
+        let accepted_pose = fix
+            .fine
+            .as_ref()
+            .filter(|o| o.accepted())
+            .and_then(|o| o.pose);
+        match accepted_pose {
+            Some(p) => {
+                let consistent = self
+                    .last_fine_pose
+                    .is_some_and(|prev| poses_agree(&(prev * increment), &p));
+                self.fine_streak = if consistent { self.fine_streak + 1 } else { 1 };
+                self.last_fine_pose = Some(p);
             }
+            None => {
+                self.fine_streak = 0;
+                self.last_fine_pose = None;
+            }
+        }
+        let confirmed = self.config.confirm_tracking_after > 0
+            && self.fine_streak >= self.config.confirm_tracking_after;
+        // Entering `tracking` with a fine stage also needs the registration to agree: a particle cloud can
+        // converge on a look-alike place, above all while the robot drives off the map.
+        let fine_runs = stage
+            .as_ref()
+            .is_some_and(|s| s.config().method.method().is_some());
+        let converged = if was_tracking || !fine_runs {
+            est.converged || confirmed
+        } else {
+            confirmed || (est.converged && accepted_pose.is_some())
         };
+        self.status = self.next_status(converged);
+        fix.status = self.status;
+        // Support: the fine registration accepted, or place recognition agreeing with the estimate. Either one
+        // alone fails now and then on a correct track (a changed scene, an aliased place); a kidnapped robot
+        // loses both at once.
+        let r2 = self.config.support_radius_m.powi(2);
+        let recognised_here = stats
+            .candidates
+            .iter()
+            .take(self.config.support_candidates.max(1))
+            .any(|&(j, _)| {
+                let [x, y] = self.nodes.position(j);
+                (x - est.x).powi(2) + (y - est.y).powi(2) <= r2
+            });
+        let supported = accepted_pose.is_some() || recognised_here;
         if self.status == Status::Tracking && !supported {
             self.unsupported_streak += 1;
         } else {
             self.unsupported_streak = 0;
+        }
+        let mut relocated = None;
+        // Relocalization: a track without support, or no track yet, and a verified place elsewhere.
+        let tracking = self.status == Status::Tracking;
+        if (!tracking || !supported)
+            && accepted_pose.is_none()
+            && self.config.relocalize_after > 0
+            && let (Some(stage), Some(q)) = (&stage, query.as_mut())
+            && stage
+                .config()
+                .method
+                .method()
+                .is_some_and(|m| m.is_global())
+        {
+            let candidate = stats.candidates.iter().map(|&(j, _)| j).find(|&j| {
+                let [x, y] = self.nodes.position(j);
+                (x - est.x).powi(2) + (y - est.y).powi(2) > r2
+            });
+            let verified = candidate.and_then(|j| {
+                let guess = FineGuess {
+                    coarse: stage.node_pose(j),
+                    heading_yaw: None,
+                    node: j,
+                };
+                q.refine(&guess).filter(|o| o.accepted())
+            });
+            tracing::debug!(
+                candidate = ?candidate,
+                verified = verified.is_some(),
+                "unsupported update: relocalization candidate checked"
+            );
+            match verified.as_ref().and_then(|o| o.pose) {
+                Some(p) => {
+                    let votes = match self.relocalization {
+                        Some((prev, v)) if poses_agree(&(prev * increment), &p) => v + 1,
+                        _ => 1,
+                    };
+                    self.relocalization = Some((p, votes));
+                    if votes >= self.config.relocalize_after {
+                        relocated = verified;
+                    }
+                }
+                None => self.relocalization = None,
+            }
+        } else {
+            self.relocalization = None;
+        }
+        if let Some(outcome) = relocated {
+            // The old track is lost; the verified place is where the robot is.
+            let p = outcome.pose.unwrap_or(fix.pose);
+            let (x, y, yaw) = planar(&p);
+            let count =
+                (self.nodes.len() * self.config.mcl.particles_per_node.max(1)).clamp(500, 5000);
+            self.filter.init_around(
+                x,
+                y,
+                yaw,
+                self.config.relocalize_sigma_xy,
+                self.config.relocalize_sigma_yaw,
+                count,
+            );
+            self.forget_track();
+            self.fine_streak = 1;
+            self.last_fine_pose = Some(p);
+            apply_fine(&mut fix, outcome, &t_odom_base);
+            self.t_map_odom = fix.t_map_odom;
+            // A tracked robot lost its track (kidnapped); one still searching has found a candidate to confirm.
+            self.status = if tracking {
+                Status::Lost
+            } else {
+                Status::Converging
+            };
+            fix.status = self.status;
+            return Ok(fix);
         }
         if self.config.lost_after_unsupported > 0
             && self.unsupported_streak >= self.config.lost_after_unsupported
@@ -477,14 +638,13 @@ impl Localizer {
         }
         if self.status == Status::Lost && self.config.reinit_when_lost {
             self.filter.init_global();
-            self.not_converged_streak = 0;
-            self.unsupported_streak = 0;
+            self.forget_track();
         }
         Ok(fix)
     }
 
-    fn next_status(&mut self, est: &Estimate) -> Status {
-        if est.converged {
+    fn next_status(&mut self, converged: bool) -> Status {
+        if converged {
             self.not_converged_streak = 0;
             return Status::Tracking;
         }

@@ -62,6 +62,11 @@ impl Method {
         matches!(self, Self::Icp | Self::FpfhIcp | Self::DlfIcp)
     }
 
+    /// True for the variants that need no initial guess (feature matching + RANSAC first).
+    pub fn is_global(self) -> bool {
+        matches!(self, Self::Dlf | Self::DlfIcp | Self::Fpfh | Self::FpfhIcp)
+    }
+
     /// True for the variants whose features come from the network (the caller).
     pub fn needs_network(self) -> bool {
         matches!(self, Self::Dlf | Self::DlfIcp)
