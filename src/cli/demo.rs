@@ -1,7 +1,9 @@
 //! `mcl-dlf demo [--out DIR] [--quick]`: the whole system on its embedded default, in one command.
 //!
 //! 1. a simulated campus (the `demo` world, or the `tiny` world with `--quick`), cached under DIR;
-//! 2. a map of its winter mapping drives, described with the shipped MinkUNeXt model (embedded in the binary);
+//! 2. a map of its winter mapping drives: global descriptors from Scan Context by default (`--coarse minkunext`
+//!    uses the shipped MinkUNeXt model's, which does not yet recognise places well enough, models/MODEL.md),
+//!    and the shipped model (embedded in the binary) for the fine stage's deep local features;
 //! 3. the daemon (`mcl-dlf serve`) as a child process on the real iceoryx2 services, and one replay client
 //!    process per robot (`mcl-dlf replay`), each robot on its own query drive from another month; the second robot
 //!    is kidnapped in the middle of its drive (carried away without telling the daemon);
@@ -395,7 +397,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             if let Some((at, to)) = r.kidnap {
                 let session = mcl_dlf::dataset::open(&world.join(&r.session))?;
                 let to2 = mapped_kidnap_target(&map, &session, to);
-                if (to2 - to).abs() > 1e-9 {
+                if to2 - to > 0.005 {
                     println!(
                         "[2/6] {}: kidnap target moved from {:.0} % to {:.1} % of the drive (the first place \
                          with {KIDNAP_MAPPED_M:.0} m of mapped road ahead)",
@@ -563,7 +565,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
 
     // 6. Report.
     let notes = format!(
-        "World `{}` (seed {}), scans every {} m; map of {} drives, a node every {} m, described with {}. \
+        "World `{}` (seed {}), scans every {} m; map of {} drives, a node every {} m, global descriptor {}, \
+         deep local features from {}. \
          Robots: {}. The daemon runs the fine pipeline `{}`; robot bravo is carried from {:.0} % to {:.0} % of \
          its drive without telling the daemon.",
         plan.preset.name(),
@@ -571,6 +574,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
         plan.scan_spacing,
         plan.mapping.len(),
         plan.node_spacing,
+        match args.coarse {
+            CoarseArg::Scancontext => "Scan Context",
+            CoarseArg::Minkunext => "MinkUNeXt (the shipped model)",
+        },
         weights.display(),
         plan.robots
             .iter()

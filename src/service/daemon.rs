@@ -239,6 +239,9 @@ impl Daemon {
             .event()
             .max_notifiers(config.ipc.max_clients)
             .max_listeners(2)
+            // Every client process opens this service from its own node (iceoryx2's default allows 20 nodes,
+            // which capped the daemon at 19 robots' clients).
+            .max_nodes(config.ipc.max_clients + 1)
             .open_or_create()
             .map_err(|e| ServiceError::ipc(WAKE_EVENT_SERVICE, e))?;
         let listener = wake
@@ -253,6 +256,7 @@ impl Daemon {
             .service_builder(&service_name(CONTROL_SERVICE)?)
             .request_response::<ControlRequest, ControlResponse>()
             .max_clients(config.ipc.max_clients)
+            .max_nodes(config.ipc.max_clients + 1)
             .max_servers(1)
             .max_active_requests_per_client(4)
             .open_or_create()
