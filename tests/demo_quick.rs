@@ -55,7 +55,8 @@ fn quick_demo_localizes_both_robots_and_recovers_the_kidnapped_one() {
     let recovery = bravo["kidnap_recovery_m"]
         .as_f64()
         .expect("the kidnapped robot recovers");
-    assert!(recovery <= 40.0, "recovery after {recovery} m");
+    // The bar: tracking again within 20 m of travel after the kidnapping (7 m measured).
+    assert!(recovery <= 20.0, "recovery after {recovery} m");
     // The same schema as `mcl-dlf eval --json`, plus the demo's entries.
     assert!(summary.get("fine_methods").is_some(), "{summary}");
     assert!(stdout.contains("demo finished"), "{stdout}");
