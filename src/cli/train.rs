@@ -22,6 +22,8 @@ pub enum LossArg {
     SmoothAp,
     /// Batch-hard triplet.
     Triplet,
+    /// Proxy-NCA: every scan ranked against a learned embedding of every training place.
+    Proxy,
 }
 
 /// Arguments of `train`.
@@ -91,6 +93,15 @@ pub struct TrainArgs {
     /// Triplet margin.
     #[arg(long, default_value_t = 0.5)]
     pub margin: f64,
+    /// Proxy loss: softmax temperature on squared descriptor distances in units of their batch mean.
+    #[arg(long, default_value_t = 0.1)]
+    pub proxy_temperature: f64,
+    /// Proxy loss: places at least this far apart along the drives, metres (at most --pos-radius).
+    #[arg(long, default_value_t = 5.0)]
+    pub proxy_spacing: f64,
+    /// Proxy loss: the proxies' learning rate as a multiple of --lr.
+    #[arg(long, default_value_t = 10.0)]
+    pub proxy_lr_mult: f64,
     /// Turn off the full-circle yaw augmentation.
     #[arg(long)]
     pub no_yaw_augmentation: bool,
@@ -199,6 +210,11 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             LossArg::Triplet => LossKind::Triplet {
                 margin: args.margin,
             },
+            LossArg::Proxy => LossKind::Proxy {
+                temperature: args.proxy_temperature,
+                spacing_m: args.proxy_spacing,
+                lr_mult: args.proxy_lr_mult,
+            },
         },
         memory: args.memory,
         scan_spacing_m: args.scan_spacing,
@@ -212,6 +228,14 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
     if !(positive(args.tau) && positive(args.margin)) {
         bail!("--tau and --margin must be positive");
+    }
+    if !(positive(args.proxy_temperature) && positive(args.proxy_lr_mult)) {
+        bail!("--proxy-temperature and --proxy-lr-mult must be positive");
+    }
+    if matches!(args.loss, LossArg::Proxy) && args.memory > 0 {
+        bail!(
+            "--memory ranks against remembered scans; the proxy loss ranks against places: use one"
+        );
     }
     if args.pos_radius <= 0.0 || args.neg_radius < args.pos_radius {
         bail!("need 0 < --pos-radius <= --neg-radius");

@@ -128,7 +128,9 @@ impl MapNodes {
     /// [`MapNodes::nearest_node`].
     pub fn nearest_node_from(&self, p: [f64; 2], hint: usize) -> (usize, f64) {
         let [hx, hy] = self.xy[hint];
-        let d0 = (p[0] - hx).hypot(p[1] - hy);
+        // sqrt of the squares, not hypot: libm's overflow-safe hypot was a sixth of the motion step's time, and
+        // map coordinates are far from overflowing.
+        let d0 = ((p[0] - hx).powi(2) + (p[1] - hy).powi(2)).sqrt();
         if 2.0 * d0 > self.reach[hint] {
             return self.nearest_node(p);
         }
@@ -674,7 +676,7 @@ impl ParticleFilter {
             let mut l = lik[p.node as usize];
             if self.params.snap == SnapMode::Associate {
                 let [nx, ny] = self.nodes.xy[p.node as usize];
-                if (p.x - nx).hypot(p.y - ny) > max_dist {
+                if (p.x - nx).powi(2) + (p.y - ny).powi(2) > max_dist * max_dist {
                     l *= self.params.off_map_weight;
                 }
             }

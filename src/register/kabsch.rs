@@ -50,6 +50,49 @@ pub fn kabsch(
     align_from_covariance(&h, &cs, &ct)
 }
 
+/// Weighted Kabsch: the rigid transform minimising `Σ w_i ‖T·p_i − q_i‖²` (weights ≥ 0, not all zero).
+pub fn kabsch_weighted(
+    source: &[Point3<f64>],
+    target: &[Point3<f64>],
+    weights: &[f64],
+) -> Result<Isometry3<f64>, RegistrationError> {
+    if source.len() != target.len() || weights.len() != source.len() {
+        return Err(RegistrationError::InvalidParameter {
+            name: "kabsch",
+            reason: format!(
+                "{} source points, {} target points, {} weights",
+                source.len(),
+                target.len(),
+                weights.len()
+            ),
+        });
+    }
+    let total: f64 = weights.iter().sum();
+    if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) || super::not_positive(total) {
+        return Err(RegistrationError::InvalidParameter {
+            name: "kabsch weights",
+            reason: "weights must be finite, non-negative and not all zero".into(),
+        });
+    }
+    let weighted = |pts: &[Point3<f64>]| {
+        pts.iter()
+            .zip(weights)
+            .fold(Vector3::zeros(), |s, (p, &w)| s + p.coords * w)
+            / total
+    };
+    let (cs, ct) = (weighted(source), weighted(target));
+    if !cs.iter().chain(ct.iter()).all(|v| v.is_finite()) {
+        return Err(RegistrationError::NonFinitePoint {
+            what: "kabsch input",
+        });
+    }
+    let mut h = Matrix3::zeros();
+    for ((p, q), &w) in source.iter().zip(target).zip(weights) {
+        h += (p.coords - cs) * (q.coords - ct).transpose() * w;
+    }
+    align_from_covariance(&h, &cs, &ct)
+}
+
 /// Kabsch from a precomputed cross-covariance `H = Σ (p − c_p)(q − c_q)ᵀ` and the two centroids.
 pub fn align_from_covariance(
     h: &Matrix3<f64>,
@@ -81,6 +124,26 @@ pub fn align_from_covariance(
 mod tests {
     use super::*;
     use approx::assert_relative_eq;
+
+    #[test]
+    fn weighted_kabsch_ignores_zero_weights_and_equals_plain_kabsch_with_equal_ones() {
+        let truth = Isometry3::new(Vector3::new(1.0, -2.0, 0.5), Vector3::new(0.1, -0.2, 0.7));
+        let src = pts();
+        let mut dst: Vec<Point3<f64>> = src.iter().map(|p| truth * p).collect();
+        let plain = kabsch(&src, &dst).unwrap();
+        let equal = kabsch_weighted(&src, &dst, &vec![2.5; src.len()]).unwrap();
+        assert_relative_eq!(plain.to_matrix(), equal.to_matrix(), epsilon = 1e-9);
+        // A gross outlier with weight 0 changes nothing.
+        let mut src2 = src.clone();
+        src2.push(Point3::new(5.0, 5.0, 5.0));
+        dst.push(Point3::new(-40.0, 3.0, 9.0));
+        let mut w = vec![1.0; src.len()];
+        w.push(0.0);
+        let t = kabsch_weighted(&src2, &dst, &w).unwrap();
+        assert_relative_eq!(t.to_matrix(), truth.to_matrix(), epsilon = 1e-9);
+        assert!(kabsch_weighted(&src, &dst[..src.len()], &vec![0.0; src.len()]).is_err());
+        assert!(kabsch_weighted(&src, &dst[..src.len()], &[1.0]).is_err());
+    }
 
     fn pts() -> Vec<Point3<f64>> {
         vec![

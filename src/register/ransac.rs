@@ -13,13 +13,18 @@
 //!
 //! Geometry only: the correspondences come from the caller (feature matching); no I/O.
 
-use super::kabsch::kabsch;
+use super::kabsch::{kabsch, kabsch_weighted};
 use super::{FailureReason, RegistrationError};
 use nalgebra::{Isometry3, Point3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
+
+/// Fewest correspondences the robust refit rests on.
+const ROBUST_MIN_SUPPORT: usize = 12;
+/// Reweighted refits after the plain ones.
+const ROBUST_ITERATIONS: usize = 10;
 
 /// RANSAC settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -33,7 +38,7 @@ pub struct RansacParams {
     /// Edge-length pre-check ratio in (0, 1]; `None` disables it.
     pub edge_length_ratio: Option<f64>,
     /// Re-estimate the transform from all inliers of the best hypothesis (repeated until the inlier set is stable,
-    /// at most 5 times).
+    /// at most 5 times), then by a few Geman–McClure-reweighted refits (kernel a quarter of the threshold).
     pub refit: bool,
     /// Fewest inliers accepted for the final transform.
     pub min_inliers: usize,
@@ -278,6 +283,36 @@ pub fn ransac(
         }
     }
     let need = params.min_inliers.max(3);
+    if params.refit && inliers.len() >= ROBUST_MIN_SUPPORT {
+        // The threshold that lets RANSAC find the transform (about two feature voxels) also admits
+        // correspondences off by most of it, and a least-squares refit on them is biased by a fraction of it
+        // (17–22 cm on the small_gicp pair at 0.68 m). A few reweighted refits with a Geman–McClure kernel of a
+        // quarter of the threshold lean on the tight correspondences instead. Inliers and fitness are still
+        // counted at the full threshold, so acceptance keeps its meaning.
+        let mu = (params.inlier_threshold / 4.0).powi(2);
+        for _ in 0..ROBUST_ITERATIONS {
+            let cand = inlier_set(&t, source, target, thr2);
+            if cand.len() < ROBUST_MIN_SUPPORT {
+                break;
+            }
+            let ps: Vec<_> = cand.iter().map(|&i| source[i]).collect();
+            let pt: Vec<_> = cand.iter().map(|&i| target[i]).collect();
+            let w: Vec<f64> = ps
+                .iter()
+                .zip(&pt)
+                .map(|(p, q)| (mu / (mu + (t * p - q).norm_squared())).powi(2))
+                .collect();
+            let Ok(t2) = kabsch_weighted(&ps, &pt, &w) else {
+                break;
+            };
+            let step = (t2.inverse() * t).translation.vector.norm();
+            t = t2;
+            if step < 1e-5 {
+                break;
+            }
+        }
+        inliers = inlier_set(&t, source, target, thr2);
+    }
     if inliers.len() < need {
         return Err(RegistrationError::failed(FailureReason::TooFewInliers {
             got: inliers.len(),

@@ -10,6 +10,7 @@ pub mod loss;
 pub mod memory;
 pub mod optim;
 pub mod plot;
+pub mod proxies;
 pub mod recall;
 pub mod sampler;
 pub mod trainer;

@@ -7,6 +7,7 @@ use super::augment::{AugmentParams, augment};
 use super::loss::{SmoothApParams, batch_hard_triplet_against, truncated_smooth_ap_against};
 use super::memory::CrossBatchMemory;
 use super::optim::{AdamW, AdamWParams, LrSchedule};
+use super::proxies::{PlaceProxies, proxy_nca};
 use super::recall::{RecallReport, recall_euclidean};
 use super::sampler::pair_batches;
 use super::tuples::{TrainingTuples, TupleRadii};
@@ -34,6 +35,13 @@ pub enum LossKind {
     },
     /// Batch-hard triplet loss.
     Triplet { margin: f64 },
+    /// Proxy-NCA against a learned embedding per place ([`super::proxies`]): places `spacing_m` apart,
+    /// softmax temperature, and the proxies' learning rate as a multiple of the network's.
+    Proxy {
+        temperature: f64,
+        spacing_m: f64,
+        lr_mult: f64,
+    },
 }
 
 /// Everything that defines a training run; every field has a default.
@@ -259,6 +267,10 @@ pub struct RunPaths {
     pub optimizer: PathBuf,
     /// History of the checkpoint (JSON).
     pub history: PathBuf,
+    /// Place proxies of the checkpoint (proxy loss only).
+    pub proxies: PathBuf,
+    /// Optimiser state of the place proxies.
+    pub proxy_optimizer: PathBuf,
 }
 
 impl RunPaths {
@@ -270,6 +282,8 @@ impl RunPaths {
             checkpoint: PathBuf::from(format!("{s}.ckpt.safetensors")),
             optimizer: PathBuf::from(format!("{s}.opt.safetensors")),
             history: PathBuf::from(format!("{s}.history.json")),
+            proxies: PathBuf::from(format!("{s}.proxies.safetensors")),
+            proxy_optimizer: PathBuf::from(format!("{s}.proxies-opt.safetensors")),
         }
     }
 }
@@ -354,6 +368,28 @@ pub fn train_sites(
         v
     };
     let mut opt = AdamW::new(vars, opts.adam)?;
+    // Proxy loss: the places and their optimiser (no weight decay: a proxy is a position, not a weight).
+    let mut proxies = match opts.loss {
+        LossKind::Proxy {
+            spacing_m, lr_mult, ..
+        } => {
+            if !(lr_mult.is_finite() && lr_mult > 0.0) {
+                return Err(TrainError::Data(format!(
+                    "proxy learning-rate multiple must be positive, got {lr_mult}"
+                )));
+            }
+            let pp = PlaceProxies::build(&set.xy, opts.radii, spacing_m, model.config.out_dim())?;
+            let popt = AdamW::new(
+                vec![("proxies".into(), pp.weights.clone())],
+                AdamWParams {
+                    weight_decay: 0.0,
+                    ..opts.adam
+                },
+            )?;
+            Some((pp, popt, lr_mult))
+        }
+        _ => None,
+    };
     let batches_per_epoch = {
         let n = pair_batches(&tuples, &set.drive, opts.batch_size, opts.seed).len();
         if opts.max_batches_per_epoch > 0 {
@@ -379,6 +415,10 @@ pub fn train_sites(
         history =
             serde_json::from_str(&text).map_err(|e| TrainError::Data(format!("history: {e}")))?;
         first_epoch = history.last().map_or(1, |h| h.epoch + 1);
+        if let Some((pp, popt, _)) = proxies.as_mut() {
+            pp.load(&paths.proxies)?;
+            popt.load_state(&paths.proxy_optimizer)?;
+        }
     }
     let mut last_val = RecallReport {
         recall_at_1: 0.0,
@@ -436,23 +476,15 @@ pub fn train_sites(
             let emb = model
                 .forward(&input, Mode::Train)
                 .map_err(|e| TrainError::Data(e.to_string()))?;
-            let (keys, pos, neg) = memory.keys_and_masks(batch, &emb, &tuples)?;
-            let loss = match opts.loss {
-                LossKind::SmoothAp {
-                    tau,
-                    positives_per_query,
-                } => truncated_smooth_ap_against(
-                    &emb,
-                    &keys,
-                    &pos,
-                    &neg,
-                    &SmoothApParams {
-                        tau,
-                        positives_per_query,
-                    },
-                ),
-                LossKind::Triplet { margin } => {
-                    batch_hard_triplet_against(&emb, &keys, &pos, &neg, margin)
+            let loss = match (opts.loss, proxies.as_mut()) {
+                (LossKind::Proxy { temperature, .. }, Some((pp, _, _))) => {
+                    pp.seed(batch, &emb)?;
+                    let (pos, neg) = pp.masks(batch);
+                    proxy_nca(&emb, pp.weights.as_tensor(), &pos, &neg, temperature)
+                }
+                (loss_kind, _) => {
+                    let (keys, pos, neg) = memory.keys_and_masks(batch, &emb, &tuples)?;
+                    in_batch_loss(loss_kind, &emb, &keys, &pos, &neg)
                 }
             };
             let loss = match loss {
@@ -465,6 +497,9 @@ pub fn train_sites(
             memory.push(batch, &emb)?;
             lr = schedule.rate(opts.adam.lr, opt.step);
             opt.step(&grads, lr)?;
+            if let Some((_, popt, mult)) = proxies.as_mut() {
+                popt.step(&grads, lr * *mult)?;
+            }
             loss_sum += value;
             loss_n += 1;
             on_batch(epoch, bi + 1, batches.len(), value);
@@ -494,6 +529,10 @@ pub fn train_sites(
         weights::save(model, &paths.checkpoint, name, &provenance)
             .map_err(|e| TrainError::Data(e.to_string()))?;
         opt.save_state(&paths.optimizer)?;
+        if let Some((pp, popt, _)) = proxies.as_ref() {
+            pp.save(&paths.proxies)?;
+            popt.save_state(&paths.proxy_optimizer)?;
+        }
         let json =
             serde_json::to_string_pretty(&history).map_err(|e| TrainError::Data(e.to_string()))?;
         std::fs::write(&paths.history, json)
@@ -515,6 +554,35 @@ pub fn train_sites(
         val_skipped: last_val.skipped_no_positive,
         options: opts.clone(),
     })
+}
+
+/// The loss of a batch ranked among `keys` (itself, then any remembered embeddings).
+fn in_batch_loss(
+    kind: LossKind,
+    emb: &candle_core::Tensor,
+    keys: &candle_core::Tensor,
+    pos: &[bool],
+    neg: &[bool],
+) -> Result<candle_core::Tensor, TrainError> {
+    match kind {
+        LossKind::SmoothAp {
+            tau,
+            positives_per_query,
+        } => truncated_smooth_ap_against(
+            emb,
+            keys,
+            pos,
+            neg,
+            &SmoothApParams {
+                tau,
+                positives_per_query,
+            },
+        ),
+        LossKind::Triplet { margin } => batch_hard_triplet_against(emb, keys, pos, neg, margin),
+        LossKind::Proxy { .. } => Err(TrainError::Data(
+            "the proxy loss ranks against place proxies, not the batch".into(),
+        )),
+    }
 }
 
 /// Copies every parameter and buffer of `from` into `to` (same configuration).
