@@ -167,6 +167,18 @@ fn main() {
             ref_total / (m + o)
         );
     }
+    // The observation's B-nearest descriptor search alone (one pass over the 74 MB descriptor matrix).
+    let dm = nodes.descriptors();
+    let mut t_search = Vec::new();
+    for _ in 0..15 {
+        let t = Instant::now();
+        std::hint::black_box(dm.nearest(&query, B));
+        t_search.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    println!(
+        "\nof which the B-nearest search of {NODES} × {DIM} descriptors: {:.2} ms",
+        median_ms(t_search)
+    );
     println!(
         "(machine: {} threads; medians)",
         rayon::current_num_threads()

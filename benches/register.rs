@@ -467,6 +467,7 @@ fn fine_step(repeat: usize) {
             r.correspondences, r.inliers
         );
     }
+    dlf_fine_step(repeat, &s, &t, &truth);
     // 192-d features of the same size, random: the matching cost for network features.
     let n = fs.len();
     let mut x = 1u64;
@@ -544,4 +545,118 @@ fn fine_step(repeat: usize) {
         mcl_dlf::linalg::matmul_abt(fs.data(), ft.data(), n, m, d, &mut out, true)
     });
     println!("| the {n} × {m} × {d} product alone (one parallel GEMM) | {ms:.1} | {cpu:.1} |");
+}
+
+/// The fine step of `dlf+icp` as the localizer runs it, without the network: the shipped model's local features of
+/// KITTI 94 and 95 cropped to 30 m (voxel chosen for about 5k feature points, the issue's node-cloud size),
+/// mutual matching, RANSAC and the ICP polish on the 0.3 m clouds of the same crop.
+fn dlf_fine_step(repeat: usize, s: &PointCloud, t: &PointCloud, truth: &Isometry3<f64>) {
+    let weights =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("models/minkunext-tiny-sim.safetensors");
+    let Ok((model, _)) = mcl_dlf::net::weights::load_any(&weights) else {
+        println!(
+            "(no shipped model at {}: DLF fine step skipped)",
+            weights.display()
+        );
+        return;
+    };
+    let mut net = mcl_dlf::net::MinkUNeXtDescriptor::new(model);
+    net.local.voxel = 0.3;
+    net.local.max_range = 22.0;
+    // Node-sized clouds for ICP too: the same 30 m crop.
+    let s = &mcl_dlf::cloud::filters::crop_range(s, 0.0, net.local.max_range);
+    let t = &mcl_dlf::cloud::filters::crop_range(t, 0.0, net.local.max_range);
+    let layer = mcl_dlf::localizer::fine::LocalLayer::default();
+    let features = |c: &PointCloud| {
+        let lf = net
+            .local_features(&c.without_non_finite().0, layer.name())
+            .ok()?;
+        Features::new("local features", lf.coords_m, lf.features, lf.dim).ok()
+    };
+    let (Some(fs), Some(ft)) = (features(s), features(t)) else {
+        return;
+    };
+    let cfg = PipelineConfig::default();
+    // The localizer matches every point by default; 2500 is the cap its `max_match_points` setting was tried at.
+    let capped = 2500;
+    let (Ok(src), Ok(tgt)) = (
+        mcl_dlf::register::IcpSource::new(s, &cfg),
+        mcl_dlf::register::IcpTargets::new(t, &cfg),
+    ) else {
+        return;
+    };
+    println!(
+        "\nFine step of dlf+icp without the network, KITTI 94→95 within {} m, the shipped model's `{}` features ({} / {} points, {}-d, voxel {} m), ICP on {} / {} points:",
+        net.local.max_range,
+        layer.name(),
+        fs.len(),
+        ft.len(),
+        fs.dim(),
+        net.local.voxel,
+        src.fine.len(),
+        tgt.fine.len()
+    );
+    for cap in [0, capped] {
+        let matching = MatchParams {
+            max_points: cap,
+            ..cfg.matching
+        };
+        let run = || {
+            register_features(
+                &fs,
+                &ft,
+                &matching,
+                &cfg.ransac,
+                Some(Polish::prepared(&src, &tgt, &cfg)),
+            )
+        };
+        let (ms, r) = median_ms(repeat, run);
+        let cpu = cpu_per_call(20, run);
+        fine_step_table(
+            &format!(
+                "{}matching {}",
+                if cap == 0 {
+                    ""
+                } else {
+                    "the localizer's default: "
+                },
+                if cap == 0 {
+                    "every point".to_string()
+                } else {
+                    format!("at most {cap} source points")
+                }
+            ),
+            repeat,
+            ms,
+            cpu,
+            &r,
+            truth,
+        );
+    }
+}
+
+fn fine_step_table(
+    label: &str,
+    repeat: usize,
+    ms: f64,
+    cpu: f64,
+    r: &Result<mcl_dlf::register::Registration, mcl_dlf::register::RegistrationError>,
+    truth: &Isometry3<f64>,
+) {
+    println!("\n{label}:\n");
+    println!("| stage | ms |\n|---|---:|");
+    if let Ok(r) = r {
+        let (et, er) = err(&r.transform, truth);
+        println!(
+            "| matching | {:.1} |\n| RANSAC | {:.1} |\n| ICP | {:.1} |\n| total (median of {repeat}) | {ms:.1} |\n\
+             | CPU time per call, both threads (mean of 20) | {cpu:.1} |",
+            r.timings.matching_ms, r.timings.ransac_ms, r.timings.icp_ms
+        );
+        println!(
+            "\nresult: {et:.3} m / {er:.2}°, {} matches, {} ICP inliers",
+            r.correspondences, r.inliers
+        );
+    } else if let Err(e) = r {
+        println!("| failed | {e} |");
+    }
 }

@@ -141,9 +141,21 @@ pub fn yaw_of(pose: &Pose) -> f64 {
 
 /// Wraps an angle to (−π, π].
 pub fn wrap_angle(a: f64) -> f64 {
-    let mut w = a.rem_euclid(std::f64::consts::TAU);
-    if w > std::f64::consts::PI {
-        w -= std::f64::consts::TAU;
+    use std::f64::consts::{PI, TAU};
+    // An angle plus a small increment, the motion step's case (144k particles per update), needs at most one
+    // turn added or taken, not libm's fmod.
+    if a > -PI && a <= PI {
+        return a;
+    }
+    if a > -3.0 * PI && a <= 3.0 * PI {
+        let w = if a > PI { a - TAU } else { a + TAU };
+        if w > -PI && w <= PI {
+            return w;
+        }
+    }
+    let mut w = a.rem_euclid(TAU);
+    if w > PI {
+        w -= TAU;
     }
     w
 }
@@ -322,6 +334,28 @@ mod tests {
         assert!((e.yaw_deg - 0.02f64.to_degrees()).abs() < 1e-9);
         assert!((wrap_angle(3.0 * PI) - PI).abs() < 1e-12);
         assert!((wrap_angle(-PI) - PI).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wrap_angle_fast_paths_agree_with_the_remainder() {
+        let slow = |a: f64| {
+            let mut w = a.rem_euclid(std::f64::consts::TAU);
+            if w > PI {
+                w -= std::f64::consts::TAU;
+            }
+            w
+        };
+        for k in -4000..=4000 {
+            let a = k as f64 * 0.00437 + 0.1234;
+            let (f, s) = (wrap_angle(a), slow(a));
+            assert!(f > -PI && f <= PI, "{a}: {f}");
+            // The same angle, to rounding (the fast paths skip an add-and-subtract of 2π).
+            assert!((f - s).abs() < 1e-12, "{a}: {f} vs {s}");
+        }
+        for a in [PI, -PI, 3.0 * PI, -3.0 * PI, 1e9, -1e9] {
+            assert!((wrap_angle(a) - slow(a)).abs() < 1e-9, "{a}");
+        }
+        assert!(wrap_angle(f64::NAN).is_nan());
     }
 
     #[test]

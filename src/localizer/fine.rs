@@ -174,6 +174,11 @@ pub struct FineConfig {
     pub only_when_tracking: bool,
     /// Map nodes whose prepared targets are cached.
     pub cache_nodes: usize,
+    /// Feature matching uses at most this many points of the scan, spread evenly, against every point of the
+    /// node (0 = all). The product grows with scan × node points × dim (what the 192-d `paper` features need),
+    /// but fewer matches mean fewer RANSAC inliers: 2500 halved the `dlf` acceptance on the demo world
+    /// (26 → 13 %) and cost `dlf+icp` 5 points (59 → 54 %), so the default matches everything.
+    pub max_match_points: usize,
 }
 
 impl Default for FineConfig {
@@ -193,6 +198,7 @@ impl Default for FineConfig {
             max_correction_m: 5.0,
             only_when_tracking: false,
             cache_nodes: 64,
+            max_match_points: 0,
         }
     }
 }
@@ -207,6 +213,7 @@ impl FineConfig {
         }
         p.ransac.max_iterations = self.ransac_iterations;
         p.ransac.seed = self.ransac_seed;
+        p.matching.max_points = self.max_match_points;
         p
     }
 

@@ -22,6 +22,11 @@ pub struct MatchParams {
     pub block_rows: usize,
     /// Target rows per block.
     pub block_cols: usize,
+    /// Match at most this many source rows, spread evenly over the rows, against every target row (0 = all).
+    /// The product costs source × target × dim (5k × 5k 192-d network features: 71 ms on 2 cores), while
+    /// RANSAC needs a few hundred good matches and an ICP polish restores the precision. Only one side is
+    /// thinned: thinning both keeps a physical point on both sides rarely (the square of the kept fraction).
+    pub max_points: usize,
 }
 
 impl Default for MatchParams {
@@ -31,6 +36,7 @@ impl Default for MatchParams {
             mutual: true,
             block_rows: 256,
             block_cols: 2048,
+            max_points: 0,
         }
     }
 }
@@ -188,6 +194,18 @@ pub fn match_features(
             reason: format!("{} is not positive", params.ratio),
         });
     }
+    if params.max_points > 0 && source.len() > params.max_points {
+        let (s, si) = source.evenly_thinned(params.max_points);
+        let all = MatchParams {
+            max_points: 0,
+            ..*params
+        };
+        let mut out = match_features(&s, target, &all)?;
+        for m in &mut out {
+            m.source = si[m.source as usize];
+        }
+        return Ok(out);
+    }
     let (n, m, d) = (source.len(), target.len(), source.dim());
     if n == 0 || m == 0 {
         return Ok(Vec::new());
@@ -317,6 +335,42 @@ mod tests {
                 assert_eq!(got, expect, "d {d} blocks {br}×{bc}");
             }
         }
+    }
+
+    #[test]
+    fn thinned_matching_is_brute_force_on_the_evenly_spread_source_rows() {
+        let a = random_features(500, 48, 11);
+        let b = random_features(430, 48, 12);
+        let p = MatchParams {
+            max_points: 100,
+            ..MatchParams::default()
+        };
+        let got: Vec<(u32, u32)> = match_features(&a, &b, &p)
+            .expect("match")
+            .iter()
+            .map(|m| (m.source, m.target))
+            .collect();
+        let (ta, ia) = a.evenly_thinned(100);
+        assert_eq!(ia.len(), 100);
+        assert!(ia.windows(2).all(|w| w[0] < w[1]) && ia[0] == 0 && *ia.last().unwrap() == 495);
+        let want: Vec<(u32, u32)> = brute(&ta, &b)
+            .into_iter()
+            .map(|(i, j)| (ia[i as usize], j))
+            .collect();
+        assert!(!want.is_empty());
+        assert_eq!(got, want);
+        // A cap at or above both sizes changes nothing.
+        let all = match_features(&a, &b, &MatchParams::default()).expect("match");
+        let capped = match_features(
+            &a,
+            &b,
+            &MatchParams {
+                max_points: 500,
+                ..MatchParams::default()
+            },
+        )
+        .expect("match");
+        assert_eq!(all, capped);
     }
 
     #[test]

@@ -237,6 +237,29 @@ impl Features {
     pub fn row(&self, i: usize) -> &[f32] {
         &self.data[i * self.dim..(i + 1) * self.dim]
     }
+
+    /// At most `max` rows spread evenly over the rows (rows `⌊k·len/max⌋`, in order), and their indices here;
+    /// all rows when `max` is 0 or not below the length.
+    pub fn evenly_thinned(&self, max: usize) -> (Features, Vec<u32>) {
+        let n = self.len();
+        if max == 0 || max >= n {
+            return (self.clone(), (0..n as u32).collect());
+        }
+        let keep: Vec<u32> = (0..max).map(|k| (k * n / max) as u32).collect();
+        let points = keep.iter().map(|&i| self.points[i as usize]).collect();
+        let mut data = Vec::with_capacity(max * self.dim);
+        for &i in &keep {
+            data.extend_from_slice(self.row(i as usize));
+        }
+        (
+            Features {
+                points,
+                data,
+                dim: self.dim,
+            },
+            keep,
+        )
+    }
 }
 
 /// Wall time of each stage of one registration, in milliseconds (0 for stages that did not run).
