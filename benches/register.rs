@@ -9,7 +9,9 @@ use mcl_dlf::cloud::filters::voxel_downsample;
 use mcl_dlf::cloud::{PointCloud, read_cloud};
 use mcl_dlf::dataset::kitti::{read_calib_tr, read_poses};
 use mcl_dlf::geometry::{kitti_lidar_pose, pose_to_4x4};
-use mcl_dlf::register::icp::{IcpParams, IcpTarget, RobustKernel, point_to_plane};
+use mcl_dlf::register::icp::{
+    CorrespondenceSearch, IcpParams, IcpTarget, RobustKernel, point_to_plane,
+};
 use mcl_dlf::register::matching::{MatchParams, match_features};
 use mcl_dlf::register::pipeline::{Polish, fpfh_features};
 use mcl_dlf::register::ransac::{RansacParams, ransac};
@@ -197,6 +199,20 @@ fn main() {
         let (icp_e, icp_it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
             (err(&r.transform, &truth), r.iterations)
         });
+        // The same ICP with the graph-walk correspondence search (its kNN graph built once, timed apart).
+        let icp_walk = IcpParams {
+            correspondence: CorrespondenceSearch::GraphWalk { exact_every: 5 },
+            ..icp_same
+        };
+        let t_graph = Instant::now();
+        icp_target.prepare_graph();
+        let graph_ms = t_graph.elapsed().as_secs_f64() * 1e3;
+        let (walk_ms, r) = median_ms(repeat, || {
+            point_to_plane(&src.points, &icp_target, &init, &icp_walk)
+        });
+        let walk_e = r
+            .as_ref()
+            .map_or((f64::NAN, f64::NAN), |r| err(&r.transform, &truth));
         let (def_ms, r) = median_ms(repeat, || {
             register_clouds(&source, &target, Method::Icp, Some(&init), &cfg)
         });
@@ -273,6 +289,7 @@ fn main() {
         ours.push(
             json!({"pair": name, "slug": slug, "src_pts": src.len(), "tgt_pts": tgt.len(),
             "icp_ms": icp_ms, "icp_err": [icp_e.0, icp_e.1], "icp_it": icp_it, "default_ms": def_ms,
+            "walk_ms": walk_ms, "walk_err": [walk_e.0, walk_e.1], "graph_ms": graph_ms,
             "default_err": [def_e.0, def_e.1], "ransac": ransac_rows}),
         );
     }
@@ -359,6 +376,25 @@ fn main() {
             e2(&p["kiss_icp"]["err"]),
             row_f(o, "default_ms"),
             e2(&o["default_err"]),
+        );
+    }
+    println!(
+        "\nThe same ICP with the graph-walk correspondence search (k-d tree every 5th and the final pass):\n"
+    );
+    println!(
+        "| pair | ours graph-walk ms | err | graph build ms (once per target) | Open3D / ours graph-walk | ours k-d tree / graph-walk |"
+    );
+    println!("|---|---:|---|---:|---:|---:|");
+    for o in &ours {
+        let pair = o["pair"].as_str().unwrap_or("");
+        let p = peer_of("icp", pair, None);
+        println!(
+            "| {pair} | {:.1} | {} | {:.1} | {:.2} | {:.2} |",
+            row_f(o, "walk_ms"),
+            e2(&o["walk_err"]),
+            row_f(o, "graph_ms"),
+            row_f(&p["open3d"], "ms") / row_f(o, "walk_ms"),
+            row_f(o, "icp_ms") / row_f(o, "walk_ms"),
         );
     }
     println!(

@@ -8,6 +8,7 @@ use mcl_dlf::dataset::kitti::{read_calib_tr, read_poses};
 use mcl_dlf::geometry::kitti_lidar_pose;
 use mcl_dlf::localizer::fine::LocalLayer;
 use mcl_dlf::net::MinkUNeXtDescriptor;
+use mcl_dlf::register::icp::CorrespondenceSearch;
 use mcl_dlf::register::{
     Features, IcpSource, IcpTargets, Method, PipelineConfig, Polish, register_clouds,
     register_features,
@@ -93,15 +94,25 @@ fn perturbations() -> Vec<Isometry3<f64>> {
 
 #[test]
 fn icp_recovers_the_truth_from_perturbed_guesses() {
-    let cfg = PipelineConfig::default();
+    let mut walk = PipelineConfig::default();
+    walk.icp.correspondence = CorrespondenceSearch::GraphWalk { exact_every: 5 };
+    for (search, cfg) in [
+        ("k-d tree", PipelineConfig::default()),
+        ("graph walk", walk),
+    ] {
+        icp_cases(search, &cfg);
+    }
+}
+
+fn icp_cases(search: &str, cfg: &PipelineConfig) {
     for p in pairs() {
         for pert in perturbations() {
             let init = pert * p.truth;
             let r =
-                register_clouds(&p.source, &p.target, Method::Icp, Some(&init), &cfg).expect("icp");
+                register_clouds(&p.source, &p.target, Method::Icp, Some(&init), cfg).expect("icp");
             let (et, er) = error(&r.transform, &p.truth);
             eprintln!(
-                "{} icp from {:?}: {et:.4} m {er:.3}° fit {:.3} it {} {:.0} ms",
+                "{} icp ({search}) from {:?}: {et:.4} m {er:.3}° fit {:.3} it {} {:.0} ms",
                 p.name,
                 pert.translation.vector.as_slice(),
                 r.fitness,
@@ -110,7 +121,7 @@ fn icp_recovers_the_truth_from_perturbed_guesses() {
             );
             assert!(
                 et < 0.05 && er < 0.5,
-                "{}: {et} m {er}° from {pert:?}",
+                "{} ({search}): {et} m {er}° from {pert:?}",
                 p.name
             );
         }

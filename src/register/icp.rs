@@ -82,6 +82,19 @@ pub struct IcpParams {
     pub normals: NormalParams,
     /// Fewest correspondences accepted (fewer: `NoOverlap`).
     pub min_correspondences: usize,
+    /// How each iteration finds the nearest target point of every source point.
+    pub correspondence: CorrespondenceSearch,
+}
+
+/// The nearest-neighbour search of the ICP passes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum CorrespondenceSearch {
+    /// The k-d tree, every pass: exact.
+    KdTree,
+    /// From the previous pass's correspondence, downhill over the target's 8-nearest-neighbour graph (a local
+    /// search: once the transform moves little, a point's nearest target is at or beside the last one); every
+    /// `exact_every`-th pass and the final one use the k-d tree, so the reported fitness and RMSE are exact.
+    GraphWalk { exact_every: usize },
 }
 
 impl IcpParams {
@@ -101,6 +114,7 @@ impl IcpParams {
                 viewpoint: Point3::origin(),
             },
             min_correspondences: 6,
+            correspondence: CorrespondenceSearch::KdTree,
         }
     }
 }
@@ -108,7 +122,8 @@ impl IcpParams {
 impl Default for IcpParams {
     /// Measured defaults (fine stage after [`CoarseIcp`], on 0.3 m voxels): 1 m threshold with a Huber kernel of
     /// 0.1 m, normals from 20 neighbours within 1 m, at most 100 iterations, relative fitness / RMSE 1e-6, stop on
-    /// updates below 1e-5.
+    /// updates below 1e-5, graph-walk correspondences with an exact pass every 5th (on the real pairs the same
+    /// errors as the k-d tree every pass, 1.5–2.3× faster).
     fn default() -> Self {
         Self {
             max_correspondence_distance: 1.0,
@@ -123,6 +138,7 @@ impl Default for IcpParams {
                 viewpoint: Point3::origin(),
             },
             min_correspondences: 6,
+            correspondence: CorrespondenceSearch::GraphWalk { exact_every: 5 },
         }
     }
 }
@@ -177,7 +193,12 @@ pub struct IcpTarget {
     points: Vec<[f32; 3]>,
     normals: Vec<Vector3<f32>>,
     tree: ImmutableKdTree<f32, 3>,
+    /// Each point's [`GRAPH_K`] nearest other points, built on the first graph-walk pass (then shared).
+    graph: std::sync::OnceLock<Vec<u32>>,
 }
+
+/// Neighbours per target point in the graph-walk search.
+const GRAPH_K: usize = 8;
 
 impl std::fmt::Debug for IcpTarget {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -226,7 +247,64 @@ impl IcpTarget {
             points: pts,
             normals: nrm,
             tree,
+            graph: std::sync::OnceLock::new(),
         })
+    }
+
+    /// Builds the graph the graph-walk search uses now rather than on its first pass (for a target that is
+    /// prepared once and registered against many times).
+    pub fn prepare_graph(&self) {
+        self.graph();
+    }
+
+    /// The k-nearest-neighbour graph (row-major, [`GRAPH_K`] per point; short rows padded with the point itself).
+    fn graph(&self) -> &[u32] {
+        self.graph.get_or_init(|| {
+            self.points
+                .par_iter()
+                .enumerate()
+                .flat_map_iter(|(i, p)| {
+                    let near = self
+                        .tree
+                        .query(p)
+                        .nearest_n::<SquaredEuclidean<f32>>(
+                            std::num::NonZeroUsize::new(GRAPH_K + 1).expect("non-zero"),
+                        )
+                        .execute();
+                    let mut row: Vec<u32> = near
+                        .into_iter()
+                        .map(|n| n.item)
+                        .filter(|&j| j as usize != i)
+                        .take(GRAPH_K)
+                        .collect();
+                    row.resize(GRAPH_K, i as u32);
+                    row
+                })
+                .collect()
+        })
+    }
+
+    /// Nearest target point to `q` found downhill from point `start` over the graph: (index, squared distance).
+    fn walk(&self, graph: &[u32], q: &[f32; 3], start: usize) -> (usize, f32) {
+        let d2 = |j: usize| {
+            let t = self.points[j];
+            (t[0] - q[0]).powi(2) + (t[1] - q[1]).powi(2) + (t[2] - q[2]).powi(2)
+        };
+        let (mut j, mut best) = (start, d2(start));
+        loop {
+            let mut next = j;
+            for &n in &graph[j * GRAPH_K..(j + 1) * GRAPH_K] {
+                let d = d2(n as usize);
+                if d < best {
+                    best = d;
+                    next = n as usize;
+                }
+            }
+            if next == j {
+                return (j, best);
+            }
+            j = next;
+        }
     }
 
     /// Points that have a normal.
@@ -295,16 +373,31 @@ impl Pass {
 /// Fixed chunk size so that the floating-point sums do not depend on the thread count.
 const CHUNK: usize = 1024;
 
-fn pass(source: &[Point3<f64>], target: &IcpTarget, t: &Isometry3<f64>, p: &IcpParams) -> Pass {
+/// One correspondence pass: exact (k-d tree) or, with `walk`, downhill from `prev`; either way `prev` ends up
+/// holding every source point's correspondence.
+fn pass(
+    source: &[Point3<f64>],
+    target: &IcpTarget,
+    t: &Isometry3<f64>,
+    p: &IcpParams,
+    prev: &mut [u32],
+    walk: bool,
+) -> Pass {
     let d2 = (p.max_correspondence_distance * p.max_correspondence_distance) as f32;
+    let graph = if walk { Some(target.graph()) } else { None };
     let parts: Vec<Pass> = source
         .par_chunks(CHUNK)
-        .map(|chunk| {
+        .zip(prev.par_chunks_mut(CHUNK))
+        .map(|(chunk, prev)| {
             let mut acc = Pass::zero();
-            for s in chunk {
+            for (s, last) in chunk.iter().zip(prev.iter_mut()) {
                 let q = t * s;
                 let qf = [q.x as f32, q.y as f32, q.z as f32];
-                let (j, dist2) = target.nearest(&qf);
+                let (j, dist2) = match graph {
+                    Some(g) => target.walk(g, &qf, *last as usize),
+                    None => target.nearest(&qf),
+                };
+                *last = j as u32;
                 if dist2 > d2 {
                     continue;
                 }
@@ -356,7 +449,13 @@ pub fn point_to_plane(
     let n = src.len() as f64;
     let mut t = *init;
     let mut iterations = 0;
-    let mut cur = pass(&src, target, &t, params);
+    let mut prev = vec![0u32; src.len()];
+    let exact_every = match params.correspondence {
+        CorrespondenceSearch::KdTree => 1,
+        CorrespondenceSearch::GraphWalk { exact_every } => exact_every.max(1),
+    };
+    let mut cur = pass(&src, target, &t, params, &mut prev, false);
+    let mut cur_exact = true;
     let need = params.min_correspondences.max(6);
     let stats = |p: &Pass| {
         let fit = p.count as f64 / n;
@@ -387,17 +486,22 @@ pub fn point_to_plane(
             Isometry3::from_parts(Translation3::from(v), UnitQuaternion::from_scaled_axis(w));
         t = update * t;
         iterations += 1;
-        let prev = stats(&cur);
-        cur = pass(&src, target, &t, params);
+        let before = stats(&cur);
+        let walk = !iterations.is_multiple_of(exact_every);
+        cur = pass(&src, target, &t, params, &mut prev, walk);
+        cur_exact = !walk;
         let now = stats(&cur);
-        if (prev.0 - now.0).abs() < params.relative_fitness
-            && (prev.1 - now.1).abs() < params.relative_rmse
+        if (before.0 - now.0).abs() < params.relative_fitness
+            && (before.1 - now.1).abs() < params.relative_rmse
         {
             break;
         }
         if params.min_update > 0.0 && w.norm() < params.min_update && v.norm() < params.min_update {
             break;
         }
+    }
+    if !cur_exact {
+        cur = pass(&src, target, &t, params, &mut prev, false);
     }
     if cur.count < need {
         return Err(RegistrationError::failed(FailureReason::NoOverlap {
@@ -456,15 +560,46 @@ mod tests {
             RobustKernel::Cauchy(0.1),
             RobustKernel::GemanMcClure(0.1),
         ] {
-            let params = IcpParams {
-                kernel,
-                ..IcpParams::default()
-            };
-            let r = point_to_plane(&source, &target, &Isometry3::identity(), &params).expect("icp");
-            let err = r.transform.inverse() * truth;
-            assert!(err.translation.vector.norm() < 1e-3, "{kernel:?}: {err:?}");
-            assert!(err.rotation.angle() < 1e-3, "{kernel:?}");
-            assert!(r.fitness > 0.95, "{kernel:?}: fitness {}", r.fitness);
+            for correspondence in [
+                CorrespondenceSearch::KdTree,
+                CorrespondenceSearch::GraphWalk { exact_every: 5 },
+            ] {
+                let params = IcpParams {
+                    kernel,
+                    correspondence,
+                    ..IcpParams::default()
+                };
+                let r =
+                    point_to_plane(&source, &target, &Isometry3::identity(), &params).expect("icp");
+                let err = r.transform.inverse() * truth;
+                let case = format!("{kernel:?} {correspondence:?}");
+                assert!(err.translation.vector.norm() < 1e-3, "{case}: {err:?}");
+                assert!(err.rotation.angle() < 1e-3, "{case}");
+                assert!(r.fitness > 0.95, "{case}: fitness {}", r.fitness);
+            }
+        }
+    }
+
+    /// The walk ends at a local minimum of the distance over the graph; started at a point's own nearest
+    /// neighbour it stays there, and its reported distance is that point's.
+    #[test]
+    fn graph_walk_descends_to_the_nearest_point() {
+        let (p, n) = corner();
+        let target = IcpTarget::with_normals(&p, &n).expect("target");
+        let g = target.graph().to_vec();
+        assert_eq!(g.len(), target.len() * GRAPH_K);
+        for (i, q) in target.points.iter().enumerate().step_by(7) {
+            let off = [q[0] + 0.01, q[1] - 0.01, q[2] + 0.005];
+            let (exact, d_exact) = target.nearest(&off);
+            let (j, d) = target.walk(&g, &off, exact);
+            assert_eq!((j, d), (exact, d_exact), "point {i}");
+            // From a graph neighbour the walk still gets down to a point no farther than where it began.
+            let start = g[i * GRAPH_K] as usize;
+            let (_, d_from) = target.walk(&g, &off, start);
+            let t = target.points[start];
+            let d_start =
+                (t[0] - off[0]).powi(2) + (t[1] - off[1]).powi(2) + (t[2] - off[2]).powi(2);
+            assert!(d_from <= d_start && d_from >= d_exact);
         }
     }
 
