@@ -49,6 +49,16 @@ fn quick_options() -> TrainOptions {
 }
 
 fn run(model: &MinkUNeXt, out: &Path) -> mcl_dlf::train::trainer::TrainReport {
+    run_with(model, out, &quick_options(), false, |_, _, _, _| {})
+}
+
+fn run_with(
+    model: &MinkUNeXt,
+    out: &Path,
+    opts: &TrainOptions,
+    resume: bool,
+    on_batch: impl FnMut(usize, usize, usize, f64),
+) -> mcl_dlf::train::trainer::TrainReport {
     let names = &world().1;
     let train_s = sessions(&names[..2]);
     let val_s = sessions(&names[2..3]);
@@ -56,13 +66,84 @@ fn run(model: &MinkUNeXt, out: &Path) -> mcl_dlf::train::trainer::TrainReport {
         model,
         &train_s,
         &val_s,
-        &quick_options(),
+        opts,
         &RunPaths::beside(out),
-        false,
+        resume,
         "test",
-        |_, _, _, _| {},
+        on_batch,
     )
     .unwrap()
+}
+
+fn weights_of(m: &MinkUNeXt) -> Vec<(String, Vec<f32>)> {
+    m.state_dict()
+        .unwrap()
+        .iter()
+        .filter(|(_, t)| t.dtype() == candle_core::DType::F32)
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                t.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// A run killed in its second epoch and resumed from the epoch-1 checkpoint (weights, BatchNorm statistics,
+/// optimiser moments, history) ends where the uninterrupted run ends, with local batches.
+#[test]
+fn a_run_resumed_after_a_crash_ends_where_the_uninterrupted_run_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = TrainOptions {
+        sampler: mcl_dlf::train::sampler::BatchSampler::Local { radius_m: 60.0 },
+        ..quick_options()
+    };
+    let whole = MinkUNeXt::init(MinkConfig::Tiny, 2).unwrap();
+    let full = run_with(
+        &whole,
+        &dir.path().join("whole.safetensors"),
+        &opts,
+        false,
+        |_, _, _, _| {},
+    );
+    let out = dir.path().join("crashed.safetensors");
+    let crashed = MinkUNeXt::init(MinkConfig::Tiny, 2).unwrap();
+    let crash = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        run_with(&crashed, &out, &opts, false, |epoch, batch, _, _| {
+            assert!(!(epoch == 2 && batch == 2), "simulated crash in epoch 2");
+        })
+    }));
+    assert!(crash.is_err(), "the first run must have been interrupted");
+    assert!(!out.exists(), "no final weights from a crashed run");
+    let resumed = MinkUNeXt::init(MinkConfig::Tiny, 9).unwrap();
+    let report = run_with(&resumed, &out, &opts, true, |_, _, _, _| {});
+    assert_eq!(report.history.len(), 3);
+    assert!(report.history[0].loss.is_nan(), "epoch 0 has no loss");
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-4 * a.abs().max(1.0);
+    for e in 1..3 {
+        let (r, f) = (&report.history[e], &full.history[e]);
+        assert!(
+            r.epoch == f.epoch && close(r.loss, f.loss) && close(r.recall_at_1, f.recall_at_1),
+            "epoch {e}: resumed {r:?}, uninterrupted {f:?}"
+        );
+    }
+    let (a, b) = (weights_of(&whole), weights_of(&resumed));
+    assert_eq!(a.len(), b.len());
+    let (mut worst, mut worst_key) = (0f32, String::new());
+    for ((ka, va), (kb, vb)) in a.iter().zip(&b) {
+        assert_eq!(ka, kb);
+        for (x, y) in va.iter().zip(vb) {
+            let e = (x - y).abs() / x.abs().max(1e-3);
+            if e > worst {
+                (worst, worst_key) = (e, format!("{ka}: {x} vs {y}"));
+            }
+        }
+    }
+    // Not bit-exact: parallel reductions may sum in another order; far below one optimiser step (lr 1e-3).
+    assert!(
+        worst < 1e-3,
+        "resumed weights differ from the uninterrupted run by {worst} ({worst_key})"
+    );
 }
 
 #[test]

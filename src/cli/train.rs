@@ -9,6 +9,7 @@ use mcl_dlf::net::descriptor::PlaceDescriptor;
 use mcl_dlf::net::scancontext::ScanContext;
 use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor, weights};
 use mcl_dlf::train::evaluate::recall_of;
+use mcl_dlf::train::sampler::BatchSampler;
 use mcl_dlf::train::trainer::{
     EpochRecord, LossKind, RunPaths, ScanSet, TrainOptions, train_sites,
 };
@@ -24,6 +25,15 @@ pub enum LossArg {
     Triplet,
     /// Proxy-NCA: every scan ranked against a learned embedding of every training place.
     Proxy,
+}
+
+/// Batch samplers selectable on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum SamplerArg {
+    /// Anchors at random over the whole training set.
+    Random,
+    /// Anchors from one neighbourhood per batch.
+    Local,
 }
 
 /// Arguments of `train`.
@@ -102,6 +112,14 @@ pub struct TrainArgs {
     /// Proxy loss: the proxies' learning rate as a multiple of --lr.
     #[arg(long, default_value_t = 10.0)]
     pub proxy_lr_mult: f64,
+    /// Batch anchors: `random` over the whole training set (the reference), or `local`: the places of a batch
+    /// from one neighbourhood of --neighbourhood metres, so that a small batch's negatives are the neighbours
+    /// retrieval confuses.
+    #[arg(long, value_enum, default_value = "random")]
+    pub batch_sampler: SamplerArg,
+    /// Radius of a local batch's neighbourhood, metres.
+    #[arg(long, default_value_t = 75.0)]
+    pub neighbourhood: f64,
     /// Turn off the full-circle yaw augmentation.
     #[arg(long)]
     pub no_yaw_augmentation: bool,
@@ -221,11 +239,20 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         val_spacing_m: args.val_spacing,
         max_batches_per_epoch: args.max_batches,
         seed: args.seed,
+        sampler: match args.batch_sampler {
+            SamplerArg::Random => BatchSampler::Random,
+            SamplerArg::Local => BatchSampler::Local {
+                radius_m: args.neighbourhood,
+            },
+        },
         ..TrainOptions::default()
     };
     opts.adam.lr = args.lr;
     opts.augment.random_yaw = !args.no_yaw_augmentation;
     let positive = |v: f64| v.is_finite() && v > 0.0;
+    if !positive(args.neighbourhood) {
+        bail!("--neighbourhood must be a positive distance in metres");
+    }
     if !(positive(args.tau) && positive(args.margin)) {
         bail!("--tau and --margin must be positive");
     }
@@ -329,7 +356,8 @@ pub struct RecallArgs {
     /// Database and query scans at least this far apart, metres.
     #[arg(long, default_value_t = 2.0)]
     pub spacing: f64,
-    /// Print one JSON object (keys recall_at_1, recall_at_1pct, queries, skipped_no_positive).
+    /// Print one JSON object (keys recall_at_1, recall_at_1pct, queries, skipped_no_positive, top_k_1pct,
+    /// median_wrong_top1_m).
     #[arg(long)]
     pub json: bool,
 }
@@ -362,13 +390,15 @@ pub fn run_recall(args: RecallArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
-            "recall@1 {:.3}  recall@1% {:.3} (top {})  queries {}  skipped {}  database {}",
+            "recall@1 {:.3}  recall@1% {:.3} (top {})  queries {}  skipped {}  database {}  wrong top-1 median {}",
             r.recall_at_1,
             r.recall_at_1pct,
             r.top_k_1pct,
             r.queries,
             r.skipped_no_positive,
-            db.len()
+            db.len(),
+            r.median_wrong_top1_m
+                .map_or_else(|| "-".to_string(), |m| format!("{m:.0} m"))
         );
     }
     Ok(())

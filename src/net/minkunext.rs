@@ -156,8 +156,9 @@ pub struct MinkUNeXt {
     pub final_conv: Linear,
     /// GeM exponent `[1]`.
     pub gem_p: Var,
-    /// State-dict entries of modules that exist but are never run (`convtr7p2s2`, `bntr7`, `block8.0`).
-    pub unused: Vec<(String, Tensor)>,
+    /// State-dict entries of modules that exist but are never run (`convtr7p2s2`, `bntr7`, `block8.0`); kept so
+    /// that a saved file has every official key, and settable so that [`MinkUNeXt::copy_from`] copies them too.
+    pub unused: Vec<(String, Var)>,
     varmap: VarMap,
 }
 
@@ -377,12 +378,12 @@ impl MinkUNeXt {
                 problems.join("; ")
             )));
         }
-        let mut unused: Vec<(String, Tensor)> = Vec::new();
+        let mut unused: Vec<(String, Var)> = Vec::new();
         for (name, _) in &expected {
             if is_unused(name)
                 && let Some(t) = tensors.remove(name)
             {
-                unused.push((name.clone(), t));
+                unused.push((name.clone(), Var::from_tensor(&t)?));
             }
         }
         let mut l = Loader {
@@ -438,14 +439,8 @@ impl MinkUNeXt {
         &self.varmap
     }
 
-    /// Every state_dict entry with its official name (171 entries), for saving.
-    pub fn state_dict(&self) -> Result<Vec<(String, Tensor)>, NetError> {
-        let vars = self
-            .varmap
-            .data()
-            .lock()
-            .map_err(|_| NetError::ConfigMismatch("variable map poisoned".into()))?
-            .clone();
+    /// The BatchNorm layers with their state_dict prefixes, in module order.
+    fn batch_norms(&self) -> Vec<(String, &BatchNorm)> {
         let mut bns: Vec<(String, &BatchNorm)> = vec![("bn0".into(), &self.bn0)];
         for i in 0..4 {
             bns.push((format!("bn{}", i + 1), &self.down_bn[i]));
@@ -459,8 +454,59 @@ impl MinkUNeXt {
                 bns.push((format!("block{}.0.downsample.1", d + 5), bn));
             }
         }
+        bns
+    }
+
+    /// Makes this network a copy of `from` (same configuration): every trainable tensor and every BatchNorm
+    /// running statistic, so that a resumed run continues with the state it was checkpointed in.
+    pub fn copy_from(&self, from: &MinkUNeXt) -> Result<(), NetError> {
+        if from.config != self.config {
+            return Err(NetError::ConfigMismatch(format!(
+                "cannot copy a {:?} network into a {:?} one",
+                from.config, self.config
+            )));
+        }
+        {
+            let poisoned = || NetError::ConfigMismatch("variable map poisoned".into());
+            let src = from.varmap.data().lock().map_err(|_| poisoned())?;
+            let dst = self.varmap.data().lock().map_err(|_| poisoned())?;
+            for (k, v) in dst.iter() {
+                let s = src
+                    .get(k)
+                    .ok_or_else(|| NetError::ConfigMismatch(format!("source lacks {k}")))?;
+                v.set(s.as_tensor())?;
+            }
+        }
+        for ((kd, d), (ks, s)) in self.unused.iter().zip(&from.unused) {
+            if kd != ks {
+                return Err(NetError::ConfigMismatch(format!(
+                    "unused tensors differ: {kd} vs {ks}"
+                )));
+            }
+            d.set(s.as_tensor())?;
+        }
+        for ((_, d), (_, s)) in self.batch_norms().into_iter().zip(from.batch_norms()) {
+            d.running_mean.set(s.running_mean.as_tensor())?;
+            d.running_var.set(s.running_var.as_tensor())?;
+            d.num_batches_tracked.store(
+                s.num_batches_tracked
+                    .load(std::sync::atomic::Ordering::Relaxed),
+                std::sync::atomic::Ordering::Relaxed,
+            );
+        }
+        Ok(())
+    }
+
+    /// Every state_dict entry with its official name (171 entries), for saving.
+    pub fn state_dict(&self) -> Result<Vec<(String, Tensor)>, NetError> {
+        let vars = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| NetError::ConfigMismatch("variable map poisoned".into()))?
+            .clone();
         let mut buffers: HashMap<String, Tensor> = HashMap::new();
-        for (p, bn) in bns {
+        for (p, bn) in self.batch_norms() {
             buffers.insert(
                 format!("{p}.bn.running_mean"),
                 tensor_to_export(&bn.running_mean),
@@ -477,8 +523,11 @@ impl MinkUNeXt {
                 Tensor::new(n, &Device::Cpu)?,
             );
         }
-        let unused: HashMap<&str, &Tensor> =
-            self.unused.iter().map(|(k, t)| (k.as_str(), t)).collect();
+        let unused: HashMap<&str, &Tensor> = self
+            .unused
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_tensor()))
+            .collect();
         let mut out = Vec::with_capacity(171);
         for (name, _) in expected_state_dict(self.config) {
             let t = if let Some(v) = vars.get(&name) {

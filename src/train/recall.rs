@@ -19,6 +19,9 @@ pub struct RecallReport {
     pub skipped_no_positive: usize,
     /// How many candidates "1 %" meant.
     pub top_k_1pct: usize,
+    /// Median distance from a query to its wrong top-1 match, metres (`None` when none is wrong): tells near
+    /// misses along the same road from confusions across the map.
+    pub median_wrong_top1_m: Option<f64>,
 }
 
 /// Evaluates recall with a caller-supplied ranking: `rank(query, k)` returns the indices of the `k` best
@@ -37,12 +40,13 @@ pub fn recall_with_ranker(
             queries: 0,
             skipped_no_positive: query_xy.len(),
             top_k_1pct: k,
+            median_wrong_top1_m: None,
         };
     }
     let tree: ImmutableKdTree<f64, 2> =
         ImmutableKdTree::new_from_slice(db_xy).expect("non-empty database");
     let r2 = radius * radius;
-    let results: Vec<Option<(bool, bool)>> = query_xy
+    let results: Vec<Option<(bool, bool, f64)>> = query_xy
         .par_iter()
         .enumerate()
         .map(|(qi, q)| {
@@ -60,12 +64,26 @@ pub fn recall_with_ranker(
             };
             let top1 = ranked.first().is_some_and(|&j| is_true(j));
             let topk = ranked.iter().take(k).any(|&j| is_true(j));
-            Some((top1, topk))
+            let top1_m = ranked.first().map_or(f64::INFINITY, |&j| {
+                let p = db_xy[j];
+                ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()
+            });
+            Some((top1, topk, top1_m))
         })
         .collect();
-    let evaluated: Vec<(bool, bool)> = results.iter().flatten().copied().collect();
+    let evaluated: Vec<(bool, bool, f64)> = results.iter().flatten().copied().collect();
     let n = evaluated.len();
-    let frac = |f: fn(&(bool, bool)) -> bool| {
+    let mut wrong: Vec<f64> = evaluated.iter().filter(|e| !e.0).map(|e| e.2).collect();
+    wrong.sort_by(f64::total_cmp);
+    let median_wrong_top1_m = (!wrong.is_empty()).then(|| {
+        let m = wrong.len() / 2;
+        if wrong.len() % 2 == 1 {
+            wrong[m]
+        } else {
+            0.5 * (wrong[m - 1] + wrong[m])
+        }
+    });
+    let frac = |f: fn(&(bool, bool, f64)) -> bool| {
         if n == 0 {
             0.0
         } else {
@@ -78,6 +96,7 @@ pub fn recall_with_ranker(
         queries: n,
         skipped_no_positive: query_xy.len() - n,
         top_k_1pct: k,
+        median_wrong_top1_m,
     }
 }
 
@@ -138,6 +157,8 @@ mod tests {
         assert_eq!(r.top_k_1pct, 1);
         // Query at 151 m has descriptor 150 → nearest db descriptor 100 (place 2): wrong.
         assert!((r.recall_at_1 - 2.0 / 3.0).abs() < 1e-12);
+        // The one wrong match: query at 151 m, retrieved place at 100 m.
+        assert_eq!(r.median_wrong_top1_m, Some(51.0));
         assert_eq!(nearest_rows(&db, 1, &[0.9], 2), vec![3, 0]);
     }
 }

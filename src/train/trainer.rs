@@ -9,7 +9,7 @@ use super::memory::CrossBatchMemory;
 use super::optim::{AdamW, AdamWParams, LrSchedule};
 use super::proxies::{PlaceProxies, proxy_nca};
 use super::recall::{RecallReport, recall_euclidean};
-use super::sampler::pair_batches;
+use super::sampler::{BatchSampler, batches as epoch_batches};
 use super::tuples::{TrainingTuples, TupleRadii};
 use crate::cloud::PointCloud;
 use crate::dataset::Session;
@@ -73,6 +73,8 @@ pub struct TrainOptions {
     /// Cross-batch memory: embeddings of this many recent training scans join each batch's ranking as
     /// constants (0 = off, the reference's in-batch loss).
     pub memory: usize,
+    /// How the anchors of a batch are chosen.
+    pub sampler: BatchSampler,
 }
 
 impl Default for TrainOptions {
@@ -93,6 +95,7 @@ impl Default for TrainOptions {
             max_batches_per_epoch: 0,
             seed: 0,
             memory: 0,
+            sampler: BatchSampler::Random,
         }
     }
 }
@@ -167,12 +170,20 @@ impl ScanSet {
     }
 }
 
+/// Reads a number that may be `null` (a NaN written by serde_json) as NaN, so that `--resume` reads back the
+/// history it wrote.
+fn nan_from_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// One epoch's figures.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpochRecord {
     /// Epoch number (1-based; 0 = before training).
     pub epoch: usize,
-    /// Mean training loss.
+    /// Mean training loss (NaN before training; written as JSON `null`, which serde_json makes of NaN).
+    #[serde(deserialize_with = "nan_from_null")]
     pub loss: f64,
     /// Validation recall@1.
     pub recall_at_1: f64,
@@ -391,7 +402,15 @@ pub fn train_sites(
         _ => None,
     };
     let batches_per_epoch = {
-        let n = pair_batches(&tuples, &set.drive, opts.batch_size, opts.seed).len();
+        let n = epoch_batches(
+            opts.sampler,
+            &tuples,
+            &set.xy,
+            &set.drive,
+            opts.batch_size,
+            opts.seed,
+        )
+        .len();
         if opts.max_batches_per_epoch > 0 {
             n.min(opts.max_batches_per_epoch)
         } else {
@@ -426,6 +445,7 @@ pub fn train_sites(
         queries: 0,
         skipped_no_positive: 0,
         top_k_1pct: 0,
+        median_wrong_top1_m: None,
     };
     if history.is_empty() {
         last_val = validate(
@@ -450,8 +470,10 @@ pub fn train_sites(
     let mut memory = CrossBatchMemory::new(opts.memory, model.config.out_dim());
     for epoch in first_epoch..=opts.epochs {
         let t0 = Instant::now();
-        let mut batches = pair_batches(
+        let mut batches = epoch_batches(
+            opts.sampler,
             &tuples,
+            &set.xy,
             &set.drive,
             opts.batch_size,
             opts.seed ^ (epoch as u64 * 0x9E37),
@@ -587,23 +609,8 @@ fn in_batch_loss(
 
 /// Copies every parameter and buffer of `from` into `to` (same configuration).
 fn copy_weights(from: &MinkUNeXt, to: &MinkUNeXt) -> Result<(), TrainError> {
-    let src = from
-        .varmap()
-        .data()
-        .lock()
-        .map_err(|_| TrainError::Data("poisoned var map".into()))?;
-    let dst = to
-        .varmap()
-        .data()
-        .lock()
-        .map_err(|_| TrainError::Data("poisoned var map".into()))?;
-    for (k, v) in dst.iter() {
-        let s = src
-            .get(k)
-            .ok_or_else(|| TrainError::Data(format!("checkpoint lacks {k}")))?;
-        v.set(s.as_tensor())?;
-    }
-    Ok(())
+    to.copy_from(from)
+        .map_err(|e| TrainError::Data(format!("checkpoint: {e}")))
 }
 
 /// The configuration a weights file declares, checked against the requested one.
