@@ -1,6 +1,7 @@
 //! One MCL update (motion + observation + resampling) on an NCLT-sized map: 36,000 nodes, 512-d descriptors,
 //! `MclParams::default()` particles per node (the state right after global initialisation, the most expensive one), against a
-//! straightforward port of the reference code's per-particle loop timed in the same run.
+//! straightforward port of the reference code's per-particle loop timed in the same run. Each variant is timed on a
+//! fresh filter and on a long-lived one re-initialised globally (the daemon's case: its buffers already exist).
 //!
 //! Run: `cargo bench --bench mcl_update` (prints a table; timings are medians of repeated runs).
 
@@ -163,6 +164,27 @@ fn main() {
         let (m, o) = (median_ms(tm), median_ms(to));
         println!(
             "| {name} | {m:.1} | {o:.1} | {:.1} | {:.2}× faster |",
+            m + o,
+            ref_total / (m + o)
+        );
+        // The daemon's case: one long-lived filter, globally re-initialised (as the paper's protocol does every
+        // 20 updates, and as a lost robot does), whose buffers already exist.
+        let (mut tm, mut to) = (Vec::new(), Vec::new());
+        let mut f = ParticleFilter::new(nodes.clone(), params);
+        f.predict(&delta).expect("finite");
+        f.update(&query).expect("update");
+        for _ in 0..reps {
+            f.init_global();
+            let t = Instant::now();
+            f.predict(&delta).expect("finite");
+            tm.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            f.update(&query).expect("update");
+            to.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let (m, o) = (median_ms(tm), median_ms(to));
+        println!(
+            "| {name}, long-lived filter re-initialised | {m:.1} | {o:.1} | {:.1} | {:.2}× faster |",
             m + o,
             ref_total / (m + o)
         );

@@ -401,6 +401,16 @@ pub struct ParticleFilter {
     params: MclParams,
     particles: Vec<Particle>,
     rng: ChaCha8Rng,
+    /// Buffers kept between updates (the resampling target, per-node marks and likelihoods): at 144k particles
+    /// and 36k nodes a fresh allocation of each at every update is 7 MB of page faults.
+    scratch: Scratch,
+}
+
+#[derive(Default)]
+struct Scratch {
+    spare: Vec<Particle>,
+    marked: Vec<bool>,
+    likelihood: Vec<f64>,
 }
 
 impl ParticleFilter {
@@ -411,6 +421,7 @@ impl ParticleFilter {
             params,
             particles: Vec::new(),
             rng: ChaCha8Rng::seed_from_u64(params.seed),
+            scratch: Scratch::default(),
         };
         f.init_global();
         f
@@ -627,13 +638,16 @@ impl ParticleFilter {
         }
         let cand = dm.nearest(query, self.params.b_closest.max(1));
         // One likelihood per distinct node, not per particle (marks, not a sort: O(particles + nodes)).
-        let mut marked = vec![false; self.nodes.len()];
+        let mut marked = std::mem::take(&mut self.scratch.marked);
+        marked.clear();
+        marked.resize(self.nodes.len(), false);
         for p in &self.particles {
             marked[p.node as usize] = true;
         }
         let distinct: Vec<u32> = (0..self.nodes.len() as u32)
             .filter(|&n| marked[n as usize])
             .collect();
+        self.scratch.marked = marked;
         let desc_terms = self.descriptor_terms(&cand);
         let node_to_cand: Option<Vec<f32>> = match self.params.observation {
             ObservationModel::Relative => None,
@@ -656,7 +670,9 @@ impl ParticleFilter {
             }
         };
         let b = cand.len();
-        let mut lik = vec![0.0f64; self.nodes.len()];
+        let mut lik = std::mem::take(&mut self.scratch.likelihood);
+        lik.clear();
+        lik.resize(self.nodes.len(), 0.0);
         let values: Vec<f64> = distinct
             .par_iter()
             .enumerate()
@@ -683,6 +699,7 @@ impl ParticleFilter {
             p.weight *= l;
             total += p.weight;
         }
+        self.scratch.likelihood = lik;
         if !(total > 0.0 && total.is_finite()) {
             // Every particle got zero likelihood: keep them, equally weighted, rather than divide by zero.
             let w = 1.0 / self.particles.len() as f64;
@@ -693,8 +710,13 @@ impl ParticleFilter {
         let n_eff = self.n_eff();
         let resampled = n_eff < self.params.resample_threshold * self.particles.len() as f64;
         if resampled {
-            self.particles =
-                resample::resample(&self.particles, self.params.resampling, &mut self.rng);
+            resample::resample_into(
+                &self.particles,
+                self.params.resampling,
+                &mut self.rng,
+                &mut self.scratch.spare,
+            );
+            std::mem::swap(&mut self.particles, &mut self.scratch.spare);
         }
         Ok(UpdateStats {
             candidates: cand,

@@ -15,29 +15,39 @@ pub enum Resampling {
 
 /// Draws `particles.len()` particles in proportion to their (normalised) weights; the result has equal weights.
 pub fn resample(particles: &[Particle], scheme: Resampling, rng: &mut impl Rng) -> Vec<Particle> {
+    let mut out = Vec::new();
+    resample_into(particles, scheme, rng, &mut out);
+    out
+}
+
+/// [`resample`] into `out` (cleared first), so that a filter can keep two particle buffers and swap them instead
+/// of allocating (and page-faulting in) a fresh multi-megabyte vector at every resampling. Same draws, same
+/// result.
+pub fn resample_into(
+    particles: &[Particle],
+    scheme: Resampling,
+    rng: &mut impl Rng,
+    out: &mut Vec<Particle>,
+) {
+    out.clear();
     let n = particles.len();
     if n == 0 {
-        return vec![];
+        return;
     }
     let total: f64 = particles.iter().map(|p| p.weight).sum();
-    let mut cumulative = Vec::with_capacity(n);
-    let mut acc = 0.0;
-    for p in particles {
-        acc += p.weight / total;
-        cumulative.push(acc);
-    }
-    cumulative[n - 1] = 1.0;
-    let pick = |u: f64| cumulative.partition_point(|&c| c < u).min(n - 1);
     let w = 1.0 / n as f64;
-    let mut out = Vec::with_capacity(n);
+    out.reserve(n);
     match scheme {
         Resampling::Systematic => {
+            // The cumulative weights are walked once in step with the sorted draws, so they need no array.
             let start: f64 = rng.random::<f64>() / n as f64;
             let mut i = 0usize;
+            let mut c = particles[0].weight / total;
             for k in 0..n {
                 let u = start + k as f64 / n as f64;
-                while i < n - 1 && cumulative[i] < u {
+                while i < n - 1 && c < u {
                     i += 1;
+                    c += particles[i].weight / total;
                 }
                 out.push(Particle {
                     weight: w,
@@ -46,6 +56,14 @@ pub fn resample(particles: &[Particle], scheme: Resampling, rng: &mut impl Rng) 
             }
         }
         Resampling::Multinomial => {
+            let mut cumulative = Vec::with_capacity(n);
+            let mut acc = 0.0;
+            for p in particles {
+                acc += p.weight / total;
+                cumulative.push(acc);
+            }
+            cumulative[n - 1] = 1.0;
+            let pick = |u: f64| cumulative.partition_point(|&c| c < u).min(n - 1);
             for _ in 0..n {
                 out.push(Particle {
                     weight: w,
@@ -54,13 +72,13 @@ pub fn resample(particles: &[Particle], scheme: Resampling, rng: &mut impl Rng) 
             }
         }
     }
-    out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
 
     fn particles(weights: &[f64]) -> Vec<Particle> {
         weights
@@ -74,6 +92,38 @@ mod tests {
                 weight: w,
             })
             .collect()
+    }
+
+    #[test]
+    fn systematic_picks_match_the_cumulative_array_formula_and_reuse_the_buffer() {
+        // Unnormalised weights, a zero weight, and a tail that rounding could push past 1.
+        let ps = particles(&[0.3, 0.0, 1.2, 0.1, 0.4, 2.0, 0.0]);
+        let total: f64 = ps.iter().map(|p| p.weight).sum();
+        let mut out = particles(&[9.0; 11]);
+        for seed in 0..20u64 {
+            // Expected: pointers (u0 + k) / n into the array of cumulative weights, last entry forced to 1.
+            let u0: f64 = ChaCha8Rng::seed_from_u64(seed).random::<f64>();
+            let n = ps.len();
+            let mut cum: Vec<f64> = ps
+                .iter()
+                .scan(0.0, |a, p| {
+                    *a += p.weight / total;
+                    Some(*a)
+                })
+                .collect();
+            cum[n - 1] = 1.0;
+            let expected: Vec<u32> = (0..n)
+                .map(|k| {
+                    let u = u0 / n as f64 + k as f64 / n as f64;
+                    cum.iter().position(|&c| c >= u).unwrap_or(n - 1) as u32
+                })
+                .collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            resample_into(&ps, Resampling::Systematic, &mut rng, &mut out);
+            let got: Vec<u32> = out.iter().map(|p| p.node).collect();
+            assert_eq!(got, expected, "seed {seed}");
+            assert!(out.iter().all(|p| p.weight == 1.0 / n as f64));
+        }
     }
 
     #[test]
