@@ -107,6 +107,25 @@ fn median_ms(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// One motion step and one observation update, milliseconds each.
+fn time_step(f: &mut ParticleFilter, delta: &OdometryDelta, query: &[f32]) -> (f64, f64) {
+    let t = Instant::now();
+    f.predict(delta).expect("finite");
+    let motion = t.elapsed().as_secs_f64() * 1e3;
+    let t = Instant::now();
+    f.update(query).expect("update");
+    (motion, t.elapsed().as_secs_f64() * 1e3)
+}
+
+fn print_row(name: &str, motion: Vec<f64>, observation: Vec<f64>, ref_total: f64) {
+    let (m, o) = (median_ms(motion), median_ms(observation));
+    println!(
+        "| {name} | {m:.1} | {o:.1} | {:.1} | {:.2}× faster |",
+        m + o,
+        ref_total / (m + o)
+    );
+}
+
 fn main() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let (xy, desc) = synthetic_map(&mut rng);
@@ -154,39 +173,27 @@ fn main() {
         let (mut tm, mut to) = (Vec::new(), Vec::new());
         for _ in 0..reps {
             let mut f = ParticleFilter::new(nodes.clone(), params);
-            let t = Instant::now();
-            f.predict(&delta).expect("finite");
-            tm.push(t.elapsed().as_secs_f64() * 1e3);
-            let t = Instant::now();
-            f.update(&query).expect("update");
-            to.push(t.elapsed().as_secs_f64() * 1e3);
+            let (m, o) = time_step(&mut f, &delta, &query);
+            tm.push(m);
+            to.push(o);
         }
-        let (m, o) = (median_ms(tm), median_ms(to));
-        println!(
-            "| {name} | {m:.1} | {o:.1} | {:.1} | {:.2}× faster |",
-            m + o,
-            ref_total / (m + o)
-        );
+        print_row(name, tm, to, ref_total);
         // The daemon's case: one long-lived filter, globally re-initialised (as the paper's protocol does every
         // 20 updates, and as a lost robot does), whose buffers already exist.
         let (mut tm, mut to) = (Vec::new(), Vec::new());
         let mut f = ParticleFilter::new(nodes.clone(), params);
-        f.predict(&delta).expect("finite");
-        f.update(&query).expect("update");
+        time_step(&mut f, &delta, &query);
         for _ in 0..reps {
             f.init_global();
-            let t = Instant::now();
-            f.predict(&delta).expect("finite");
-            tm.push(t.elapsed().as_secs_f64() * 1e3);
-            let t = Instant::now();
-            f.update(&query).expect("update");
-            to.push(t.elapsed().as_secs_f64() * 1e3);
+            let (m, o) = time_step(&mut f, &delta, &query);
+            tm.push(m);
+            to.push(o);
         }
-        let (m, o) = (median_ms(tm), median_ms(to));
-        println!(
-            "| {name}, long-lived filter re-initialised | {m:.1} | {o:.1} | {:.1} | {:.2}× faster |",
-            m + o,
-            ref_total / (m + o)
+        print_row(
+            &format!("{name}, long-lived filter re-initialised"),
+            tm,
+            to,
+            ref_total,
         );
     }
     // The observation's B-nearest descriptor search alone (one pass over the 74 MB descriptor matrix).

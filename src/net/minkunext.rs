@@ -460,6 +460,10 @@ impl MinkUNeXt {
     /// Makes this network a copy of `from` (same configuration): every trainable tensor and every BatchNorm
     /// running statistic, so that a resumed run continues with the state it was checkpointed in.
     pub fn copy_from(&self, from: &MinkUNeXt) -> Result<(), NetError> {
+        if std::ptr::eq(self, from) {
+            // Nothing to copy, and locking the same variable map twice would deadlock.
+            return Ok(());
+        }
         if from.config != self.config {
             return Err(NetError::ConfigMismatch(format!(
                 "cannot copy a {:?} network into a {:?} one",

@@ -35,20 +35,7 @@ pub fn pair_batches(
         if in_batch.contains(&a) {
             continue;
         }
-        let pos = &tuples.positives[a];
-        let mut cross: Vec<usize> = pos
-            .iter()
-            .map(|&p| p as usize)
-            .filter(|&p| drive_of[p] != drive_of[a] && !in_batch.contains(&p))
-            .collect();
-        if cross.is_empty() {
-            cross = pos
-                .iter()
-                .map(|&p| p as usize)
-                .filter(|p| !in_batch.contains(p))
-                .collect();
-        }
-        let Some(&p) = cross.choose(&mut rng) else {
+        let Some(p) = pick_positive(tuples, drive_of, a, &in_batch, &mut rng) else {
             continue;
         };
         current.extend([a, p]);
@@ -63,6 +50,28 @@ pub fn pair_batches(
         batches.push(current);
     }
     batches
+}
+
+/// A random positive of anchor `a` not yet in the batch, from another drive where there is one.
+fn pick_positive(
+    tuples: &TrainingTuples,
+    drive_of: &[usize],
+    a: usize,
+    in_batch: &std::collections::HashSet<usize>,
+    rng: &mut ChaCha8Rng,
+) -> Option<usize> {
+    let free = |cross: bool| -> Vec<usize> {
+        tuples.positives[a]
+            .iter()
+            .map(|&p| p as usize)
+            .filter(|&p| (!cross || drive_of[p] != drive_of[a]) && !in_batch.contains(&p))
+            .collect()
+    };
+    let mut cands = free(true);
+    if cands.is_empty() {
+        cands = free(false);
+    }
+    cands.choose(rng).copied()
 }
 
 /// How the anchors of a batch are chosen.
@@ -163,18 +172,7 @@ pub fn local_batches(
         let mut batch = Vec::with_capacity(taken.len() * 2);
         let mut in_batch: std::collections::HashSet<usize> = taken.iter().copied().collect();
         for &a in &taken {
-            let pos = &tuples.positives[a];
-            let pick = |cross: bool, in_batch: &std::collections::HashSet<usize>| -> Vec<usize> {
-                pos.iter()
-                    .map(|&p| p as usize)
-                    .filter(|&p| (!cross || drive_of[p] != drive_of[a]) && !in_batch.contains(&p))
-                    .collect()
-            };
-            let mut cands = pick(true, &in_batch);
-            if cands.is_empty() {
-                cands = pick(false, &in_batch);
-            }
-            if let Some(&p) = cands.choose(&mut rng) {
+            if let Some(p) = pick_positive(tuples, drive_of, a, &in_batch, &mut rng) {
                 batch.extend([a, p]);
                 in_batch.insert(p);
             }
