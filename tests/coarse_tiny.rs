@@ -1,5 +1,5 @@
-//! Coarse localization on the simulator's `tiny` world (seed 1, generated once per test binary into a temporary
-//! folder): a map from the three mapping drives, the query drive replayed from global initialisation, the
+//! Coarse localization on the simulator's `tiny` world (seed 1, generated once per test binary into a folder
+//! that is removed at exit): a map from the three mapping drives, the query drive replayed from global initialisation, the
 //! map / eval command lines, and bad input (too few points, odometry gaps and jumps, empty maps).
 
 use mcl_dlf::eval::{Protocol, replay_session};
@@ -17,11 +17,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Arc, OnceLock};
 
+mod common;
+
 const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
 const QUERY: &str = "2025-06-15";
 
 struct World {
-    _dir: tempfile::TempDir,
     data: PathBuf,
     map: PathBuf,
 }
@@ -29,8 +30,8 @@ struct World {
 fn world() -> &'static World {
     static W: OnceLock<World> = OnceLock::new();
     W.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        let data = dir.path().join("tiny");
+        let dir = common::shared_dir("coarse_tiny");
+        let data = dir.join("tiny");
         let opts = SimOptions {
             scan_spacing: 1.0,
             ..SimOptions::default()
@@ -47,13 +48,9 @@ fn world() -> &'static World {
             &|| {},
         )
         .unwrap();
-        let map = dir.path().join("tiny.map.safetensors");
+        let map = dir.join("tiny.map.safetensors");
         write_map(&map, &m).unwrap();
-        World {
-            _dir: dir,
-            data,
-            map,
-        }
+        World { data, map }
     })
 }
 

@@ -20,11 +20,12 @@ use nalgebra::Point3;
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
+mod common;
+
 const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
 const QUERY: &str = "2025-06-15";
 
 struct World {
-    _dir: tempfile::TempDir,
     data: PathBuf,
     map: PathBuf,
 }
@@ -32,8 +33,8 @@ struct World {
 fn world() -> &'static World {
     static W: OnceLock<World> = OnceLock::new();
     W.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        let data = dir.path().join("tiny");
+        let dir = common::shared_dir("fine_tiny");
+        let data = dir.join("tiny");
         let opts = SimOptions {
             scan_spacing: 2.0,
             ..SimOptions::default()
@@ -50,13 +51,9 @@ fn world() -> &'static World {
             &|| {},
         )
         .unwrap();
-        let map = dir.path().join("tiny.map.safetensors");
+        let map = dir.join("tiny.map.safetensors");
         write_map(&map, &m).unwrap();
-        World {
-            _dir: dir,
-            data,
-            map,
-        }
+        World { data, map }
     })
 }
 

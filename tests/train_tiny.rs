@@ -10,12 +10,13 @@ use mcl_dlf::train::trainer::{RunPaths, TrainOptions, train};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+mod common;
+
 /// The tiny world's first three (winter mapping) drives, 2 m between scans, generated once per test binary.
-fn world() -> &'static (tempfile::TempDir, Vec<String>) {
-    static WORLD: OnceLock<(tempfile::TempDir, Vec<String>)> = OnceLock::new();
+fn world() -> &'static (PathBuf, Vec<String>) {
+    static WORLD: OnceLock<(PathBuf, Vec<String>)> = OnceLock::new();
     WORLD.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("tiny");
+        let out = common::shared_dir("train_tiny").join("tiny");
         let opts = SimOptions {
             scan_spacing: 2.0,
             max_drives: Some(3),
@@ -23,12 +24,12 @@ fn world() -> &'static (tempfile::TempDir, Vec<String>) {
         };
         let summary = sim::generate(WorldPreset::Tiny, 3, &opts, &out).unwrap();
         let names = summary.drives.iter().map(|d| d.date.clone()).collect();
-        (dir, names)
+        (out, names)
     })
 }
 
 fn sessions(names: &[String]) -> Vec<Session> {
-    let root = world().0.path().join("tiny");
+    let root = &world().0;
     names
         .iter()
         .map(|n| dataset::open(&root.join(n)).unwrap())
@@ -198,7 +199,7 @@ fn fine_tunes_imported_official_weights_and_rejects_mismatches() {
     let changed = before.iter().zip(&after).filter(|(a, b)| a != b).count();
     assert!(changed > 50, "fine-tuning changed only {changed} tensors");
     // A validation session that does not exist.
-    let root = world().0.path().join("tiny");
+    let root = &world().0;
     assert!(dataset::open(&root.join("2030-01-01")).is_err());
 }
 
