@@ -283,3 +283,99 @@ fn fast_local_features_match_the_candle_forward() {
         );
     }
 }
+
+/// The whole network's backward pass, tensor by tensor: for each parameter tensor T with gradient g_T of
+/// L = Σ r ⊙ forward(x) (training mode), the central difference of L along u = g_T / ‖g_T‖ must equal ‖g_T‖.
+/// The per-op checks (sparse conv, GeM, norms, losses) cannot see a wrong wiring between layers, a detached
+/// branch or a skip connection that drops its gradient; this can.
+#[test]
+fn whole_network_gradient_matches_directional_finite_differences() {
+    use candle_core::{DType, Device, Tensor};
+    let m = MinkUNeXt::init(MinkConfig::Tiny, 5).unwrap();
+    // Two small clouds (a floor, a wall and a pole, different per cloud), so every level of the U-Net has voxels.
+    let cloud = |shift: i32| -> Vec<[i32; 3]> {
+        let mut v = Vec::new();
+        for x in -20..20 {
+            for y in -20..20 {
+                v.push([x, y, -6 + (x + shift).abs() / 8]);
+            }
+            for z in 0..12 {
+                v.push([x, 14 - shift, z]);
+            }
+        }
+        for z in 0..20 {
+            v.push([shift - 6, -shift, z]);
+        }
+        v
+    };
+    let input = SparseInput::from_clouds(&[cloud(0), cloud(5)]).unwrap();
+    let r: Vec<f32> = (0..2 * 128)
+        .map(|i| ((i * 7919 % 257) as f32 / 128.0) - 1.0)
+        .collect();
+    let r = Tensor::from_vec(r, (2, 128), &Device::Cpu).unwrap();
+    let loss = |m: &MinkUNeXt| -> Tensor {
+        (m.forward(&input, Mode::Train).unwrap() * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    let grads = loss(&m).backward().unwrap();
+    let mut vars: Vec<_> = m
+        .varmap()
+        .data()
+        .lock()
+        .unwrap()
+        .clone()
+        .into_iter()
+        .collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut checked = 0;
+    for (name, var) in vars.iter() {
+        let g = grads
+            .get(var)
+            .expect("gradient")
+            .to_dtype(DType::F64)
+            .unwrap();
+        let norm = g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+            .sqrt();
+        if norm < 1e-6 {
+            continue;
+        }
+        let theta = var.as_tensor().to_dtype(DType::F64).unwrap();
+        let u = (&g / norm).unwrap();
+        // Training-mode BatchNorm over two small clouds curves L strongly (the stem's central difference reads
+        // half its gradient at a step of 1e-2, 88 % at 1e-3 and 95 % at 3e-4), so the step is small.
+        let rms = theta
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+            .sqrt();
+        let h = 3e-4 * (1.0 + rms);
+        let at = |s: f64| -> f64 {
+            let t = (&theta + (&u * s).unwrap()).unwrap();
+            var.set(&t.to_dtype(DType::F32).unwrap()).unwrap();
+            loss(&m)
+                .to_dtype(DType::F64)
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let fd = (at(h) - at(-h)) / (2.0 * h);
+        var.set(&theta.to_dtype(DType::F32).unwrap()).unwrap();
+        assert!(
+            (fd - norm).abs() <= 0.08 * norm + 1e-2,
+            "{name}: directional difference {fd} vs gradient norm {norm}"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 100, "only {checked} tensors checked");
+}
