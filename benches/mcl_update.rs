@@ -5,7 +5,7 @@
 //!
 //! Run: `cargo bench --bench mcl_update` (prints a table; timings are medians of repeated runs).
 
-use mcl_dlf::mcl::search::DescriptorMatrix;
+use mcl_dlf::mcl::search::{DescriptorMatrix, DotKernel};
 use mcl_dlf::mcl::{MapNodes, MclParams, ObservationModel, OdometryDelta, ParticleFilter};
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
@@ -196,17 +196,40 @@ fn main() {
             ref_total,
         );
     }
-    // The observation's B-nearest descriptor search alone (one pass over the 74 MB descriptor matrix).
+    // The observation's B-nearest descriptor search alone (one pass over the 74 MB descriptor matrix), with the
+    // portable kernel and with the one this CPU runs (AVX2 + FMA where present), alternating so both see the same
+    // machine load.
     let dm = nodes.descriptors();
-    let mut t_search = Vec::new();
+    let (mut t_portable, mut t_fastest) = (Vec::new(), Vec::new());
     for _ in 0..15 {
-        let t = Instant::now();
-        std::hint::black_box(dm.nearest(&query, B));
-        t_search.push(t.elapsed().as_secs_f64() * 1e3);
+        for (kernel, times) in [
+            (DotKernel::Portable, &mut t_portable),
+            (DotKernel::Fastest, &mut t_fastest),
+        ] {
+            let t = Instant::now();
+            std::hint::black_box(dm.nearest_with(&query, B, kernel));
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
     }
+    let (portable, fastest) = (median_ms(t_portable), median_ms(t_fastest));
+    let gbs = |ms: f64| (NODES * DIM * 4) as f64 / (ms * 1e-3) / 1e9;
+    let gflops = |ms: f64| (2 * NODES * DIM) as f64 / (ms * 1e-3) / 1e9;
+    println!("\nof which the B-nearest search of {NODES} × {DIM} descriptors:");
+    println!("| kernel | ms | GB/s | GFLOP/s |");
+    println!("|---|---|---|---|");
     println!(
-        "\nof which the B-nearest search of {NODES} × {DIM} descriptors: {:.2} ms",
-        median_ms(t_search)
+        "| portable (SSE2) | {portable:.2} | {:.1} | {:.1} |",
+        gbs(portable),
+        gflops(portable)
+    );
+    println!(
+        "| this CPU's fastest (used) | {fastest:.2} | {:.1} | {:.1} |",
+        gbs(fastest),
+        gflops(fastest)
+    );
+    println!(
+        "the fastest kernel: {:.2}× the portable one",
+        portable / fastest
     );
     println!(
         "(machine: {} threads; medians)",

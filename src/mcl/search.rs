@@ -14,8 +14,34 @@ use crate::linalg::matmul_abt;
 /// Rows per parallel block of [`DescriptorMatrix::nearest`].
 const NEAREST_BLOCK_ROWS: usize = 2048;
 
+/// The dot-product kernel of the descriptor search.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DotKernel {
+    /// Baseline x86-64 / any target: eight accumulators the compiler vectorises with SSE2.
+    Portable,
+    /// The fastest this CPU runs (AVX2 + FMA where detected at run time, else the portable one).
+    Fastest,
+}
+
+/// A dot product of two equally long rows.
+type DotFn = fn(&[f32], &[f32]) -> f32;
+
+/// The fastest dot product this CPU runs, chosen once per search. The portable build targets baseline x86-64
+/// (SSE2, no FMA), where the search over the descriptor matrix is compute-bound once the matrix sits in a
+/// large L3; AVX2 with FMA halves the instructions per element.
+fn dot_for_this_cpu() -> DotFn {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        return |a, b| {
+            // SAFETY: both features were detected at run time just above.
+            unsafe { dot_avx2_fma(a, b) }
+        };
+    }
+    dot_portable
+}
+
 /// Dot product with eight independent accumulators (vectorisable, no reduction-order dependence on threads).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = ca
@@ -30,6 +56,45 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     acc.iter().sum::<f32>() + tail
+}
+
+/// Dot product with four 8-wide fused multiply-add accumulators (hides the FMA latency), then the tail.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_avx2_fma(a: &[f32], b: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    let mut acc = [_mm256_setzero_ps(); 4];
+    let mut i = 0;
+    // SAFETY: every load reads 8 floats at offsets below `n`, inside both slices.
+    unsafe {
+        while i + 32 <= n {
+            for (k, acc) in acc.iter_mut().enumerate() {
+                let o = i + 8 * k;
+                *acc =
+                    _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(o)), _mm256_loadu_ps(pb.add(o)), *acc);
+            }
+            i += 32;
+        }
+        while i + 8 <= n {
+            acc[0] = _mm256_fmadd_ps(
+                _mm256_loadu_ps(pa.add(i)),
+                _mm256_loadu_ps(pb.add(i)),
+                acc[0],
+            );
+            i += 8;
+        }
+    }
+    let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+    let mut lanes = [0.0f32; 8];
+    // SAFETY: `lanes` holds exactly 8 floats.
+    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), sum) };
+    let tail: f32 = a[i..n].iter().zip(&b[i..n]).map(|(x, y)| x * y).sum();
+    lanes.iter().sum::<f32>() + tail
 }
 
 impl DescriptorMatrix {
@@ -91,6 +156,11 @@ impl DescriptorMatrix {
     /// 74 MB): rows are streamed once, in parallel blocks, each block keeping its own best `b`, so no distance
     /// vector is materialised.
     pub fn nearest(&self, query: &[f32], b: usize) -> Vec<(usize, f32)> {
+        self.nearest_with(query, b, DotKernel::Fastest)
+    }
+
+    /// [`Self::nearest`] with a chosen dot-product kernel (the benchmark compares them in one run).
+    pub fn nearest_with(&self, query: &[f32], b: usize, kernel: DotKernel) -> Vec<(usize, f32)> {
         use rayon::prelude::*;
         let n = self.rows();
         let b = b.min(n);
@@ -99,6 +169,10 @@ impl DescriptorMatrix {
         }
         let qn: f32 = query.iter().map(|v| v * v).sum();
         let cmp = |x: &(f32, usize), y: &(f32, usize)| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1));
+        let dot = match kernel {
+            DotKernel::Portable => dot_portable,
+            DotKernel::Fastest => dot_for_this_cpu(),
+        };
         let mut best: Vec<(f32, usize)> = self
             .data
             .par_chunks(NEAREST_BLOCK_ROWS * self.dim)
@@ -132,6 +206,26 @@ impl DescriptorMatrix {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_dot_product_kernel_matches_the_definition() {
+        // Lengths around the 8- and 32-wide loops' edges, and the descriptor sizes in use.
+        for n in [0, 1, 7, 8, 9, 31, 32, 33, 63, 128, 160, 511, 512] {
+            let a: Vec<f32> = (0..n).map(|i| ((i * 31 % 17) as f32 - 8.0) / 7.0).collect();
+            let b: Vec<f32> = (0..n).map(|i| ((i * 13 % 11) as f32 - 5.0) / 3.0).collect();
+            let want: f64 = a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum();
+            for (name, dot) in [
+                ("portable", dot_portable as DotFn),
+                ("chosen", dot_for_this_cpu()),
+            ] {
+                let got = dot(&a, &b) as f64;
+                assert!(
+                    (got - want).abs() < 1e-4 * (1.0 + want.abs()),
+                    "{name}, n = {n}: {got} vs {want}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn gemm_distances_match_direct_computation() {
@@ -168,5 +262,10 @@ mod tests {
             brute[..5].iter().map(|b| b.1).collect::<Vec<_>>()
         );
         assert_eq!(m.nearest(m.row(42), 1)[0].0, 42);
+        let portable = m.nearest_with(&q, 5, DotKernel::Portable);
+        assert_eq!(
+            portable.iter().map(|n| n.0).collect::<Vec<_>>(),
+            near.iter().map(|n| n.0).collect::<Vec<_>>()
+        );
     }
 }
