@@ -12,46 +12,18 @@ use mcl_dlf::map::{Map, MapData, MapError};
 use mcl_dlf::mcl::search::DescriptorMatrix;
 use mcl_dlf::mcl::{MapNodes, MclError};
 use mcl_dlf::net::descriptor::DescriptorKind;
-use mcl_dlf::sim::{self, SimOptions, WorldPreset};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::sync::{Arc, OnceLock};
 
 mod common;
 
-const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
+use common::MAPPING;
 const QUERY: &str = "2025-06-15";
 
-struct World {
-    data: PathBuf,
-    map: PathBuf,
-}
-
-fn world() -> &'static World {
-    static W: OnceLock<World> = OnceLock::new();
-    W.get_or_init(|| {
-        let dir = common::shared_dir("coarse_tiny");
-        let data = dir.join("tiny");
-        let opts = SimOptions {
-            scan_spacing: 1.0,
-            ..SimOptions::default()
-        };
-        sim::generate(WorldPreset::Tiny, 1, &opts, &data).unwrap();
-        let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
-        let sessions: Vec<String> = MAPPING.iter().map(|s| s.to_string()).collect();
-        let m = build_map(
-            &data,
-            &sessions,
-            d.as_ref(),
-            &id,
-            &BuildOptions::default(),
-            &|| {},
-        )
-        .unwrap();
-        let map = dir.join("tiny.map.safetensors");
-        write_map(&map, &m).unwrap();
-        World { data, map }
-    })
+fn world() -> &'static common::TinyWorld {
+    static W: OnceLock<common::TinyWorld> = OnceLock::new();
+    W.get_or_init(|| common::tiny_scancontext_world("coarse_tiny", 1.0))
 }
 
 #[test]

@@ -9,52 +9,20 @@ use mcl_dlf::localizer::{
     FineConfig, FineMethod, FineStage, FixSource, Localizer, LocalizerConfig, SkipReason,
 };
 use mcl_dlf::map::Map;
-use mcl_dlf::map::builder::{BuildOptions, build_map};
 use mcl_dlf::map::descriptor::build_descriptor;
-use mcl_dlf::map::format::write_map;
 use mcl_dlf::net::descriptor::DescriptorKind;
 use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor};
 use mcl_dlf::register::Method;
-use mcl_dlf::sim::{self, SimOptions, WorldPreset};
 use nalgebra::Point3;
-use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
 mod common;
 
-const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
 const QUERY: &str = "2025-06-15";
 
-struct World {
-    data: PathBuf,
-    map: PathBuf,
-}
-
-fn world() -> &'static World {
-    static W: OnceLock<World> = OnceLock::new();
-    W.get_or_init(|| {
-        let dir = common::shared_dir("fine_tiny");
-        let data = dir.join("tiny");
-        let opts = SimOptions {
-            scan_spacing: 2.0,
-            ..SimOptions::default()
-        };
-        sim::generate(WorldPreset::Tiny, 1, &opts, &data).unwrap();
-        let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
-        let sessions: Vec<String> = MAPPING.iter().map(|s| s.to_string()).collect();
-        let m = build_map(
-            &data,
-            &sessions,
-            d.as_ref(),
-            &id,
-            &BuildOptions::default(),
-            &|| {},
-        )
-        .unwrap();
-        let map = dir.join("tiny.map.safetensors");
-        write_map(&map, &m).unwrap();
-        World { data, map }
-    })
+fn world() -> &'static common::TinyWorld {
+    static W: OnceLock<common::TinyWorld> = OnceLock::new();
+    W.get_or_init(|| common::tiny_scancontext_world("fine_tiny", 2.0))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

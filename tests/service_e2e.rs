@@ -13,62 +13,17 @@ use mcl_dlf_proto::{
     RequestKind, RobotId, ScanHeader, WirePose,
 };
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+mod common;
 
 const MAP_SESSION: &str = "2025-01-15";
 const LIVE_SESSION: &str = "2025-02-04";
 
-/// The tiny world, generated once per target directory.
-fn world() -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("service-e2e-tiny-s1");
-    let marker = dir.join(".complete");
-    if marker.is_file() {
-        return dir;
-    }
-    let status = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
-        .args([
-            "simulate", "--world", "tiny", "--seed", "1", "--drives", "2",
-        ])
-        .args(["--scan-spacing", "1", "--force", "--out"])
-        .arg(&dir)
-        .status()
-        .expect("simulate runs");
-    assert!(status.success(), "simulate failed");
-    std::fs::write(&marker, "").unwrap();
-    dir
-}
-
-/// The replay binary (a binary of this package).
-fn replay_binary() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_mcl-dlf-replay"))
-}
-
-/// A child process killed when the test ends, whatever happens.
-struct Guard(Option<Child>);
-
-impl Guard {
-    fn child(&mut self) -> &mut Child {
-        self.0.as_mut().expect("child still owned")
-    }
-
-    fn take(mut self) -> Child {
-        self.0.take().expect("child still owned")
-    }
-}
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if let Some(c) = self.0.as_mut() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn start_daemon(world: &Path, work: &Path) -> (Guard, Arc<Mutex<Vec<String>>>) {
+fn start_daemon(world: &Path, work: &Path) -> (common::ChildGuard, Arc<Mutex<Vec<String>>>) {
     let config = work.join("daemon.toml");
     std::fs::write(
         &config,
@@ -95,7 +50,7 @@ fn start_daemon(world: &Path, work: &Path) -> (Guard, Arc<Mutex<Vec<String>>>) {
             sink.lock().unwrap().push(line);
         }
     });
-    let mut guard = Guard(Some(child));
+    let mut guard = common::ChildGuard::new(child);
     let t0 = Instant::now();
     loop {
         if log.lock().unwrap().iter().any(|l| l.contains("serving")) {
@@ -276,8 +231,8 @@ fn bad_input_burst() {
 
 #[test]
 fn daemon_localizes_a_replayed_drive_and_survives_bad_input() {
-    let world = world();
-    let replay = replay_binary();
+    let world = common::service_world();
+    let replay = common::replay_binary();
     let work = tempfile::tempdir().unwrap();
     let (mut daemon, log) = start_daemon(&world, work.path());
 
@@ -303,7 +258,7 @@ fn daemon_localizes_a_replayed_drive_and_survives_bad_input() {
             .stderr(Stdio::piped())
             .spawn()
             .expect("replay starts");
-        Guard(Some(child))
+        common::ChildGuard::new(child)
     };
     let r1 = spawn("r1", &["--max-scans", "110"]);
     let r2 = spawn(

@@ -8,9 +8,11 @@
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+mod common;
 
 const MAP_SESSION: &str = "2025-01-15";
 const LIVE_SESSION: &str = "2025-02-04";
@@ -31,16 +33,6 @@ fn run_ok(args: &[&std::ffi::OsStr]) -> String {
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-/// A child process killed when the test ends, whatever happens.
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -139,7 +131,7 @@ fn the_daemon_and_offline_eval_agree_on_the_same_drive() {
     ]);
 
     // Online: the daemon and one replay client.
-    let mut daemon = Guard(
+    let mut daemon = common::ChildGuard::new(
         Command::new(bin())
             .arg("serve")
             .arg("--config")
@@ -154,7 +146,7 @@ fn the_daemon_and_offline_eval_agree_on_the_same_drive() {
             .expect("daemon starts"),
     );
     let log = Arc::new(Mutex::new(Vec::<String>::new()));
-    let stderr = daemon.0.stderr.take().unwrap();
+    let stderr = daemon.child().stderr.take().unwrap();
     let sink = log.clone();
     std::thread::spawn(move || {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
@@ -163,7 +155,7 @@ fn the_daemon_and_offline_eval_agree_on_the_same_drive() {
     });
     let t0 = Instant::now();
     while !log.lock().unwrap().iter().any(|l| l.contains("serving")) {
-        if let Ok(Some(s)) = daemon.0.try_wait() {
+        if let Ok(Some(s)) = daemon.child().try_wait() {
             panic!("daemon exited ({s}): {:?}", log.lock().unwrap());
         }
         assert!(t0.elapsed() < Duration::from_secs(120), "daemon not ready");

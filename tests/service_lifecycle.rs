@@ -12,51 +12,19 @@ use mcl_dlf_client::Client;
 use mcl_dlf_proto::{ErrorCode, WireStatus};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::UnixDatagram;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+mod common;
 
 const MAP_SESSION: &str = "2025-01-15";
 const LIVE_SESSION: &str = "2025-02-04";
 
-/// The tiny world (shared with service_e2e: same folder, generated once per target directory).
-fn world() -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("service-e2e-tiny-s1");
-    if dir.join(".complete").is_file() {
-        return dir;
-    }
-    let status = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
-        .args([
-            "simulate", "--world", "tiny", "--seed", "1", "--drives", "2",
-        ])
-        .args(["--scan-spacing", "1", "--force", "--out"])
-        .arg(&dir)
-        .status()
-        .expect("simulate runs");
-    assert!(status.success(), "simulate failed");
-    std::fs::write(dir.join(".complete"), "").unwrap();
-    dir
-}
-
-/// The replay binary (a binary of this package).
-fn replay_binary() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_mcl-dlf-replay"))
-}
-
-/// A child process killed when the test ends, whatever happens.
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 /// A running daemon with its log lines.
 struct Daemon {
-    child: Guard,
+    child: common::ChildGuard,
     log: Arc<Mutex<Vec<String>>>,
 }
 
@@ -77,7 +45,7 @@ impl Daemon {
             }
         });
         let d = Self {
-            child: Guard(child),
+            child: common::ChildGuard::new(child),
             log,
         };
         d.wait_log("serving", Duration::from_secs(120));
@@ -104,7 +72,7 @@ impl Daemon {
     }
 
     fn signal(&mut self, sig: &str) {
-        let pid = self.child.0.id().to_string();
+        let pid = self.child.child().id().to_string();
         assert!(
             Command::new("kill")
                 .args([sig, &pid])
@@ -117,7 +85,7 @@ impl Daemon {
     fn wait_exit(&mut self, timeout: Duration) -> std::process::ExitStatus {
         let t0 = Instant::now();
         loop {
-            if let Some(s) = self.child.0.try_wait().unwrap() {
+            if let Some(s) = self.child.child().try_wait().unwrap() {
                 return s;
             }
             assert!(
@@ -132,7 +100,7 @@ impl Daemon {
 
 /// Streams `count` scans from `start` as robot r1; returns the summary and the first fix's status.
 fn replay(world: &Path, out: &Path, start: usize, count: usize) -> (serde_json::Value, String) {
-    let out_run = Command::new(replay_binary())
+    let out_run = Command::new(common::replay_binary())
         .arg("--dataset")
         .arg(world)
         .args([
@@ -188,7 +156,7 @@ fn scrape(addr: &str) -> String {
 
 #[test]
 fn sigterm_saves_poses_sighup_keeps_robots_and_a_restart_resumes_them() {
-    let world = world();
+    let world = common::service_world();
     let work = tempfile::tempdir().unwrap();
     let map = work.path().join("tiny.map.safetensors");
     let built = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))

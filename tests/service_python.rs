@@ -4,43 +4,12 @@
 //! Skipped with a printed reason only when `python3` is absent. Wall time: about 25 s (plus the venv once).
 
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// The tiny world (shared with the other service tests: same folder, generated once per target directory).
-fn world() -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("service-e2e-tiny-s1");
-    if dir.join(".complete").is_file() {
-        return dir;
-    }
-    let status = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
-        .args([
-            "simulate", "--world", "tiny", "--seed", "1", "--drives", "2",
-        ])
-        .args(["--scan-spacing", "1", "--force", "--out"])
-        .arg(&dir)
-        .status()
-        .expect("simulate runs");
-    assert!(status.success(), "simulate failed");
-    std::fs::write(dir.join(".complete"), "").unwrap();
-    dir
-}
-
-/// The replay binary (a binary of this package).
-fn replay_binary() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_mcl-dlf-replay"))
-}
-
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+mod common;
 
 #[test]
 fn the_python_client_localizes_a_robot_over_ipc() {
@@ -59,7 +28,7 @@ fn the_python_client_localizes_a_robot_over_ipc() {
     );
     let python = String::from_utf8(venv.stdout).unwrap().trim().to_string();
 
-    let world = world();
+    let world = common::service_world();
     let work = tempfile::tempdir().unwrap();
     let map = work.path().join("tiny.map.safetensors");
     let built = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
@@ -75,7 +44,7 @@ fn the_python_client_localizes_a_robot_over_ipc() {
         String::from_utf8_lossy(&built.stderr)
     );
     let dump = work.path().join("drive");
-    let dumped = Command::new(replay_binary())
+    let dumped = Command::new(common::replay_binary())
         .arg("--dataset")
         .arg(&world)
         .args([
@@ -119,11 +88,11 @@ fn the_python_client_localizes_a_robot_over_ipc() {
             sink.lock().unwrap().push(line);
         }
     });
-    let mut daemon = Guard(child);
+    let mut daemon = common::ChildGuard::new(child);
     let t0 = Instant::now();
     while !log.lock().unwrap().iter().any(|l| l.contains("serving")) {
         assert!(
-            daemon.0.try_wait().unwrap().is_none(),
+            daemon.child().try_wait().unwrap().is_none(),
             "daemon exited early"
         );
         assert!(t0.elapsed() < Duration::from_secs(60), "daemon not ready");
@@ -149,5 +118,5 @@ fn the_python_client_localizes_a_robot_over_ipc() {
         log.lock().unwrap().join("\n")
     );
     assert!(text.contains("2 passed"), "{text}");
-    assert!(daemon.0.try_wait().unwrap().is_none(), "daemon died");
+    assert!(daemon.child().try_wait().unwrap().is_none(), "daemon died");
 }

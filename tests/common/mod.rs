@@ -1,12 +1,16 @@
-//! A folder for the world that all tests of one test binary share.
+//! Helpers shared by the integration tests. Each test binary compiles this module and uses part of it.
 //!
+//! `shared_dir`: a folder for the world that all tests of one test binary share.
 //! The world lives in a `static`, and statics are never dropped, so a `TempDir` held there was never removed: every
 //! run of the test suite left 200-420 MB in the system temp folder (73 of them had filled the disk). The folder is
 //! instead named after this process under cargo's per-target temp folder, removed when the process exits, and
 //! folders of earlier runs that died before exiting (killed, out of memory) are removed when the next run starts.
 
+#![allow(dead_code)]
+
 use std::fs;
 use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
 use std::sync::OnceLock;
 
 static AT_EXIT: OnceLock<PathBuf> = OnceLock::new();
@@ -49,6 +53,101 @@ fn remove_stale(root: &Path, name: &str) {
         };
         if !Path::new(&format!("/proc/{pid}")).exists() {
             let _ = fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// The simulator's `tiny` world (seed 1) with a Scan Context map of its three mapping drives, in this binary's
+/// [`shared_dir`].
+pub struct TinyWorld {
+    /// The dataset root.
+    pub data: PathBuf,
+    /// The map file.
+    pub map: PathBuf,
+}
+
+/// The three mapping drives of the simulated worlds.
+pub const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
+
+/// Generates the tiny world with scans `scan_spacing` metres apart and builds its Scan Context map.
+pub fn tiny_scancontext_world(binary: &str, scan_spacing: f64) -> TinyWorld {
+    use mcl_dlf::map::builder::{BuildOptions, build_map};
+    use mcl_dlf::map::descriptor::build_descriptor;
+    use mcl_dlf::map::format::write_map;
+    use mcl_dlf::net::descriptor::DescriptorKind;
+    use mcl_dlf::sim::{self, SimOptions, WorldPreset};
+    let dir = shared_dir(binary);
+    let data = dir.join("tiny");
+    let opts = SimOptions {
+        scan_spacing,
+        ..SimOptions::default()
+    };
+    sim::generate(WorldPreset::Tiny, 1, &opts, &data).unwrap();
+    let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+    let sessions: Vec<String> = MAPPING.iter().map(|s| s.to_string()).collect();
+    let m = build_map(
+        &data,
+        &sessions,
+        d.as_ref(),
+        &id,
+        &BuildOptions::default(),
+        &|| {},
+    )
+    .unwrap();
+    let map = dir.join("tiny.map.safetensors");
+    write_map(&map, &m).unwrap();
+    TinyWorld { data, map }
+}
+
+/// The tiny world of the service tests (seed 1, two drives, scans 1 m apart), generated once per target folder
+/// and kept there: the daemon tests run the CLI on it and never write into it.
+pub fn service_world() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("service-e2e-tiny-s1");
+    let marker = dir.join(".complete");
+    if marker.is_file() {
+        return dir;
+    }
+    let status = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
+        .args([
+            "simulate", "--world", "tiny", "--seed", "1", "--drives", "2",
+        ])
+        .args(["--scan-spacing", "1", "--force", "--out"])
+        .arg(&dir)
+        .status()
+        .expect("simulate runs");
+    assert!(status.success(), "simulate failed");
+    fs::write(&marker, "").unwrap();
+    dir
+}
+
+/// The replay binary (a binary of this package).
+pub fn replay_binary() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_mcl-dlf-replay"))
+}
+
+/// A child process killed when the test ends, whatever happens.
+pub struct ChildGuard(Option<Child>);
+
+impl ChildGuard {
+    pub fn new(child: Child) -> Self {
+        Self(Some(child))
+    }
+
+    pub fn child(&mut self) -> &mut Child {
+        self.0.as_mut().expect("child still owned")
+    }
+
+    /// The child, no longer killed at drop.
+    pub fn take(mut self) -> Child {
+        self.0.take().expect("child still owned")
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        if let Some(c) = self.0.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
         }
     }
 }
