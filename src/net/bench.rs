@@ -99,7 +99,7 @@ impl BenchReport {
 }
 
 /// Best of the repetitions: on a shared machine the minimum is the least load-disturbed estimate.
-fn median(v: Vec<f64>) -> f64 {
+fn best_of(v: Vec<f64>) -> f64 {
     v.into_iter().fold(f64::INFINITY, f64::min)
 }
 
@@ -176,7 +176,7 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
         t.push(t0.elapsed().as_secs_f64() * 1e3);
         drop(p);
     }
-    let kernel_maps_ms = median(t);
+    let kernel_maps_ms = best_of(t);
     // Whole forward.
     model.forward(input, Mode::Eval)?;
     let mut t = Vec::new();
@@ -185,7 +185,7 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
         model.forward(input, Mode::Eval)?;
         t.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    let candle_forward_ms = median(t);
+    let candle_forward_ms = best_of(t);
     let fast = super::infer::FastNet::new(model)?;
     fast.descriptors(input)?;
     let mut t = Vec::new();
@@ -194,7 +194,7 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
         std::hint::black_box(fast.descriptors(input)?);
         t.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    let forward_ms = median(t);
+    let forward_ms = best_of(t);
     // Dense GEMM ceiling, timed before and after the layers (best of both) so load spikes do not bias it.
     let dense = |m: usize, k: usize, n: usize| -> Result<f64, NetError> {
         let a: Vec<f32> = (0..m * k).map(|i| ((i * 31) % 97) as f32 * 1e-2).collect();
@@ -208,7 +208,7 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
             t.push(t0.elapsed().as_secs_f64());
             std::hint::black_box(y);
         }
-        Ok(2.0 * (m * k * n) as f64 * 1e-9 / median(t))
+        Ok(2.0 * (m * k * n) as f64 * 1e-9 / best_of(t))
     };
     let heavy = conv_layers(model, input)
         .into_iter()
@@ -234,7 +234,7 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
             t.push(t0.elapsed().as_secs_f64() * 1e3);
             std::hint::black_box(y);
         }
-        let ms = median(t);
+        let ms = best_of(t);
         layers.push(LayerRate {
             name,
             n_in: map.n_in,

@@ -427,7 +427,9 @@ pub fn train_sites(
     if resume && paths.checkpoint.exists() {
         let (ck, _) = weights::load(&paths.checkpoint, model.config)
             .map_err(|e| TrainError::Data(e.to_string()))?;
-        copy_weights(&ck, model)?;
+        model
+            .copy_from(&ck)
+            .map_err(|e| TrainError::Data(format!("checkpoint: {e}")))?;
         opt.load_state(&paths.optimizer)?;
         let text = std::fs::read_to_string(&paths.history)
             .map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
@@ -605,12 +607,6 @@ fn in_batch_loss(
             "the proxy loss ranks against place proxies, not the batch".into(),
         )),
     }
-}
-
-/// Copies every parameter and buffer of `from` into `to` (same configuration).
-fn copy_weights(from: &MinkUNeXt, to: &MinkUNeXt) -> Result<(), TrainError> {
-    to.copy_from(from)
-        .map_err(|e| TrainError::Data(format!("checkpoint: {e}")))
 }
 
 /// The configuration a weights file declares, checked against the requested one.
