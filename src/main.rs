@@ -42,6 +42,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    single_threaded_candle_ops();
     let cli = Cli::parse();
     // The demo draws its own progress; library logs below warnings would only break its lines.
     let default_level = if matches!(cli.command, Command::Demo(_)) {
@@ -76,5 +77,17 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// Candle's element-wise ops run on their own pool of pinned, spinning threads beside rayon's. On two cores
+/// that pool and rayon's (which runs the sparse convolutions, where the arithmetic is) fight for the same CPUs:
+/// a training step took 2.0x as long with it (the `train_step` bench prints both). Unless the user chose a
+/// count, candle runs its element-wise ops on the calling thread. Called first thing in `main`, before any
+/// other thread exists.
+fn single_threaded_candle_ops() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: no other thread runs yet, so nothing reads the environment concurrently.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
 }

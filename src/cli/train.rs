@@ -5,7 +5,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use mcl_dlf::dataset::{self, Session};
-use mcl_dlf::net::descriptor::PlaceDescriptor;
+use mcl_dlf::net::descriptor::{Orientation, PlaceDescriptor};
 use mcl_dlf::net::scancontext::ScanContext;
 use mcl_dlf::net::{MinkConfig, MinkUNeXt, MinkUNeXtDescriptor, weights};
 use mcl_dlf::train::evaluate::recall_of;
@@ -34,6 +34,8 @@ pub enum SamplerArg {
     Random,
     /// Anchors from one neighbourhood per batch.
     Local,
+    /// Anchors chained through the current hardest negatives (an index of every training scan's embedding).
+    Mined,
 }
 
 /// Arguments of `train`.
@@ -123,6 +125,23 @@ pub struct TrainArgs {
     /// Turn off the full-circle yaw augmentation.
     #[arg(long)]
     pub no_yaw_augmentation: bool,
+    /// North-up training: every training scan turned by its ground-truth yaw, yaw augmentation only
+    /// ±180°/K, and the weights marked so that a query is described turned by K equally spaced yaws and a map
+    /// node once, by its known yaw (0 = learned yaw invariance, full-circle augmentation).
+    #[arg(long, default_value_t = 0)]
+    pub north_up: usize,
+    /// Mined sampler: each further anchor is one of this many current hardest negatives of an earlier one.
+    #[arg(long, default_value_t = 8)]
+    pub mine_top: usize,
+    /// Mined sampler: share of a batch's further anchors that are mined (the rest at random).
+    #[arg(long, default_value_t = 0.75)]
+    pub mine_share: f64,
+    /// Mined sampler: refresh the hard-negative index every this many steps (0 = at epoch starts only).
+    #[arg(long, default_value_t = 0)]
+    pub mine_every: usize,
+    /// Validate each epoch on at most this many evenly spaced queries (0 = all of them).
+    #[arg(long, default_value_t = 0)]
+    pub val_max_queries: usize,
     /// Continue from the checkpoint beside --out.
     #[arg(long)]
     pub resume: bool,
@@ -244,11 +263,31 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             SamplerArg::Local => BatchSampler::Local {
                 radius_m: args.neighbourhood,
             },
+            SamplerArg::Mined => BatchSampler::Mined {
+                top: args.mine_top,
+                share: args.mine_share,
+            },
         },
+        mine_every: args.mine_every,
+        val_max_queries: args.val_max_queries,
         ..TrainOptions::default()
     };
     opts.adam.lr = args.lr;
     opts.augment.random_yaw = !args.no_yaw_augmentation;
+    if args.north_up > 0 {
+        if args.north_up > 64 {
+            bail!("--north-up takes 1..=64 query yaws, got {}", args.north_up);
+        }
+        opts.orientation = Orientation::NorthUp {
+            rotations: args.north_up,
+        };
+        opts.augment.random_yaw = false;
+        // The heading error a query's nearest turned copy leaves, and a little more.
+        opts.augment.max_yaw_deg = 180.0 / args.north_up as f64 * 1.1;
+    }
+    if !(0.0..=1.0).contains(&args.mine_share) || args.mine_top == 0 {
+        bail!("--mine-share must lie in [0, 1] and --mine-top be at least 1");
+    }
     let positive = |v: f64| v.is_finite() && v > 0.0;
     if !positive(args.neighbourhood) {
         bail!("--neighbourhood must be a positive distance in metres");
@@ -373,7 +412,8 @@ pub fn run_recall(args: RecallArgs) -> Result<()> {
                 .weights
                 .as_ref()
                 .context("--descriptor minkunext needs --weights")?;
-            Box::new(MinkUNeXtDescriptor::new(weights::load_any(w)?.0))
+            let (model, info) = weights::load_any(w)?;
+            Box::new(MinkUNeXtDescriptor::new(model).with_orientation(info.orientation()?))
         }
     };
     let db = ScanSet::along(&db_sessions, args.spacing);

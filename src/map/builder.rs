@@ -132,15 +132,15 @@ pub fn build_map(
         .map(|&(d, i)| {
             let (s, _) = &opened[d];
             let cloud = s.read_scan(i)?;
+            let gt = &s.ground_truth[i];
             let desc = descriptor
-                .describe(&cloud)
+                .describe_mapped(&cloud, yaw_of(gt))
                 .map_err(|e| MapError::Describe {
                     session: s.name.clone(),
                     index: i,
                     source: e,
                 })?;
             let (cm, _) = encode_cloud(&preprocess_cloud(&cloud, &opts.preprocess));
-            let gt = &s.ground_truth[i];
             let node = MapNode {
                 x: gt.translation.x,
                 y: gt.translation.y,

@@ -123,9 +123,13 @@ pub fn build_descriptor(
                 kind: "minkunext".into(),
                 reason: e.to_string(),
             };
-            let (model, _) = crate::net::weights::load_any(w).map_err(fail)?;
+            let (model, info) = crate::net::weights::load_any(w).map_err(fail)?;
+            let orientation = info.orientation().map_err(fail)?;
             let id = crate::net::weights::weights_id(w).map_err(fail)?;
-            Ok((Arc::new(crate::net::MinkUNeXtDescriptor::new(model)), id))
+            Ok((
+                Arc::new(crate::net::MinkUNeXtDescriptor::new(model).with_orientation(orientation)),
+                id,
+            ))
         }
     }
 }

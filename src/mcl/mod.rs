@@ -627,7 +627,8 @@ impl ParticleFilter {
     /// Observation step with the query's global descriptor, then resampling when N_eff is low.
     pub fn update(&mut self, query: &[f32]) -> Result<UpdateStats, MclError> {
         let dm = self.nodes.descriptors();
-        if query.len() != dm.dim() {
+        // One vector, or several (an oriented descriptor's turned copies: the nearest counts).
+        if query.is_empty() || !query.len().is_multiple_of(dm.dim()) {
             return Err(MclError::DescriptorDim {
                 got: query.len(),
                 want: dm.dim(),

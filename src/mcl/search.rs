@@ -160,14 +160,20 @@ impl DescriptorMatrix {
     }
 
     /// [`Self::nearest`] with a chosen dot-product kernel (the benchmark compares them in one run).
+    ///
+    /// A query may hold several `dim`-long vectors (an oriented descriptor's copies of one scan turned by
+    /// several yaws): a row is then as near as the nearest of them.
     pub fn nearest_with(&self, query: &[f32], b: usize, kernel: DotKernel) -> Vec<(usize, f32)> {
         use rayon::prelude::*;
         let n = self.rows();
         let b = b.min(n);
-        if b == 0 || query.len() != self.dim {
+        if b == 0 || query.is_empty() || !query.len().is_multiple_of(self.dim) {
             return vec![];
         }
-        let qn: f32 = query.iter().map(|v| v * v).sum();
+        let vectors: Vec<(&[f32], f32)> = query
+            .chunks_exact(self.dim)
+            .map(|q| (q, q.iter().map(|v| v * v).sum()))
+            .collect();
         let cmp = |x: &(f32, usize), y: &(f32, usize)| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1));
         let dot = match kernel {
             DotKernel::Portable => dot_portable,
@@ -184,7 +190,11 @@ impl DescriptorMatrix {
                     .enumerate()
                     .map(|(r, row)| {
                         let j = first + r;
-                        ((qn + self.sq_norms[j] - 2.0 * dot(query, row)).max(0.0), j)
+                        let d2 = vectors
+                            .iter()
+                            .map(|&(q, qn)| qn + self.sq_norms[j] - 2.0 * dot(q, row))
+                            .fold(f32::INFINITY, f32::min);
+                        (d2.max(0.0), j)
                     })
                     .collect();
                 if local.len() > b {
@@ -262,6 +272,15 @@ mod tests {
             brute[..5].iter().map(|b| b.1).collect::<Vec<_>>()
         );
         assert_eq!(m.nearest(m.row(42), 1)[0].0, 42);
+        // A query of three vectors: each row is as near as the nearest of them.
+        let mut three = m.row(7).to_vec();
+        three.extend_from_slice(&q);
+        three.extend_from_slice(m.row(99));
+        let near3 = m.nearest(&three, 3);
+        assert_eq!(near3[0].0.min(near3[1].0), 7);
+        assert_eq!(near3[0].0.max(near3[1].0), 99);
+        assert!(near3[0].1 < 1e-3 && near3[1].1 < 1e-3);
+        assert!(m.nearest(&q[..dim - 1], 3).is_empty());
         let portable = m.nearest_with(&q, 5, DotKernel::Portable);
         assert_eq!(
             portable.iter().map(|n| n.0).collect::<Vec<_>>(),

@@ -269,3 +269,32 @@ pub fn run(model: &MinkUNeXt, input: &SparseInput, reps: usize) -> Result<BenchR
         reps,
     })
 }
+
+/// GFLOP of one forward pass of `model` on `input`: every convolution, 2 · pairs · cin · cout (the backward pass
+/// costs about twice as much: ∂X and ∂W are one such product each).
+pub fn gflop_per_pass(model: &MinkUNeXt, input: &SparseInput) -> f64 {
+    conv_layers(model, input)
+        .into_iter()
+        .map(|(_, map, var)| {
+            let d = var.dims();
+            let (cin, cout) = (d[d.len() - 2], d[d.len() - 1]);
+            2.0 * (map.total_pairs() * cin * cout) as f64 * 1e-9
+        })
+        .sum()
+}
+
+/// The dense GEMM rate of this machine, GFLOP/s: an `m × k` by `k × n` f32 product through the same GEMM the
+/// sparse convolution calls, best of `reps`.
+pub fn dense_gemm_gflops(m: usize, k: usize, n: usize, reps: usize) -> Result<f64, NetError> {
+    let a: Vec<f32> = (0..m * k).map(|i| ((i * 31) % 97) as f32 * 1e-2).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| ((i * 17) % 89) as f32 * 1e-2).collect();
+    let map = KernelMap::identity(m);
+    sparse_conv_forward(&map, &a, &b, k, n)?;
+    let mut t = Vec::new();
+    for _ in 0..reps.max(1) {
+        let t0 = Instant::now();
+        std::hint::black_box(sparse_conv_forward(&map, &a, &b, k, n)?);
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (m * k * n) as f64 * 1e-9 / best_of(t))
+}

@@ -11,7 +11,6 @@ use super::NetError;
 use super::layers::{BatchNorm, Block, LN_EPS, LayerNorm};
 use super::minkunext::{LAYERS, MinkUNeXt, SparseInput};
 use crate::sparse::{KernelMap, sparse_conv_forward};
-use candle_core::cpu::erf::erf_f32;
 use candle_core::{Tensor, Var};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -134,10 +133,7 @@ fn ln_of(l: &LayerNorm) -> Result<Ln, NetError> {
     })
 }
 
-#[inline]
-fn gelu(x: f32) -> f32 {
-    0.5 * x * (1.0 + erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
-}
+use super::gelu::gelu;
 
 #[inline]
 fn ln_row(r: &mut [f32], ln: &Ln) {

@@ -185,16 +185,16 @@ impl Block {
     /// Runs the block on features at one level, with that level's K = 3 map.
     pub fn forward(&self, x: &Tensor, k3: &Arc<KernelMap>, mode: Mode) -> Result<Tensor> {
         let y = self.conv.forward(x, mode)?;
-        let y = self.norm.forward(&y, mode)?.gelu_erf()?;
+        let y = self.norm.forward(&y, mode)?.apply(&super::gelu::gelu_tensor)?;
         let y = self.pwconv1.forward(&y, k3, mode)?;
-        let y = self.norm1.forward(&y, mode)?.gelu_erf()?;
+        let y = self.norm1.forward(&y, mode)?.apply(&super::gelu::gelu_tensor)?;
         let y = self.pwconv2.forward(&y, k3, mode)?;
         let y = self.norm2.forward(&y, mode)?;
         let residual = match &self.downsample {
             Some((conv, bn)) => bn.forward(&conv.forward(x, mode)?, mode)?,
             None => x.clone(),
         };
-        (y + residual)?.gelu_erf()
+        super::gelu::gelu_tensor(&(y + residual)?)
     }
 }
 

@@ -457,6 +457,41 @@ impl MinkUNeXt {
         bns
     }
 
+    /// The BatchNorm running statistics (mean, variance, batches tracked) of every BatchNorm, in module order.
+    pub fn batch_norm_state(&self) -> Result<Vec<(Tensor, Tensor, i64)>, NetError> {
+        self.batch_norms()
+            .iter()
+            .map(|(_, bn)| {
+                Ok((
+                    bn.running_mean.as_tensor().copy()?,
+                    bn.running_var.as_tensor().copy()?,
+                    bn.num_batches_tracked
+                        .load(std::sync::atomic::Ordering::Relaxed),
+                ))
+            })
+            .collect()
+    }
+
+    /// Puts back running statistics taken by [`Self::batch_norm_state`] (a forward pass that must not count,
+    /// such as the first stage of multi-staged backpropagation, leaves no trace).
+    pub fn restore_batch_norm_state(&self, state: &[(Tensor, Tensor, i64)]) -> Result<(), NetError> {
+        let bns = self.batch_norms();
+        if bns.len() != state.len() {
+            return Err(NetError::ConfigMismatch(format!(
+                "{} BatchNorm states for {} BatchNorms",
+                state.len(),
+                bns.len()
+            )));
+        }
+        for ((_, bn), (m, v, n)) in bns.iter().zip(state) {
+            bn.running_mean.set(m)?;
+            bn.running_var.set(v)?;
+            bn.num_batches_tracked
+                .store(*n, std::sync::atomic::Ordering::Relaxed);
+        }
+        Ok(())
+    }
+
     /// Makes this network a copy of `from` (same configuration): every trainable tensor and every BatchNorm
     /// running statistic, so that a resumed run continues with the state it was checkpointed in.
     pub fn copy_from(&self, from: &MinkUNeXt) -> Result<(), NetError> {

@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod config;
 pub mod descriptor;
+pub mod gelu;
 pub mod infer;
 pub mod layers;
 pub mod minkunext;

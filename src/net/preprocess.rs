@@ -6,7 +6,7 @@
 //! Reuses `cloud::filters`; no network arithmetic and no file I/O here.
 
 use super::NetError;
-use super::descriptor::{DescriptorKind, PlaceDescriptor};
+use super::descriptor::{DescriptorKind, Orientation, PlaceDescriptor};
 use super::infer::FastNet;
 use super::minkunext::{LocalFeatures, MinkUNeXt, Mode, Output, SparseInput};
 use crate::cloud::PointCloud;
@@ -178,7 +178,11 @@ fn voxel_coords(cloud: &PointCloud, q: f64) -> Result<Vec<[i32; 3]>, NetError> {
         .iter()
         .map(|p| [p.x as f64, p.y as f64, p.z as f64])
         .collect();
-    Ok(quantize(&pts, q, 0)?
+    quantized(&pts, q)
+}
+
+fn quantized(pts: &[[f64; 3]], q: f64) -> Result<Vec<[i32; 3]>, NetError> {
+    Ok(quantize(pts, q, 0)?
         .coords
         .iter()
         .map(|c| [c[1], c[2], c[3]])
@@ -188,7 +192,13 @@ fn voxel_coords(cloud: &PointCloud, q: f64) -> Result<Vec<[i32; 3]>, NetError> {
 impl GlobalPreprocess {
     /// The unique stride-1 voxel coordinates of a cloud, after the whole global preprocessing.
     pub fn voxelize(&self, cloud: &PointCloud) -> Result<Vec<[i32; 3]>, NetError> {
-        let c = filter(
+        voxel_coords(&self.filtered(cloud)?, self.quantization)
+    }
+
+    /// Every step of the global preprocessing but the quantisation (crop, normalisation, voxel
+    /// downsampling, ground removal): the cloud in normalised units. Training caches this.
+    pub fn filtered(&self, cloud: &PointCloud) -> Result<PointCloud, NetError> {
+        filter(
             cloud,
             self.max_range,
             self.normalization,
@@ -196,8 +206,24 @@ impl GlobalPreprocess {
             self.ground_threshold,
             self.ground_iterations,
             self.seed,
-        )?;
-        voxel_coords(&c, self.quantization)
+        )
+    }
+
+    /// The voxel coordinates of a [`Self::filtered`] cloud turned by `yaw` radians about z.
+    pub fn quantize_turned(&self, filtered: &PointCloud, yaw: f64) -> Result<Vec<[i32; 3]>, NetError> {
+        if yaw == 0.0 {
+            return voxel_coords(filtered, self.quantization);
+        }
+        let (s, c) = yaw.sin_cos();
+        let pts: Vec<[f64; 3]> = filtered
+            .points
+            .iter()
+            .map(|p| {
+                let (x, y) = (p.x as f64, p.y as f64);
+                [c * x - s * y, s * x + c * y, p.z as f64]
+            })
+            .collect();
+        quantized(&pts, self.quantization)
     }
 }
 
@@ -230,6 +256,8 @@ pub struct MinkUNeXtDescriptor {
     pub global: GlobalPreprocess,
     /// Local-feature preprocessing.
     pub local: LocalPreprocess,
+    /// How the global descriptor treats the heading (from the weights' metadata).
+    pub orientation: Orientation,
 }
 
 impl MinkUNeXtDescriptor {
@@ -240,7 +268,25 @@ impl MinkUNeXtDescriptor {
             fast: OnceLock::new(),
             global: GlobalPreprocess::default(),
             local: LocalPreprocess::default(),
+            orientation: Orientation::Learned,
         }
+    }
+
+    /// The same descriptor with another orientation.
+    pub fn with_orientation(mut self, orientation: Orientation) -> Self {
+        self.orientation = orientation;
+        self
+    }
+
+    /// Descriptors of one cloud turned by each of `yaws` (radians), preprocessed once, in one batched forward.
+    pub fn describe_turned(&self, cloud: &PointCloud, yaws: &[f64]) -> Result<Vec<Vec<f32>>, NetError> {
+        let filtered = self.global.filtered(cloud)?;
+        let coords = yaws
+            .iter()
+            .map(|&y| self.global.quantize_turned(&filtered, y))
+            .collect::<Result<Vec<_>, _>>()?;
+        let input = SparseInput::from_clouds(&coords)?;
+        self.fast_net()?.descriptors(&input)
     }
 
     /// Descriptors of several clouds in one batched forward.
@@ -333,7 +379,28 @@ impl PlaceDescriptor for MinkUNeXtDescriptor {
     }
 
     fn describe(&self, cloud: &PointCloud) -> Result<Vec<f32>, NetError> {
-        let mut v = self.describe_batch(std::slice::from_ref(cloud))?;
-        v.pop().ok_or(NetError::EmptyCloud)
+        match self.orientation {
+            Orientation::Learned => {
+                let mut v = self.describe_batch(std::slice::from_ref(cloud))?;
+                v.pop().ok_or(NetError::EmptyCloud)
+            }
+            o @ Orientation::NorthUp { .. } => {
+                Ok(self.describe_turned(cloud, &o.query_yaws())?.concat())
+            }
+        }
+    }
+
+    fn query_vectors(&self) -> usize {
+        self.orientation.query_yaws().len()
+    }
+
+    fn describe_mapped(&self, cloud: &PointCloud, yaw_map_sensor: f64) -> Result<Vec<f32>, NetError> {
+        match self.orientation {
+            Orientation::Learned => self.describe(cloud),
+            Orientation::NorthUp { .. } => {
+                let mut v = self.describe_turned(cloud, &[yaw_map_sensor])?;
+                v.pop().ok_or(NetError::EmptyCloud)
+            }
+        }
     }
 }

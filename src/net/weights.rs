@@ -6,6 +6,7 @@
 
 use super::NetError;
 use super::config::MinkConfig;
+use super::descriptor::Orientation;
 use super::minkunext::MinkUNeXt;
 use candle_core::{DType, Device, Tensor};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -21,6 +22,15 @@ pub struct WeightsInfo {
     pub name: String,
     /// How they were made (e.g. `kaiming init seed 7`, `imported from X.pth`).
     pub provenance: String,
+    /// How the global descriptor treats the heading ([`Orientation::label`]; empty in older files = learned).
+    pub orientation: String,
+}
+
+impl WeightsInfo {
+    /// The orientation the weights were trained for.
+    pub fn orientation(&self) -> Result<Orientation, NetError> {
+        Orientation::parse(&self.orientation)
+    }
 }
 
 fn bad(path: &Path, reason: impl Into<String>) -> NetError {
@@ -30,8 +40,20 @@ fn bad(path: &Path, reason: impl Into<String>) -> NetError {
     }
 }
 
-/// Writes the model's state dict and metadata to `path`.
+/// Writes the model's state dict and metadata to `path` (weights whose global descriptor learned yaw
+/// invariance).
 pub fn save(model: &MinkUNeXt, path: &Path, name: &str, provenance: &str) -> Result<(), NetError> {
+    save_oriented(model, path, name, provenance, Orientation::Learned)
+}
+
+/// [`save`] for weights trained for `orientation`.
+pub fn save_oriented(
+    model: &MinkUNeXt,
+    path: &Path,
+    name: &str,
+    provenance: &str,
+    orientation: Orientation,
+) -> Result<(), NetError> {
     let sd = model.state_dict()?;
     let mut bufs: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::with_capacity(sd.len());
     for (k, t) in sd {
@@ -60,6 +82,7 @@ pub fn save(model: &MinkUNeXt, path: &Path, name: &str, provenance: &str) -> Res
         ("config".to_string(), model.config.name().to_string()),
         ("name".to_string(), name.to_string()),
         ("provenance".to_string(), provenance.to_string()),
+        ("orientation".to_string(), orientation.label()),
     ]);
     safetensors::serialize_to_file(views, Some(meta), path).map_err(|e| bad(path, e.to_string()))
 }
@@ -77,6 +100,7 @@ pub fn read(path: &Path) -> Result<(WeightsInfo, Vec<(String, Tensor)>), NetErro
         config: m.get("config").cloned().unwrap_or_default(),
         name: m.get("name").cloned().unwrap_or_default(),
         provenance: m.get("provenance").cloned().unwrap_or_default(),
+        orientation: m.get("orientation").cloned().unwrap_or_default(),
     };
     let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(path, e.to_string()))?;
     let mut out = Vec::new();

@@ -140,9 +140,10 @@ pub fn map_file(path: &Path, weights: Option<&Path>) -> Result<SharedMap, Servic
                 path: w.to_path_buf(),
                 reason: e.to_string(),
             };
-            let (model, _) = crate::net::weights::load_any(w).map_err(weights_err)?;
+            let (model, info) = crate::net::weights::load_any(w).map_err(weights_err)?;
+            let orientation = info.orientation().map_err(weights_err)?;
             let id = crate::net::weights::weights_id(w).map_err(weights_err)?;
-            let net = Arc::new(MinkUNeXtDescriptor::new(model));
+            let net = Arc::new(MinkUNeXtDescriptor::new(model).with_orientation(orientation));
             let d: Arc<dyn PlaceDescriptor> = net.clone();
             (d, Some(net), id)
         }

@@ -26,6 +26,10 @@ pub struct AugmentParams {
     pub max_tilt_deg: f64,
     /// Rotate by a uniform random yaw in (−180°, 180°].
     pub random_yaw: bool,
+    /// Without `random_yaw`: rotate by a uniform yaw in ±this many degrees (north-up training covers the
+    /// heading error that its query yaws leave, 180° / rotations).
+    #[serde(default)]
+    pub max_yaw_deg: f64,
 }
 
 impl Default for AugmentParams {
@@ -39,6 +43,7 @@ impl Default for AugmentParams {
             block_area: (0.02, 0.15),
             max_tilt_deg: 2.0,
             random_yaw: true,
+            max_yaw_deg: 0.0,
         }
     }
 }
@@ -60,14 +65,15 @@ pub fn augment(cloud: &PointCloud, params: &AugmentParams, rng: &mut impl Rng) -
     };
     let yaw = if params.random_yaw {
         rng.random_range(-std::f64::consts::PI..std::f64::consts::PI)
+    } else if params.max_yaw_deg > 0.0 {
+        let m = params.max_yaw_deg.to_radians();
+        rng.random_range(-m..=m)
     } else {
         0.0
     };
-    let (tx, ty) = if params.translation_sigma > 0.0 {
-        let n = Normal::new(0.0, params.translation_sigma).expect("finite sigma");
-        (n.sample(rng), n.sample(rng))
-    } else {
-        (0.0, 0.0)
+    let (tx, ty) = match Normal::new(0.0, params.translation_sigma) {
+        Ok(n) if params.translation_sigma > 0.0 => (n.sample(rng), n.sample(rng)),
+        _ => (0.0, 0.0),
     };
     let pose = Isometry3::from_parts(
         Translation3::new(tx, ty, 0.0),
@@ -75,8 +81,9 @@ pub fn augment(cloud: &PointCloud, params: &AugmentParams, rng: &mut impl Rng) -
     );
     out = out.transformed(&pose);
     // Jitter.
-    if params.jitter_sigma > 0.0 {
-        let n = Normal::new(0.0f32, params.jitter_sigma).expect("finite sigma");
+    if let Ok(n) = Normal::new(0.0f32, params.jitter_sigma)
+        && params.jitter_sigma > 0.0
+    {
         for p in &mut out.points {
             for c in p.coords.iter_mut() {
                 *c += n.sample(rng).clamp(-params.jitter_clip, params.jitter_clip);

@@ -10,11 +10,22 @@ use crate::net::descriptor::{DescriptorKind, PlaceDescriptor};
 use crate::net::scancontext::{RingKeyIndex, ScanContext};
 use rayon::prelude::*;
 
+/// Which side of the retrieval a scan is described for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// A map scan: its ground-truth heading is known, as a map node's is
+    /// ([`PlaceDescriptor::describe_mapped`]).
+    Map,
+    /// A query of unknown heading ([`PlaceDescriptor::describe`]).
+    Query,
+}
+
 /// Descriptors (row-major) of the scans of `set`, computed in parallel.
 pub fn describe_scans(
     desc: &dyn PlaceDescriptor,
     sessions: &[Session],
     set: &ScanSet,
+    side: Side,
 ) -> Result<Vec<f32>, TrainError> {
     let rows = set
         .items
@@ -23,8 +34,11 @@ pub fn describe_scans(
             let cloud = sessions[s]
                 .read_scan(i)
                 .map_err(|e| TrainError::Data(format!("{}: {e}", sessions[s].name)))?;
-            desc.describe(&cloud)
-                .map_err(|e| TrainError::Data(format!("{} scan {i}: {e}", sessions[s].name)))
+            let d = match (side, sessions[s].ground_truth.get(i)) {
+                (Side::Map, Some(gt)) => desc.describe_mapped(&cloud, crate::geometry::yaw_of(gt)),
+                _ => desc.describe(&cloud),
+            };
+            d.map_err(|e| TrainError::Data(format!("{} scan {i}: {e}", sessions[s].name)))
         })
         .collect::<Result<Vec<_>, _>>()?;
     Ok(rows.concat())
@@ -42,8 +56,8 @@ pub fn recall_of(
     queries: &ScanSet,
     radius: f64,
 ) -> Result<RecallReport, TrainError> {
-    let d = describe_scans(desc, db_sessions, db)?;
-    let q = describe_scans(desc, q_sessions, queries)?;
+    let d = describe_scans(desc, db_sessions, db, Side::Map)?;
+    let q = describe_scans(desc, q_sessions, queries, Side::Query)?;
     let dim = desc.dim();
     match desc.kind() {
         DescriptorKind::Minkunext => Ok(recall_euclidean(&d, &db.xy, &q, &queries.xy, dim, radius)),

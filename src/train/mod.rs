@@ -5,9 +5,12 @@
 //! positions, recall takes descriptor matrices. The training loop that ties them to the network lives beside them.
 
 pub mod augment;
+pub mod cache;
 pub mod evaluate;
 pub mod loss;
 pub mod memory;
+pub mod miner;
+pub mod multistage;
 pub mod optim;
 pub mod plot;
 pub mod proxies;

@@ -100,19 +100,19 @@ pub fn recall_with_ranker(
     }
 }
 
-/// The `k` rows of `db` (row-major, `dim` columns) nearest to `query` in Euclidean distance, best first.
+/// The `k` rows of `db` (row-major, `dim` columns) nearest to `query` in Euclidean distance, best first. A
+/// query of several `dim`-long vectors (an oriented descriptor's turned copies) is as near to a row as the
+/// nearest of its vectors.
 pub fn nearest_rows(db: &[f32], dim: usize, query: &[f32], k: usize) -> Vec<usize> {
     let mut d: Vec<(f32, usize)> = db
         .chunks_exact(dim)
         .enumerate()
         .map(|(i, row)| {
-            (
-                row.iter()
-                    .zip(query)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum::<f32>(),
-                i,
-            )
+            let best = query
+                .chunks_exact(dim)
+                .map(|q| row.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum::<f32>())
+                .fold(f32::INFINITY, f32::min);
+            (best, i)
         })
         .collect();
     let k = k.min(d.len());
@@ -125,7 +125,8 @@ pub fn nearest_rows(db: &[f32], dim: usize, query: &[f32], k: usize) -> Vec<usiz
     d.into_iter().map(|e| e.1).collect()
 }
 
-/// Recall with Euclidean descriptor distance; `db` and `queries` are row-major matrices with `dim` columns.
+/// Recall with Euclidean descriptor distance; `db` is a row-major matrix with `dim` columns, `queries` holds
+/// one row per query of one or more `dim`-long vectors (see [`nearest_rows`]).
 pub fn recall_euclidean(
     db: &[f32],
     db_xy: &[[f64; 2]],
@@ -134,8 +135,13 @@ pub fn recall_euclidean(
     dim: usize,
     radius: f64,
 ) -> RecallReport {
+    let row = if query_xy.is_empty() {
+        dim
+    } else {
+        queries.len() / query_xy.len()
+    };
     recall_with_ranker(db_xy, query_xy, radius, |qi, k| {
-        nearest_rows(db, dim, &queries[qi * dim..(qi + 1) * dim], k)
+        nearest_rows(db, dim, &queries[qi * row..(qi + 1) * row], k)
     })
 }
 
@@ -160,5 +166,10 @@ mod tests {
         // The one wrong match: query at 151 m, retrieved place at 100 m.
         assert_eq!(r.median_wrong_top1_m, Some(51.0));
         assert_eq!(nearest_rows(&db, 1, &[0.9], 2), vec![3, 0]);
+        // A query of two vectors ranks by the nearer one: 49 is nearest place 1, 101 place 2.
+        assert_eq!(nearest_rows(&db, 1, &[101.0, 49.0], 2), vec![1, 2]);
+        let two = [0.5f32, 70.0, 49.0, 300.0, 150.0, 100.5, 300.0, 300.0];
+        let r2 = recall_euclidean(&db, &db_xy, &two, &q_xy, 1, 10.0);
+        assert!((r2.recall_at_1 - 2.0 / 3.0).abs() < 1e-12, "{r2:?}");
     }
 }

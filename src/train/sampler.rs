@@ -7,10 +7,11 @@
 //! anchors of a batch from one neighbourhood, places a negative radius apart along the same roads: the negatives
 //! a small batch sees are then the look-alike neighbours that retrieval actually confuses.
 
+use super::miner::HardNegativeMiner;
 use super::tuples::TrainingTuples;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
-use rand::SeedableRng;
 use rand::seq::{IndexedRandom, SliceRandom};
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// Builds the batches of one epoch: `batch_size` scans each (an even number ≥ 2), anchors in a shuffled order
@@ -81,6 +82,65 @@ pub enum BatchSampler {
     Random,
     /// Anchors from one neighbourhood of this radius, metres ([`local_batches`]).
     Local { radius_m: f64 },
+    /// Anchors chained through mined hard negatives ([`mined_batch`]): each further anchor is, with
+    /// probability `share`, one of the `top` current hardest negatives of an anchor already in the batch.
+    Mined { top: usize, share: f64 },
+}
+
+/// One batch of `batch_size` scans (pairs of an anchor and its positive) built from the current embeddings:
+/// the first anchor at random; each further anchor, with probability `share`, one of the `top` hardest negatives
+/// ([`HardNegativeMiner::hardest_negatives`]) of an anchor already in the batch, else at random. So each query
+/// meets the places the network confuses it with, and those places are queries too. Before the miner's first
+/// refresh every anchor is random. Same rng state ⇒ same batch.
+pub fn mined_batch(
+    tuples: &TrainingTuples,
+    drive_of: &[usize],
+    miner: &HardNegativeMiner,
+    batch_size: usize,
+    top: usize,
+    share: f64,
+    rng: &mut ChaCha8Rng,
+) -> Vec<usize> {
+    let pairs = (batch_size / 2).max(1);
+    let anchors: Vec<usize> = (0..tuples.len())
+        .filter(|&i| !tuples.positives[i].is_empty())
+        .collect();
+    let mut batch: Vec<usize> = Vec::with_capacity(pairs * 2);
+    let mut in_batch = std::collections::HashSet::new();
+    let mut tries = 0;
+    while batch.len() < pairs * 2 && tries < 16 * pairs && !anchors.is_empty() {
+        tries += 1;
+        let fits = |c: usize, in_batch: &std::collections::HashSet<usize>| {
+            !tuples.positives[c].is_empty()
+                && !in_batch.contains(&c)
+                && batch.iter().all(|&b| tuples.is_negative(c, b))
+        };
+        let mined = if !batch.is_empty() && !miner.is_empty() && rng.random::<f64>() < share {
+            let from = batch[2 * rng.random_range(0..batch.len() / 2)];
+            let hard: Vec<usize> = miner
+                .hardest_negatives(from, tuples, top.max(1) * 4)
+                .into_iter()
+                .filter(|&c| fits(c, &in_batch))
+                .take(top.max(1))
+                .collect();
+            hard.choose(rng).copied()
+        } else {
+            None
+        };
+        let Some(a) = mined.or_else(|| anchors.choose(rng).copied()) else {
+            break;
+        };
+        if !fits(a, &in_batch) {
+            continue;
+        }
+        let Some(p) = pick_positive(tuples, drive_of, a, &in_batch, rng) else {
+            continue;
+        };
+        batch.extend([a, p]);
+        in_batch.insert(a);
+        in_batch.insert(p);
+    }
+    batch
 }
 
 /// The batches of one epoch for the chosen sampler.
@@ -93,7 +153,10 @@ pub fn batches(
     seed: u64,
 ) -> Vec<Vec<usize>> {
     match sampler {
-        BatchSampler::Random => pair_batches(tuples, drive_of, batch_size, seed),
+        // Mined batches are built step by step from the current embeddings; the epoch has as many as random.
+        BatchSampler::Random | BatchSampler::Mined { .. } => {
+            pair_batches(tuples, drive_of, batch_size, seed)
+        }
         BatchSampler::Local { radius_m } => {
             local_batches(tuples, xy, drive_of, batch_size, radius_m, seed)
         }
@@ -220,6 +283,77 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn mined_batches_bring_each_anchors_confusers_along() {
+        // Two drives over 10 parallel 200 m roads 40 m apart. Embeddings say road r looks like road r + 5.
+        let (mut xy, mut drive) = (Vec::new(), Vec::new());
+        for d in 0..2 {
+            for road in 0..10 {
+                for i in 0..50 {
+                    xy.push([i as f64 * 4.0 + d as f64, road as f64 * 40.0]);
+                    drive.push(d);
+                }
+            }
+        }
+        let t = TrainingTuples::build(&xy, TupleRadii::default());
+        // Same class: embeddings within 1 of each other (a fixed scatter); other classes 1000 away.
+        let emb: Vec<f32> = xy
+            .iter()
+            .enumerate()
+            .flat_map(|(i, p)| {
+                let class = (p[1] / 40.0) as usize % 5;
+                [class as f32 * 1000.0, ((i * 7919) % 1000) as f32 / 1000.0]
+            })
+            .collect();
+        let mut miner = HardNegativeMiner::new(2);
+        miner.refresh(emb, 0);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let (mut confusers, mut pairs) = (0, 0);
+        for _ in 0..20 {
+            let b = mined_batch(&t, &drive, &miner, 16, 4, 1.0, &mut rng);
+            assert_eq!(b.len(), 16);
+            let mut s = b.clone();
+            s.sort();
+            s.dedup();
+            assert_eq!(s.len(), 16, "no scan twice in a batch");
+            for (k, pair) in b.chunks(2).enumerate() {
+                assert!(t.is_positive(pair[0], pair[1]));
+                assert_ne!(drive[pair[0]], drive[pair[1]]);
+                for other in b.chunks(2).skip(k + 1) {
+                    assert!(t.is_negative(pair[0], other[0]), "anchors are mutual negatives");
+                }
+                // Anchors after the first come from a look-alike road (5 roads away) of an earlier anchor.
+                if k > 0 {
+                    pairs += 1;
+                    let road = |i: usize| (xy[i][1] / 40.0) as usize;
+                    if b.chunks(2).take(k).any(|e| road(e[0]) % 5 == road(pair[0]) % 5) {
+                        confusers += 1;
+                    }
+                }
+            }
+        }
+        // Mined anchors share an earlier anchor's look-alike class (unless every confuser conflicts); random
+        // anchors (share 0) do only by chance.
+        let (mut random_confusers, mut random_pairs) = (0, 0);
+        for _ in 0..20 {
+            let b = mined_batch(&t, &drive, &miner, 16, 4, 0.0, &mut rng);
+            let road = |i: usize| (xy[i][1] / 40.0) as usize;
+            for (k, pair) in b.chunks(2).enumerate().skip(1) {
+                random_pairs += 1;
+                if b.chunks(2).take(k).any(|e| road(e[0]) % 5 == road(pair[0]) % 5) {
+                    random_confusers += 1;
+                }
+            }
+        }
+        let (mined, random) = (
+            confusers as f64 / pairs as f64,
+            random_confusers as f64 / random_pairs as f64,
+        );
+        assert!(mined > 0.95 && random < 0.8, "mined {mined}, random {random}");
+        let empty = HardNegativeMiner::new(2);
+        assert_eq!(mined_batch(&t, &drive, &empty, 16, 4, 1.0, &mut rng).len(), 16);
     }
 
     #[test]

@@ -4,18 +4,21 @@
 
 use super::TrainError;
 use super::augment::{AugmentParams, augment};
+use super::cache::{CloudCache, Heading};
+use super::miner::HardNegativeMiner;
 use super::loss::{SmoothApParams, batch_hard_triplet_against, truncated_smooth_ap_against};
 use super::memory::CrossBatchMemory;
 use super::optim::{AdamW, AdamWParams, LrSchedule};
 use super::proxies::{PlaceProxies, proxy_nca};
 use super::recall::{RecallReport, recall_euclidean};
-use super::sampler::{BatchSampler, batches as epoch_batches};
+use super::sampler::{BatchSampler, batches as epoch_batches, mined_batch};
 use super::tuples::{TrainingTuples, TupleRadii};
 use crate::cloud::PointCloud;
 use crate::dataset::Session;
 use crate::net::config::MinkConfig;
 use crate::net::infer::FastNet;
 use crate::net::minkunext::{MinkUNeXt, Mode, SparseInput};
+use crate::net::descriptor::Orientation;
 use crate::net::preprocess::GlobalPreprocess;
 use crate::net::weights;
 use rand::SeedableRng;
@@ -75,6 +78,26 @@ pub struct TrainOptions {
     pub memory: usize,
     /// How the anchors of a batch are chosen.
     pub sampler: BatchSampler,
+    /// Heading of the training clouds: `Learned` turns nothing (yaw invariance learned from augmentation);
+    /// `NorthUp` turns every training scan by its ground-truth yaw and saves the weights as north-up.
+    #[serde(with = "orientation_serde")]
+    pub orientation: Orientation,
+    /// Refresh the hard-negative index every this many optimiser steps (and at every epoch start); 0 = only
+    /// at epoch starts. Used by the `Mined` sampler.
+    pub mine_every: usize,
+    /// Validate each epoch on at most this many evenly spaced queries of the validation drive (0 = all).
+    pub val_max_queries: usize,
+}
+
+mod orientation_serde {
+    use crate::net::descriptor::Orientation;
+    pub fn serialize<S: serde::Serializer>(o: &Orientation, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&o.label())
+    }
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Orientation, D::Error> {
+        let text = <String as serde::Deserialize>::deserialize(d)?;
+        Orientation::parse(&text).map_err(serde::de::Error::custom)
+    }
 }
 
 impl Default for TrainOptions {
@@ -96,6 +119,9 @@ impl Default for TrainOptions {
             seed: 0,
             memory: 0,
             sampler: BatchSampler::Random,
+            orientation: Orientation::Learned,
+            mine_every: 0,
+            val_max_queries: 0,
         }
     }
 }
@@ -193,6 +219,40 @@ pub struct EpochRecord {
     pub lr: f64,
     /// Wall time of the epoch, seconds.
     pub seconds: f64,
+    /// Where the epoch's time went, seconds.
+    #[serde(default)]
+    pub time: StepTimes,
+}
+
+/// Wall time per stage of training, seconds (summed over an epoch or a bench run).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepTimes {
+    /// Augmentation and quantisation of the cached clouds, and building the sparse input (kernel maps).
+    pub augment_voxelize: f64,
+    /// Forward pass with the graph.
+    pub forward: f64,
+    /// Loss and backward pass.
+    pub backward: f64,
+    /// Optimiser step.
+    pub step: f64,
+    /// Refreshing the hard-negative index (forward passes with no graph).
+    pub mine: f64,
+    /// Validation.
+    pub validate: f64,
+    /// Training samples (scans) processed.
+    pub samples: usize,
+}
+
+impl std::ops::AddAssign for StepTimes {
+    fn add_assign(&mut self, o: Self) {
+        self.augment_voxelize += o.augment_voxelize;
+        self.forward += o.forward;
+        self.backward += o.backward;
+        self.step += o.step;
+        self.mine += o.mine;
+        self.validate += o.validate;
+        self.samples += o.samples;
+    }
 }
 
 /// Result of a run.
@@ -326,21 +386,31 @@ pub fn train(
     )
 }
 
-/// Trains `model` in place on drives of several sites: `site_of_session[i]` is the site of
-/// `train_sessions[i]`; site 0 is the target site, whose drives are the validation database (the validation
-/// session is recorded there too). Drives of other sites add places and conditions (pretraining data).
-#[allow(clippy::too_many_arguments)]
-pub fn train_sites(
-    model: &MinkUNeXt,
+/// Scale of the unit-ball normalisation, metres, used to express metric augmentation (jitter) in the
+/// normalised units of the cached clouds (the crop radius; the true scale of a scan is within ~20 % of it).
+const NORMALISED_UNIT_M: f32 = 50.0;
+
+/// Everything a run prepares once: the scan set, its tuples, the cached clouds, the validation queries.
+struct Prepared {
+    set: ScanSet,
+    tuples: TrainingTuples,
+    cache: CloudCache,
+    /// Indices into `set` of the target site's scans (the validation database).
+    db: Vec<usize>,
+    /// The validation queries and their cached clouds (as the sensor saw them).
+    queries: ScanSet,
+    query_cache: CloudCache,
+    extra_site_scans: usize,
+    scans_without_positive: usize,
+}
+
+fn prepare(
+    pre: &GlobalPreprocess,
     train_sessions: &[Session],
     site_of_session: &[usize],
     val_sessions: &[Session],
     opts: &TrainOptions,
-    paths: &RunPaths,
-    resume: bool,
-    name: &str,
-    mut on_batch: impl FnMut(usize, usize, usize, f64),
-) -> Result<TrainReport, TrainError> {
+) -> Result<Prepared, TrainError> {
     if site_of_session.len() != train_sessions.len() {
         return Err(TrainError::Data(format!(
             "{} sites for {} training sessions",
@@ -353,7 +423,11 @@ pub fn train_sites(
             "no training session of the target site (site 0)".into(),
         ));
     }
-    let pre = GlobalPreprocess::default();
+    if opts.radii.pos_radius <= 0.0 || opts.radii.neg_radius < opts.radii.pos_radius {
+        return Err(TrainError::Data(
+            "need 0 < positive radius <= negative radius".into(),
+        ));
+    }
     let set = ScanSet::along_sites(train_sessions, site_of_session, opts.scan_spacing_m);
     if set.len() < opts.batch_size.max(4) {
         return Err(TrainError::Data(format!(
@@ -363,11 +437,177 @@ pub fn train_sites(
     }
     let tuples = TrainingTuples::build(&set.xy, opts.radii);
     let scans_without_positive = tuples.positives.iter().filter(|p| p.is_empty()).count();
-    // The database is every training scan of the target site; queries are thinned to `val_spacing_m` to bound
-    // validation time.
-    let db = set.filter_sessions(|si| site_of_session[si] == 0);
-    let extra_site_scans = set.len() - db.len();
-    let queries = ScanSet::along(val_sessions, opts.val_spacing_m);
+    let db: Vec<usize> = (0..set.len())
+        .filter(|&k| site_of_session[set.items[k].0] == 0)
+        .collect();
+    let mut queries = ScanSet::along(val_sessions, opts.val_spacing_m);
+    if opts.val_max_queries > 0 && queries.len() > opts.val_max_queries {
+        let n = queries.len();
+        let keep: Vec<usize> = (0..opts.val_max_queries)
+            .map(|k| k * n / opts.val_max_queries)
+            .collect();
+        queries = ScanSet {
+            items: keep.iter().map(|&k| queries.items[k]).collect(),
+            xy: keep.iter().map(|&k| queries.xy[k]).collect(),
+            drive: keep.iter().map(|&k| queries.drive[k]).collect(),
+        };
+    }
+    let heading = match opts.orientation {
+        Orientation::Learned => Heading::Sensor,
+        Orientation::NorthUp { .. } => Heading::Map,
+    };
+    let cache = CloudCache::build(pre, train_sessions, &set, heading, &|| {})?;
+    let query_cache = CloudCache::build(pre, val_sessions, &queries, Heading::Sensor, &|| {})?;
+    tracing::info!(
+        scans = set.len(),
+        points = cache.points(),
+        queries = queries.len(),
+        "training clouds cached"
+    );
+    Ok(Prepared {
+        extra_site_scans: set.len() - db.len(),
+        set,
+        tuples,
+        cache,
+        db,
+        queries,
+        query_cache,
+        scans_without_positive,
+    })
+}
+
+/// Descriptors (row-major) of cached clouds, each turned by every yaw of `yaws` (one row per cloud of
+/// `yaws.len()` vectors), with the inference snapshot `net`, 32 clouds per forward.
+pub fn describe_cached(
+    net: &FastNet,
+    pre: &GlobalPreprocess,
+    cache: &CloudCache,
+    indices: &[usize],
+    yaws: &[f64],
+) -> Result<Vec<f32>, TrainError> {
+    let jobs: Vec<(usize, f64)> = indices
+        .iter()
+        .flat_map(|&i| yaws.iter().map(move |&y| (i, y)))
+        .collect();
+    let mut out = Vec::new();
+    for chunk in jobs.chunks(32) {
+        let coords = chunk
+            .par_iter()
+            .map(|&(i, y)| {
+                pre.quantize_turned(cache.get(i), y)
+                    .map_err(|e| TrainError::Data(e.to_string()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let input =
+            SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
+        for d in net
+            .descriptors(&input)
+            .map_err(|e| TrainError::Data(e.to_string()))?
+        {
+            out.extend(d);
+        }
+    }
+    Ok(out)
+}
+
+/// The network input of one training batch: each cached cloud augmented (metric jitter expressed in normalised
+/// units; the rigid part is a rotation, since the unit-ball normalisation removes translations) and quantised.
+pub fn batch_input(
+    pre: &GlobalPreprocess,
+    cache: &CloudCache,
+    batch: &[usize],
+    augment_params: &AugmentParams,
+    seed: u64,
+) -> Result<SparseInput, TrainError> {
+    let params = AugmentParams {
+        jitter_sigma: augment_params.jitter_sigma / NORMALISED_UNIT_M,
+        jitter_clip: augment_params.jitter_clip / NORMALISED_UNIT_M,
+        translation_sigma: 0.0,
+        ..*augment_params
+    };
+    let coords = batch
+        .par_iter()
+        .enumerate()
+        .map(|(k, &i)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ k as u64);
+            let a = augment(cache.get(i), &params, &mut rng);
+            pre.quantize_turned(&a, 0.0)
+                .map_err(|e| TrainError::Data(e.to_string()))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))
+}
+
+/// Refreshes the miner with the current embeddings of every training scan; returns them (row-major).
+fn refresh_index(
+    model: &MinkUNeXt,
+    pre: &GlobalPreprocess,
+    prep: &Prepared,
+    miner: &mut HardNegativeMiner,
+    step: usize,
+) -> Result<(), TrainError> {
+    let net = FastNet::new(model).map_err(|e| TrainError::Data(e.to_string()))?;
+    let all: Vec<usize> = (0..prep.set.len()).collect();
+    let emb = describe_cached(&net, pre, &prep.cache, &all, &[0.0])?;
+    miner.refresh(emb, step);
+    Ok(())
+}
+
+/// Validation recall: the target site's training scans (from the current index) as the database, the
+/// validation queries turned by the orientation's query yaws.
+fn validate_cached(
+    model: &MinkUNeXt,
+    pre: &GlobalPreprocess,
+    prep: &Prepared,
+    miner: &HardNegativeMiner,
+    opts: &TrainOptions,
+) -> Result<RecallReport, TrainError> {
+    let net = FastNet::new(model).map_err(|e| TrainError::Data(e.to_string()))?;
+    let dim = model.config.out_dim();
+    let d: Vec<f32> = prep
+        .db
+        .iter()
+        .flat_map(|&k| miner.row(k).iter().copied())
+        .collect();
+    let db_xy: Vec<[f64; 2]> = prep.db.iter().map(|&k| prep.set.xy[k]).collect();
+    let all: Vec<usize> = (0..prep.queries.len()).collect();
+    let q = describe_cached(
+        &net,
+        pre,
+        &prep.query_cache,
+        &all,
+        &opts.orientation.query_yaws(),
+    )?;
+    Ok(recall_euclidean(
+        &d,
+        &db_xy,
+        &q,
+        &prep.queries.xy,
+        dim,
+        opts.radii.pos_radius,
+    ))
+}
+
+/// Trains `model` in place on drives of several sites: `site_of_session[i]` is the site of
+/// `train_sessions[i]`; site 0 is the target site, whose drives are the validation database (the validation
+/// session is recorded there too). Drives of other sites add places and conditions (pretraining data).
+///
+/// The clouds are preprocessed once ([`CloudCache`]); every epoch starts by refreshing the hard-negative index
+/// (which also gives the validation database), and the `Mined` sampler refreshes it every `mine_every` steps.
+#[allow(clippy::too_many_arguments)]
+pub fn train_sites(
+    model: &MinkUNeXt,
+    train_sessions: &[Session],
+    site_of_session: &[usize],
+    val_sessions: &[Session],
+    opts: &TrainOptions,
+    paths: &RunPaths,
+    resume: bool,
+    name: &str,
+    mut on_batch: impl FnMut(usize, usize, usize, f64),
+) -> Result<TrainReport, TrainError> {
+    let pre = GlobalPreprocess::default();
+    let prep = prepare(&pre, train_sessions, site_of_session, val_sessions, opts)?;
     let vars: Vec<(String, candle_core::Var)> = {
         let data = model
             .varmap()
@@ -379,34 +619,13 @@ pub fn train_sites(
         v
     };
     let mut opt = AdamW::new(vars, opts.adam)?;
-    // Proxy loss: the places and their optimiser (no weight decay: a proxy is a position, not a weight).
-    let mut proxies = match opts.loss {
-        LossKind::Proxy {
-            spacing_m, lr_mult, ..
-        } => {
-            if !(lr_mult.is_finite() && lr_mult > 0.0) {
-                return Err(TrainError::Data(format!(
-                    "proxy learning-rate multiple must be positive, got {lr_mult}"
-                )));
-            }
-            let pp = PlaceProxies::build(&set.xy, opts.radii, spacing_m, model.config.out_dim())?;
-            let popt = AdamW::new(
-                vec![("proxies".into(), pp.weights.clone())],
-                AdamWParams {
-                    weight_decay: 0.0,
-                    ..opts.adam
-                },
-            )?;
-            Some((pp, popt, lr_mult))
-        }
-        _ => None,
-    };
+    let mut proxies = proxy_state(opts, &prep.set, model)?;
     let batches_per_epoch = {
         let n = epoch_batches(
             opts.sampler,
-            &tuples,
-            &set.xy,
-            &set.drive,
+            &prep.tuples,
+            &prep.set.xy,
+            &prep.set.drive,
             opts.batch_size,
             opts.seed,
         )
@@ -441,6 +660,7 @@ pub fn train_sites(
             popt.load_state(&paths.proxy_optimizer)?;
         }
     }
+    let mut miner = HardNegativeMiner::new(model.config.out_dim());
     let mut last_val = RecallReport {
         recall_at_1: 0.0,
         recall_at_1pct: 0.0,
@@ -450,64 +670,82 @@ pub fn train_sites(
         median_wrong_top1_m: None,
     };
     if history.is_empty() {
-        last_val = validate(
-            model,
-            &pre,
-            train_sessions,
-            &db,
-            val_sessions,
-            &queries,
-            opts.radii.pos_radius,
-        )?;
+        let t = Instant::now();
+        refresh_index(model, &pre, &prep, &mut miner, 0)?;
+        last_val = validate_cached(model, &pre, &prep, &miner, opts)?;
         history.push(EpochRecord {
             epoch: 0,
             loss: f64::NAN,
             recall_at_1: last_val.recall_at_1,
             recall_at_1pct: last_val.recall_at_1pct,
             lr: 0.0,
-            seconds: 0.0,
+            seconds: t.elapsed().as_secs_f64(),
+            time: StepTimes::default(),
         });
     }
     // Filled afresh on resume: remembered embeddings are a cache of recent batches, not state to restore.
     let mut memory = CrossBatchMemory::new(opts.memory, model.config.out_dim());
     for epoch in first_epoch..=opts.epochs {
         let t0 = Instant::now();
+        let mut times = StepTimes::default();
+        // The index at the epoch's start is the one the last validation computed from the weights the
+        // checkpoint holds; a resumed run computes it from the checkpoint, so it mines alike.
+        if miner.is_empty() {
+            let t = Instant::now();
+            refresh_index(model, &pre, &prep, &mut miner, opt.step)?;
+            times.mine += t.elapsed().as_secs_f64();
+        }
         let mut batches = epoch_batches(
             opts.sampler,
-            &tuples,
-            &set.xy,
-            &set.drive,
+            &prep.tuples,
+            &prep.set.xy,
+            &prep.set.drive,
             opts.batch_size,
             opts.seed ^ (epoch as u64 * 0x9E37),
         );
         batches.truncate(batches_per_epoch);
         let (mut loss_sum, mut loss_n) = (0.0, 0usize);
         let mut lr = opts.adam.lr;
-        for (bi, batch) in batches.iter().enumerate() {
-            let coords = batch
-                .par_iter()
-                .enumerate()
-                .map(|(k, &i)| {
-                    let c = read_scan(train_sessions, set.items[i])?;
-                    let seed = opts.seed ^ ((epoch as u64) << 40) ^ ((bi as u64) << 20) ^ k as u64;
-                    let a = augment(&c, &opts.augment, &mut ChaCha8Rng::seed_from_u64(seed));
-                    pre.voxelize(&a)
-                        .map_err(|e| TrainError::Data(e.to_string()))
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            let input =
-                SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
+        let n_batches = batches.len();
+        for (bi, random_batch) in batches.into_iter().enumerate() {
+            let step_seed = opts.seed ^ ((epoch as u64) << 40) ^ ((bi as u64) << 20);
+            let batch = match opts.sampler {
+                BatchSampler::Mined { top, share } => {
+                    if opts.mine_every > 0 && bi > 0 && bi % opts.mine_every == 0 {
+                        let t = Instant::now();
+                        refresh_index(model, &pre, &prep, &mut miner, opt.step)?;
+                        times.mine += t.elapsed().as_secs_f64();
+                    }
+                    let mut rng = ChaCha8Rng::seed_from_u64(step_seed ^ 0x5EED);
+                    mined_batch(
+                        &prep.tuples,
+                        &prep.set.drive,
+                        &miner,
+                        opts.batch_size,
+                        top,
+                        share,
+                        &mut rng,
+                    )
+                }
+                _ => random_batch,
+            };
+            let t = Instant::now();
+            let input = batch_input(&pre, &prep.cache, &batch, &opts.augment, step_seed)?;
+            times.augment_voxelize += t.elapsed().as_secs_f64();
+            let t = Instant::now();
             let emb = model
                 .forward(&input, Mode::Train)
                 .map_err(|e| TrainError::Data(e.to_string()))?;
+            times.forward += t.elapsed().as_secs_f64();
+            let t = Instant::now();
             let loss = match (opts.loss, proxies.as_mut()) {
                 (LossKind::Proxy { temperature, .. }, Some((pp, _, _))) => {
-                    pp.seed(batch, &emb)?;
-                    let (pos, neg) = pp.masks(batch);
+                    pp.seed(&batch, &emb)?;
+                    let (pos, neg) = pp.masks(&batch);
                     proxy_nca(&emb, pp.weights.as_tensor(), &pos, &neg, temperature)
                 }
                 (loss_kind, _) => {
-                    let (keys, pos, neg) = memory.keys_and_masks(batch, &emb, &tuples)?;
+                    let (keys, pos, neg) = memory.keys_and_masks(&batch, &emb, &prep.tuples)?;
                     in_batch_loss(loss_kind, &emb, &keys, &pos, &neg)
                 }
             };
@@ -518,25 +756,24 @@ pub fn train_sites(
             };
             let value = loss.to_scalar::<f32>()? as f64;
             let grads = loss.backward()?;
-            memory.push(batch, &emb)?;
+            times.backward += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            memory.push(&batch, &emb)?;
             lr = schedule.rate(opts.adam.lr, opt.step);
             opt.step(&grads, lr)?;
             if let Some((_, popt, mult)) = proxies.as_mut() {
                 popt.step(&grads, lr * *mult)?;
             }
+            times.step += t.elapsed().as_secs_f64();
+            times.samples += batch.len();
             loss_sum += value;
             loss_n += 1;
-            on_batch(epoch, bi + 1, batches.len(), value);
+            on_batch(epoch, bi + 1, n_batches, value);
         }
-        last_val = validate(
-            model,
-            &pre,
-            train_sessions,
-            &db,
-            val_sessions,
-            &queries,
-            opts.radii.pos_radius,
-        )?;
+        let t = Instant::now();
+        refresh_index(model, &pre, &prep, &mut miner, opt.step)?;
+        last_val = validate_cached(model, &pre, &prep, &miner, opts)?;
+        times.validate += t.elapsed().as_secs_f64();
         history.push(EpochRecord {
             epoch,
             loss: if loss_n > 0 {
@@ -548,9 +785,10 @@ pub fn train_sites(
             recall_at_1pct: last_val.recall_at_1pct,
             lr,
             seconds: t0.elapsed().as_secs_f64(),
+            time: times,
         });
         let provenance = format!("training epoch {epoch}/{} ({name})", opts.epochs);
-        weights::save(model, &paths.checkpoint, name, &provenance)
+        weights::save_oriented(model, &paths.checkpoint, name, &provenance, opts.orientation)
             .map_err(|e| TrainError::Data(e.to_string()))?;
         opt.save_state(&paths.optimizer)?;
         if let Some((pp, popt, _)) = proxies.as_ref() {
@@ -567,17 +805,47 @@ pub fn train_sites(
         opts.epochs,
         serde_json::to_string(opts).unwrap_or_default()
     );
-    weights::save(model, &paths.weights, name, &provenance)
+    weights::save_oriented(model, &paths.weights, name, &provenance, opts.orientation)
         .map_err(|e| TrainError::Data(e.to_string()))?;
     Ok(TrainReport {
         history,
-        train_scans: set.len(),
-        extra_site_scans,
-        scans_without_positive,
+        train_scans: prep.set.len(),
+        extra_site_scans: prep.extra_site_scans,
+        scans_without_positive: prep.scans_without_positive,
         val_queries: last_val.queries,
         val_skipped: last_val.skipped_no_positive,
         options: opts.clone(),
     })
+}
+
+type ProxyState = (PlaceProxies, AdamW, f64);
+
+/// The place proxies and their optimiser, for the proxy loss.
+fn proxy_state(
+    opts: &TrainOptions,
+    set: &ScanSet,
+    model: &MinkUNeXt,
+) -> Result<Option<ProxyState>, TrainError> {
+    let LossKind::Proxy {
+        spacing_m, lr_mult, ..
+    } = opts.loss
+    else {
+        return Ok(None);
+    };
+    if !(lr_mult.is_finite() && lr_mult > 0.0) {
+        return Err(TrainError::Data(format!(
+            "proxy learning-rate multiple must be positive, got {lr_mult}"
+        )));
+    }
+    let pp = PlaceProxies::build(&set.xy, opts.radii, spacing_m, model.config.out_dim())?;
+    let popt = AdamW::new(
+        vec![("proxies".into(), pp.weights.clone())],
+        AdamWParams {
+            weight_decay: 0.0,
+            ..opts.adam
+        },
+    )?;
+    Ok(Some((pp, popt, lr_mult)))
 }
 
 /// The loss of a batch ranked among `keys` (itself, then any remembered embeddings).
