@@ -13,10 +13,10 @@
 //!
 //! `cargo bench --bench train_step [-- --steps N]`. Timings never go into pass/fail tests.
 
+use mcl_dlf::net::MinkConfig;
 use mcl_dlf::net::bench::{dense_gemm_gflops, gflop_per_pass};
 use mcl_dlf::net::minkunext::{MinkUNeXt, Mode, SparseInput};
 use mcl_dlf::net::preprocess::GlobalPreprocess;
-use mcl_dlf::net::MinkConfig;
 use mcl_dlf::sim::{self, SimOptions, WorldPreset};
 use mcl_dlf::train::augment::{AugmentParams, augment};
 use mcl_dlf::train::cache::{CloudCache, Heading};
@@ -63,7 +63,10 @@ impl Split {
 }
 
 fn world() -> (PathBuf, Vec<String>) {
-    let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/target/bench-train-step"));
+    let dir = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/target/bench-train-step"
+    ));
     let names = ["2025-01-15", "2025-02-04"];
     if !names.iter().all(|n| dir.join(n).exists()) {
         let opts = SimOptions {
@@ -133,7 +136,11 @@ fn run_variant(cached: bool, batch: usize, steps: usize) -> Split {
                 let t = Instant::now();
                 let raw: Vec<_> = b
                     .par_iter()
-                    .map(|&i| sessions[set.items[i].0].read_scan(set.items[i].1).expect("scan"))
+                    .map(|&i| {
+                        sessions[set.items[i].0]
+                            .read_scan(set.items[i].1)
+                            .expect("scan")
+                    })
                     .collect();
                 part.read = secs(t);
                 let t = Instant::now();
@@ -201,7 +208,10 @@ fn child(variant: &str, batch: usize, steps: usize) -> Option<Split> {
     };
     let out = cmd.output().ok()?;
     if !out.status.success() {
-        eprintln!("{variant} b{batch}: {}", String::from_utf8_lossy(&out.stderr));
+        eprintln!(
+            "{variant} b{batch}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         return None;
     }
     serde_json::from_slice(&out.stdout).ok()
@@ -244,7 +254,8 @@ fn main() {
             };
             let per = |v: f64| v * 1e3 / (s.batch * s.steps) as f64;
             let rate = s.scans_per_s();
-            let speedup = before_rate.map_or("1.00".to_string(), |b: f64| format!("{:.2}", rate / b));
+            let speedup =
+                before_rate.map_or("1.00".to_string(), |b: f64| format!("{:.2}", rate / b));
             if variant == "before" {
                 before_rate = Some(rate);
             }
@@ -270,5 +281,7 @@ fn main() {
             }
         }
     }
-    println!("(ms per scan per stage; GFLOP/s counts forward + backward as 3 x the forward's convolution FLOPs)");
+    println!(
+        "(ms per scan per stage; GFLOP/s counts forward + backward as 3 x the forward's convolution FLOPs)"
+    );
 }

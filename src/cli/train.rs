@@ -142,6 +142,10 @@ pub struct TrainArgs {
     /// Validate each epoch on at most this many evenly spaced queries (0 = all of them).
     #[arg(long, default_value_t = 0)]
     pub val_max_queries: usize,
+    /// Before training, estimate the BatchNorm statistics with this many forward passes (no weight change), so
+    /// that epoch 0 of the history is the honest baseline. `--epochs 0` writes that baseline network.
+    #[arg(long, default_value_t = 20)]
+    pub estimate_bn: usize,
     /// Continue from the checkpoint beside --out.
     #[arg(long)]
     pub resume: bool,
@@ -270,6 +274,7 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         },
         mine_every: args.mine_every,
         val_max_queries: args.val_max_queries,
+        estimate_bn_batches: args.estimate_bn,
         ..TrainOptions::default()
     };
     opts.adam.lr = args.lr;

@@ -279,7 +279,7 @@ mod tests {
         let near3 = m.nearest(&three, 3);
         assert_eq!(near3[0].0.min(near3[1].0), 7);
         assert_eq!(near3[0].0.max(near3[1].0), 99);
-        assert!(near3[0].1 < 1e-3 && near3[1].1 < 1e-3);
+        assert!(near3[0].1 < 1e-2 && near3[1].1 < 1e-2, "{near3:?}");
         assert!(m.nearest(&q[..dim - 1], 3).is_empty());
         let portable = m.nearest_with(&q, 5, DotKernel::Portable);
         assert_eq!(

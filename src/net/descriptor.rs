@@ -31,7 +31,11 @@ pub trait PlaceDescriptor: Send + Sync {
     }
     /// The descriptor of a map scan whose heading in the map frame is known (`yaw_map_sensor`, radians about
     /// the map's z axis): one vector of [`Self::dim`] values. A yaw-invariant descriptor ignores the yaw.
-    fn describe_mapped(&self, cloud: &PointCloud, yaw_map_sensor: f64) -> Result<Vec<f32>, NetError> {
+    fn describe_mapped(
+        &self,
+        cloud: &PointCloud,
+        yaw_map_sensor: f64,
+    ) -> Result<Vec<f32>, NetError> {
         let _ = yaw_map_sensor;
         self.describe(cloud)
     }

@@ -27,16 +27,10 @@ pub fn erf(x: f64) -> f64 {
     if x < 0.0 { -y } else { y }
 }
 
-/// erf(x) in f32 arithmetic (the same approximation).
+/// erf(x) of an f32 (the same approximation, evaluated in f64: in f32, `1 − poly · e^(−x²)` cancels near 0).
 #[inline]
 pub fn erf_f32(x: f32) -> f32 {
-    let a = x.abs();
-    let t = 1.0 / (1.0 + P as f32 * a);
-    let poly = t
-        * (A[0] as f32
-            + t * (A[1] as f32 + t * (A[2] as f32 + t * (A[3] as f32 + t * A[4] as f32))));
-    let y = 1.0 - poly * (-a * a).exp();
-    if x < 0.0 { -y } else { y }
+    erf(x as f64) as f32
 }
 
 /// GELU(x) = x · Φ(x) = ½ x (1 + erf(x / √2)).
@@ -107,7 +101,12 @@ impl CustomOp1 for Gelu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         map_storage(s, l, gelu, gelu64)
     }
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
         let d = arg.detach().contiguous()?.apply_op1_no_bwd(&GeluGrad)?;
         Ok(Some(grad.mul(&d)?))
     }
@@ -117,9 +116,15 @@ impl CustomOp1 for Gelu {
 static REFERENCE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Makes [`gelu_tensor`] use candle's `gelu_erf` (libm `erff` and a derivative built from tensor ops) instead
-/// of the fused op, for every network of this process. For benchmarks that compare the two.
+/// of the fused op, and LayerNorm and GeM pooling candle's compositions of primitives instead of
+/// [`crate::net::layernorm`] and [`crate::net::gem`], for every network of this process. For benchmarks that compare them.
 pub fn use_reference_gelu(on: bool) {
     REFERENCE.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether [`use_reference_gelu`] asked for candle's own compositions (GELU and LayerNorm).
+pub fn reference_ops() -> bool {
+    REFERENCE.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 /// GELU (exact-erf definition) of every element, differentiable.
@@ -141,14 +146,18 @@ mod tests {
             let x = i as f64 * 1e-3;
             let want = candle_core::cpu::erf::erf_f64(x);
             assert!((erf(x) - want).abs() < 2e-7, "erf({x})");
-            assert!((erf_f32(x as f32) as f64 - want).abs() < 4e-7, "erf_f32({x})");
+            assert!(
+                (erf_f32(x as f32) as f64 - want).abs() < 2.5e-7,
+                "erf_f32({x})"
+            );
         }
         let xs: Vec<f64> = (-300..=300).map(|i| i as f64 * 0.02).collect();
         let v = Var::from_vec(xs.clone(), xs.len(), &Device::Cpu).unwrap();
         let ours = gelu_tensor(v.as_tensor()).unwrap();
         let theirs = v.as_tensor().gelu_erf().unwrap();
         let diff = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap();
-        assert!(diff.to_scalar::<f64>().unwrap() < 2e-7);
+        // |x| ≤ 6: the erf error of 1.5e-7 times x / 2.
+        assert!(diff.to_scalar::<f64>().unwrap() < 5e-7);
         // The gradient against central differences of the exact function.
         let g = ours.sum_all().unwrap().backward().unwrap();
         let g: Vec<f64> = g.get(v.as_tensor()).unwrap().to_vec1().unwrap();

@@ -152,6 +152,9 @@ impl LayerNorm {
 
 /// `(x − mean) / sqrt(var + eps) · w + b` over the last axis, biased variance.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    if x.rank() == 2 && !super::gelu::reference_ops() {
+        return super::layernorm::layer_norm_fused(x, w, b, eps);
+    }
     let mean = x.mean_keepdim(D::Minus1)?;
     let centred = x.broadcast_sub(&mean)?;
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
@@ -185,9 +188,15 @@ impl Block {
     /// Runs the block on features at one level, with that level's K = 3 map.
     pub fn forward(&self, x: &Tensor, k3: &Arc<KernelMap>, mode: Mode) -> Result<Tensor> {
         let y = self.conv.forward(x, mode)?;
-        let y = self.norm.forward(&y, mode)?.apply(&super::gelu::gelu_tensor)?;
+        let y = self
+            .norm
+            .forward(&y, mode)?
+            .apply(&super::gelu::gelu_tensor)?;
         let y = self.pwconv1.forward(&y, k3, mode)?;
-        let y = self.norm1.forward(&y, mode)?.apply(&super::gelu::gelu_tensor)?;
+        let y = self
+            .norm1
+            .forward(&y, mode)?
+            .apply(&super::gelu::gelu_tensor)?;
         let y = self.pwconv2.forward(&y, k3, mode)?;
         let y = self.norm2.forward(&y, mode)?;
         let residual = match &self.downsample {
@@ -201,6 +210,9 @@ impl Block {
 /// GeM pooling: per batch item (rows `segments[b]` consecutive rows), `(mean(max(x, 1e-6)^p))^(1/p)`;
 /// returns `[B, C]`.
 pub fn gem(x: &Tensor, p: &Tensor, segments: &[usize]) -> Result<Tensor> {
+    if !super::gelu::reference_ops() {
+        return super::gem::gem_fused(x, p, segments);
+    }
     let p = p.reshape((1, 1))?;
     let z = x.maximum(1e-6)?.log()?.broadcast_mul(&p)?.exp()?;
     let mut rows = Vec::with_capacity(segments.len());

@@ -474,7 +474,10 @@ impl MinkUNeXt {
 
     /// Puts back running statistics taken by [`Self::batch_norm_state`] (a forward pass that must not count,
     /// such as the first stage of multi-staged backpropagation, leaves no trace).
-    pub fn restore_batch_norm_state(&self, state: &[(Tensor, Tensor, i64)]) -> Result<(), NetError> {
+    pub fn restore_batch_norm_state(
+        &self,
+        state: &[(Tensor, Tensor, i64)],
+    ) -> Result<(), NetError> {
         let bns = self.batch_norms();
         if bns.len() != state.len() {
             return Err(NetError::ConfigMismatch(format!(

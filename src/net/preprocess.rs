@@ -210,7 +210,11 @@ impl GlobalPreprocess {
     }
 
     /// The voxel coordinates of a [`Self::filtered`] cloud turned by `yaw` radians about z.
-    pub fn quantize_turned(&self, filtered: &PointCloud, yaw: f64) -> Result<Vec<[i32; 3]>, NetError> {
+    pub fn quantize_turned(
+        &self,
+        filtered: &PointCloud,
+        yaw: f64,
+    ) -> Result<Vec<[i32; 3]>, NetError> {
         if yaw == 0.0 {
             return voxel_coords(filtered, self.quantization);
         }
@@ -279,7 +283,11 @@ impl MinkUNeXtDescriptor {
     }
 
     /// Descriptors of one cloud turned by each of `yaws` (radians), preprocessed once, in one batched forward.
-    pub fn describe_turned(&self, cloud: &PointCloud, yaws: &[f64]) -> Result<Vec<Vec<f32>>, NetError> {
+    pub fn describe_turned(
+        &self,
+        cloud: &PointCloud,
+        yaws: &[f64],
+    ) -> Result<Vec<Vec<f32>>, NetError> {
         let filtered = self.global.filtered(cloud)?;
         let coords = yaws
             .iter()
@@ -394,7 +402,11 @@ impl PlaceDescriptor for MinkUNeXtDescriptor {
         self.orientation.query_yaws().len()
     }
 
-    fn describe_mapped(&self, cloud: &PointCloud, yaw_map_sensor: f64) -> Result<Vec<f32>, NetError> {
+    fn describe_mapped(
+        &self,
+        cloud: &PointCloud,
+        yaw_map_sensor: f64,
+    ) -> Result<Vec<f32>, NetError> {
         match self.orientation {
             Orientation::Learned => self.describe(cloud),
             Orientation::NorthUp { .. } => {

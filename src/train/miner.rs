@@ -89,7 +89,9 @@ mod tests {
             .collect();
         let tuples = TrainingTuples::build(&xy, TupleRadii::default());
         let dim = 8;
-        let emb: Vec<f32> = (0..120 * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let emb: Vec<f32> = (0..120 * dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
         let mut miner = HardNegativeMiner::new(dim);
         assert!(miner.hardest_negatives(0, &tuples, 5).is_empty());
         miner.refresh(emb.clone(), 3);

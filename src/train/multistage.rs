@@ -113,7 +113,10 @@ mod tests {
         let single_stats = model.batch_norm_state().unwrap();
         model.restore_batch_norm_state(&stats).unwrap();
         let (value, staged) = multi_staged_grads(&model, &chunks, loss).unwrap();
-        assert!((value - single_value).abs() < 1e-6, "{value} vs {single_value}");
+        assert!(
+            (value - single_value).abs() < 1e-6,
+            "{value} vs {single_value}"
+        );
         let vars = model.varmap().all_vars();
         let (mut compared, mut nonzero) = (0, 0);
         for v in &vars {
@@ -123,21 +126,47 @@ mod tests {
             };
             let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
             let g: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
-            let diff: f64 = a.iter().zip(&g).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
+            let diff: f64 = a
+                .iter()
+                .zip(&g)
+                .map(|(x, y)| ((x - y) as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
             let norm: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
             if norm > 0.0 {
                 nonzero += 1;
-                assert!(diff <= 1e-5 * norm, "relative gradient difference {} ", diff / norm);
+                assert!(
+                    diff <= 1e-5 * norm,
+                    "relative gradient difference {} ",
+                    diff / norm
+                );
             }
             compared += 1;
         }
-        assert!(compared > 100 && nonzero > 100, "{compared} tensors, {nonzero} with gradient");
+        assert!(
+            compared > 100 && nonzero > 100,
+            "{compared} tensors, {nonzero} with gradient"
+        );
         // The staged run counted each chunk's statistics once, as the single-stage run did.
         let staged_stats = model.batch_norm_state().unwrap();
         for ((m1, v1, n1), (m2, v2, n2)) in single_stats.iter().zip(&staged_stats) {
             assert_eq!(n1, n2);
-            let d = (m1 - m2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
-                + (v1 - v2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let d = (m1 - m2)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                + (v1 - v2)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
             assert!(d < 1e-6, "running statistics differ by {d}");
         }
     }

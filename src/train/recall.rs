@@ -110,7 +110,12 @@ pub fn nearest_rows(db: &[f32], dim: usize, query: &[f32], k: usize) -> Vec<usiz
         .map(|(i, row)| {
             let best = query
                 .chunks_exact(dim)
-                .map(|q| row.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum::<f32>())
+                .map(|q| {
+                    row.iter()
+                        .zip(q)
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum::<f32>()
+                })
                 .fold(f32::INFINITY, f32::min);
             (best, i)
         })

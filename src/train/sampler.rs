@@ -322,13 +322,19 @@ mod tests {
                 assert!(t.is_positive(pair[0], pair[1]));
                 assert_ne!(drive[pair[0]], drive[pair[1]]);
                 for other in b.chunks(2).skip(k + 1) {
-                    assert!(t.is_negative(pair[0], other[0]), "anchors are mutual negatives");
+                    assert!(
+                        t.is_negative(pair[0], other[0]),
+                        "anchors are mutual negatives"
+                    );
                 }
                 // Anchors after the first come from a look-alike road (5 roads away) of an earlier anchor.
                 if k > 0 {
                     pairs += 1;
                     let road = |i: usize| (xy[i][1] / 40.0) as usize;
-                    if b.chunks(2).take(k).any(|e| road(e[0]) % 5 == road(pair[0]) % 5) {
+                    if b.chunks(2)
+                        .take(k)
+                        .any(|e| road(e[0]) % 5 == road(pair[0]) % 5)
+                    {
                         confusers += 1;
                     }
                 }
@@ -342,7 +348,10 @@ mod tests {
             let road = |i: usize| (xy[i][1] / 40.0) as usize;
             for (k, pair) in b.chunks(2).enumerate().skip(1) {
                 random_pairs += 1;
-                if b.chunks(2).take(k).any(|e| road(e[0]) % 5 == road(pair[0]) % 5) {
+                if b.chunks(2)
+                    .take(k)
+                    .any(|e| road(e[0]) % 5 == road(pair[0]) % 5)
+                {
                     random_confusers += 1;
                 }
             }
@@ -351,9 +360,15 @@ mod tests {
             confusers as f64 / pairs as f64,
             random_confusers as f64 / random_pairs as f64,
         );
-        assert!(mined > 0.95 && random < 0.8, "mined {mined}, random {random}");
+        assert!(
+            mined > 0.95 && random < 0.8,
+            "mined {mined}, random {random}"
+        );
         let empty = HardNegativeMiner::new(2);
-        assert_eq!(mined_batch(&t, &drive, &empty, 16, 4, 1.0, &mut rng).len(), 16);
+        assert_eq!(
+            mined_batch(&t, &drive, &empty, 16, 4, 1.0, &mut rng).len(),
+            16
+        );
     }
 
     #[test]

@@ -5,9 +5,9 @@
 use super::TrainError;
 use super::augment::{AugmentParams, augment};
 use super::cache::{CloudCache, Heading};
-use super::miner::HardNegativeMiner;
 use super::loss::{SmoothApParams, batch_hard_triplet_against, truncated_smooth_ap_against};
 use super::memory::CrossBatchMemory;
+use super::miner::HardNegativeMiner;
 use super::optim::{AdamW, AdamWParams, LrSchedule};
 use super::proxies::{PlaceProxies, proxy_nca};
 use super::recall::{RecallReport, recall_euclidean};
@@ -16,9 +16,9 @@ use super::tuples::{TrainingTuples, TupleRadii};
 use crate::cloud::PointCloud;
 use crate::dataset::Session;
 use crate::net::config::MinkConfig;
+use crate::net::descriptor::Orientation;
 use crate::net::infer::FastNet;
 use crate::net::minkunext::{MinkUNeXt, Mode, SparseInput};
-use crate::net::descriptor::Orientation;
 use crate::net::preprocess::GlobalPreprocess;
 use crate::net::weights;
 use rand::SeedableRng;
@@ -87,6 +87,11 @@ pub struct TrainOptions {
     pub mine_every: usize,
     /// Validate each epoch on at most this many evenly spaced queries of the validation drive (0 = all).
     pub val_max_queries: usize,
+    /// Before the epoch-0 validation of a fresh run, estimate the BatchNorm running statistics with this many
+    /// forward passes in training mode (no weight changes), so that epoch 0 is the honest baseline: the
+    /// initial network with its statistics estimated, not an un-normalised one (0 = off).
+    #[serde(default)]
+    pub estimate_bn_batches: usize,
 }
 
 mod orientation_serde {
@@ -122,6 +127,7 @@ impl Default for TrainOptions {
             orientation: Orientation::Learned,
             mine_every: 0,
             val_max_queries: 0,
+            estimate_bn_batches: 0,
         }
     }
 }
@@ -538,7 +544,50 @@ pub fn batch_input(
     SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))
 }
 
-/// Refreshes the miner with the current embeddings of every training scan; returns them (row-major).
+/// Estimates the BatchNorm running statistics with `opts.estimate_bn_batches` training-mode forward passes over
+/// random pair batches (augmented as in training); no weight changes.
+fn estimate_batch_norm(
+    model: &MinkUNeXt,
+    pre: &GlobalPreprocess,
+    prep: &Prepared,
+    opts: &TrainOptions,
+) -> Result<(), TrainError> {
+    if opts.estimate_bn_batches == 0 {
+        return Ok(());
+    }
+    let mut batches = Vec::new();
+    let mut round = 0u64;
+    while batches.len() < opts.estimate_bn_batches && round < 64 {
+        let more = epoch_batches(
+            BatchSampler::Random,
+            &prep.tuples,
+            &prep.set.xy,
+            &prep.set.drive,
+            opts.batch_size,
+            opts.seed ^ 0xB47C ^ (round << 32),
+        );
+        if more.is_empty() {
+            break;
+        }
+        batches.extend(more);
+        round += 1;
+    }
+    for (k, batch) in batches.iter().take(opts.estimate_bn_batches).enumerate() {
+        let input = batch_input(
+            pre,
+            &prep.cache,
+            batch,
+            &opts.augment,
+            opts.seed ^ 0xB47C ^ k as u64,
+        )?;
+        model
+            .forward(&input, Mode::Train)
+            .map_err(|e| TrainError::Data(e.to_string()))?;
+    }
+    Ok(())
+}
+
+/// Refreshes the miner with the current embeddings of every training scan.
 fn refresh_index(
     model: &MinkUNeXt,
     pre: &GlobalPreprocess,
@@ -671,6 +720,7 @@ pub fn train_sites(
     };
     if history.is_empty() {
         let t = Instant::now();
+        estimate_batch_norm(model, &pre, &prep, opts)?;
         refresh_index(model, &pre, &prep, &mut miner, 0)?;
         last_val = validate_cached(model, &pre, &prep, &miner, opts)?;
         history.push(EpochRecord {
@@ -788,8 +838,14 @@ pub fn train_sites(
             time: times,
         });
         let provenance = format!("training epoch {epoch}/{} ({name})", opts.epochs);
-        weights::save_oriented(model, &paths.checkpoint, name, &provenance, opts.orientation)
-            .map_err(|e| TrainError::Data(e.to_string()))?;
+        weights::save_oriented(
+            model,
+            &paths.checkpoint,
+            name,
+            &provenance,
+            opts.orientation,
+        )
+        .map_err(|e| TrainError::Data(e.to_string()))?;
         opt.save_state(&paths.optimizer)?;
         if let Some((pp, popt, _)) = proxies.as_ref() {
             pp.save(&paths.proxies)?;
