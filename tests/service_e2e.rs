@@ -9,8 +9,8 @@
 
 use mcl_dlf_client::{Client, ClientError};
 use mcl_dlf_proto::{
-    ControlRequest, ErrorCode, Header, LidarPoint, Odometry, PROTOCOL_VERSION, PoseSource,
-    RequestKind, RobotId, ScanHeader, WirePose,
+    ControlRequest, ErrorCode, Header, LidarPoint, Odometry, PROTOCOL_VERSION, PoseEstimate,
+    PoseSource, RequestKind, RobotId, ScanHeader, WirePose,
 };
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -81,6 +81,21 @@ fn expect_rejection(client: &mut Client, code: ErrorCode) {
         std::thread::sleep(Duration::from_millis(5));
     }
     panic!("no rejection with {code:?}");
+}
+
+/// Every estimate answering odometry message `seq` within `wait` (odometry poses and rejections).
+fn odometry_answers(client: &mut Client, seq: u64, wait: Duration) -> Vec<PoseEstimate> {
+    let t0 = Instant::now();
+    let mut out = Vec::new();
+    while t0.elapsed() < wait {
+        out.extend(client.receive_poses().unwrap().into_iter().filter(|p| {
+            p.input_seq == seq
+                && (p.source == PoseSource::Odometry as u32
+                    || p.source == PoseSource::Rejection as u32)
+        }));
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    out
 }
 
 fn point(i: usize) -> LidarPoint {
@@ -157,13 +172,27 @@ fn bad_input_burst() {
     nan.position[0] = f64::NAN;
     c.publish_odometry(2_100_000_000, &nan).unwrap();
     expect_rejection(&mut c, ErrorCode::InvalidPose);
-    // Odometry jump: 100 m in 0.1 s (detected by the worker).
+    // Odometry jump: 100 m in 0.1 s. Exactly one answer, a rejection carrying the last good pose; the jumped
+    // pose is never published (the IPC side runs the localizer's odometry gate before it fuses anything).
     c.publish_odometry(2_200_000_000, &WirePose::IDENTITY)
         .unwrap();
     let mut far = WirePose::IDENTITY;
     far.position[0] = 100.0;
-    c.publish_odometry(2_300_000_000, &far).unwrap();
-    expect_rejection(&mut c, ErrorCode::OdometryJump);
+    let jump_seq = c.publish_odometry(2_300_000_000, &far).unwrap();
+    let answers = odometry_answers(&mut c, jump_seq, Duration::from_secs(2));
+    assert_eq!(answers.len(), 1, "one answer to the jump: {answers:?}");
+    assert_eq!(answers[0].source, PoseSource::Rejection as u32);
+    assert_eq!(answers[0].error, ErrorCode::OdometryJump as u32);
+    assert!(
+        answers[0].pose.position[0].abs() < 1.0,
+        "{:?}",
+        answers[0].pose
+    );
+    // An equal stamp is refused as the localizer refuses it.
+    let same = c.publish_odometry(2_300_000_000, &far).unwrap();
+    let answers = odometry_answers(&mut c, same, Duration::from_secs(1));
+    assert_eq!(answers.len(), 1, "{answers:?}");
+    assert_eq!(answers[0].error, ErrorCode::TimestampBackwards as u32);
 
     // Control: unknown robot, garbage bytes, bad kind, bad id bytes, bad hint.
     let mut ghost = Client::connect("ghost").unwrap();
@@ -220,7 +249,7 @@ fn bad_input_burst() {
     let me = st.robot_entries()[0];
     assert_eq!(me.robot_id, id);
     assert!(me.scans_rejected >= 6, "{me:?}");
-    assert!(me.odometry_rejected >= 4, "{me:?}");
+    assert!(me.odometry_rejected >= 5, "{me:?}");
     assert!(st.inputs_rejected >= 34, "{st:?}");
     assert_eq!(c.unregister().unwrap().error, ErrorCode::Ok as u32);
     match c.status() {

@@ -212,6 +212,25 @@ fn the_daemon_and_offline_eval_agree_on_the_same_drive() {
         online_rows.iter().any(|r| r["source"] == "fine"),
         "no fine fix online"
     );
+    // The fine stage's figures reach the client over IPC: non-zero for every accepted registration.
+    for r in online_rows.iter().filter(|r| r["source"] == "fine") {
+        assert_eq!(r["fine_result"], "accepted", "{r:?}");
+        assert_eq!(r["fine_method"], "icp", "{r:?}");
+        assert!(num(r, "fitness").unwrap() > 0.0, "{r:?}");
+        assert!(num(r, "inlier_rmse_m").unwrap() > 0.0, "{r:?}");
+        assert!(num(r, "inliers").unwrap() > 0.0, "{r:?}");
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("replay --json");
+    let accepted = &summary["fine_accepted"];
+    assert!(accepted["fixes"].as_u64().unwrap() > 0, "{summary}");
+    assert!(
+        accepted["fitness"]["min"].as_f64().unwrap() > 0.0,
+        "{summary}"
+    );
+    assert!(
+        accepted["inliers"]["min"].as_f64().unwrap() > 0.0,
+        "{summary}"
+    );
     let online_errors: Vec<f64> = online_rows
         .iter()
         .map(|r| num(r, "error_m").unwrap())

@@ -13,7 +13,7 @@
 
 #include <stdint.h>
 
-#define MCL_DLF_PROTOCOL_VERSION 1u
+#define MCL_DLF_PROTOCOL_VERSION 2u
 #define MCL_DLF_ROBOT_ID_LEN 32
 #define MCL_DLF_ID_STRING_LEN 64
 #define MCL_DLF_MAX_STATUS_ROBOTS 16
@@ -28,9 +28,9 @@
 #define MCL_DLF_TYPE_NAME_LIDAR_POINT "mcl_dlf::LidarPoint::v1"
 #define MCL_DLF_TYPE_NAME_SCAN_HEADER "mcl_dlf::ScanHeader::v1"
 #define MCL_DLF_TYPE_NAME_ODOMETRY "mcl_dlf::Odometry::v1"
-#define MCL_DLF_TYPE_NAME_POSE_ESTIMATE "mcl_dlf::PoseEstimate::v1"
+#define MCL_DLF_TYPE_NAME_POSE_ESTIMATE "mcl_dlf::PoseEstimate::v2"
 #define MCL_DLF_TYPE_NAME_CONTROL_REQUEST "mcl_dlf::ControlRequest::v1"
-#define MCL_DLF_TYPE_NAME_CONTROL_RESPONSE "mcl_dlf::ControlResponse::v1"
+#define MCL_DLF_TYPE_NAME_CONTROL_RESPONSE "mcl_dlf::ControlResponse::v2"
 
 #define MCL_DLF_ODOM_HAS_TWIST 1u
 #define MCL_DLF_ODOM_HAS_COVARIANCE 2u
@@ -47,6 +47,21 @@ enum mcl_dlf_pose_source {
     MCL_DLF_SOURCE_COARSE = 2,
     MCL_DLF_SOURCE_FINE = 3,
     MCL_DLF_SOURCE_REJECTION = 4
+};
+
+enum mcl_dlf_fine_method {
+    MCL_DLF_FINE_NONE = 0,
+    MCL_DLF_FINE_ICP = 1,
+    MCL_DLF_FINE_FPFH = 2,
+    MCL_DLF_FINE_FPFH_ICP = 3,
+    MCL_DLF_FINE_DLF = 4,
+    MCL_DLF_FINE_DLF_ICP = 5
+};
+
+enum mcl_dlf_fine_result {
+    MCL_DLF_FINE_NOT_RUN = 0,
+    MCL_DLF_FINE_ACCEPTED = 1,
+    MCL_DLF_FINE_REJECTED = 2
 };
 
 enum mcl_dlf_error_code {
@@ -125,6 +140,8 @@ typedef struct WireQuality {
     double inlier_rmse_m;
     uint32_t inliers;
     uint32_t nearest_node;
+    uint32_t fine_method; /* enum mcl_dlf_fine_method */
+    uint32_t fine_result; /* enum mcl_dlf_fine_result */
 } WireQuality;
 
 typedef struct PoseEstimate {
@@ -165,6 +182,7 @@ typedef struct RobotStatus {
     uint64_t poses_published;
     int64_t last_fix_stamp_ns;
     WirePose pose;
+    uint64_t scans_processed;
 } RobotStatus;
 
 typedef struct ControlResponse {

@@ -15,7 +15,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this protocol; carried in every header and checked by the daemon.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Capacity of a [`RobotId`] in bytes (NUL-padded; at most `ROBOT_ID_LEN - 1` significant bytes).
 pub const ROBOT_ID_LEN: usize = 32;
 /// Capacity of the map id and weights id strings in a [`ControlResponse`].
@@ -475,7 +475,7 @@ impl ErrorCode {
 /// Quality figures of an estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::Quality::v1")]
+#[type_name("mcl_dlf::Quality::v2")]
 pub struct WireQuality {
     /// Spread of the dominant particle cluster, metres.
     pub particle_spread_m: f64,
@@ -485,20 +485,95 @@ pub struct WireQuality {
     pub cluster_weight: f64,
     /// Effective sample size after the last update.
     pub n_eff: f64,
-    /// Registration fitness (share of source points with a correspondence), 0 when no fine stage ran.
+    /// Registration fitness of the fix's fine stage (share of source points with a correspondence), also when
+    /// the fine result was rejected; 0 when no fine stage ran (`fine_result` is then `NotRun`).
     pub fitness: f64,
-    /// Registration inlier RMSE, metres, 0 when no fine stage ran.
+    /// Registration inlier RMSE of the fine stage, metres; 0 when no fine stage ran.
     pub inlier_rmse_m: f64,
-    /// Registration inliers, 0 when no fine stage ran.
+    /// Inliers of the fine stage's last step; 0 when no fine stage ran.
     pub inliers: u32,
     /// Index of the map node nearest to the estimate.
     pub nearest_node: u32,
+    /// The registration that produced the fine figures: a [`WireFineMethod`] value.
+    pub fine_method: u32,
+    /// Whether the fine pose replaced the coarse one: a [`WireFineResult`] value.
+    pub fine_result: u32,
+}
+
+/// The registration variant behind a fix's fine figures, as carried in [`WireQuality::fine_method`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum WireFineMethod {
+    /// No fine stage ran for this fix.
+    None = 0,
+    /// Point-to-plane ICP from the coarse guess.
+    Icp = 1,
+    /// FPFH features, matching and RANSAC.
+    Fpfh = 2,
+    /// `Fpfh`, then ICP.
+    FpfhIcp = 3,
+    /// Deep local features, matching and RANSAC.
+    Dlf = 4,
+    /// `Dlf`, then ICP.
+    DlfIcp = 5,
+}
+
+impl WireFineMethod {
+    /// Decodes a wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => Self::None,
+            1 => Self::Icp,
+            2 => Self::Fpfh,
+            3 => Self::FpfhIcp,
+            4 => Self::Dlf,
+            5 => Self::DlfIcp,
+            _ => return None,
+        })
+    }
+
+    /// The config / CLI name (`none`, `icp`, `fpfh`, `fpfh+icp`, `dlf`, `dlf+icp`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Icp => "icp",
+            Self::Fpfh => "fpfh",
+            Self::FpfhIcp => "fpfh+icp",
+            Self::Dlf => "dlf",
+            Self::DlfIcp => "dlf+icp",
+        }
+    }
+}
+
+/// What became of a fix's fine registration, as carried in [`WireQuality::fine_result`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum WireFineResult {
+    /// No fine stage ran; the fine figures are 0.
+    NotRun = 0,
+    /// Accepted: the pose is the fine pose and the covariance the registration's.
+    Accepted = 1,
+    /// Ran and was rejected (low fitness, too few inliers, too far from the coarse pose, failed): the pose is
+    /// the coarse one; the figures say how far it got.
+    Rejected = 2,
+}
+
+impl WireFineResult {
+    /// Decodes a wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => Self::NotRun,
+            1 => Self::Accepted,
+            2 => Self::Rejected,
+            _ => return None,
+        })
+    }
 }
 
 /// A pose estimate of one robot, published on `mcl-dlf/robot/<id>/pose`.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::PoseEstimate::v1")]
+#[type_name("mcl_dlf::PoseEstimate::v2")]
 pub struct PoseEstimate {
     /// Equals [`PROTOCOL_VERSION`].
     pub protocol_version: u32,
@@ -595,7 +670,7 @@ impl ControlRequest {
 /// Per-robot figures in a status response.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::RobotStatus::v1")]
+#[type_name("mcl_dlf::RobotStatus::v2")]
 pub struct RobotStatus {
     /// The robot.
     pub robot_id: RobotId,
@@ -621,12 +696,15 @@ pub struct RobotStatus {
     pub last_fix_stamp_ns: i64,
     /// Latest fused pose in `map`.
     pub pose: WirePose,
+    /// Scans the worker has taken up (updated, or skipped as not due or unusable); with `scans_dropped` and
+    /// `scans_rejected` it accounts for every scan received, so a client can pace itself to the daemon.
+    pub scans_processed: u64,
 }
 
 /// A control response: the outcome of one [`ControlRequest`], with daemon status.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::ControlResponse::v1")]
+#[type_name("mcl_dlf::ControlResponse::v2")]
 pub struct ControlResponse {
     /// Equals [`PROTOCOL_VERSION`].
     pub protocol_version: u32,
@@ -703,6 +781,7 @@ impl RobotStatus {
         poses_published: 0,
         last_fix_stamp_ns: 0,
         pose: WirePose::IDENTITY,
+        scans_processed: 0,
     };
 }
 
@@ -782,7 +861,9 @@ pub fn layouts() -> Vec<TypeLayout> {
             fitness,
             inlier_rmse_m,
             inliers,
-            nearest_node
+            nearest_node,
+            fine_method,
+            fine_result
         }),
         layout!(PoseEstimate {
             protocol_version,
@@ -819,7 +900,8 @@ pub fn layouts() -> Vec<TypeLayout> {
             odometry_rejected,
             poses_published,
             last_fix_stamp_ns,
-            pose
+            pose,
+            scans_processed
         }),
         layout!(ControlResponse {
             protocol_version,
@@ -902,6 +984,12 @@ mod tests {
         assert_eq!(WireStatus::from_u32(3), Some(WireStatus::Tracking));
         assert_eq!(RequestKind::from_u32(0xdead_beef), None);
         assert_eq!(PoseSource::from_u32(4), Some(PoseSource::Rejection));
+        for v in 0..6 {
+            assert_eq!(WireFineMethod::from_u32(v).map(|m| m as u32), Some(v));
+        }
+        assert_eq!(WireFineMethod::from_u32(6), None);
+        assert_eq!(WireFineResult::from_u32(2), Some(WireFineResult::Rejected));
+        assert_eq!(WireFineResult::from_u32(3), None);
     }
 
     #[test]
@@ -913,7 +1001,8 @@ mod tests {
         assert_eq!(by_name("WirePose").size, 56);
         assert_eq!(by_name("ScanHeader").size, 112);
         assert_eq!(by_name("Odometry").size, 56 + 8 + 56 + 48 + 288);
-        assert_eq!(by_name("PoseEstimate").size, 16 + 32 + 32 + 56 + 288 + 56);
+        assert_eq!(by_name("WireQuality").size, 64);
+        assert_eq!(by_name("PoseEstimate").size, 16 + 32 + 32 + 56 + 288 + 64);
         for l in layouts() {
             let last = l.fields.last().unwrap().1;
             assert!(last < l.size, "{}", l.name);

@@ -12,6 +12,7 @@ use mcl_dlf::map::Map;
 use mcl_dlf::map::descriptor::{build_descriptor, parse_kind};
 use mcl_dlf::net::MinkUNeXtDescriptor;
 use mcl_dlf::net::descriptor::DescriptorKind;
+use mcl_dlf::service::config::ServiceConfig;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -44,7 +45,8 @@ pub struct EvalArgs {
     /// Only the first N scans of each drive.
     #[arg(long)]
     pub max_scans: Option<usize>,
-    /// Localizer / MCL settings (TOML with the LocalizerConfig keys; missing keys keep their defaults).
+    /// Localizer / MCL settings: the daemon's config file (its [localizer] tables), or TOML with the localizer keys
+    /// at the top level ([mcl], [fine]); missing keys keep their defaults, unknown keys are an error.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Seed of the particle filter.
@@ -56,6 +58,26 @@ pub struct EvalArgs {
     /// Print the summary as JSON instead of the table.
     #[arg(long)]
     pub json: bool,
+}
+
+/// The localizer settings of an `--config` file: the daemon's config file (its `[localizer]` tables, the whole
+/// file checked as `serve` checks it), or a file with the localizer keys at the top level. Unknown keys and
+/// out-of-range values are errors that name the key.
+fn read_localizer_config(path: &std::path::Path) -> Result<LocalizerConfig> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let table: toml::Table =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let config = if table.contains_key("localizer") {
+        ServiceConfig::load(Some(path))?.localizer
+    } else {
+        let c: LocalizerConfig =
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        c.validate("localizer")
+            .map_err(|e| anyhow::anyhow!("{}: invalid configuration: {e}", path.display()))?;
+        c
+    };
+    Ok(config)
 }
 
 /// Runs `eval`.
@@ -77,12 +99,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     map.check_descriptor(kind, &weights_id)?;
     let nodes = Arc::new(map.nodes_for_mcl()?);
     let mut config = match &a.config {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-            toml::from_str::<LocalizerConfig>(&text)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
-        }
+        Some(p) => read_localizer_config(p)?,
         None => LocalizerConfig::default(),
     };
     config.mcl.seed = a.seed;

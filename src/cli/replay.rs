@@ -10,7 +10,9 @@ use mcl_dlf::geometry::{
     Pose, StampNs, Trajectory, planar_error, pose_from_xy_yaw, quat_xyzw, yaw_of,
 };
 use mcl_dlf_client::Client;
-use mcl_dlf_proto::{LidarPoint, PoseEstimate, PoseSource, WirePose, WireStatus};
+use mcl_dlf_proto::{
+    LidarPoint, PoseEstimate, PoseSource, WireFineMethod, WireFineResult, WirePose, WireStatus,
+};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -30,7 +32,8 @@ pub struct ReplayArgs {
     /// Robot id to localize as (registered if the daemon does not know it yet).
     #[arg(long)]
     robot: String,
-    /// Playback speed: a factor of real time (1.0 = as recorded) or `max` (no waiting).
+    /// Playback speed: a factor of real time (1.0 = as recorded) or `max`: as fast as the daemon goes, in lock-step
+    /// (each scan waits until the daemon has taken up the previous one, or --answer-timeout-s passed).
     #[arg(long, default_value = "1.0")]
     rate: String,
     /// Report folder (results.csv, summary.json).
@@ -66,6 +69,9 @@ pub struct ReplayArgs {
     /// a supervising process.
     #[arg(long)]
     progress: bool,
+    /// With `--rate max`: the longest wait for the daemon to take up a scan, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    answer_timeout_s: f64,
     /// Keep trying to reach the daemon for this long before giving up, seconds.
     #[arg(long, default_value_t = 0.0)]
     wait_daemon_s: f64,
@@ -218,10 +224,86 @@ struct Summary {
     first_tracking_s: Option<f64>,
     final_error_m: Option<f64>,
     final_yaw_error_deg: Option<f64>,
+    /// Error of every fix received (whatever its status), metres.
+    median_error_m: Option<f64>,
+    mean_error_m: Option<f64>,
     median_error_tracking_m: Option<f64>,
     p90_error_tracking_m: Option<f64>,
     tracking_fixes: usize,
+    /// Scans the daemon replaced by a newer one before its worker took them (its own counter, asked at the end).
+    scans_dropped: Option<u64>,
+    /// With `--rate max`: scans the daemon had not taken up within --answer-timeout-s.
+    lockstep_timeouts: usize,
+    /// The fine-stage figures received over IPC, for the fixes whose registration was accepted and for those
+    /// where it ran and was rejected.
+    fine_accepted: FineFigures,
+    fine_rejected: FineFigures,
     wall_s: f64,
+}
+
+/// The distribution of fine-stage figures over a set of fixes.
+#[derive(Default, Debug, serde::Serialize)]
+struct FineFigures {
+    fixes: usize,
+    /// The registration variants seen, by name.
+    methods: Vec<String>,
+    fitness: Option<Spread>,
+    inlier_rmse_m: Option<Spread>,
+    inliers: Option<Spread>,
+}
+
+/// Minimum, median, mean and maximum of a set of values.
+#[derive(Debug, serde::Serialize)]
+struct Spread {
+    min: f64,
+    median: f64,
+    mean: f64,
+    max: f64,
+}
+
+impl Spread {
+    fn of(mut v: Vec<f64>) -> Option<Self> {
+        v.sort_by(f64::total_cmp);
+        Some(Self {
+            min: *v.first()?,
+            median: percentile(&v, 0.5)?,
+            mean: v.iter().sum::<f64>() / v.len() as f64,
+            max: *v.last()?,
+        })
+    }
+}
+
+impl FineFigures {
+    fn of(fixes: &[&PoseEstimate]) -> Self {
+        let mut methods: Vec<String> = fixes
+            .iter()
+            .map(|e| fine_method_name(e.quality.fine_method).to_string())
+            .collect();
+        methods.sort();
+        methods.dedup();
+        let col =
+            |f: &dyn Fn(&PoseEstimate) -> f64| Spread::of(fixes.iter().map(|e| f(e)).collect());
+        Self {
+            fixes: fixes.len(),
+            methods,
+            fitness: col(&|e| e.quality.fitness),
+            inlier_rmse_m: col(&|e| e.quality.inlier_rmse_m),
+            inliers: col(&|e| f64::from(e.quality.inliers)),
+        }
+    }
+}
+
+fn fine_method_name(v: u32) -> &'static str {
+    WireFineMethod::from_u32(v).map_or("unknown", |m| m.as_str())
+}
+
+fn fine_result_name(v: u32) -> &'static str {
+    match WireFineResult::from_u32(v) {
+        Some(WireFineResult::NotRun) => "not_run",
+        Some(WireFineResult::Accepted) => "accepted",
+        Some(WireFineResult::Rejected) => "rejected",
+        None => "unknown",
+    }
 }
 
 fn percentile(sorted: &[f64], q: f64) -> Option<f64> {
@@ -319,6 +401,8 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         client.set_pose_hint(&wire(&pose_from_xy_yaw(h[0], h[1], h[2])), 3.0, 0.5)?;
     }
     std::fs::create_dir_all(&args.out)?;
+    // The daemon's scan counters for this robot before this run (lock-step counts from here).
+    let base_accounted = client.robot_status().map_or(0, |r| accounted(&r));
     let mut poses: Vec<PoseEstimate> = Vec::new();
     let t_wall = Instant::now();
     let t0 = events[0].0;
@@ -350,6 +434,13 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
                     intensity: intensity.map_or(0.0, |v| v[k]),
                 })?;
                 summary.scans_sent += 1;
+                if speed.is_none() {
+                    let done = base_accounted + summary.scans_sent as u64;
+                    let timeout = Duration::from_secs_f64(args.answer_timeout_s.max(0.0));
+                    if !wait_accounted(&mut client, done, timeout, &mut poses)? {
+                        summary.lockstep_timeouts += 1;
+                    }
+                }
             }
         }
         let fresh = client.receive_poses()?;
@@ -388,8 +479,9 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     let mut csv = std::io::BufWriter::new(std::fs::File::create(args.out.join("results.csv"))?);
     writeln!(
         csv,
-        "stamp_ns,scan_index,source,status,x,y,yaw,gt_x,gt_y,gt_yaw,error_m,error_yaw_deg,particle_spread_m,travel_m,kidnapped"
+        "stamp_ns,scan_index,source,status,x,y,yaw,gt_x,gt_y,gt_yaw,error_m,error_yaw_deg,particle_spread_m,travel_m,kidnapped,fine_method,fine_result,fitness,inlier_rmse_m,inliers"
     )?;
+    let mut all_errors = Vec::new();
     let mut tracking_errors = Vec::new();
     let mut last_fix: Option<(PoseEstimate, Pose, Pose)> = None;
     for e in &poses {
@@ -410,7 +502,7 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         let err = planar_error(&p, gt);
         writeln!(
             csv,
-            "{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3},{:.2},{}",
+            "{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3},{:.2},{},{},{},{:.4},{:.4},{}",
             e.stamp_ns,
             i,
             if e.source == PoseSource::Fine as u32 {
@@ -429,8 +521,14 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             err.yaw_deg,
             e.quality.particle_spread_m,
             travel.get(&i).copied().unwrap_or(0.0),
-            u8::from(kidnap_stamp.is_some_and(|k| e.stamp_ns >= k))
+            u8::from(kidnap_stamp.is_some_and(|k| e.stamp_ns >= k)),
+            fine_method_name(e.quality.fine_method),
+            fine_result_name(e.quality.fine_result),
+            e.quality.fitness,
+            e.quality.inlier_rmse_m,
+            e.quality.inliers,
         )?;
+        all_errors.push(err.position_m);
         if e.status == WireStatus::Tracking as u32 {
             tracking_errors.push(err.position_m);
             if summary.first_tracking_s.is_none() {
@@ -441,6 +539,29 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     }
     csv.flush()?;
     summary.tracking_fixes = tracking_errors.len();
+    summary.mean_error_m =
+        (!all_errors.is_empty()).then(|| all_errors.iter().sum::<f64>() / all_errors.len() as f64);
+    all_errors.sort_by(f64::total_cmp);
+    summary.median_error_m = percentile(&all_errors, 0.5);
+    let with_result = |r: WireFineResult| -> Vec<&PoseEstimate> {
+        poses
+            .iter()
+            .filter(|e| {
+                e.source != PoseSource::Rejection as u32 && e.quality.fine_result == r as u32
+            })
+            .filter(|e| {
+                e.source == PoseSource::Coarse as u32 || e.source == PoseSource::Fine as u32
+            })
+            .collect()
+    };
+    summary.fine_accepted = FineFigures::of(&with_result(WireFineResult::Accepted));
+    summary.fine_rejected = FineFigures::of(&with_result(WireFineResult::Rejected));
+    summary.scans_dropped = client.status().ok().and_then(|st| {
+        st.robot_entries()
+            .iter()
+            .find(|r| r.robot_id == *client.robot())
+            .map(|r| r.scans_dropped)
+    });
     tracking_errors.sort_by(f64::total_cmp);
     summary.median_error_tracking_m = percentile(&tracking_errors, 0.5);
     summary.p90_error_tracking_m = percentile(&tracking_errors, 0.9);
@@ -460,6 +581,33 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         print_table(&summary, &args.out);
     }
     Ok(())
+}
+
+/// Scans the daemon has accounted for: taken up by the worker, dropped for a newer one, or rejected.
+fn accounted(r: &mcl_dlf_proto::RobotStatus) -> u64 {
+    r.scans_processed + r.scans_dropped + r.scans_rejected
+}
+
+/// Lock-step: waits until the daemon has accounted for `done` scans of this robot, collecting poses meanwhile;
+/// false when `timeout` passed first.
+fn wait_accounted(
+    client: &mut Client,
+    done: u64,
+    timeout: Duration,
+    poses: &mut Vec<PoseEstimate>,
+) -> anyhow::Result<bool> {
+    let t0 = Instant::now();
+    loop {
+        poses.extend(client.receive_poses()?);
+        if client.robot_status().is_ok_and(|r| accounted(&r) >= done) {
+            poses.extend(client.receive_poses()?);
+            return Ok(true);
+        }
+        if t0.elapsed() >= timeout {
+            return Ok(false);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
 }
 
 /// Connects and registers, retrying for up to `wait_s` seconds while the daemon is not there yet.
@@ -563,6 +711,18 @@ fn print_table(s: &Summary, out: &Path) {
         f(s.p90_error_tracking_m),
         s.tracking_fixes
     );
+    println!(
+        "  all fixes    median {} m, mean {} m; {} scans dropped by the daemon",
+        f(s.median_error_m),
+        f(s.mean_error_m),
+        s.scans_dropped.map_or("?".to_string(), |d| d.to_string())
+    );
+    if let Some(fit) = &s.fine_accepted.fitness {
+        println!(
+            "  fine         {} accepted (fitness median {:.2}), {} rejected",
+            s.fine_accepted.fixes, fit.median, s.fine_rejected.fixes
+        );
+    }
     println!("  report       {}", out.display());
 }
 

@@ -71,10 +71,34 @@ pub fn crop_range(cloud: &PointCloud, min_range: f32, max_range: f32) -> PointCl
 /// Voxel-grid downsampling with Open3D's semantics: grid origin = min bound − voxel/2, one output point per
 /// occupied voxel at the centroid of its points (intensity averaged, ring of the first point). Output order is
 /// the order in which voxels are first met, so the result is deterministic.
+///
+/// A voxel size that is not positive and finite leaves the cloud as it is (logged); [`try_voxel_downsample`] is
+/// the checked form for sizes that come from configuration or input.
 pub fn voxel_downsample(cloud: &PointCloud, voxel: f32) -> PointCloud {
-    assert!(voxel > 0.0, "voxel size must be positive");
+    match try_voxel_downsample(cloud, voxel) {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::warn!("voxel_downsample: {e}; the cloud is left as it is");
+            cloud.clone()
+        }
+    }
+}
+
+/// Why a filter refused its parameters.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum FilterError {
+    /// The voxel size is zero, negative or not finite.
+    #[error("voxel size {0} is not a positive, finite size")]
+    BadVoxel(f32),
+}
+
+/// [`voxel_downsample`] with the voxel size checked.
+pub fn try_voxel_downsample(cloud: &PointCloud, voxel: f32) -> Result<PointCloud, FilterError> {
+    if !(voxel.is_finite() && voxel > 0.0) {
+        return Err(FilterError::BadVoxel(voxel));
+    }
     let Some((lo, _)) = cloud.bounds() else {
-        return PointCloud::default();
+        return Ok(PointCloud::default());
     };
     let inv = 1.0 / voxel as f64;
     let origin = lo.coords.cast::<f64>() - Vector3::repeat(voxel as f64 * 0.5);
@@ -99,7 +123,7 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f32) -> PointCloud {
         e.1 += cloud.intensity.as_ref().map_or(0.0, |v| v[i] as f64);
         e.2 += 1;
     }
-    PointCloud {
+    Ok(PointCloud {
         points: sums
             .iter()
             .map(|(s, _, n, _)| Point3::from((s / *n as f64).cast::<f32>()))
@@ -113,7 +137,7 @@ pub fn voxel_downsample(cloud: &PointCloud, voxel: f32) -> PointCloud {
             .ring
             .as_ref()
             .map(|r| sums.iter().map(|e| r[e.3]).collect()),
-    }
+    })
 }
 
 /// Parameters of RANSAC plane fitting.
@@ -324,6 +348,15 @@ mod tests {
         assert_eq!(out.points[1], Point3::new(1.0, 0.0, 0.0));
         assert_eq!(out.intensity, Some(vec![2.0, 5.0]));
         assert!(voxel_downsample(&PointCloud::default(), 0.1).is_empty());
+        // A size from configuration that is not positive is an error, not a panic.
+        let one = PointCloud::from_points(vec![Point3::new(1.0, 2.0, 3.0)]);
+        for bad in [0.0, -0.3, f32::NAN, f32::INFINITY] {
+            assert!(matches!(
+                try_voxel_downsample(&one, bad),
+                Err(FilterError::BadVoxel(_))
+            ));
+            assert_eq!(voxel_downsample(&one, bad).len(), 1);
+        }
     }
 
     #[test]

@@ -259,6 +259,7 @@ pub fn skip_name(r: &SkipReason) -> &'static str {
 pub fn odometry_issue_name(i: &OdometryIssue) -> &'static str {
     match i {
         OdometryIssue::NonFinite => "non_finite",
+        OdometryIssue::SeqNotIncreasing { .. } => "seq_not_increasing",
         OdometryIssue::TimeNotIncreasing { .. } => "time_not_increasing",
         OdometryIssue::Gap { .. } => "gap",
         OdometryIssue::Jump { .. } => "jump",

@@ -217,7 +217,8 @@ impl FineConfig {
         p
     }
 
-    fn validate(&self) -> Result<(), FineError> {
+    /// Checks the ranges of the settings; the error names the key.
+    pub fn validate(&self) -> Result<(), FineError> {
         let bad =
             |name: &'static str, reason: String| Err(FineError::InvalidConfig { name, reason });
         if !(self.voxel.is_finite() && self.voxel > 0.0) {

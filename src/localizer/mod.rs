@@ -8,92 +8,21 @@
 //! Frames follow REP-105: the localizer keeps `T_map_odom`, so every odometry pose can be turned into a fused
 //! map pose `T_map_odom · T_odom_base` between fixes.
 
+pub mod config;
 pub mod fine;
+pub mod gate;
 
+pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
+pub use gate::{Admitted, OdometryGate, OdometryIssue, OdometryLimits};
 
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs, pose_from_xy_yaw, wrap_angle, yaw_of};
 use crate::mcl::estimate::Estimate;
-use crate::mcl::{MapNodes, MclError, MclParams, OdometryDelta, ParticleFilter};
+use crate::mcl::{MapNodes, MclError, OdometryDelta, ParticleFilter};
 use crate::net::descriptor::PlaceDescriptor;
 use std::sync::Arc;
 use std::time::Instant;
-
-/// Localizer settings; every field has a default.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
-pub struct LocalizerConfig {
-    /// Odometry travel between MCL updates, metres (the paper: 1 m).
-    pub update_distance: f64,
-    /// Scans with fewer finite points are skipped.
-    pub min_scan_points: usize,
-    /// Odometry messages further apart than this are a gap: the increment is not applied, seconds.
-    pub max_odometry_gap_s: f64,
-    /// An increment faster than this is a jump: not applied, m/s.
-    pub max_speed: f64,
-    /// An increment turning faster than this is a jump: not applied, rad/s.
-    pub max_yaw_rate: f64,
-    /// Consecutive non-converged updates after which a tracking robot counts as lost.
-    pub lost_after_updates: usize,
-    /// Consecutive tracking updates without support after which the robot counts as lost (a kidnapped robot's
-    /// particles stay converged around the old place, so convergence alone cannot tell); 0 disables. Support is
-    /// an accepted fine registration, or a map node among the query's `support_candidates` best descriptor
-    /// matches within `support_radius_m` of the estimate.
-    pub lost_after_unsupported: usize,
-    /// See `lost_after_unsupported`, metres.
-    pub support_radius_m: f64,
-    /// How many of the best descriptor matches count for support (the best one by default: the B matches
-    /// of the observation model spread over similar-looking places, and on a small map some always fall near
-    /// a kidnapped robot's old estimate).
-    pub support_candidates: usize,
-    /// Re-initialise globally when the robot becomes lost.
-    pub reinit_when_lost: bool,
-    /// Consecutive accepted fine registrations, each agreeing with the previous one moved by odometry, that
-    /// count as convergence even while the particle cloud is still wide (0: only the particle spread decides).
-    /// The registration checks the hypothesis geometrically, which the spread of a cloud shaped by motion
-    /// noise cannot, so a re-localized robot reports `tracking` a few metres after its first correct fix.
-    pub confirm_tracking_after: usize,
-    /// While tracking without support, or not yet tracking, and the fine registration at the estimate failed,
-    /// also register the scan against the best place-recognition candidate away from the estimate (needs a
-    /// global fine method: dlf, dlf+icp, fpfh, fpfh+icp). After `relocalize_after` such registrations, accepted
-    /// and agreeing with each other through odometry, the particles are re-seeded at the verified place (a
-    /// tracked robot reports `lost` for that fix: its old track is dropped). A kidnapped robot is found again
-    /// within a few updates instead of waiting out `lost_after_unsupported` and a global search that an
-    /// aliased map can send to the wrong place.
-    pub relocalize_after: usize,
-    /// Spread of the particles re-seeded at a verified place: position (m) and yaw (rad) standard deviations.
-    pub relocalize_sigma_xy: f64,
-    /// See `relocalize_sigma_xy`, radians.
-    pub relocalize_sigma_yaw: f64,
-    /// The particle filter.
-    pub mcl: MclParams,
-    /// The fine stage (`[localizer.fine]`); used when a [`FineStage`] is attached with [`Localizer::with_fine`].
-    pub fine: FineConfig,
-}
-
-impl Default for LocalizerConfig {
-    fn default() -> Self {
-        Self {
-            update_distance: 1.0,
-            min_scan_points: 200,
-            max_odometry_gap_s: 2.0,
-            max_speed: 10.0,
-            max_yaw_rate: 4.0,
-            lost_after_updates: 5,
-            lost_after_unsupported: 3,
-            support_radius_m: 10.0,
-            support_candidates: 1,
-            reinit_when_lost: true,
-            confirm_tracking_after: 2,
-            relocalize_after: 2,
-            relocalize_sigma_xy: 1.0,
-            relocalize_sigma_yaw: 0.15,
-            mcl: MclParams::default(),
-            fine: FineConfig::default(),
-        }
-    }
-}
 
 /// Localization status of a robot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -117,19 +46,6 @@ pub enum FixSource {
     Coarse,
     /// The coarse estimate refined by scan registration.
     Fine,
-}
-
-/// What went wrong with an odometry message that was not applied.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum OdometryIssue {
-    /// A NaN or infinite value.
-    NonFinite,
-    /// The stamp is not after the previous one.
-    TimeNotIncreasing { previous: StampNs, got: StampNs },
-    /// Too long since the previous message, seconds.
-    Gap { dt_s: f64 },
-    /// Implausibly fast motion since the previous message.
-    Jump { distance_m: f64, dt_s: f64 },
 }
 
 /// Result of feeding one odometry message.
@@ -231,7 +147,8 @@ pub struct Localizer {
     nodes: Arc<MapNodes>,
     descriptor: Arc<dyn PlaceDescriptor>,
     filter: ParticleFilter,
-    last_odom: Option<(StampNs, Pose)>,
+    /// The odometry gate (the same rules as the daemon's IPC side) and the reference message.
+    gate: OdometryGate,
     pending: Pose,
     travelled: f64,
     t_map_odom: Pose,
@@ -291,7 +208,7 @@ impl Localizer {
             nodes,
             descriptor,
             filter,
-            last_odom: None,
+            gate: OdometryGate::new(config.odometry_limits()),
             pending: Pose::identity(),
             travelled: 0.0,
             t_map_odom: Pose::identity(),
@@ -336,7 +253,7 @@ impl Localizer {
     /// Whether the next scan would run an MCL update (odometry received and enough travel, or not yet
     /// initialised); lets a replay skip reading scans that would only be answered `NotDue`.
     pub fn update_due(&self) -> bool {
-        self.last_odom.is_some()
+        self.gate.last().is_some()
             && (self.updates == 0
                 || self.status == Status::Initializing
                 || self.travelled >= self.config.update_distance)
@@ -381,44 +298,24 @@ impl Localizer {
 
     /// Feeds one odometry pose `T_odom_base`; implausible increments are reported and not applied.
     pub fn on_odometry(&mut self, stamp: StampNs, t_odom_base: &Pose) -> OdometryEvent {
-        let finite = t_odom_base.translation.vector.iter().all(|v| v.is_finite())
-            && t_odom_base.rotation.coords.iter().all(|v| v.is_finite());
-        if !finite {
-            return OdometryEvent::Rejected(OdometryIssue::NonFinite);
+        match self.gate.admit(None, stamp, t_odom_base) {
+            Ok(Admitted::First) => OdometryEvent::First,
+            Ok(Admitted::Increment {
+                increment,
+                distance_m,
+            }) => {
+                self.pending *= increment;
+                self.travelled += distance_m;
+                OdometryEvent::Applied
+            }
+            Err(issue) => OdometryEvent::Rejected(issue),
         }
-        let Some((prev_stamp, prev)) = self.last_odom else {
-            self.last_odom = Some((stamp, *t_odom_base));
-            return OdometryEvent::First;
-        };
-        if stamp <= prev_stamp {
-            return OdometryEvent::Rejected(OdometryIssue::TimeNotIncreasing {
-                previous: prev_stamp,
-                got: stamp,
-            });
-        }
-        let dt_s = (stamp - prev_stamp) as f64 * 1e-9;
-        let inc = prev.inverse() * t_odom_base;
-        let dist = inc.translation.vector.xy().norm();
-        let dyaw = wrap_angle(yaw_of(&inc)).abs();
-        self.last_odom = Some((stamp, *t_odom_base));
-        if dt_s > self.config.max_odometry_gap_s {
-            return OdometryEvent::Rejected(OdometryIssue::Gap { dt_s });
-        }
-        if dist > self.config.max_speed * dt_s || dyaw > self.config.max_yaw_rate * dt_s {
-            return OdometryEvent::Rejected(OdometryIssue::Jump {
-                distance_m: dist,
-                dt_s,
-            });
-        }
-        self.pending *= inc;
-        self.travelled += dist;
-        OdometryEvent::Applied
     }
 
     /// Feeds one scan (sensor frame = base frame, REP-103). Runs an MCL update when enough odometry travel has
     /// accumulated (or for the first scan), otherwise says why not.
     pub fn on_scan(&mut self, stamp: StampNs, scan: &PointCloud) -> Result<Fix, SkipReason> {
-        let Some((_, t_odom_base)) = self.last_odom else {
+        let Some((_, t_odom_base)) = self.gate.last() else {
             return Err(SkipReason::NoOdometry);
         };
         if self.updates > 0
@@ -661,15 +558,38 @@ impl Localizer {
     }
 }
 
-/// Records a fine outcome in a fix: when accepted, the fix's pose becomes the fine pose, its source `Fine` and its
-/// `t_map_odom` follows from the fine pose; otherwise the fix stays coarse and carries the reason.
+/// Records a fine outcome in a fix: when accepted, the fix's pose becomes the fine pose, its source `Fine`, its
+/// covariance the registration's ([`fine_covariance`]) and its `t_map_odom` follows from the fine pose; otherwise
+/// the fix stays coarse and carries the reason.
 pub fn apply_fine(fix: &mut Fix, outcome: FineOutcome, t_odom_base: &Pose) {
     if let (true, Some(pose)) = (outcome.accepted(), outcome.pose) {
         fix.pose = pose;
         fix.source = FixSource::Fine;
         fix.t_map_odom = pose * t_odom_base.inverse();
+        fix.covariance = fine_covariance(&outcome, &fix.covariance);
     }
     fix.fine = Some(outcome);
+}
+
+/// Smallest position standard deviation a fine fix claims, metres (the map nodes' own pose error).
+const FINE_MIN_SIGMA_XY_M: f64 = 0.05;
+/// Lever arm that turns a position error into a yaw error, metres (a typical distance of the matched points).
+const FINE_YAW_LEVER_M: f64 = 10.0;
+
+/// The covariance of an accepted fine fix: σ_xy = max(inlier RMSE, 5 cm) / √fitness (fewer matched points, less
+/// certainty) in x and y, σ_yaw = σ_xy / 10 m, uncorrelated; z, roll and pitch keep the coarse values. A
+/// registration has no covariance of its own here, so this is a scale, not a calibrated estimate.
+pub fn fine_covariance(outcome: &FineOutcome, coarse: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+    let sigma_xy = outcome.rmse.max(FINE_MIN_SIGMA_XY_M) / outcome.fitness.clamp(0.05, 1.0).sqrt();
+    let sigma_yaw = sigma_xy / FINE_YAW_LEVER_M;
+    let mut c = [[0.0; 6]; 6];
+    for i in 2..5 {
+        c[i][i] = coarse[i][i];
+    }
+    c[0][0] = sigma_xy * sigma_xy;
+    c[1][1] = sigma_xy * sigma_xy;
+    c[5][5] = sigma_yaw * sigma_yaw;
+    c
 }
 
 /// The planar (x, y, yaw) covariance of the estimate embedded in 6×6 over (x, y, z, roll, pitch, yaw); z, roll

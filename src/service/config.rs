@@ -176,6 +176,55 @@ fn default_sigma_yaw() -> f64 {
     0.5
 }
 
+/// What is wrong with a configuration; every variant names the key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// Not TOML, a value of the wrong type, or an unknown key (the parser's message names it).
+    #[error("{0}")]
+    Parse(#[source] toml::de::Error),
+    /// A value out of its range.
+    #[error("{key} = {got} is out of range: allowed {allowed}")]
+    OutOfRange {
+        /// The key (`ipc.max_robots`).
+        key: String,
+        /// The value given.
+        got: String,
+        /// The allowed range.
+        allowed: &'static str,
+    },
+    /// A value that is not acceptable for another reason.
+    #[error("{key}: {reason}")]
+    Invalid {
+        /// The key.
+        key: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A `[localizer]` setting.
+    #[error(transparent)]
+    Localizer(#[from] crate::localizer::ConfigError),
+}
+
+fn check(
+    key: &str,
+    got: impl ToString,
+    ok: bool,
+    allowed: &'static str,
+) -> Result<(), ConfigError> {
+    if ok {
+        return Ok(());
+    }
+    Err(ConfigError::OutOfRange {
+        key: key.to_string(),
+        got: got.to_string(),
+        allowed,
+    })
+}
+
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    check(key, v, v.is_finite() && v > 0.0, "a finite number > 0")
+}
+
 impl ServiceConfig {
     /// Reads a config file; `None` gives the defaults.
     pub fn load(path: Option<&Path>) -> Result<Self, ServiceError> {
@@ -186,73 +235,79 @@ impl ServiceConfig {
             path: path.to_path_buf(),
             source,
         })?;
-        let cfg: Self = toml::from_str(&text).map_err(|e| ServiceError::Config {
+        let config_err = |source| ServiceError::Config {
             path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-        cfg.validate().map_err(|reason| ServiceError::Config {
-            path: path.to_path_buf(),
-            reason,
-        })?;
+            source,
+        };
+        let cfg: Self = toml::from_str(&text).map_err(|e| config_err(ConfigError::Parse(e)))?;
+        cfg.validate().map_err(config_err)?;
         Ok(cfg)
     }
 
-    /// Checks value ranges; the message names the key.
-    pub fn validate(&self) -> Result<(), String> {
-        if self.ipc.max_points == 0 {
-            return Err("ipc.max_points must be > 0".into());
-        }
-        if self.ipc.max_robots == 0 || self.ipc.max_robots > 1024 {
-            return Err("ipc.max_robots must be in 1..=1024".into());
-        }
-        if self.ipc.max_clients == 0 {
-            return Err("ipc.max_clients must be > 0".into());
-        }
-        if self.ipc.odometry_buffer == 0 {
-            return Err("ipc.odometry_buffer must be > 0".into());
-        }
-        if !(self.ipc.housekeeping_s.is_finite() && self.ipc.housekeeping_s > 0.0) {
-            return Err("ipc.housekeeping_s must be a positive number".into());
-        }
-        if !(self.map.node_spacing_m.is_finite() && self.map.node_spacing_m > 0.0) {
-            return Err("map.node_spacing_m must be a positive number".into());
-        }
-        if !(0..=19).contains(&self.worker_nice) {
-            return Err("worker_nice must be in 0..=19".into());
-        }
+    /// Checks value ranges; the error names the key and the allowed range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let ipc = &self.ipc;
+        check(
+            "ipc.max_points",
+            ipc.max_points,
+            ipc.max_points > 0,
+            "an integer >= 1",
+        )?;
+        let n = ipc.max_robots;
+        check("ipc.max_robots", n, (1..=1024).contains(&n), "1 to 1024")?;
+        check(
+            "ipc.max_clients",
+            ipc.max_clients,
+            ipc.max_clients > 0,
+            "an integer >= 1",
+        )?;
+        let n = ipc.odometry_buffer;
+        check("ipc.odometry_buffer", n, n > 0, "an integer >= 1")?;
+        positive("ipc.housekeeping_s", ipc.housekeeping_s)?;
+        positive("map.node_spacing_m", self.map.node_spacing_m)?;
+        let nice = self.worker_nice;
+        check("worker_nice", nice, (0..=19).contains(&nice), "0 to 19")?;
         let r = &self.resume;
-        if !(r.sigma_xy.is_finite()
-            && r.sigma_xy > 0.0
-            && r.sigma_yaw.is_finite()
-            && r.sigma_yaw > 0.0)
-        {
-            return Err("resume.sigma_xy and resume.sigma_yaw must be positive numbers".into());
-        }
-        if !(r.drain_timeout_s.is_finite() && r.drain_timeout_s >= 0.0) {
-            return Err("resume.drain_timeout_s must be a number >= 0".into());
-        }
-        self.metrics.address()?;
-        if self.robots.len() > self.ipc.max_robots {
-            return Err(format!(
-                "{} robots configured but ipc.max_robots is {}",
-                self.robots.len(),
-                self.ipc.max_robots
-            ));
-        }
+        positive("resume.sigma_xy", r.sigma_xy)?;
+        positive("resume.sigma_yaw", r.sigma_yaw)?;
+        let t = r.drain_timeout_s;
+        check(
+            "resume.drain_timeout_s",
+            t,
+            t.is_finite() && t >= 0.0,
+            "a finite number >= 0",
+        )?;
+        self.metrics
+            .address()
+            .map_err(|reason| ConfigError::Invalid {
+                key: "metrics.listen".into(),
+                reason,
+            })?;
+        let n = self.robots.len();
+        check(
+            "robots",
+            n,
+            n <= ipc.max_robots,
+            "at most ipc.max_robots entries",
+        )?;
         for r in &self.robots {
-            mcl_dlf_proto::RobotId::new(&r.id).map_err(|e| format!("robots.id {:?}: {e}", r.id))?;
-            if !(r.sigma_xy > 0.0 && r.sigma_yaw > 0.0) {
-                return Err(format!(
-                    "robots {:?}: sigma_xy and sigma_yaw must be > 0",
-                    r.id
-                ));
-            }
-            if let Some(p) = r.initial_pose
-                && p.iter().any(|v| !v.is_finite())
-            {
-                return Err(format!("robots {:?}: initial_pose must be finite", r.id));
+            let key = |name: &str| format!("robots[{:?}].{name}", r.id);
+            mcl_dlf_proto::RobotId::new(&r.id).map_err(|e| ConfigError::Invalid {
+                key: format!("robots.id {:?}", r.id),
+                reason: e.to_string(),
+            })?;
+            positive(&key("sigma_xy"), r.sigma_xy)?;
+            positive(&key("sigma_yaw"), r.sigma_yaw)?;
+            if let Some(p) = r.initial_pose {
+                check(
+                    &key("initial_pose"),
+                    format!("{p:?}"),
+                    p.iter().all(|v| v.is_finite()),
+                    "finite numbers",
+                )?;
             }
         }
+        self.localizer.validate("localizer")?;
         Ok(())
     }
 }
@@ -294,5 +349,61 @@ mod tests {
         std::fs::write(&p, "[resume]\nsigma_xy = -1.0\n").unwrap();
         let e = ServiceConfig::load(Some(&p)).unwrap_err().to_string();
         assert!(e.contains("resume.sigma_xy"), "{e}");
+    }
+
+    #[test]
+    fn every_section_refuses_unknown_keys_and_out_of_range_values() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        let load = |text: &str| {
+            std::fs::write(&p, text).unwrap();
+            ServiceConfig::load(Some(&p))
+                .map(|_| ())
+                .map_err(|e| e.to_string())
+        };
+        for (text, key) in [
+            ("workerz = 2\n", "workerz"),
+            ("[map]\nnode_spacing = 2.0\n", "node_spacing"),
+            ("[ipc]\nmax_robot = 3\n", "max_robot"),
+            ("[resume]\nenable = true\n", "enable"),
+            ("[metrics]\nlisten_on = \"127.0.0.1:1\"\n", "listen_on"),
+            ("[[robots]]\nid = \"r1\"\nsigma = 1.0\n", "sigma"),
+            ("[localizer]\nupdate_distanse = 1.0\n", "update_distanse"),
+            (
+                "[localizer.mcl]\nb_closests = 10\n",
+                "localizer.mcl.b_closests",
+            ),
+            (
+                "[localizer.mcl.motion_noise]\nrot = 1.0\n",
+                "localizer.mcl.motion_noise.rot",
+            ),
+            ("[localizer.fine]\nmin_fitnes = 0.5\n", "min_fitnes"),
+        ] {
+            let e = load(text).unwrap_err();
+            assert!(e.contains(key) && e.contains("c.toml"), "{text:?}: {e}");
+        }
+        for (text, key, range) in [
+            ("[ipc]\nmax_robots = 0\n", "ipc.max_robots", "1 to 1024"),
+            ("worker_nice = 40\n", "worker_nice", "0 to 19"),
+            (
+                "[localizer]\nmax_speed = 0.0\n",
+                "localizer.max_speed",
+                "> 0",
+            ),
+            (
+                "[localizer.mcl]\nparticles_per_node = 0\n",
+                "localizer.mcl.particles_per_node",
+                "1 to 1000",
+            ),
+            (
+                "[localizer.mcl]\nlikelihood_floor = 2.0\n",
+                "localizer.mcl.likelihood_floor",
+                "0 to 1",
+            ),
+            ("[localizer.fine]\nvoxel = -0.3\n", "voxel", "positive"),
+        ] {
+            let e = load(text).unwrap_err();
+            assert!(e.contains(key) && e.contains(range), "{text:?}: {e}");
+        }
     }
 }

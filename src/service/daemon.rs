@@ -16,10 +16,12 @@ use super::metrics::Metrics;
 use super::robot::{Command, Robot, ScanJob};
 use super::shared_map::SharedMap;
 use super::state::{STATE_VERSION, SavedRobot, SavedState, read_state, write_state};
-use super::wire::{StreamCursor, check_odometry, check_scan, pose_from_wire, scan_to_cloud};
+use super::wire::{
+    OdometryVerdict, StreamCursor, check_odometry, check_scan, pose_from_wire, scan_to_cloud,
+};
 use super::{ServiceError, Svc};
 use crate::geometry::pose_from_xy_yaw;
-use crate::localizer::Status;
+use crate::localizer::{OdometryGate, Status};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
@@ -175,7 +177,8 @@ struct RobotPorts {
     scan: ScanSubscriber,
     odom: OdomSubscriber,
     scan_cursor: StreamCursor,
-    odom_cursor: StreamCursor,
+    /// The odometry gate of the IPC side: the localizer's rules, applied before anything is fused or published.
+    odom_gate: OdometryGate,
     _services: RobotServices,
 }
 
@@ -303,7 +306,10 @@ impl Daemon {
         for r in robots_cfg {
             let id = RobotId::new(&r.id).map_err(|e| ServiceError::Config {
                 path: "robots".into(),
-                reason: format!("{:?}: {e}", r.id),
+                source: super::config::ConfigError::Invalid {
+                    key: format!("robots.id {:?}", r.id),
+                    reason: e.to_string(),
+                },
             })?;
             state.register(id)?;
             if let Some([x, y, yaw]) = r.initial_pose
@@ -458,24 +464,19 @@ impl Daemon {
     }
 }
 
-unsafe extern "C" {
-    fn setpriority(which: i32, who: u32, prio: i32) -> i32;
-    fn getpriority(which: i32, who: u32) -> i32;
-    fn gettid() -> i32;
-}
-
 /// Raises the calling thread's nice value by `delta` (Linux keeps a nice value per thread), so compute on the
 /// workers never delays the IPC thread's odometry answers on a busy machine. A failure is logged and ignored.
 fn lower_thread_priority(delta: i32) {
     if delta <= 0 {
         return;
     }
-    // SAFETY: gettid has no preconditions; get/setpriority(PRIO_PROCESS = 0, tid, ..) read and change only this
-    // thread's nice value and report failure through their return value.
+    // SAFETY: gettid has no preconditions; get/setpriority(PRIO_PROCESS, tid, ..) read and change only this
+    // thread's nice value and report failure through their return value (getpriority's -1 is also a valid
+    // nice value, so errno is not consulted: a wrong base only makes the new value less nice, never invalid).
     let rc = unsafe {
-        let tid = gettid() as u32;
-        let current = getpriority(0, tid);
-        setpriority(0, tid, (current + delta).min(19))
+        let tid = libc::gettid() as libc::id_t;
+        let current = libc::getpriority(libc::PRIO_PROCESS, tid);
+        libc::setpriority(libc::PRIO_PROCESS, tid, (current + delta).min(19))
     };
     if rc != 0 {
         tracing::debug!("worker thread: setpriority({delta}) failed");
@@ -567,7 +568,7 @@ impl State {
                 scan,
                 odom,
                 scan_cursor: StreamCursor::default(),
-                odom_cursor: StreamCursor::default(),
+                odom_gate: OdometryGate::new(self.config.localizer.odometry_limits()),
                 _services: RobotServices {
                     _scan: scan_service,
                     _odom: odom_service,
@@ -614,16 +615,16 @@ impl State {
                 Ok(Some(sample)) => {
                     let msg = *sample.payload();
                     drop(sample);
-                    match check_odometry(&msg, &id, &ports.odom_cursor) {
-                        Ok(pose) => {
-                            ports
-                                .odom_cursor
-                                .advance(msg.header.seq, msg.header.stamp_ns);
-                            schedule |=
-                                robot.on_odometry(msg.header.stamp_ns, msg.header.seq, pose);
+                    let (stamp, seq) = (msg.header.stamp_ns, msg.header.seq);
+                    match check_odometry(&msg, &id, &mut ports.odom_gate) {
+                        OdometryVerdict::Accept(pose) => {
+                            schedule |= robot.on_odometry(stamp, seq, pose);
                         }
-                        Err(code) => {
-                            robot.reject(code, false, msg.header.stamp_ns, msg.header.seq);
+                        OdometryVerdict::Reject { code, rebase } => {
+                            robot.reject(code, false, stamp, seq);
+                            if let Some(pose) = rebase {
+                                robot.rebase_odometry(stamp, seq, pose);
+                            }
                             rejections.push((code, "odometry"));
                         }
                     }

@@ -41,12 +41,13 @@ pub enum ServiceError {
         source: std::io::Error,
     },
     /// The config file is not valid.
-    #[error("{path}: invalid configuration: {reason}")]
+    #[error("{path}: invalid configuration: {source}")]
     Config {
         /// The config file.
         path: PathBuf,
         /// What is wrong, naming the key.
-        reason: String,
+        #[source]
+        source: config::ConfigError,
     },
     /// No map was configured.
     #[error("no map: set map.path in the config file or pass --map")]

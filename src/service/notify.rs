@@ -97,20 +97,17 @@ fn one_line(s: &str) -> String {
 }
 
 fn monotonic_usec() -> u64 {
-    let mut ts = std::mem::MaybeUninit::<[i64; 2]>::uninit();
-    // CLOCK_MONOTONIC = 1 on Linux. Fall back to 0 (systemd then ignores the field) if the call fails.
-    // SAFETY: clock_gettime writes a `struct timespec` (two 64-bit fields on 64-bit Linux) into `ts`.
-    let rc = unsafe { clock_gettime(1, ts.as_mut_ptr().cast()) };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // Fall back to 0 (systemd then ignores the field) if the call fails.
+    // SAFETY: `ts` is a valid, writable `timespec`; clock_gettime only writes it.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     if rc != 0 {
         return 0;
     }
-    // SAFETY: rc == 0 means the kernel filled the struct.
-    let [s, ns] = unsafe { ts.assume_init() };
-    (s.max(0) as u64) * 1_000_000 + (ns.max(0) as u64) / 1000
-}
-
-unsafe extern "C" {
-    fn clock_gettime(clock: i32, tp: *mut std::ffi::c_void) -> i32;
+    (ts.tv_sec.max(0) as u64) * 1_000_000 + (ts.tv_nsec.max(0) as u64) / 1000
 }
 
 fn open(name: &str) -> std::io::Result<(UnixDatagram, SocketAddr)> {

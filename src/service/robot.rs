@@ -6,10 +6,12 @@
 
 use super::Svc;
 use super::shared_map::SharedMap;
-use super::wire::{covariance_to_wire, pose_to_wire, source_to_wire, status_to_wire};
+use super::wire::{
+    covariance_to_wire, pose_to_wire, quality_to_wire, source_to_wire, status_to_wire,
+};
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs};
-use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, Status};
+use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, Status};
 use crate::mcl::MapNodes;
 use crate::net::descriptor::PlaceDescriptor;
 use iceoryx2::port::publisher::Publisher;
@@ -139,6 +141,8 @@ pub struct Counters {
     pub scans_dropped: AtomicU64,
     /// Scans rejected as bad input.
     pub scans_rejected: AtomicU64,
+    /// Scans the worker took up (updated or skipped).
+    pub scans_processed: AtomicU64,
     /// Odometry messages received.
     pub odometry_received: AtomicU64,
     /// Odometry messages rejected.
@@ -300,6 +304,17 @@ impl Robot {
             pose: t_odom_base,
         });
         inbox.odometry.len() >= ODOMETRY_BATCH
+    }
+
+    /// IPC thread: an odometry message the gate refused but took as its new reference (a jump, already answered
+    /// with a rejection). Queued for the worker without publishing anything, so that the localizer's gate sees
+    /// the same reference.
+    pub fn rebase_odometry(&self, stamp_ns: StampNs, seq: u64, t_odom_base: Pose) {
+        lock(&self.inbox).odometry.push_back(OdomJob {
+            stamp_ns,
+            seq,
+            pose: t_odom_base,
+        });
     }
 
     /// True when odometry, a scan or a command waits for the worker.
@@ -465,24 +480,14 @@ impl Robot {
                 }
             }
             for o in odometry {
-                match w.loc.on_odometry(o.stamp_ns, &o.pose) {
-                    OdometryEvent::First | OdometryEvent::Applied => {}
-                    OdometryEvent::Rejected(OdometryIssue::Gap { dt_s }) => {
-                        tracing::debug!(robot = self.id.as_str(), "odometry gap of {dt_s:.2} s");
-                    }
-                    OdometryEvent::Rejected(OdometryIssue::Jump { distance_m, dt_s }) => {
-                        tracing::debug!(
-                            robot = self.id.as_str(),
-                            "odometry jump of {distance_m:.2} m in {dt_s:.3} s"
-                        );
-                        self.reject_late(ErrorCode::OdometryJump, o);
-                    }
-                    OdometryEvent::Rejected(OdometryIssue::TimeNotIncreasing { .. }) => {
-                        self.reject_late(ErrorCode::TimestampBackwards, o);
-                    }
-                    OdometryEvent::Rejected(OdometryIssue::NonFinite) => {
-                        self.reject_late(ErrorCode::InvalidPose, o);
-                    }
+                // The IPC side ran the same gate: what it refused never got here, except a jump, which is
+                // handed on only so that this gate takes it as its reference too.
+                if let OdometryEvent::Rejected(issue) = w.loc.on_odometry(o.stamp_ns, &o.pose) {
+                    tracing::debug!(
+                        robot = self.id.as_str(),
+                        seq = o.seq,
+                        "odometry not applied: {issue:?}"
+                    );
                 }
             }
             if let Some(scan) = scan {
@@ -538,26 +543,6 @@ impl Robot {
         false
     }
 
-    /// An odometry message the localizer refused after the IPC thread had accepted (and counted) it.
-    fn reject_late(&self, error: ErrorCode, o: OdomJob) {
-        self.counters
-            .odometry_rejected
-            .fetch_add(1, Ordering::Relaxed);
-        self.counters
-            .last_error
-            .store(error as u32, Ordering::Relaxed);
-        let mut p = lock(&self.published);
-        let pose = p.last_pose;
-        self.publish(
-            &mut p,
-            PoseSource::Rejection,
-            error,
-            o.stamp_ns,
-            o.seq,
-            pose,
-        );
-    }
-
     fn publish_fix(&self, fix: &Fix, scan_seq: u64, updates: u64) {
         let mut p = lock(&self.published);
         // A reset or hint queued while this update ran keeps its status until the worker applies it.
@@ -569,16 +554,7 @@ impl Robot {
         p.anchor = None;
         p.fix_stamp_ns = fix.stamp_ns;
         p.covariance = covariance_to_wire(&fix.covariance);
-        p.quality = WireQuality {
-            particle_spread_m: fix.quality.spread_m,
-            global_spread_m: fix.quality.global_spread_m,
-            cluster_weight: fix.quality.cluster_weight,
-            n_eff: fix.quality.n_eff,
-            fitness: 0.0,
-            inlier_rmse_m: 0.0,
-            inliers: 0,
-            nearest_node: u32::try_from(fix.quality.nearest_node).unwrap_or(u32::MAX),
-        };
+        p.quality = quality_to_wire(fix);
         p.last_pose = fix.pose;
         p.last_stamp_ns = fix.stamp_ns;
         p.updates = updates;
@@ -609,6 +585,7 @@ impl Robot {
             poses_published: c.poses_published.load(Ordering::Relaxed),
             last_fix_stamp_ns: p.fix_stamp_ns,
             pose: pose_to_wire(&p.last_pose),
+            scans_processed: c.scans_processed.load(Ordering::Relaxed),
         }
     }
 }

@@ -49,9 +49,9 @@ impl Overrides {
         if let Some(s) = &self.state_dir {
             config.state_dir = s.clone();
         }
-        config.validate().map_err(|reason| ServiceError::Config {
+        config.validate().map_err(|source| ServiceError::Config {
             path: config_file.map_or_else(|| "(defaults and flags)".into(), PathBuf::from),
-            reason,
+            source,
         })?;
         Ok(config)
     }
@@ -89,8 +89,13 @@ pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunEx
         .metrics
         .address()
         .map_err(|reason| ServiceError::Config {
-            path: "metrics.listen".into(),
-            reason,
+            path: config_file
+                .clone()
+                .unwrap_or_else(|| "(defaults and flags)".into()),
+            source: super::config::ConfigError::Invalid {
+                key: "metrics.listen".into(),
+                reason,
+            },
         })?;
     let heartbeat_limit =
         Duration::from_secs_f64(config.ipc.housekeeping_s * HEARTBEAT_TICKS + 0.5);

@@ -3,10 +3,12 @@
 
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs};
-use crate::localizer::{FixSource, Status};
+use crate::localizer::{Fix, FixSource, OdometryGate, OdometryIssue, Status};
+use crate::register::Method;
 use mcl_dlf_proto::{
     ErrorCode, Header, LidarPoint, ODOM_HAS_COVARIANCE, ODOM_HAS_TWIST, Odometry, PROTOCOL_VERSION,
-    PoseSource, RobotId, ScanHeader, WirePose, WireStatus,
+    PoseSource, RobotId, ScanHeader, WireFineMethod, WireFineResult, WirePose, WireQuality,
+    WireStatus,
 };
 use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion};
 
@@ -50,6 +52,43 @@ pub fn source_to_wire(s: FixSource) -> PoseSource {
     }
 }
 
+/// The wire value of a registration variant.
+pub fn fine_method_to_wire(m: Method) -> WireFineMethod {
+    match m {
+        Method::Icp => WireFineMethod::Icp,
+        Method::Fpfh => WireFineMethod::Fpfh,
+        Method::FpfhIcp => WireFineMethod::FpfhIcp,
+        Method::Dlf => WireFineMethod::Dlf,
+        Method::DlfIcp => WireFineMethod::DlfIcp,
+    }
+}
+
+/// The quality figures of a fix as they go on the wire: the particle figures, and the fine stage's fitness,
+/// inlier RMSE, inliers, method and result (all 0 / `none` / `not_run` when no fine stage ran).
+pub fn quality_to_wire(fix: &Fix) -> WireQuality {
+    let q = &fix.quality;
+    let mut w = WireQuality {
+        particle_spread_m: q.spread_m,
+        global_spread_m: q.global_spread_m,
+        cluster_weight: q.cluster_weight,
+        n_eff: q.n_eff,
+        nearest_node: u32::try_from(q.nearest_node).unwrap_or(u32::MAX),
+        ..WireQuality::default()
+    };
+    if let Some(o) = &fix.fine {
+        w.fitness = o.fitness;
+        w.inlier_rmse_m = o.rmse;
+        w.inliers = u32::try_from(o.inliers).unwrap_or(u32::MAX);
+        w.fine_method = fine_method_to_wire(o.method) as u32;
+        w.fine_result = if o.accepted() {
+            WireFineResult::Accepted
+        } else {
+            WireFineResult::Rejected
+        } as u32;
+    }
+    w
+}
+
 /// A 6×6 matrix as the row-major wire array.
 pub fn covariance_to_wire(c: &[[f64; 6]; 6]) -> [f64; 36] {
     let mut out = [0.0; 36];
@@ -89,6 +128,13 @@ impl StreamCursor {
 /// Checks a header: protocol version, reserved bits, robot id bytes, that it is the robot of the service, and
 /// the stream order.
 pub fn check_header(h: &Header, robot: &RobotId, cursor: &StreamCursor) -> Result<(), ErrorCode> {
+    check_header_fields(h, robot)?;
+    cursor.check(h.seq, h.stamp_ns)
+}
+
+/// Checks a header's fields (not its place in the stream): protocol version, reserved bits, robot id bytes, and
+/// that it is the robot of the service.
+pub fn check_header_fields(h: &Header, robot: &RobotId) -> Result<(), ErrorCode> {
     if h.protocol_version != PROTOCOL_VERSION {
         return Err(ErrorCode::ProtocolVersionMismatch);
     }
@@ -101,7 +147,7 @@ pub fn check_header(h: &Header, robot: &RobotId, cursor: &StreamCursor) -> Resul
     if h.robot_id != *robot {
         return Err(ErrorCode::RobotMismatch);
     }
-    cursor.check(h.seq, h.stamp_ns)
+    Ok(())
 }
 
 /// Checks a scan (header, sensor pose, point count and values); on success gives the sensor pose in `base_link`.
@@ -129,13 +175,59 @@ pub fn check_scan(
     Ok(sensor)
 }
 
-/// Checks an odometry message; on success gives `T_odom_base`.
+/// What the IPC thread does with an odometry message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum OdometryVerdict {
+    /// Fuse it, publish the fused pose and queue it for the localizer (`T_odom_base`).
+    Accept(Pose),
+    /// Answer it with exactly one rejection carrying `code`, and publish no pose. `rebase` holds the pose when
+    /// the gate took the message as its new reference all the same (a jump): it goes to the localizer, whose
+    /// own gate then refuses it too and stays in step with this one.
+    Reject {
+        /// The error code of the rejection.
+        code: ErrorCode,
+        /// `T_odom_base` of a message that became the reference.
+        rebase: Option<Pose>,
+    },
+}
+
+/// The error code that answers an odometry issue (a gap is not an error and gets `Ok`).
+pub fn odometry_issue_code(issue: &OdometryIssue) -> ErrorCode {
+    match issue {
+        OdometryIssue::NonFinite => ErrorCode::InvalidPose,
+        OdometryIssue::SeqNotIncreasing { .. } => ErrorCode::DuplicateSeq,
+        OdometryIssue::TimeNotIncreasing { .. } => ErrorCode::TimestampBackwards,
+        OdometryIssue::Jump { .. } => ErrorCode::OdometryJump,
+        OdometryIssue::Gap { .. } => ErrorCode::Ok,
+    }
+}
+
+/// Checks an odometry message: its header and flags, then the robot's [`OdometryGate`] (the localizer's rules:
+/// seq, strictly increasing stamp, finite values, gap, jump), which it advances.
 pub fn check_odometry(
     odom: &Odometry,
     robot: &RobotId,
-    cursor: &StreamCursor,
-) -> Result<Pose, ErrorCode> {
-    check_header(&odom.header, robot, cursor)?;
+    gate: &mut OdometryGate,
+) -> OdometryVerdict {
+    let reject = |code| OdometryVerdict::Reject { code, rebase: None };
+    if let Err(code) = check_odometry_fields(odom, robot) {
+        return reject(code);
+    }
+    let Some(pose) = pose_from_wire(&odom.pose) else {
+        return reject(ErrorCode::InvalidPose);
+    };
+    match gate.admit(Some(odom.header.seq), odom.header.stamp_ns, &pose) {
+        Ok(_) => OdometryVerdict::Accept(pose),
+        Err(issue) if issue.pose_usable() => OdometryVerdict::Accept(pose),
+        Err(issue) => OdometryVerdict::Reject {
+            code: odometry_issue_code(&issue),
+            rebase: issue.rebases().then_some(pose),
+        },
+    }
+}
+
+fn check_odometry_fields(odom: &Odometry, robot: &RobotId) -> Result<(), ErrorCode> {
+    check_header_fields(&odom.header, robot)?;
     if odom.reserved != 0 || odom.flags & !(ODOM_HAS_TWIST | ODOM_HAS_COVARIANCE) != 0 {
         return Err(ErrorCode::MalformedMessage);
     }
@@ -145,7 +237,7 @@ pub fn check_odometry(
     if odom.flags & ODOM_HAS_COVARIANCE != 0 && odom.covariance.iter().any(|v| !v.is_finite()) {
         return Err(ErrorCode::InvalidArgument);
     }
-    pose_from_wire(&odom.pose).ok_or(ErrorCode::InvalidPose)
+    Ok(())
 }
 
 /// The points of a checked scan in `base_link` (the one copy the daemon makes of a scan; the localizer then
@@ -252,26 +344,83 @@ mod tests {
         );
     }
 
+    fn gate() -> OdometryGate {
+        OdometryGate::new(crate::localizer::LocalizerConfig::default().odometry_limits())
+    }
+
+    fn rejected(v: OdometryVerdict) -> Option<ErrorCode> {
+        match v {
+            OdometryVerdict::Accept(_) => None,
+            OdometryVerdict::Reject { code, .. } => Some(code),
+        }
+    }
+
     #[test]
     fn odometry_flags_and_values_are_checked() {
         let r1 = RobotId::new("r1").unwrap();
-        let cur = StreamCursor::default();
+        let mut g = gate();
         let mut o = Odometry::new(header(1, 10), WirePose::IDENTITY);
-        assert!(check_odometry(&o, &r1, &cur).is_ok());
+        assert_eq!(rejected(check_odometry(&o, &r1, &mut g)), None);
+        o.header = header(2, 20);
         o.flags = 8;
         assert_eq!(
-            check_odometry(&o, &r1, &cur),
-            Err(ErrorCode::MalformedMessage)
+            rejected(check_odometry(&o, &r1, &mut g)),
+            Some(ErrorCode::MalformedMessage)
         );
         o.flags = ODOM_HAS_TWIST;
         o.twist[2] = f64::NAN;
         assert_eq!(
-            check_odometry(&o, &r1, &cur),
-            Err(ErrorCode::InvalidArgument)
+            rejected(check_odometry(&o, &r1, &mut g)),
+            Some(ErrorCode::InvalidArgument)
         );
         o.flags = 0;
         o.pose.position[0] = f64::NAN;
-        assert_eq!(check_odometry(&o, &r1, &cur), Err(ErrorCode::InvalidPose));
+        assert_eq!(
+            rejected(check_odometry(&o, &r1, &mut g)),
+            Some(ErrorCode::InvalidPose)
+        );
+    }
+
+    #[test]
+    fn odometry_passes_the_localizers_gate() {
+        let r1 = RobotId::new("r1").unwrap();
+        let mut g = gate();
+        let at = |seq, stamp, x: f64| {
+            let mut p = WirePose::IDENTITY;
+            p.position[0] = x;
+            Odometry::new(header(seq, stamp), p)
+        };
+        assert_eq!(
+            rejected(check_odometry(&at(1, 1_000, 0.0), &r1, &mut g)),
+            None
+        );
+        // An equal stamp is refused, as the localizer refuses it; so is a repeated seq.
+        assert_eq!(
+            rejected(check_odometry(&at(2, 1_000, 0.0), &r1, &mut g)),
+            Some(ErrorCode::TimestampBackwards)
+        );
+        assert_eq!(
+            rejected(check_odometry(&at(1, 2_000, 0.0), &r1, &mut g)),
+            Some(ErrorCode::DuplicateSeq)
+        );
+        // 100 m in 0.1 s: refused, and the new reference (handed on to the localizer).
+        let jump = check_odometry(&at(3, 100_001_000, 100.0), &r1, &mut g);
+        assert!(matches!(
+            jump,
+            OdometryVerdict::Reject {
+                code: ErrorCode::OdometryJump,
+                rebase: Some(_)
+            }
+        ));
+        assert_eq!(
+            rejected(check_odometry(&at(4, 200_001_000, 100.5), &r1, &mut g)),
+            None
+        );
+        // A gap is no error: the pose is published, the increment across it is not applied.
+        assert_eq!(
+            rejected(check_odometry(&at(5, 60_000_000_000, 100.5), &r1, &mut g)),
+            None
+        );
     }
 
     #[test]

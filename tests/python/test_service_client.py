@@ -16,6 +16,18 @@ pytestmark = pytest.mark.skipif(not DUMP, reason="MCL_DLF_DUMP not set (run thro
 def test_a_python_robot_reaches_tracking_within_3_m():
     client, poses, scans = replay(DUMP, "py1", rate=6.0)
     assert any(proto.SOURCE.get(p.source) == "odometry" for p in poses)
+    # The fine stage's figures travel with every fix it ran for: non-zero where it was accepted.
+    fine = [p for p in poses if proto.SOURCE.get(p.source) == "fine"]
+    assert fine, "no fine fix"
+    for p in fine:
+        q = p.quality
+        assert proto.FINE_RESULT[q.fine_result] == "accepted", proto.FINE_RESULT.get(q.fine_result)
+        assert proto.FINE_METHOD[q.fine_method] == "icp", q.fine_method
+        assert q.fitness > 0.0 and q.inliers > 0 and q.inlier_rmse_m > 0.0, (q.fitness, q.inliers, q.inlier_rmse_m)
+        # The published covariance is the registration's: position σ well under a metre.
+        assert 0.0 < p.covariance[0] < 1.0 and 0.0 < p.covariance[7] < 1.0, (p.covariance[0], p.covariance[7])
+    coarse = [p for p in poses if proto.SOURCE.get(p.source) == "coarse"]
+    assert all(proto.FINE_RESULT[p.quality.fine_result] != "accepted" for p in coarse)
     status, err = last_fix_error(poses, scans)
     assert status == "tracking", (status, err)
     assert err < 3.0, err

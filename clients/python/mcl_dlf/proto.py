@@ -7,7 +7,7 @@ under the names in TYPE_NAMES. Enumerations travel as uint32. This module only d
 
 import ctypes
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 ROBOT_ID_LEN = 32
 ID_STRING_LEN = 64
 MAX_STATUS_ROBOTS = 16
@@ -23,6 +23,8 @@ ODOM_HAS_COVARIANCE = 2
 
 STATUS = {1: "initializing", 2: "converging", 3: "tracking", 4: "lost"}
 SOURCE = {1: "odometry", 2: "coarse", 3: "fine", 4: "rejection"}
+FINE_METHOD = {0: "none", 1: "icp", 2: "fpfh", 3: "fpfh+icp", 4: "dlf", 5: "dlf+icp"}
+FINE_RESULT = {0: "not_run", 1: "accepted", 2: "rejected"}
 ERROR_CODES = [
     "ok", "protocol_version_mismatch", "unknown_robot", "invalid_robot_id", "unknown_request",
     "robot_exists", "too_many_robots", "empty_scan", "too_many_points", "non_finite_point",
@@ -95,6 +97,8 @@ class WireQuality(ctypes.Structure):
         ("inlier_rmse_m", ctypes.c_double),
         ("inliers", ctypes.c_uint32),
         ("nearest_node", ctypes.c_uint32),
+        ("fine_method", ctypes.c_uint32),
+        ("fine_result", ctypes.c_uint32),
     ]
 
 
@@ -141,6 +145,7 @@ class RobotStatus(ctypes.Structure):
         ("poses_published", ctypes.c_uint64),
         ("last_fix_stamp_ns", ctypes.c_int64),
         ("pose", WirePose),
+        ("scans_processed", ctypes.c_uint64),
     ]
 
 
@@ -164,9 +169,9 @@ TYPE_NAMES = {
     "LidarPoint": "mcl_dlf::LidarPoint::v1",
     "ScanHeader": "mcl_dlf::ScanHeader::v1",
     "Odometry": "mcl_dlf::Odometry::v1",
-    "PoseEstimate": "mcl_dlf::PoseEstimate::v1",
+    "PoseEstimate": "mcl_dlf::PoseEstimate::v2",
     "ControlRequest": "mcl_dlf::ControlRequest::v1",
-    "ControlResponse": "mcl_dlf::ControlResponse::v1",
+    "ControlResponse": "mcl_dlf::ControlResponse::v2",
 }
 
 def _attach_type_names():

@@ -28,7 +28,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use mcl_dlf_proto::{
     CONTROL_SERVICE, ControlRequest, ControlResponse, ErrorCode, Header, LidarPoint, Odometry,
-    PoseEstimate, RequestKind, RobotId, RobotIdError, ScanHeader, Topic, WAKE_CONTROL,
+    PoseEstimate, RequestKind, RobotId, RobotIdError, RobotStatus, ScanHeader, Topic, WAKE_CONTROL,
     WAKE_EVENT_SERVICE, WAKE_ODOMETRY, WAKE_SCAN, WirePose, robot_service_name,
 };
 use std::time::{Duration, Instant};
@@ -242,6 +242,20 @@ impl Client {
     /// Status of this robot (and the daemon's map id, weights id and counters).
     pub fn status(&mut self) -> Result<ControlResponse, ClientError> {
         self.checked(ControlRequest::new(RequestKind::Status, self.robot, 0), &[])
+    }
+
+    /// This robot's entry of a status response.
+    pub fn robot_status(&mut self) -> Result<RobotStatus, ClientError> {
+        let r = self.status()?;
+        let me = self.robot;
+        r.robot_entries()
+            .iter()
+            .find(|e| e.robot_id == me)
+            .copied()
+            .ok_or(ClientError::Refused {
+                kind: RequestKind::Status,
+                code: Some(ErrorCode::UnknownRobot),
+            })
     }
 
     /// Status of every robot.

@@ -1,0 +1,678 @@
+//! The tracking state machine of one robot: what an update's evidence (particle convergence, place-recognition
+//! support, the fine registration, a relocalization candidate, the odometry since the previous update) means for
+//! its status. Pure: no scans, no filter, no I/O. The localizer gathers the [`Evidence`], calls
+//! [`Tracker::step`], and carries out the [`Action`] it gets back (re-seed the particles, re-initialise them).
+//!
+//! States and their data:
+//! - `Initializing`: no update yet, or after a reset.
+//! - `Converging`: updates run, not tracked yet.
+//! - `Tracking { unsupported }`: tracked; `unsupported` consecutive updates had no support.
+//! - `Lost`: the track was dropped (re-initialised globally unless configured otherwise).
+//! - `Relocalizing { candidate, votes, .. }`: a place away from the estimate was verified by registration
+//!   `votes` times in a row, each agreeing with the previous one moved by odometry.
+//! - `VerifyingHint { hint, checks, misses }`: the filter started from a pose hint; place recognition is
+//!   checked at each fix until the hint is verified or refused.
+
+use crate::geometry::{Pose, wrap_angle, yaw_of};
+
+/// Fixes after a pose hint that are checked against global place recognition, at most.
+pub const HINT_CHECKS: usize = 6;
+/// A hint is refused when this many of its checked fixes have no top-[`HINT_TOP_K`] match nearby.
+pub const HINT_MISSES: usize = 4;
+/// Global matches consulted per checked fix.
+pub const HINT_TOP_K: usize = 5;
+/// A checked fix agrees with place recognition when a top match lies within this distance, metres.
+pub const HINT_RADIUS_M: f64 = 10.0;
+
+/// Two map poses of the robot agree: within 1.5 m and 0.2 rad (odometry drift over an update plus the fine
+/// stage's error, with margin; a wrong place is metres or a large turn away).
+pub fn poses_agree(a: &Pose, b: &Pose) -> bool {
+    let d = a.translation.vector.xy() - b.translation.vector.xy();
+    d.norm() <= 1.5 && wrap_angle(yaw_of(a) - yaw_of(b)).abs() <= 0.2
+}
+
+/// The rules of the machine (from [`super::LocalizerConfig`] and the fine stage in use).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerRules {
+    /// Consecutive non-converged updates after which a tracked robot is lost.
+    pub lost_after_updates: usize,
+    /// Consecutive tracked updates without support after which the robot is lost (0: never).
+    pub lost_after_unsupported: usize,
+    /// Consecutive consistent accepted fine fixes that count as convergence (0: only the particles decide).
+    pub confirm_tracking_after: usize,
+    /// Consistent verified candidates that relocalize the robot (0: no relocalization).
+    pub relocalize_after: usize,
+    /// Re-initialise globally when the robot becomes lost.
+    pub reinit_when_lost: bool,
+    /// A fine method runs: entering `tracking` then also needs the registration to agree.
+    pub fine_runs: bool,
+    /// The fine method is global (dlf, fpfh variants): relocalization candidates can be verified.
+    pub global_fine: bool,
+}
+
+/// What one update produced.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Evidence {
+    /// The particle cloud has converged (spread and cluster weight).
+    pub converged: bool,
+    /// The map pose of the accepted fine registration at the estimate.
+    pub fine_pose: Option<Pose>,
+    /// The best place-recognition match lies near the estimate.
+    pub recognised_here: bool,
+    /// The odometry increment since the previous update (`T_prev⁻¹ · T_now`).
+    pub increment: Pose,
+    /// A place away from the estimate verified by an accepted registration (only looked for when
+    /// [`Tracker::wants_candidate`] says so).
+    pub candidate: Option<Pose>,
+    /// Place recognition has a top match near the fix (consulted while verifying a hint).
+    pub hint_agrees: bool,
+}
+
+impl Evidence {
+    /// Evidence of a converged update supported by place recognition, with no fine stage (for tests and tools).
+    pub fn coarse(converged: bool, recognised_here: bool) -> Self {
+        Self {
+            converged,
+            fine_pose: None,
+            recognised_here,
+            increment: Pose::identity(),
+            candidate: None,
+            hint_agrees: true,
+        }
+    }
+
+    fn supported(&self) -> bool {
+        self.fine_pose.is_some() || self.recognised_here
+    }
+}
+
+/// The state, with the data that belongs to it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum State {
+    /// No update yet, or after a reset.
+    Initializing,
+    /// Updates run; not tracked yet.
+    Converging,
+    /// Tracked; consecutive updates without support so far.
+    Tracking {
+        /// Consecutive unsupported updates.
+        unsupported: usize,
+    },
+    /// The track was dropped.
+    Lost,
+    /// A verified place away from the estimate, confirmed `votes` times in a row.
+    Relocalizing {
+        /// The map pose of the scan at the verified place.
+        candidate: Pose,
+        /// Consecutive consistent verifications.
+        votes: usize,
+        /// Whether the robot was tracked meanwhile (and its unsupported count).
+        tracked: Option<usize>,
+    },
+    /// Started from a pose hint, which place recognition is checked against.
+    VerifyingHint {
+        /// The hint.
+        hint: Pose,
+        /// Fixes checked.
+        checks: usize,
+        /// Checked fixes without a nearby place-recognition match.
+        misses: usize,
+    },
+}
+
+/// What the localizer must do after a step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Action {
+    /// Nothing beyond publishing the fix.
+    None,
+    /// Re-seed the particles at this verified map pose (relocalization); the fix becomes that registration.
+    Reseed(Pose),
+    /// Re-initialise the particles over the whole map (lost).
+    ReinitGlobal,
+    /// The pose hint was refused: re-initialise globally and do not publish this fix.
+    RefuseHint {
+        /// Fixes checked.
+        checks: usize,
+        /// Of which without a nearby match.
+        misses: usize,
+    },
+}
+
+/// The outcome of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    /// The status to report for this update.
+    pub status: super::Status,
+    /// What to do.
+    pub action: Action,
+}
+
+/// The tracking state machine.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tracker {
+    rules: TrackerRules,
+    state: State,
+    /// Consecutive non-converged updates.
+    not_converged: usize,
+    /// The last accepted fine pose and how many consecutive consistent ones led to it.
+    fine: Option<(Pose, usize)>,
+}
+
+/// The status-defining part of a step, before relocalization and the hint check.
+struct Base {
+    status: super::Status,
+    unsupported: usize,
+    not_converged: usize,
+    fine: Option<(Pose, usize)>,
+}
+
+impl Tracker {
+    /// A tracker in `Initializing`.
+    pub fn new(rules: TrackerRules) -> Self {
+        Self {
+            rules,
+            state: State::Initializing,
+            not_converged: 0,
+            fine: None,
+        }
+    }
+
+    /// The current state.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// The status the current state reports.
+    pub fn status(&self) -> super::Status {
+        use super::Status;
+        match self.state {
+            State::Initializing => Status::Initializing,
+            State::Converging | State::VerifyingHint { .. } => Status::Converging,
+            State::Tracking { .. } | State::Relocalizing { tracked: Some(_), .. } => Status::Tracking,
+            State::Relocalizing { tracked: None, .. } => Status::Converging,
+            State::Lost => Status::Lost,
+        }
+    }
+
+    /// Back to `Initializing` (global localization), forgetting the track.
+    pub fn reset(&mut self) {
+        self.state = State::Initializing;
+        self.forget();
+    }
+
+    /// The filter was started from `hint`: verify it against place recognition.
+    pub fn verify_hint(&mut self, hint: Pose) {
+        self.state = State::VerifyingHint {
+            hint,
+            checks: 0,
+            misses: 0,
+        };
+        self.forget();
+    }
+
+    fn forget(&mut self) {
+        self.not_converged = 0;
+        self.fine = None;
+    }
+
+    fn tracked(&self) -> Option<usize> {
+        match self.state {
+            State::Tracking { unsupported } => Some(unsupported),
+            State::Relocalizing { tracked, .. } => tracked,
+            _ => None,
+        }
+    }
+
+    /// The status rules: fine streak, convergence, support.
+    fn base(&self, e: &Evidence) -> Base {
+        use super::Status;
+        let r = &self.rules;
+        let fine = e.fine_pose.map(|p| match self.fine {
+            Some((prev, n)) if poses_agree(&(prev * e.increment), &p) => (p, n + 1),
+            _ => (p, 1),
+        });
+        let confirmed =
+            r.confirm_tracking_after > 0 && fine.is_some_and(|(_, n)| n >= r.confirm_tracking_after);
+        let was_tracking = self.tracked();
+        // Entering `tracking` with a fine stage also needs the registration to agree: a particle cloud can
+        // converge on a look-alike place, above all while the robot drives off the map.
+        let converged = if was_tracking.is_some() || !r.fine_runs {
+            e.converged || confirmed
+        } else {
+            confirmed || (e.converged && e.fine_pose.is_some())
+        };
+        let not_converged = if converged { 0 } else { self.not_converged + 1 };
+        let status = if converged {
+            Status::Tracking
+        } else {
+            let was_lost = matches!(self.state, State::Lost);
+            match was_tracking {
+                _ if (was_tracking.is_some() || was_lost) && not_converged >= r.lost_after_updates => {
+                    Status::Lost
+                }
+                Some(_) => Status::Tracking,
+                None => Status::Converging,
+            }
+        };
+        let unsupported = match (status, was_tracking) {
+            (Status::Tracking, prev) if !e.supported() => prev.unwrap_or(0) + 1,
+            _ => 0,
+        };
+        Base {
+            status,
+            unsupported,
+            not_converged,
+            fine,
+        }
+    }
+
+    /// Whether this update should look for a relocalization candidate (a registration against the best
+    /// place-recognition match away from the estimate): no accepted fine pose, and no supported track.
+    pub fn wants_candidate(&self, e: &Evidence) -> bool {
+        if matches!(self.state, State::VerifyingHint { .. })
+            || self.rules.relocalize_after == 0
+            || !self.rules.global_fine
+            || e.fine_pose.is_some()
+        {
+            return false;
+        }
+        let b = self.base(e);
+        b.status != super::Status::Tracking || !e.supported()
+    }
+
+    /// One update: the new state and status, and what the localizer must do.
+    pub fn step(&mut self, e: &Evidence) -> Step {
+        use super::Status;
+        let b = self.base(e);
+        if let State::VerifyingHint { .. } = self.state {
+            return self.step_hint(e, b);
+        }
+        let candidate = if self.wants_candidate(e) { e.candidate } else { None };
+        self.not_converged = b.not_converged;
+        self.fine = b.fine;
+        if let Some(p) = candidate {
+            let votes = match self.state {
+                State::Relocalizing {
+                    candidate: prev,
+                    votes,
+                    ..
+                } if poses_agree(&(prev * e.increment), &p) => votes + 1,
+                _ => 1,
+            };
+            if votes >= self.rules.relocalize_after {
+                // A tracked robot lost its track (kidnapped); one still searching has found a place to confirm.
+                let was_tracked = b.status == Status::Tracking;
+                self.forget();
+                self.fine = Some((p, 1));
+                self.state = if was_tracked {
+                    State::Lost
+                } else {
+                    State::Converging
+                };
+                return Step {
+                    status: self.status(),
+                    action: Action::Reseed(p),
+                };
+            }
+            if b.status != Status::Lost && !self.unsupported_too_long(b.unsupported) {
+                self.state = State::Relocalizing {
+                    candidate: p,
+                    votes,
+                    tracked: (b.status == Status::Tracking).then_some(b.unsupported),
+                };
+                return Step {
+                    status: self.status(),
+                    action: Action::None,
+                };
+            }
+        }
+        self.settle(b)
+    }
+
+    fn unsupported_too_long(&self, unsupported: usize) -> bool {
+        self.rules.lost_after_unsupported > 0 && unsupported >= self.rules.lost_after_unsupported
+    }
+
+    /// The state the base rules give, with the unsupported limit and the re-initialisation of a lost robot.
+    fn settle(&mut self, b: Base) -> Step {
+        use super::Status;
+        let status = if self.unsupported_too_long(b.unsupported) {
+            Status::Lost
+        } else {
+            b.status
+        };
+        self.state = match status {
+            Status::Tracking => State::Tracking {
+                unsupported: b.unsupported,
+            },
+            Status::Lost => State::Lost,
+            Status::Converging | Status::Initializing => State::Converging,
+        };
+        let mut action = Action::None;
+        if status == Status::Lost && self.rules.reinit_when_lost {
+            self.forget();
+            action = Action::ReinitGlobal;
+        }
+        Step { status, action }
+    }
+
+    /// A step while a hint is verified: the base rules run, the status stays `converging` until the hint is
+    /// verified (enough fixes agree with place recognition) or refused (too many do not).
+    fn step_hint(&mut self, e: &Evidence, b: Base) -> Step {
+        let State::VerifyingHint {
+            hint,
+            checks,
+            misses,
+        } = self.state
+        else {
+            return self.settle(b);
+        };
+        let checks = checks + 1;
+        let misses = misses + usize::from(!e.hint_agrees);
+        if misses >= HINT_MISSES {
+            self.reset();
+            return Step {
+                status: super::Status::Initializing,
+                action: Action::RefuseHint { checks, misses },
+            };
+        }
+        self.not_converged = b.not_converged;
+        self.fine = b.fine;
+        // Verified once the misses can no longer reach the limit within HINT_CHECKS fixes.
+        if checks - misses > HINT_CHECKS - HINT_MISSES || checks >= HINT_CHECKS {
+            return self.settle(b);
+        }
+        self.state = State::VerifyingHint {
+            hint,
+            checks,
+            misses,
+        };
+        Step {
+            status: super::Status::Converging,
+            action: Action::None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::Status::{self, *};
+    use super::*;
+    use crate::geometry::pose_from_xy_yaw;
+
+    const RULES: TrackerRules = TrackerRules {
+        lost_after_updates: 5,
+        lost_after_unsupported: 3,
+        confirm_tracking_after: 2,
+        relocalize_after: 2,
+        reinit_when_lost: true,
+        fine_runs: true,
+        global_fine: true,
+    };
+
+    /// One row of a table: the evidence and the expected status and action.
+    struct Row {
+        e: Evidence,
+        status: Status,
+        action: Action,
+    }
+
+    fn run(rules: TrackerRules, start: Option<Pose>, rows: &[Row]) -> Tracker {
+        let mut t = Tracker::new(rules);
+        if let Some(h) = start {
+            t.verify_hint(h);
+        }
+        for (i, r) in rows.iter().enumerate() {
+            let s = t.step(&r.e);
+            assert_eq!((s.status, s.action), (r.status, r.action), "row {i}: {:?}", t.state());
+        }
+        t
+    }
+
+    fn at(x: f64) -> Pose {
+        pose_from_xy_yaw(x, 0.0, 0.0)
+    }
+
+    /// Driving 1 m along x per update.
+    fn step_1m() -> Pose {
+        at(1.0)
+    }
+
+    /// A supported update with an accepted fine fix at `x`.
+    fn fine_at(x: f64, converged: bool) -> Evidence {
+        Evidence {
+            converged,
+            fine_pose: Some(at(x)),
+            recognised_here: true,
+            increment: step_1m(),
+            candidate: None,
+            hint_agrees: true,
+        }
+    }
+
+    /// An unsupported update (no fine fix, place recognition elsewhere), optionally with a verified candidate.
+    fn unsupported(candidate: Option<f64>) -> Evidence {
+        Evidence {
+            converged: true,
+            fine_pose: None,
+            recognised_here: false,
+            increment: step_1m(),
+            candidate: candidate.map(at),
+            hint_agrees: false,
+        }
+    }
+
+    fn row(e: Evidence, status: Status) -> Row {
+        Row {
+            e,
+            status,
+            action: Action::None,
+        }
+    }
+
+    #[test]
+    fn convergence_needs_the_registration_to_agree() {
+        // Converged particles alone do not make `tracking` with a fine stage; a fine fix does.
+        let no_fine = Evidence {
+            fine_pose: None,
+            ..fine_at(0.0, true)
+        };
+        run(
+            RULES,
+            None,
+            &[
+                row(no_fine, Converging),
+                row(no_fine, Converging),
+                row(fine_at(2.0, true), Tracking),
+            ],
+        );
+        // Two consistent accepted fixes confirm a track while the particles are still wide...
+        run(
+            RULES,
+            None,
+            &[row(fine_at(0.0, false), Converging), row(fine_at(1.0, false), Tracking)],
+        );
+        // ... two inconsistent ones do not.
+        run(
+            RULES,
+            None,
+            &[row(fine_at(0.0, false), Converging), row(fine_at(7.0, false), Converging)],
+        );
+        // Without a fine stage the particles decide.
+        let coarse = TrackerRules {
+            fine_runs: false,
+            global_fine: false,
+            ..RULES
+        };
+        run(
+            coarse,
+            None,
+            &[row(Evidence::coarse(false, true), Converging), row(Evidence::coarse(true, true), Tracking)],
+        );
+    }
+
+    #[test]
+    fn tracking_survives_short_spells_and_is_lost_after_long_ones() {
+        let coarse = TrackerRules {
+            fine_runs: false,
+            global_fine: false,
+            ..RULES
+        };
+        // Four non-converged updates keep the track; the fifth loses it and re-initialises.
+        let mut rows = vec![row(Evidence::coarse(true, true), Tracking)];
+        rows.extend((0..4).map(|_| row(Evidence::coarse(false, true), Tracking)));
+        rows.push(Row {
+            e: Evidence::coarse(false, true),
+            status: Lost,
+            action: Action::ReinitGlobal,
+        });
+        rows.push(row(Evidence::coarse(false, true), Converging));
+        rows.push(row(Evidence::coarse(true, true), Tracking));
+        run(coarse, None, &rows);
+    }
+
+    #[test]
+    fn losing_support_loses_the_track() {
+        // Tracked, then three updates without support (no fine fix, place recognition elsewhere, no candidate).
+        let t = run(
+            TrackerRules {
+                relocalize_after: 0,
+                ..RULES
+            },
+            None,
+            &[
+                row(fine_at(0.0, true), Tracking),
+                row(unsupported(None), Tracking),
+                row(unsupported(None), Tracking),
+                Row {
+                    e: unsupported(None),
+                    status: Lost,
+                    action: Action::ReinitGlobal,
+                },
+            ],
+        );
+        assert_eq!(t.state(), &State::Lost);
+        // Support in between resets the count.
+        run(
+            RULES,
+            None,
+            &[
+                row(fine_at(0.0, true), Tracking),
+                row(unsupported(None), Tracking),
+                row(unsupported(None), Tracking),
+                row(fine_at(3.0, true), Tracking),
+                row(unsupported(None), Tracking),
+                row(unsupported(None), Tracking),
+            ],
+        );
+    }
+
+    #[test]
+    fn a_kidnapped_robot_is_relocalized_by_consistent_votes() {
+        // Tracked at x = 0..1, kidnapped to x = 50: two verified candidates there, 1 m apart as odometry says.
+        let t = run(
+            RULES,
+            None,
+            &[
+                row(fine_at(0.0, true), Tracking),
+                row(fine_at(1.0, true), Tracking),
+                row(unsupported(Some(50.0)), Tracking),
+                Row {
+                    e: unsupported(Some(51.0)),
+                    status: Lost,
+                    action: Action::Reseed(at(51.0)),
+                },
+                // The re-seeded track confirms itself with the next consistent fine fix.
+                row(fine_at(52.0, true), Tracking),
+            ],
+        );
+        assert_eq!(t.state(), &State::Tracking { unsupported: 0 });
+    }
+
+    #[test]
+    fn relocalization_votes_must_agree() {
+        let mut t = Tracker::new(RULES);
+        t.step(&fine_at(0.0, true));
+        t.step(&unsupported(Some(50.0)));
+        assert!(matches!(t.state(), State::Relocalizing { votes: 1, tracked: Some(1), .. }));
+        // A second candidate 20 m from where the first one moved to: the count starts again.
+        let s = t.step(&unsupported(Some(71.0)));
+        assert_eq!((s.status, s.action), (Tracking, Action::None));
+        assert!(matches!(t.state(), State::Relocalizing { votes: 1, tracked: Some(2), .. }));
+        // The third unsupported update loses the track before a second vote.
+        let s = t.step(&unsupported(Some(100.0)));
+        assert_eq!((s.status, s.action), (Lost, Action::ReinitGlobal));
+        // A robot not tracked yet relocalizes into `converging`.
+        let mut t = Tracker::new(RULES);
+        t.step(&unsupported(Some(10.0)));
+        let s = t.step(&unsupported(Some(11.0)));
+        assert_eq!((s.status, s.action), (Converging, Action::Reseed(at(11.0))));
+        // No relocalization is looked for while the track is supported, or with a local fine method.
+        let mut t = Tracker::new(RULES);
+        t.step(&fine_at(0.0, true));
+        assert!(!t.wants_candidate(&fine_at(1.0, true)));
+        assert!(t.wants_candidate(&unsupported(None)));
+        let local = Tracker::new(TrackerRules {
+            global_fine: false,
+            ..RULES
+        });
+        assert!(!local.wants_candidate(&unsupported(None)));
+    }
+
+    #[test]
+    fn a_wrong_hint_is_refused() {
+        let wrong = |converged| Evidence {
+            hint_agrees: false,
+            ..fine_at(0.0, converged)
+        };
+        let t = run(
+            RULES,
+            Some(at(40.0)),
+            &[
+                row(wrong(true), Converging),
+                row(wrong(true), Converging),
+                row(fine_at(0.0, true), Converging),
+                row(wrong(true), Converging),
+                Row {
+                    e: wrong(true),
+                    status: Initializing,
+                    action: Action::RefuseHint {
+                        checks: 5,
+                        misses: 4,
+                    },
+                },
+            ],
+        );
+        assert_eq!(t.state(), &State::Initializing);
+    }
+
+    #[test]
+    fn a_right_hint_is_accepted() {
+        // Three agreeing fixes verify the hint (the misses can no longer reach 4 of 6); then the usual rules.
+        let t = run(
+            RULES,
+            Some(at(0.0)),
+            &[
+                row(fine_at(0.0, true), Converging),
+                row(fine_at(1.0, true), Converging),
+                row(fine_at(2.0, true), Tracking),
+                row(fine_at(3.0, true), Tracking),
+            ],
+        );
+        assert_eq!(t.state(), &State::Tracking { unsupported: 0 });
+        // Misses below the limit do not refuse it: verified after six checks.
+        let miss = Evidence {
+            hint_agrees: false,
+            ..fine_at(0.0, true)
+        };
+        let mut rows = vec![
+            row(miss, Converging),
+            row(miss, Converging),
+            row(miss, Converging),
+            row(fine_at(0.0, true), Converging),
+            row(fine_at(1.0, true), Converging),
+        ];
+        rows.push(row(fine_at(2.0, true), Tracking));
+        run(RULES, Some(at(0.0)), &rows);
+    }
+}
