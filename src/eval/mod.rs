@@ -252,6 +252,7 @@ pub fn skip_name(r: &SkipReason) -> &'static str {
         SkipReason::NoOdometry => "no_odometry",
         SkipReason::Descriptor(_) => "descriptor",
         SkipReason::Filter(_) => "filter",
+        SkipReason::HintRefused { .. } => "hint_refused",
     }
 }
 

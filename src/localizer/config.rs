@@ -90,6 +90,19 @@ pub struct LocalizerConfig {
 }
 
 impl LocalizerConfig {
+    /// The rules of the status machine with the fine method `fine` (`None`: no fine stage).
+    pub fn tracker_rules(&self, fine: Option<crate::register::Method>) -> super::TrackerRules {
+        super::TrackerRules {
+            lost_after_updates: self.lost_after_updates,
+            lost_after_unsupported: self.lost_after_unsupported,
+            confirm_tracking_after: self.confirm_tracking_after,
+            relocalize_after: self.relocalize_after,
+            reinit_when_lost: self.reinit_when_lost,
+            fine_runs: fine.is_some(),
+            global_fine: fine.is_some_and(|m| m.is_global()),
+        }
+    }
+
     /// The limits of the odometry gate.
     pub fn odometry_limits(&self) -> OdometryLimits {
         OdometryLimits {

@@ -11,10 +11,12 @@
 pub mod config;
 pub mod fine;
 pub mod gate;
+pub mod tracker;
 
 pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
 pub use gate::{Admitted, OdometryGate, OdometryIssue, OdometryLimits};
+pub use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
 
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs, pose_from_xy_yaw, wrap_angle, yaw_of};
@@ -72,6 +74,14 @@ pub enum SkipReason {
     Descriptor(String),
     /// The filter refused the input.
     Filter(String),
+    /// The pose hint was refused: too many of its checked fixes had no place-recognition match nearby. The
+    /// filter is back in global localization and this update's fix must not be used.
+    HintRefused {
+        /// Fixes checked.
+        checks: usize,
+        /// Of which without a nearby match.
+        misses: usize,
+    },
 }
 
 /// Quality figures of a fix.
@@ -141,7 +151,7 @@ impl Fix {
     }
 }
 
-/// The per-robot pipeline.
+/// The per-robot pipeline: coarse update → refinement → [`Tracker::step`].
 pub struct Localizer {
     config: LocalizerConfig,
     nodes: Arc<MapNodes>,
@@ -152,28 +162,21 @@ pub struct Localizer {
     pending: Pose,
     travelled: f64,
     t_map_odom: Pose,
-    status: Status,
     updates: usize,
-    not_converged_streak: usize,
-    unsupported_streak: usize,
-    /// Consecutive accepted fine fixes, each consistent with the previous one through odometry.
-    fine_streak: usize,
-    /// The map pose of the last accepted fine fix (cleared by any update without one).
-    last_fine_pose: Option<Pose>,
-    /// A verified place away from the estimate (map pose of the scan there) and how many consecutive
-    /// unsupported updates confirmed it.
-    relocalization: Option<(Pose, usize)>,
+    /// The status machine.
+    tracker: Tracker,
     fine: Option<Arc<FineStage>>,
     /// The previous update's coarse (x, y), cleared by (re-)initialisation.
     prev_coarse: Option<[f64; 2]>,
 }
 
-/// Two map poses of the robot agree: within 1.5 m and 0.2 rad (odometry drift over an update plus the fine
-/// stage's error, with margin; a wrong place is metres or a large turn away).
-fn poses_agree(a: &Pose, b: &Pose) -> bool {
-    let (ax, ay, ayaw) = planar(a);
-    let (bx, by, byaw) = planar(b);
-    (ax - bx).hypot(ay - by) <= 1.5 && wrap_angle(ayaw - byaw).abs() <= 0.2
+/// What the coarse stage of one update produced.
+struct Coarse {
+    fix: Fix,
+    /// The filter's B best descriptor matches, nearest first.
+    candidates: Vec<(usize, f32)>,
+    /// The odometry increment since the previous update.
+    increment: Pose,
 }
 
 /// Travel below which consecutive coarse positions or an odometry increment do not define a heading, metres.
@@ -212,13 +215,8 @@ impl Localizer {
             pending: Pose::identity(),
             travelled: 0.0,
             t_map_odom: Pose::identity(),
-            status: Status::Initializing,
             updates: 0,
-            not_converged_streak: 0,
-            unsupported_streak: 0,
-            fine_streak: 0,
-            last_fine_pose: None,
-            relocalization: None,
+            tracker: Tracker::new(config.tracker_rules(None)),
             fine: None,
             prev_coarse: None,
         }
@@ -226,6 +224,7 @@ impl Localizer {
 
     /// Attaches the shared fine stage: every update is then refined with its method (see [`FineConfig`]).
     pub fn with_fine(mut self, fine: Arc<FineStage>) -> Self {
+        self.tracker = Tracker::new(self.config.tracker_rules(fine.config().method.method()));
         self.fine = Some(fine);
         self
     }
@@ -237,7 +236,12 @@ impl Localizer {
 
     /// Current status.
     pub fn status(&self) -> Status {
-        self.status
+        self.tracker.status()
+    }
+
+    /// The status machine (its state carries the hint check and the relocalization votes).
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
     }
 
     /// The particle filter (for snapshots and plots).
@@ -255,7 +259,7 @@ impl Localizer {
     pub fn update_due(&self) -> bool {
         self.gate.last().is_some()
             && (self.updates == 0
-                || self.status == Status::Initializing
+                || self.status() == Status::Initializing
                 || self.travelled >= self.config.update_distance)
     }
 
@@ -272,28 +276,24 @@ impl Localizer {
     /// Back to global localization (kidnapped robot, the paper's periodic re-initialisation).
     pub fn reset_global(&mut self) {
         self.filter.init_global();
-        self.status = Status::Initializing;
-        self.forget_track();
-    }
-
-    /// Clears everything that belongs to the current track (after a re-initialisation of the particles).
-    fn forget_track(&mut self) {
-        self.not_converged_streak = 0;
-        self.unsupported_streak = 0;
-        self.fine_streak = 0;
-        self.last_fine_pose = None;
-        self.relocalization = None;
+        self.tracker.reset();
         self.prev_coarse = None;
     }
 
-    /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map.
-    pub fn set_pose_hint(&mut self, map_pose: &Pose, sigma_xy: f64, sigma_yaw: f64) {
-        let (x, y, yaw) = planar(map_pose);
+    fn particles_around(&mut self, p: &Pose, sigma_xy: f64, sigma_yaw: f64) {
+        let (x, y, yaw) = planar(p);
         let count = (self.nodes.len() * self.config.mcl.particles_per_node.max(1)).clamp(500, 5000);
         self.filter
             .init_around(x, y, yaw, sigma_xy, sigma_yaw, count);
-        self.status = Status::Converging;
-        self.forget_track();
+        self.prev_coarse = None;
+    }
+
+    /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map. The
+    /// status is `converging` while the hint is verified against place recognition (see [`tracker`]); a hint
+    /// that fails is dropped for global localization and that update answers [`SkipReason::HintRefused`].
+    pub fn set_pose_hint(&mut self, map_pose: &Pose, sigma_xy: f64, sigma_yaw: f64) {
+        self.particles_around(map_pose, sigma_xy, sigma_yaw);
+        self.tracker.verify_hint(*map_pose);
     }
 
     /// Feeds one odometry pose `T_odom_base`; implausible increments are reported and not applied.
@@ -312,14 +312,72 @@ impl Localizer {
         }
     }
 
-    /// Feeds one scan (sensor frame = base frame, REP-103). Runs an MCL update when enough odometry travel has
-    /// accumulated (or for the first scan), otherwise says why not.
+    /// Feeds one scan (sensor frame = base frame, REP-103). Runs an update when enough odometry travel has
+    /// accumulated (or for the first scan), otherwise says why not: the coarse stage (descriptor, MCL), the
+    /// refinement (fine registration at the estimate, and a relocalization candidate when the tracker asks for
+    /// one), then the tracker's step and its action.
     pub fn on_scan(&mut self, stamp: StampNs, scan: &PointCloud) -> Result<Fix, SkipReason> {
+        let t_odom_base = self.check_due(scan)?;
+        let (clean, _) = scan.without_non_finite();
+        let was_tracking = self.tracker.status() == Status::Tracking;
+        let mut coarse = self.coarse_update(stamp, &clean, t_odom_base)?;
+        let stage = self.fine.clone();
+        let mut query = stage.as_ref().map(|s| s.query(&clean));
+        if let (Some(stage), Some(q)) = (&stage, query.as_mut())
+            && (was_tracking || coarse.fix.estimate.converged || !stage.config().only_when_tracking)
+        {
+            let t = Instant::now();
+            if let Some(outcome) = q.refine(&coarse.fix.fine_guess()) {
+                coarse.fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
+                apply_fine(&mut coarse.fix, outcome, &t_odom_base);
+                self.t_map_odom = coarse.fix.t_map_odom;
+            }
+        }
+        let mut evidence = self.evidence(&coarse);
+        let mut relocated = None;
+        if self.tracker.wants_candidate(&evidence)
+            && let (Some(stage), Some(q)) = (&stage, query.as_mut())
+        {
+            relocated = self.verify_candidate(stage, q, &coarse);
+            evidence.candidate = relocated.as_ref().and_then(|o| o.pose);
+        }
+        let step = self.tracker.step(&evidence);
+        let mut fix = coarse.fix;
+        fix.status = step.status;
+        match step.action {
+            TrackerAction::None => {}
+            TrackerAction::Reseed(p) => {
+                // The verified place is where the robot is; the fix is that registration.
+                let (sxy, syaw) = (
+                    self.config.relocalize_sigma_xy,
+                    self.config.relocalize_sigma_yaw,
+                );
+                self.particles_around(&p, sxy, syaw);
+                if let Some(outcome) = relocated {
+                    apply_fine(&mut fix, outcome, &t_odom_base);
+                    self.t_map_odom = fix.t_map_odom;
+                }
+            }
+            TrackerAction::ReinitGlobal => {
+                self.filter.init_global();
+                self.prev_coarse = None;
+            }
+            TrackerAction::RefuseHint { checks, misses } => {
+                self.filter.init_global();
+                self.prev_coarse = None;
+                return Err(SkipReason::HintRefused { checks, misses });
+            }
+        }
+        Ok(fix)
+    }
+
+    /// The checks before an update: odometry received, enough travel, enough finite points; gives `T_odom_base`.
+    fn check_due(&self, scan: &PointCloud) -> Result<Pose, SkipReason> {
         let Some((_, t_odom_base)) = self.gate.last() else {
             return Err(SkipReason::NoOdometry);
         };
         if self.updates > 0
-            && self.status != Status::Initializing
+            && self.status() != Status::Initializing
             && self.travelled < self.config.update_distance
         {
             return Err(SkipReason::NotDue {
@@ -337,11 +395,21 @@ impl Localizer {
                 need: self.config.min_scan_points,
             });
         }
+        Ok(t_odom_base)
+    }
+
+    /// The coarse stage: descriptor, MCL predict (the pending odometry) and update, the estimate; the fix is
+    /// the coarse one with the status before this update.
+    fn coarse_update(
+        &mut self,
+        stamp: StampNs,
+        clean: &PointCloud,
+        t_odom_base: Pose,
+    ) -> Result<Coarse, SkipReason> {
         let t0 = Instant::now();
-        let (clean, _) = scan.without_non_finite();
         let descriptor = self
             .descriptor
-            .describe(&clean)
+            .describe(clean)
             .map_err(|e| SkipReason::Descriptor(e.to_string()))?;
         let descriptor_ms = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
@@ -366,13 +434,12 @@ impl Localizer {
             .prev_coarse
             .and_then(|from| heading_yaw(from, [est.x, est.y], &increment));
         self.prev_coarse = Some([est.x, est.y]);
-        let was_tracking = self.status == Status::Tracking;
-        let mut fix = Fix {
+        let fix = Fix {
             stamp_ns: stamp,
             pose,
             t_map_odom: self.t_map_odom,
             covariance: covariance_6x6(&est),
-            status: self.status,
+            status: self.tracker.status(),
             source: FixSource::Coarse,
             quality: Quality {
                 spread_m: est.spread_m,
@@ -391,170 +458,93 @@ impl Localizer {
             heading_yaw: heading,
             fine: None,
         };
-        let stage = self.fine.clone();
-        let mut query = stage.as_ref().map(|s| s.query(&clean));
-        if let (Some(stage), Some(q)) = (&stage, query.as_mut())
-            && (was_tracking || est.converged || !stage.config().only_when_tracking)
-        {
-            let t = Instant::now();
-            if let Some(outcome) = q.refine(&fix.fine_guess()) {
-                fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
-                apply_fine(&mut fix, outcome, &t_odom_base);
-                self.t_map_odom = fix.t_map_odom;
-            }
-        }
-        let accepted_pose = fix
+        Ok(Coarse {
+            fix,
+            candidates: stats.candidates,
+            increment,
+        })
+    }
+
+    /// Whether any of the `k` best descriptor matches lies within `radius` of `at`.
+    fn matched_near(
+        &self,
+        candidates: &[(usize, f32)],
+        k: usize,
+        at: [f64; 2],
+        radius: f64,
+    ) -> bool {
+        candidates.iter().take(k.max(1)).any(|&(j, _)| {
+            let [nx, ny] = self.nodes.position(j);
+            (nx - at[0]).hypot(ny - at[1]) <= radius
+        })
+    }
+
+    /// What the update says about the track (the candidate is looked for afterwards, if the tracker asks).
+    fn evidence(&self, c: &Coarse) -> Evidence {
+        let est = &c.fix.estimate;
+        let fine_pose = c
+            .fix
             .fine
             .as_ref()
             .filter(|o| o.accepted())
             .and_then(|o| o.pose);
-        match accepted_pose {
-            Some(p) => {
-                let consistent = self
-                    .last_fine_pose
-                    .is_some_and(|prev| poses_agree(&(prev * increment), &p));
-                self.fine_streak = if consistent { self.fine_streak + 1 } else { 1 };
-                self.last_fine_pose = Some(p);
-            }
-            None => {
-                self.fine_streak = 0;
-                self.last_fine_pose = None;
-            }
-        }
-        let confirmed = self.config.confirm_tracking_after > 0
-            && self.fine_streak >= self.config.confirm_tracking_after;
-        // Entering `tracking` with a fine stage also needs the registration to agree: a particle cloud can
-        // converge on a look-alike place, above all while the robot drives off the map.
-        let fine_runs = stage
-            .as_ref()
-            .is_some_and(|s| s.config().method.method().is_some());
-        let converged = if was_tracking || !fine_runs {
-            est.converged || confirmed
-        } else {
-            confirmed || (est.converged && accepted_pose.is_some())
-        };
-        self.status = self.next_status(converged);
-        fix.status = self.status;
         // Support: the fine registration accepted, or place recognition agreeing with the estimate. Either one
         // alone fails now and then on a correct track (a changed scene, an aliased place); a kidnapped robot
         // loses both at once.
-        let r2 = self.config.support_radius_m.powi(2);
-        let recognised_here = stats
-            .candidates
-            .iter()
-            .take(self.config.support_candidates.max(1))
-            .any(|&(j, _)| {
-                let [x, y] = self.nodes.position(j);
-                (x - est.x).powi(2) + (y - est.y).powi(2) <= r2
-            });
-        let supported = accepted_pose.is_some() || recognised_here;
-        if self.status == Status::Tracking && !supported {
-            self.unsupported_streak += 1;
-        } else {
-            self.unsupported_streak = 0;
-        }
-        let mut relocated = None;
-        // Relocalization: a track without support, or no track yet, and a verified place elsewhere.
-        let tracking = self.status == Status::Tracking;
-        if (!tracking || !supported)
-            && accepted_pose.is_none()
-            && self.config.relocalize_after > 0
-            && let (Some(stage), Some(q)) = (&stage, query.as_mut())
-            && stage
-                .config()
-                .method
-                .method()
-                .is_some_and(|m| m.is_global())
-        {
-            let candidate = stats.candidates.iter().map(|&(j, _)| j).find(|&j| {
-                let [x, y] = self.nodes.position(j);
-                (x - est.x).powi(2) + (y - est.y).powi(2) > r2
-            });
-            let verified = candidate.and_then(|j| {
-                let guess = FineGuess {
-                    coarse: stage.node_pose(j),
-                    heading_yaw: None,
-                    node: j,
-                };
-                q.refine(&guess).filter(|o| o.accepted())
-            });
-            tracing::debug!(
-                candidate = ?candidate,
-                verified = verified.is_some(),
-                "unsupported update: relocalization candidate checked"
+        let k = self.config.support_candidates;
+        let recognised_here = self.matched_near(
+            &c.candidates,
+            k,
+            [est.x, est.y],
+            self.config.support_radius_m,
+        );
+        // A pose hint is checked against the same global matches (the descriptor is computed once).
+        let at = [c.fix.pose.translation.x, c.fix.pose.translation.y];
+        let hint_agrees = c.candidates.is_empty()
+            || self.matched_near(
+                &c.candidates,
+                tracker::HINT_TOP_K,
+                at,
+                tracker::HINT_RADIUS_M,
             );
-            match verified.as_ref().and_then(|o| o.pose) {
-                Some(p) => {
-                    let votes = match self.relocalization {
-                        Some((prev, v)) if poses_agree(&(prev * increment), &p) => v + 1,
-                        _ => 1,
-                    };
-                    self.relocalization = Some((p, votes));
-                    if votes >= self.config.relocalize_after {
-                        relocated = verified;
-                    }
-                }
-                None => self.relocalization = None,
-            }
-        } else {
-            self.relocalization = None;
+        Evidence {
+            converged: est.converged,
+            fine_pose,
+            recognised_here,
+            increment: c.increment,
+            candidate: None,
+            hint_agrees,
         }
-        if let Some(outcome) = relocated {
-            // The old track is lost; the verified place is where the robot is.
-            let p = outcome.pose.unwrap_or(fix.pose);
-            let (x, y, yaw) = planar(&p);
-            let count =
-                (self.nodes.len() * self.config.mcl.particles_per_node.max(1)).clamp(500, 5000);
-            self.filter.init_around(
-                x,
-                y,
-                yaw,
-                self.config.relocalize_sigma_xy,
-                self.config.relocalize_sigma_yaw,
-                count,
-            );
-            self.forget_track();
-            self.fine_streak = 1;
-            self.last_fine_pose = Some(p);
-            apply_fine(&mut fix, outcome, &t_odom_base);
-            self.t_map_odom = fix.t_map_odom;
-            // A tracked robot lost its track (kidnapped); one still searching has found a candidate to confirm.
-            self.status = if tracking {
-                Status::Lost
-            } else {
-                Status::Converging
-            };
-            fix.status = self.status;
-            return Ok(fix);
-        }
-        if self.config.lost_after_unsupported > 0
-            && self.unsupported_streak >= self.config.lost_after_unsupported
-        {
-            self.status = Status::Lost;
-            fix.status = Status::Lost;
-        }
-        if self.status == Status::Lost && self.config.reinit_when_lost {
-            self.filter.init_global();
-            self.forget_track();
-        }
-        Ok(fix)
     }
 
-    fn next_status(&mut self, converged: bool) -> Status {
-        if converged {
-            self.not_converged_streak = 0;
-            return Status::Tracking;
-        }
-        self.not_converged_streak += 1;
-        match self.status {
-            Status::Tracking | Status::Lost
-                if self.not_converged_streak >= self.config.lost_after_updates =>
-            {
-                Status::Lost
-            }
-            Status::Tracking => Status::Tracking,
-            _ => Status::Converging,
-        }
+    /// Registers the scan against the best place-recognition candidate away from the estimate (outside
+    /// `support_radius_m`); the outcome when accepted.
+    fn verify_candidate(
+        &self,
+        stage: &FineStage,
+        q: &mut fine::FineQuery<'_>,
+        c: &Coarse,
+    ) -> Option<FineOutcome> {
+        let est = &c.fix.estimate;
+        let r2 = self.config.support_radius_m.powi(2);
+        let candidate = c.candidates.iter().map(|&(j, _)| j).find(|&j| {
+            let [x, y] = self.nodes.position(j);
+            (x - est.x).powi(2) + (y - est.y).powi(2) > r2
+        });
+        let verified = candidate.and_then(|j| {
+            let guess = FineGuess {
+                coarse: stage.node_pose(j),
+                heading_yaw: None,
+                node: j,
+            };
+            q.refine(&guess).filter(|o| o.accepted())
+        });
+        tracing::debug!(
+            candidate = ?candidate,
+            verified = verified.is_some(),
+            "unsupported update: relocalization candidate checked"
+        );
+        verified
     }
 }
 

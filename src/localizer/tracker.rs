@@ -188,7 +188,10 @@ impl Tracker {
         match self.state {
             State::Initializing => Status::Initializing,
             State::Converging | State::VerifyingHint { .. } => Status::Converging,
-            State::Tracking { .. } | State::Relocalizing { tracked: Some(_), .. } => Status::Tracking,
+            State::Tracking { .. }
+            | State::Relocalizing {
+                tracked: Some(_), ..
+            } => Status::Tracking,
             State::Relocalizing { tracked: None, .. } => Status::Converging,
             State::Lost => Status::Lost,
         }
@@ -231,8 +234,8 @@ impl Tracker {
             Some((prev, n)) if poses_agree(&(prev * e.increment), &p) => (p, n + 1),
             _ => (p, 1),
         });
-        let confirmed =
-            r.confirm_tracking_after > 0 && fine.is_some_and(|(_, n)| n >= r.confirm_tracking_after);
+        let confirmed = r.confirm_tracking_after > 0
+            && fine.is_some_and(|(_, n)| n >= r.confirm_tracking_after);
         let was_tracking = self.tracked();
         // Entering `tracking` with a fine stage also needs the registration to agree: a particle cloud can
         // converge on a look-alike place, above all while the robot drives off the map.
@@ -247,7 +250,9 @@ impl Tracker {
         } else {
             let was_lost = matches!(self.state, State::Lost);
             match was_tracking {
-                _ if (was_tracking.is_some() || was_lost) && not_converged >= r.lost_after_updates => {
+                _ if (was_tracking.is_some() || was_lost)
+                    && not_converged >= r.lost_after_updates =>
+                {
                     Status::Lost
                 }
                 Some(_) => Status::Tracking,
@@ -287,7 +292,11 @@ impl Tracker {
         if let State::VerifyingHint { .. } = self.state {
             return self.step_hint(e, b);
         }
-        let candidate = if self.wants_candidate(e) { e.candidate } else { None };
+        let candidate = if self.wants_candidate(e) {
+            e.candidate
+        } else {
+            None
+        };
         self.not_converged = b.not_converged;
         self.fine = b.fine;
         if let Some(p) = candidate {
@@ -424,7 +433,12 @@ mod tests {
         }
         for (i, r) in rows.iter().enumerate() {
             let s = t.step(&r.e);
-            assert_eq!((s.status, s.action), (r.status, r.action), "row {i}: {:?}", t.state());
+            assert_eq!(
+                (s.status, s.action),
+                (r.status, r.action),
+                "row {i}: {:?}",
+                t.state()
+            );
         }
         t
     }
@@ -490,13 +504,19 @@ mod tests {
         run(
             RULES,
             None,
-            &[row(fine_at(0.0, false), Converging), row(fine_at(1.0, false), Tracking)],
+            &[
+                row(fine_at(0.0, false), Converging),
+                row(fine_at(1.0, false), Tracking),
+            ],
         );
         // ... two inconsistent ones do not.
         run(
             RULES,
             None,
-            &[row(fine_at(0.0, false), Converging), row(fine_at(7.0, false), Converging)],
+            &[
+                row(fine_at(0.0, false), Converging),
+                row(fine_at(7.0, false), Converging),
+            ],
         );
         // Without a fine stage the particles decide.
         let coarse = TrackerRules {
@@ -507,7 +527,10 @@ mod tests {
         run(
             coarse,
             None,
-            &[row(Evidence::coarse(false, true), Converging), row(Evidence::coarse(true, true), Tracking)],
+            &[
+                row(Evidence::coarse(false, true), Converging),
+                row(Evidence::coarse(true, true), Tracking),
+            ],
         );
     }
 
@@ -594,11 +617,25 @@ mod tests {
         let mut t = Tracker::new(RULES);
         t.step(&fine_at(0.0, true));
         t.step(&unsupported(Some(50.0)));
-        assert!(matches!(t.state(), State::Relocalizing { votes: 1, tracked: Some(1), .. }));
+        assert!(matches!(
+            t.state(),
+            State::Relocalizing {
+                votes: 1,
+                tracked: Some(1),
+                ..
+            }
+        ));
         // A second candidate 20 m from where the first one moved to: the count starts again.
         let s = t.step(&unsupported(Some(71.0)));
         assert_eq!((s.status, s.action), (Tracking, Action::None));
-        assert!(matches!(t.state(), State::Relocalizing { votes: 1, tracked: Some(2), .. }));
+        assert!(matches!(
+            t.state(),
+            State::Relocalizing {
+                votes: 1,
+                tracked: Some(2),
+                ..
+            }
+        ));
         // The third unsupported update loses the track before a second vote.
         let s = t.step(&unsupported(Some(100.0)));
         assert_eq!((s.status, s.action), (Lost, Action::ReinitGlobal));

@@ -11,9 +11,7 @@ use super::wire::{
 };
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs};
-use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, Status};
-use crate::mcl::MapNodes;
-use crate::net::descriptor::PlaceDescriptor;
+use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, SkipReason, Status};
 use iceoryx2::port::publisher::Publisher;
 use mcl_dlf_proto::{
     ErrorCode, PROTOCOL_VERSION, PoseEstimate, PoseSource, RobotId, RobotStatus, WireQuality,
@@ -22,15 +20,6 @@ use prometheus_client::metrics::histogram::Histogram;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-
-/// Fixes after a pose hint that are checked against global place recognition.
-pub const HINT_CHECKS: usize = 6;
-/// A hint is rejected when this many of its checked fixes have no top-[`HINT_TOP_K`] match nearby.
-pub const HINT_MISSES: usize = 4;
-/// Global matches consulted per checked fix.
-pub const HINT_TOP_K: usize = 5;
-/// A checked fix agrees with place recognition when a top match lies within this distance, metres.
-pub const HINT_RADIUS_M: f64 = 10.0;
 
 /// Odometry messages queued before the IPC thread wakes the worker for them alone.
 pub const ODOMETRY_BATCH: usize = 32;
@@ -69,64 +58,20 @@ struct OdomJob {
     pose: Pose,
 }
 
-/// Verification of a pose hint: a filter started around a wrong hint can only converge near it, so the first
-/// [`HINT_CHECKS`] fixes are compared with global place recognition (the scan's descriptor against every node);
-/// when [`HINT_MISSES`] of them have no good match near the estimate, the hint is dropped for global
-/// localization.
-#[derive(Debug, Clone, Copy, Default)]
-struct HintCheck {
-    checked: usize,
-    misses: usize,
-}
-
-/// What the worker owns: the localizer, the map it runs on, and an open hint check.
-struct Worker {
-    loc: Localizer,
-    nodes: Arc<MapNodes>,
-    descriptor: Arc<dyn PlaceDescriptor>,
-    hint_check: Option<HintCheck>,
-}
-
-impl Worker {
-    fn new(map: &SharedMap, config: LocalizerConfig) -> Self {
-        Self {
-            loc: {
-                let l = Localizer::new(map.nodes.clone(), map.descriptor.clone(), config);
-                match &map.fine {
-                    Some(stage) => l.with_fine(stage.clone()),
-                    None => l,
-                }
-            },
-            nodes: map.nodes.clone(),
-            descriptor: map.descriptor.clone(),
-            hint_check: None,
-        }
-    }
-
-    /// Whether a fix at `(x, y)` for `scan` agrees with global place recognition (errors count as agreement: the
-    /// check must never reject a hint because of itself).
-    fn agrees(&self, scan: &PointCloud, x: f64, y: f64) -> bool {
-        let Ok(query) = self.descriptor.describe(scan) else {
-            return true;
-        };
-        if query.len() != self.nodes.descriptors().dim() {
-            return true;
-        }
-        self.nodes
-            .descriptors()
-            .nearest(&query, HINT_TOP_K)
-            .iter()
-            .any(|&(i, _)| {
-                let [nx, ny] = self.nodes.position(i);
-                (nx - x).hypot(ny - y) <= HINT_RADIUS_M
-            })
+/// The robot's localizer on the shared map (the pose-hint check is the localizer's, see
+/// `localizer::tracker`).
+fn new_localizer(map: &SharedMap, config: LocalizerConfig) -> Localizer {
+    let l = Localizer::new(map.nodes.clone(), map.descriptor.clone(), config);
+    match &map.fine {
+        Some(stage) => l.with_fine(stage.clone()),
+        None => l,
     }
 }
 
 #[derive(Default)]
 struct Inbox {
     /// A localizer on a reloaded map, swapped in by the worker before anything else.
-    replacement: Option<Worker>,
+    replacement: Option<Localizer>,
     scan: Option<ScanJob>,
     odometry: VecDeque<OdomJob>,
     commands: Vec<Command>,
@@ -173,7 +118,7 @@ struct Published {
 /// One robot served by the daemon.
 pub struct Robot {
     id: RobotId,
-    localizer: Mutex<Worker>,
+    localizer: Mutex<Localizer>,
     inbox: Mutex<Inbox>,
     scheduled: AtomicBool,
     published: Mutex<Published>,
@@ -208,7 +153,7 @@ impl Robot {
     ) -> Self {
         Self {
             id,
-            localizer: Mutex::new(Worker::new(map, config)),
+            localizer: Mutex::new(new_localizer(map, config)),
             inbox: Mutex::new(Inbox::default()),
             scheduled: AtomicBool::new(false),
             published: Mutex::new(Published {
@@ -334,7 +279,7 @@ impl Robot {
     /// IPC thread, on a reload with another map: the worker swaps in a localizer on the new map (global
     /// localization) before its next input; odometry keeps being fused with identity until the first fix.
     pub fn replace_map(&self, map: &SharedMap, config: LocalizerConfig) {
-        let fresh = Worker::new(map, config);
+        let fresh = new_localizer(map, config);
         {
             let mut p = lock(&self.published);
             p.status = Status::Initializing;
@@ -462,27 +407,21 @@ impl Robot {
             if let Some(fresh) = replacement {
                 *guard = fresh;
             }
-            let w = &mut *guard;
+            let loc = &mut *guard;
             for cmd in commands {
                 match cmd {
-                    Command::ResetGlobal => {
-                        w.loc.reset_global();
-                        w.hint_check = None;
-                    }
+                    Command::ResetGlobal => loc.reset_global(),
                     Command::Hint {
                         pose,
                         sigma_xy,
                         sigma_yaw,
-                    } => {
-                        w.loc.set_pose_hint(&pose, sigma_xy, sigma_yaw);
-                        w.hint_check = Some(HintCheck::default());
-                    }
+                    } => loc.set_pose_hint(&pose, sigma_xy, sigma_yaw),
                 }
             }
             for o in odometry {
                 // The IPC side ran the same gate: what it refused never got here, except a jump, which is
                 // handed on only so that this gate takes it as its reference too.
-                if let OdometryEvent::Rejected(issue) = w.loc.on_odometry(o.stamp_ns, &o.pose) {
+                if let OdometryEvent::Rejected(issue) = loc.on_odometry(o.stamp_ns, &o.pose) {
                     tracing::debug!(
                         robot = self.id.as_str(),
                         seq = o.seq,
@@ -492,13 +431,13 @@ impl Robot {
             }
             if let Some(scan) = scan {
                 let t0 = std::time::Instant::now();
-                match w.loc.on_scan(scan.stamp_ns, &scan.cloud) {
+                match loc.on_scan(scan.stamp_ns, &scan.cloud) {
                     Ok(fix) => {
-                        if self.hint_rejected(w, &fix, &scan.cloud) {
-                            continue;
-                        }
-                        self.publish_fix(&fix, scan.seq, w.loc.updates() as u64);
+                        self.publish_fix(&fix, scan.seq, loc.updates() as u64);
                         self.update_latency.observe(t0.elapsed().as_secs_f64());
+                    }
+                    Err(SkipReason::HintRefused { checks, misses }) => {
+                        self.hint_refused(checks, misses)
                     }
                     Err(skip) => {
                         tracing::trace!(
@@ -508,39 +447,25 @@ impl Robot {
                         )
                     }
                 }
+                // Counted after the answer went out: a client that sees the count also has the fix.
+                self.counters
+                    .scans_processed
+                    .fetch_add(1, Ordering::Relaxed);
             }
             drop(guard);
         }
     }
 
-    /// Runs the open hint check on a fix; true when the hint was just rejected (the filter is back in global
-    /// localization and the fix must not be published).
-    fn hint_rejected(&self, w: &mut Worker, fix: &Fix, scan: &PointCloud) -> bool {
-        let Some(mut check) = w.hint_check else {
-            return false;
-        };
-        let (x, y) = (fix.pose.translation.x, fix.pose.translation.y);
-        check.checked += 1;
-        if !w.agrees(scan, x, y) {
-            check.misses += 1;
-        }
-        if check.misses >= HINT_MISSES {
-            tracing::warn!(
-                robot = self.id.as_str(),
-                "pose hint rejected: {} of {} fixes near ({x:.1}, {y:.1}) disagree with place recognition; \
-                 global localization",
-                check.misses,
-                check.checked
-            );
-            w.loc.reset_global();
-            w.hint_check = None;
-            let mut p = lock(&self.published);
-            p.status = Status::Initializing;
-            p.anchor = None;
-            return true;
-        }
-        w.hint_check = (check.checked < HINT_CHECKS).then_some(check);
-        false
+    /// The localizer refused the pose hint (its fixes disagree with place recognition): back in global
+    /// localization, nothing published for that update.
+    fn hint_refused(&self, checks: usize, misses: usize) {
+        tracing::warn!(
+            robot = self.id.as_str(),
+            "pose hint rejected: {misses} of {checks} fixes disagree with place recognition; global localization"
+        );
+        let mut p = lock(&self.published);
+        p.status = Status::Initializing;
+        p.anchor = None;
     }
 
     fn publish_fix(&self, fix: &Fix, scan_seq: u64, updates: u64) {
