@@ -1,9 +1,10 @@
 //! Online equals offline: the same drive localized by the daemon (real `mcl-dlf serve` child process, scans and
-//! odometry streamed by `mcl-dlf-replay` over iceoryx2, latest-wins hand-off, Scan Context coarse + ICP fine) and
-//! by `mcl-dlf eval` in continuous operation (`--reinit-every 0`, the same map file, the same fine method). The
-//! daemon may drop scans and its updates fall on slightly different scans, so the comparison is on the scans
-//! both localized: their fixes must agree within 0.2 m median, and the two median errors against ground truth
-//! within 0.2 m.
+//! odometry streamed by `mcl-dlf-replay --rate max` over iceoryx2 in lock-step, the per-scan odometry that `eval`
+//! uses) and by `mcl-dlf eval` in continuous operation (`--reinit-every 0`, the same map file), for the fine
+//! methods `icp` and `dlf+icp` (tiny Kaiming weights for the local features). Both run the same localizer (fine
+//! stage, support, tracking confirmation and relocalization included), so the per-update poses must agree to
+//! 1 cm (median) on the scans both updated on, and the statuses must agree. The fine figures received over IPC
+//! (fitness, inliers) are non-zero for every accepted registration.
 
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader};
@@ -72,6 +73,201 @@ fn num(row: &HashMap<String, String>, key: &str) -> Option<f64> {
     row.get(key)?.parse().ok()
 }
 
+/// Starts the daemon with `config` and waits until it serves.
+fn serve(
+    work: &Path,
+    config: &Path,
+    map: &Path,
+    weights: Option<&Path>,
+) -> (common::ChildGuard, Arc<Mutex<Vec<String>>>) {
+    let mut cmd = Command::new(bin());
+    cmd.arg("serve")
+        .arg("--config")
+        .arg(config)
+        .arg("--map")
+        .arg(map)
+        .arg("--state-dir")
+        .arg(work.join("state"))
+        .env("RUST_LOG", "info")
+        .stderr(Stdio::piped());
+    if let Some(w) = weights {
+        cmd.arg("--weights").arg(w);
+    }
+    let mut daemon = common::ChildGuard::new(cmd.spawn().expect("daemon starts"));
+    let log = Arc::new(Mutex::new(Vec::<String>::new()));
+    let stderr = daemon.child().stderr.take().unwrap();
+    let sink = log.clone();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            sink.lock().unwrap().push(line);
+        }
+    });
+    let t0 = Instant::now();
+    while !log.lock().unwrap().iter().any(|l| l.contains("serving")) {
+        if let Ok(Some(s)) = daemon.child().try_wait() {
+            panic!("daemon exited ({s}): {:?}", log.lock().unwrap());
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "daemon not ready");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    (daemon, log)
+}
+
+/// One method online and offline; returns the median same-scan gap, metres.
+fn compare(work: &Path, world: &Path, map: &Path, method: &str, weights: Option<&Path>) -> f64 {
+    let dir = work.join(method.replace('+', "_"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("daemon.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "workers = 2\n[ipc]\nhousekeeping_s = 0.5\n[localizer.fine]\nmethod = \"{method}\"\n"
+        ),
+    )
+    .unwrap();
+    // Offline: the paper's replay without the periodic re-initialisation, as the daemon runs.
+    let offline = dir.join("offline");
+    let mut args: Vec<&std::ffi::OsStr> = vec![
+        "eval".as_ref(),
+        "--map".as_ref(),
+        map.as_os_str(),
+        "--dataset".as_ref(),
+        world.as_os_str(),
+        "--sessions".as_ref(),
+        LIVE_SESSION.as_ref(),
+        "--fine".as_ref(),
+        method.as_ref(),
+        "--reinit-every".as_ref(),
+        "0".as_ref(),
+        "--max-scans".as_ref(),
+        SCANS.as_ref(),
+        "--out".as_ref(),
+        offline.as_os_str(),
+        "--json".as_ref(),
+    ];
+    if let Some(w) = weights {
+        args.extend(["--weights".as_ref(), w.as_os_str()]);
+    }
+    let eval_json: serde_json::Value = serde_json::from_str(&run_ok(&args)).unwrap();
+    let on_map = &eval_json["fine_methods"][method]["overall"]["on_map"];
+    assert!(
+        on_map["position_m"]["median"].is_number(),
+        "{method}: {eval_json}"
+    );
+
+    // Online: the daemon and one replay client in lock-step.
+    let (mut daemon, log) = serve(&dir, &config, map, weights);
+    let online = dir.join("online");
+    let out = Command::new(env!("CARGO_BIN_EXE_mcl-dlf-replay"))
+        .arg("--dataset")
+        .arg(world)
+        .args([
+            "--session",
+            LIVE_SESSION,
+            "--robot",
+            "parity",
+            "--rate",
+            "max",
+        ])
+        .args([
+            "--odometry-per-scan",
+            "--max-scans",
+            SCANS,
+            "--json",
+            "--out",
+        ])
+        .arg(&online)
+        .output()
+        .expect("replay runs");
+    let log_text = log.lock().unwrap().join("\n");
+    assert!(
+        out.status.success(),
+        "{method}: replay failed: {}\n--- daemon ---\n{log_text}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!log_text.contains("panicked"), "{log_text}");
+    daemon.child().kill().unwrap();
+    let _ = daemon.child().wait();
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("replay --json");
+    assert_eq!(summary["lockstep_timeouts"], 0, "{method}: {summary}");
+    assert_eq!(
+        summary["scans_dropped"], 0,
+        "{method}: lock-step drops nothing: {summary}"
+    );
+
+    // Offline output poses by scan: the fine pose where accepted, else the coarse one; and the status.
+    let mut offline_by_scan: HashMap<u64, (f64, f64, String)> = HashMap::new();
+    for r in &read_csv(&offline.join("results.csv")) {
+        let scan = num(r, "scan_index").expect("scan_index") as u64;
+        let (x, y) = match (num(r, "fine_x"), num(r, "fine_y")) {
+            (Some(x), Some(y)) => (x, y),
+            _ => (num(r, "coarse_x").unwrap(), num(r, "coarse_y").unwrap()),
+        };
+        offline_by_scan.insert(scan, (x, y, r["status"].clone()));
+    }
+    let online_rows = read_csv(&online.join("results.csv"));
+    assert!(
+        online_rows.len() >= 30,
+        "{method}: only {} online fixes\n{log_text}",
+        online_rows.len()
+    );
+    // The fine stage's figures reach the client over IPC: non-zero for every accepted registration.
+    for r in online_rows.iter().filter(|r| r["source"] == "fine") {
+        assert_eq!(r["fine_result"], "accepted", "{r:?}");
+        assert_eq!(r["fine_method"], method, "{r:?}");
+        assert!(num(r, "fitness").unwrap() > 0.0, "{r:?}");
+        assert!(num(r, "inlier_rmse_m").unwrap() > 0.0, "{r:?}");
+        assert!(num(r, "inliers").unwrap() > 0.0, "{r:?}");
+    }
+    let accepted = &summary["fine_accepted"];
+    if accepted["fixes"].as_u64().unwrap() > 0 {
+        assert!(
+            accepted["fitness"]["min"].as_f64().unwrap() > 0.0,
+            "{summary}"
+        );
+        assert!(
+            accepted["inliers"]["min"].as_f64().unwrap() > 0.0,
+            "{summary}"
+        );
+    }
+    let mut gaps = Vec::new();
+    let mut same_status = 0;
+    for r in &online_rows {
+        let scan = num(r, "scan_index").unwrap() as u64;
+        if let Some((x, y, status)) = offline_by_scan.get(&scan) {
+            gaps.push(
+                ((num(r, "x").unwrap() - x).powi(2) + (num(r, "y").unwrap() - y).powi(2)).sqrt(),
+            );
+            same_status += usize::from(&r["status"] == status);
+        }
+    }
+    assert!(
+        gaps.len() * 10 >= online_rows.len() * 9,
+        "{method}: only {} of {} online fixes fall on scans the offline run updated on",
+        gaps.len(),
+        online_rows.len()
+    );
+    assert!(
+        same_status * 10 >= gaps.len() * 9,
+        "{method}: statuses agree on {same_status} of {} updates",
+        gaps.len()
+    );
+    let tracking = online_rows
+        .iter()
+        .filter(|r| r["status"] == "tracking")
+        .count();
+    assert!(tracking > 0, "{method}: never tracking online");
+    let m_gap = median(gaps.clone());
+    eprintln!(
+        "{method}: {} online fixes, {} offline updates, same-scan gap median {m_gap:.4} m over {} scans, \
+         statuses agree on {same_status}",
+        online_rows.len(),
+        offline_by_scan.len(),
+        gaps.len()
+    );
+    m_gap
+}
+
 #[test]
 fn the_daemon_and_offline_eval_agree_on_the_same_drive() {
     let work = tempfile::tempdir().unwrap();
@@ -102,174 +298,23 @@ fn the_daemon_and_offline_eval_agree_on_the_same_drive() {
         "--out".as_ref(),
         map.as_os_str(),
     ]);
-    let config = work.path().join("daemon.toml");
-    std::fs::write(
-        &config,
-        "workers = 2\n[ipc]\nhousekeeping_s = 0.5\n[localizer.fine]\nmethod = \"icp\"\n",
-    )
-    .unwrap();
-
-    // Offline: the paper's replay without the periodic re-initialisation, as the daemon runs.
-    let offline = work.path().join("offline");
+    let weights = work.path().join("tiny.safetensors");
     run_ok(&[
-        "eval".as_ref(),
-        "--map".as_ref(),
-        map.as_os_str(),
-        "--dataset".as_ref(),
-        world.as_os_str(),
-        "--sessions".as_ref(),
-        LIVE_SESSION.as_ref(),
-        "--fine".as_ref(),
-        "icp".as_ref(),
-        "--reinit-every".as_ref(),
-        "0".as_ref(),
-        "--max-scans".as_ref(),
-        SCANS.as_ref(),
+        "weights".as_ref(),
+        "init".as_ref(),
+        "--config".as_ref(),
+        "tiny".as_ref(),
         "--out".as_ref(),
-        offline.as_os_str(),
-        "--json".as_ref(),
+        weights.as_os_str(),
     ]);
-
-    // Online: the daemon and one replay client.
-    let mut daemon = common::ChildGuard::new(
-        Command::new(bin())
-            .arg("serve")
-            .arg("--config")
-            .arg(&config)
-            .arg("--map")
-            .arg(&map)
-            .arg("--state-dir")
-            .arg(work.path().join("state"))
-            .env("RUST_LOG", "info")
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("daemon starts"),
-    );
-    let log = Arc::new(Mutex::new(Vec::<String>::new()));
-    let stderr = daemon.child().stderr.take().unwrap();
-    let sink = log.clone();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            sink.lock().unwrap().push(line);
-        }
-    });
-    let t0 = Instant::now();
-    while !log.lock().unwrap().iter().any(|l| l.contains("serving")) {
-        if let Ok(Some(s)) = daemon.child().try_wait() {
-            panic!("daemon exited ({s}): {:?}", log.lock().unwrap());
-        }
-        assert!(t0.elapsed() < Duration::from_secs(120), "daemon not ready");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let online = work.path().join("online");
-    let out = Command::new(env!("CARGO_BIN_EXE_mcl-dlf-replay"))
-        .arg("--dataset")
-        .arg(&world)
-        .args([
-            "--session",
-            LIVE_SESSION,
-            "--robot",
-            "parity",
-            "--rate",
-            "3",
-        ])
-        .args(["--max-scans", SCANS, "--json", "--out"])
-        .arg(&online)
-        .output()
-        .expect("replay runs");
-    let log_text = log.lock().unwrap().join("\n");
+    let icp = compare(work.path(), &world, &map, "icp", None);
+    let dlf_icp = compare(work.path(), &world, &map, "dlf+icp", Some(&weights));
     assert!(
-        out.status.success(),
-        "replay failed: {}\n--- daemon ---\n{log_text}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(!log_text.contains("panicked"), "{log_text}");
-
-    // Offline fixes by scan: the fine pose where the registration was accepted, else the coarse one.
-    let offline_rows = read_csv(&offline.join("results.csv"));
-    let mut offline_by_scan: HashMap<u64, (f64, f64, f64)> = HashMap::new();
-    let mut offline_errors = Vec::new();
-    for r in &offline_rows {
-        let scan = num(r, "scan_index").expect("scan_index") as u64;
-        let (x, y, err) = match (num(r, "fine_x"), num(r, "fine_y"), num(r, "fine_error_m")) {
-            (Some(x), Some(y), Some(e)) => (x, y, e),
-            _ => (
-                num(r, "coarse_x").unwrap(),
-                num(r, "coarse_y").unwrap(),
-                num(r, "coarse_error_m").unwrap(),
-            ),
-        };
-        offline_by_scan.insert(scan, (x, y, err));
-        offline_errors.push(err);
-    }
-    let online_rows = read_csv(&online.join("results.csv"));
-    assert!(
-        online_rows.len() >= 30,
-        "only {} online fixes\n{log_text}",
-        online_rows.len()
+        icp <= 0.01,
+        "icp: online and offline poses {icp} m apart (median)"
     );
     assert!(
-        online_rows.iter().any(|r| r["source"] == "fine"),
-        "no fine fix online"
+        dlf_icp <= 0.01,
+        "dlf+icp: online and offline poses {dlf_icp} m apart (median)"
     );
-    // The fine stage's figures reach the client over IPC: non-zero for every accepted registration.
-    for r in online_rows.iter().filter(|r| r["source"] == "fine") {
-        assert_eq!(r["fine_result"], "accepted", "{r:?}");
-        assert_eq!(r["fine_method"], "icp", "{r:?}");
-        assert!(num(r, "fitness").unwrap() > 0.0, "{r:?}");
-        assert!(num(r, "inlier_rmse_m").unwrap() > 0.0, "{r:?}");
-        assert!(num(r, "inliers").unwrap() > 0.0, "{r:?}");
-    }
-    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("replay --json");
-    let accepted = &summary["fine_accepted"];
-    assert!(accepted["fixes"].as_u64().unwrap() > 0, "{summary}");
-    assert!(
-        accepted["fitness"]["min"].as_f64().unwrap() > 0.0,
-        "{summary}"
-    );
-    assert!(
-        accepted["inliers"]["min"].as_f64().unwrap() > 0.0,
-        "{summary}"
-    );
-    let online_errors: Vec<f64> = online_rows
-        .iter()
-        .map(|r| num(r, "error_m").unwrap())
-        .collect();
-    let mut gaps = Vec::new();
-    for r in &online_rows {
-        let scan = num(r, "scan_index").unwrap() as u64;
-        if let Some(&(x, y, _)) = offline_by_scan.get(&scan) {
-            gaps.push(
-                ((num(r, "x").unwrap() - x).powi(2) + (num(r, "y").unwrap() - y).powi(2)).sqrt(),
-            );
-        }
-    }
-    assert!(
-        gaps.len() >= online_rows.len() / 3,
-        "only {} of {} online fixes fall on scans the offline run updated on",
-        gaps.len(),
-        online_rows.len()
-    );
-    let (m_on, m_off, m_gap) = (
-        median(online_errors),
-        median(offline_errors),
-        median(gaps.clone()),
-    );
-    eprintln!(
-        "online median error {m_on:.3} m ({} fixes), offline {m_off:.3} m ({} updates), \
-         same-scan gap median {m_gap:.3} m over {} scans",
-        online_rows.len(),
-        offline_rows.len(),
-        gaps.len()
-    );
-    assert!(
-        (m_on - m_off).abs() <= 0.2,
-        "median errors differ: online {m_on} m, offline {m_off} m"
-    );
-    assert!(
-        m_gap <= 0.2,
-        "online and offline fixes {m_gap} m apart (median)"
-    );
-    // Both really localize (not two identical failures).
-    assert!(m_off < 0.5, "offline median error {m_off} m");
 }

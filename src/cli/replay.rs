@@ -69,6 +69,10 @@ pub struct ReplayArgs {
     /// a supervising process.
     #[arg(long)]
     progress: bool,
+    /// Stream one odometry message per scan (the session's per-scan odometry, what `mcl-dlf eval` feeds its
+    /// localizer) instead of NCLT's full-rate file.
+    #[arg(long)]
+    odometry_per_scan: bool,
     /// With `--rate max`: the longest wait for the daemon to take up a scan, seconds.
     #[arg(long, default_value_t = 10.0)]
     answer_timeout_s: f64,
@@ -176,11 +180,15 @@ fn open_session(args: &ReplayArgs) -> anyhow::Result<Session> {
     }
 }
 
-/// The odometry stream: NCLT's full-rate file when there is one, else the per-scan odometry.
+/// The odometry stream: NCLT's full-rate file when there is one (and `full_rate`), else the per-scan odometry.
 fn odometry_stream(
     session: &Session,
     span: (StampNs, StampNs),
+    full_rate: bool,
 ) -> anyhow::Result<Vec<(StampNs, Pose)>> {
+    if !full_rate {
+        return per_scan_odometry(session);
+    }
     let mut files = nclt::odometry_candidates(&session.root, &session.name);
     if let Some((root, date)) = nclt::locate(&session.root).ok().flatten() {
         files.extend(nclt::odometry_candidates(&root, &date));
@@ -200,6 +208,10 @@ fn odometry_stream(
             return Ok(out);
         }
     }
+    per_scan_odometry(session)
+}
+
+fn per_scan_odometry(session: &Session) -> anyhow::Result<Vec<(StampNs, Pose)>> {
     match &session.odometry {
         Some(odo) => Ok(session
             .scans
@@ -345,7 +357,7 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         session.scans[first].stamp_ns,
         session.scans[n_scans - 1].stamp_ns,
     );
-    let odometry = odometry_stream(&session, span)?;
+    let odometry = odometry_stream(&session, span, !args.odometry_per_scan)?;
     let mut events: Vec<(StampNs, u8, Event)> = odometry
         .into_iter()
         .map(|(t, p)| (t, 0, Event::Odometry(t, p)))

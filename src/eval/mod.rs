@@ -12,9 +12,10 @@ pub mod stats;
 
 use crate::dataset::{DatasetError, Session};
 use crate::geometry::{Pose, planar_error, pose_from_xy_yaw, yaw_of};
+use crate::localizer::fine::FineError;
 use crate::localizer::{
-    FineOutcome, FineStage, FixSource, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue,
-    SkipReason, Status,
+    FineMethod, FineStage, Fix, FixSource, Localizer, LocalizerConfig, OdometryEvent,
+    OdometryIssue, SkipReason, Status,
 };
 use crate::map::MapError;
 use crate::mcl::MapNodes;
@@ -50,6 +51,9 @@ pub enum EvalError {
         /// What is wrong.
         reason: String,
     },
+    /// A fine stage for one of the methods could not be built.
+    #[error("fine stage: {0}")]
+    Fine(#[from] FineError),
     /// Writing a report file failed.
     #[error("{path}: {reason}")]
     Write {
@@ -100,7 +104,8 @@ pub struct RecordTiming {
     pub fine_ms: Option<f64>,
 }
 
-/// One fine method's result on one update.
+/// One fine method's result on one update: the output of that method's own localizer (the one the daemon runs
+/// with that method), on the same scan as the record.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FineRecord {
     /// The method (`icp`, `dlf`, `dlf+icp`, `fpfh`, `fpfh+icp`).
@@ -123,28 +128,41 @@ pub struct FineRecord {
     pub ms: f64,
     /// Of which matching + RANSAC + ICP (the fine step without the network and preprocessing), milliseconds.
     pub register_ms: f64,
+    /// The status this method's localizer published for the update.
+    #[serde(default = "initializing")]
+    pub status: Status,
+    /// This method's localizer's own coarse estimate.
+    #[serde(default)]
+    pub coarse: Option<ScoredPose>,
+}
+
+fn initializing() -> Status {
+    Status::Initializing
 }
 
 impl FineRecord {
-    /// Scores an outcome against `truth`; `coarse` is the update's scored coarse pose.
-    pub fn of(o: &FineOutcome, coarse: ScoredPose, truth: &Pose) -> Self {
-        let fine = o.pose.map(|p| ScoredPose::score(&p, truth));
-        let accepted = o.accepted();
+    /// Scores the fix of a localizer running `method` against `truth`.
+    pub fn of_fix(method: &str, fix: &Fix, truth: &Pose) -> Self {
+        let est = &fix.estimate;
+        let coarse = ScoredPose::score(&pose_from_xy_yaw(est.x, est.y, est.yaw), truth);
+        let o = fix.fine.as_ref();
         Self {
-            method: o.method.name().to_string(),
-            output: if accepted {
-                fine.unwrap_or(coarse)
-            } else {
-                coarse
-            },
-            accepted,
-            fine,
-            rejection: o.rejection.as_ref().map(|r| r.name().to_string()),
-            fitness: o.fitness,
-            rmse: o.rmse,
-            inliers: o.inliers,
-            ms: o.timing.total_ms,
-            register_ms: o.timing.matching_ms + o.timing.ransac_ms + o.timing.icp_ms,
+            method: method.to_string(),
+            output: ScoredPose::score(&fix.pose, truth),
+            accepted: fix.source == FixSource::Fine,
+            fine: o.and_then(|o| o.pose).map(|p| ScoredPose::score(&p, truth)),
+            rejection: o
+                .and_then(|o| o.rejection.as_ref())
+                .map(|r| r.name().to_string()),
+            fitness: o.map_or(0.0, |o| o.fitness),
+            rmse: o.map_or(0.0, |o| o.rmse),
+            inliers: o.map_or(0, |o| o.inliers),
+            ms: o.map_or(0.0, |o| o.timing.total_ms),
+            register_ms: o.map_or(0.0, |o| {
+                o.timing.matching_ms + o.timing.ransac_ms + o.timing.icp_ms
+            }),
+            status: fix.status,
+            coarse: Some(coarse),
         }
     }
 }
@@ -185,13 +203,39 @@ pub struct UpdateRecord {
     pub fine_methods: Vec<FineRecord>,
 }
 
-/// The fine methods an evaluation runs on every update, all on the same coarse filter.
+/// The fine methods an evaluation runs: one localizer per method, each the daemon's localizer with that
+/// method's fine stage attached, all fed the same odometry and scans.
 #[derive(Debug, Clone)]
 pub struct FineEval {
-    /// The shared fine stage (its settings, cache and network).
+    /// The fine stage (its settings, cache and network); methods other than its own get a stage of their own on
+    /// the same map and network ([`FineStage::with_method`]).
     pub stage: Arc<FineStage>,
-    /// Methods, in report order; the first one fills the records' `fine` pose.
+    /// Methods, in report order; the first one's localizer fills the records' coarse, fine and status.
     pub methods: Vec<Method>,
+}
+
+impl FineEval {
+    /// One localizer per method.
+    fn localizers(
+        &self,
+        nodes: &Arc<MapNodes>,
+        descriptor: &Arc<dyn PlaceDescriptor>,
+        config: LocalizerConfig,
+    ) -> Result<Vec<(String, Localizer)>, EvalError> {
+        self.methods
+            .iter()
+            .map(|&m| {
+                let method = FineMethod::Register(m);
+                let stage = if self.stage.config().method == method {
+                    self.stage.clone()
+                } else {
+                    Arc::new(self.stage.with_method(method)?)
+                };
+                let l = Localizer::new(nodes.clone(), descriptor.clone(), config).with_fine(stage);
+                Ok((m.name().to_string(), l))
+            })
+            .collect()
+    }
 }
 
 /// The replay protocol.
@@ -298,8 +342,10 @@ pub fn replay_session(
     replay_session_fine(session, nodes, descriptor, config, protocol, None, tick)
 }
 
-/// Replays one query drive; with `fine`, every update is also refined by each of its methods (the localizer
-/// itself stays coarse, so every method sees the same coarse updates). `tick` is called once per scan.
+/// Replays one query drive; with `fine`, through one localizer per method (exactly the daemon's localizer with
+/// that method: fine stage, support, tracking confirmation and relocalization included), else through a
+/// coarse-only one. Every localizer gets the same odometry and scans; a record per update of the first one,
+/// with every method's output in `fine_methods`. `tick` is called once per scan.
 pub fn replay_session_fine(
     session: &Session,
     nodes: Arc<MapNodes>,
@@ -316,8 +362,14 @@ pub fn replay_session_fine(
     if session.ground_truth.len() != session.len() {
         return Err(EvalError::NoGroundTruth(session.name.clone()));
     }
-    let fine_ref = fine;
-    let mut l = Localizer::new(nodes.clone(), descriptor, config);
+    let mut runs = match fine.filter(|f| !f.methods.is_empty()) {
+        Some(fe) => fe.localizers(&nodes, &descriptor, config)?,
+        None => vec![(
+            String::new(),
+            Localizer::new(nodes.clone(), descriptor, config),
+        )],
+    };
+    let with_fine = fine.is_some_and(|f| !f.methods.is_empty());
     let mut run = SessionRun {
         truth_path: session
             .ground_truth
@@ -329,7 +381,7 @@ pub fn replay_session_fine(
     let snap_at = protocol.snapshot_iterations;
     if snap_at.contains(&0) {
         run.snapshots
-            .push(snapshot(&l, 0, &session.ground_truth[0], None));
+            .push(snapshot(&runs[0].1, 0, &session.ground_truth[0], None));
     }
     let mut iteration = 0usize;
     let mut first_cycle = true;
@@ -339,81 +391,104 @@ pub fn replay_session_fine(
     for (i, odo) in odometry.iter().enumerate().take(n) {
         tick();
         let stamp = session.scans[i].stamp_ns;
-        if let OdometryEvent::Rejected(issue) = l.on_odometry(stamp, odo) {
-            *run.odometry_rejected
-                .entry(odometry_issue_name(&issue).into())
-                .or_default() += 1;
+        for (k, (_, l)) in runs.iter_mut().enumerate() {
+            if let OdometryEvent::Rejected(issue) = l.on_odometry(stamp, odo)
+                && k == 0
+            {
+                *run.odometry_rejected
+                    .entry(odometry_issue_name(&issue).into())
+                    .or_default() += 1;
+            }
         }
-        if !l.update_due() {
+        if !runs.iter().any(|(_, l)| l.update_due()) {
             continue;
         }
         let cloud = session.read_scan(i)?;
-        let fix = match l.on_scan(stamp, &cloud) {
+        let fixes: Vec<Result<Fix, SkipReason>> = runs
+            .iter_mut()
+            .map(|(_, l)| l.on_scan(stamp, &cloud))
+            .collect();
+        let fix = match &fixes[0] {
             Ok(f) => f,
             Err(SkipReason::NotDue { .. }) => continue,
             Err(r) => {
-                *run.skipped.entry(skip_name(&r).into()).or_default() += 1;
+                *run.skipped.entry(skip_name(r).into()).or_default() += 1;
                 continue;
             }
         };
         iteration += 1;
         let truth = &session.ground_truth[i];
-        // The filter's estimate is the coarse pose; a fine fix's pose is the refined one.
-        let est = &fix.estimate;
-        let coarse = ScoredPose::score(&pose_from_xy_yaw(est.x, est.y, est.yaw), truth);
-        let mut fine = (fix.source == FixSource::Fine).then(|| ScoredPose::score(&fix.pose, truth));
-        let mut fine_ms = None;
-        let mut fine_methods = Vec::new();
-        if let Some(fe) = fine_ref.filter(|f| !f.methods.is_empty())
-            && (fix.status == Status::Tracking || !fe.stage.config().only_when_tracking)
-        {
-            let (clean, _) = cloud.without_non_finite();
-            let outcomes = fe.stage.refine_many(&fe.methods, &clean, &fix.fine_guess());
-            fine_methods = outcomes
-                .iter()
-                .map(|o| FineRecord::of(o, coarse, truth))
-                .collect();
-            if let Some(o) = outcomes.first() {
-                fine_ms = Some(o.timing.total_ms);
-                fine = fine_methods
-                    .first()
-                    .and_then(|r| r.accepted.then_some(r.fine).flatten());
-            }
-        }
-        run.records.push(UpdateRecord {
-            session: session.name.clone(),
-            update: run.records.len() + 1,
+        let fine_methods: Vec<FineRecord> = if with_fine {
+            runs.iter()
+                .zip(&fixes)
+                .filter_map(|((name, _), f)| {
+                    f.as_ref().ok().map(|f| FineRecord::of_fix(name, f, truth))
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        run.records.push(record(
+            session,
+            &nodes,
+            run.records.len() + 1,
             iteration,
-            scan_index: i,
-            stamp_ns: stamp,
-            truth: [truth.translation.x, truth.translation.y, yaw_of(truth)],
-            coarse,
-            fine,
-            status: fix.status,
-            indoor: session.segments.as_ref().and_then(|s| s.get(i).copied()),
-            truth_to_map_m: nodes
-                .nearest_node([truth.translation.x, truth.translation.y])
-                .1,
-            spread_m: fix.quality.spread_m,
-            n_eff: fix.quality.n_eff,
-            timing: RecordTiming {
-                descriptor_ms: fix.timing.descriptor_ms,
-                mcl_ms: fix.timing.mcl_ms,
-                fine_ms,
-            },
+            i,
+            fix,
             fine_methods,
-        });
+        ));
         if first_cycle && snap_at.contains(&iteration) {
+            let est = &fix.estimate;
             run.snapshots
-                .push(snapshot(&l, iteration, truth, Some((coarse.x, coarse.y))));
+                .push(snapshot(&runs[0].1, iteration, truth, Some((est.x, est.y))));
         }
         if protocol.reinit_every > 0 && iteration >= protocol.reinit_every {
-            l.reset_global();
+            runs.iter_mut().for_each(|(_, l)| l.reset_global());
             iteration = 0;
             first_cycle = false;
         }
     }
     Ok(run)
+}
+
+/// The record of the first localizer's fix on scan `i`.
+fn record(
+    session: &Session,
+    nodes: &MapNodes,
+    update: usize,
+    iteration: usize,
+    i: usize,
+    fix: &Fix,
+    fine_methods: Vec<FineRecord>,
+) -> UpdateRecord {
+    let truth = &session.ground_truth[i];
+    // The filter's estimate is the coarse pose; a fine fix's pose is the refined one.
+    let est = &fix.estimate;
+    let coarse = ScoredPose::score(&pose_from_xy_yaw(est.x, est.y, est.yaw), truth);
+    let fine = (fix.source == FixSource::Fine).then(|| ScoredPose::score(&fix.pose, truth));
+    UpdateRecord {
+        session: session.name.clone(),
+        update,
+        iteration,
+        scan_index: i,
+        stamp_ns: session.scans[i].stamp_ns,
+        truth: [truth.translation.x, truth.translation.y, yaw_of(truth)],
+        coarse,
+        fine,
+        status: fix.status,
+        indoor: session.segments.as_ref().and_then(|s| s.get(i).copied()),
+        truth_to_map_m: nodes
+            .nearest_node([truth.translation.x, truth.translation.y])
+            .1,
+        spread_m: fix.quality.spread_m,
+        n_eff: fix.quality.n_eff,
+        timing: RecordTiming {
+            descriptor_ms: fix.timing.descriptor_ms,
+            mcl_ms: fix.timing.mcl_ms,
+            fine_ms: fix.fine.as_ref().map(|o| o.timing.total_ms),
+        },
+        fine_methods,
+    }
 }
 
 /// The pose of a record's coarse estimate.

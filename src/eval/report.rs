@@ -126,13 +126,22 @@ fn method_row(s: &mut String, drive: &str, name: &str, g: &MethodGroup) {
         ),
         None => "– | –".into(),
     };
+    let pos = |e: Option<super::stats::PoseErrors>| {
+        e.map_or("–".into(), |e| {
+            format!("{:.2} / {:.2}", e.position_m.median, e.position_m.mean)
+        })
+    };
+    let share = |v: Option<f64>| v.map_or("–".into(), |v| format!("{:.0} %", 100.0 * v));
     let _ = writeln!(
         s,
-        "| {drive} | {name} | {} | {:.0} % | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} |",
+        "| {drive} | {name} | {} | {:.0} % | {} | {} | {} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} |",
         g.updates,
         100.0 * g.accepted,
         pe(g.output),
+        pos(g.on_map),
+        share(g.off_map_tracking),
         pe(g.tracking),
+        pos(g.accepted_only),
         g.time_ms.median,
         g.time_ms.mean,
         g.register_ms.median,
@@ -149,11 +158,14 @@ pub fn fine_tables_md(summary: &Summary, records: &[UpdateRecord]) -> String {
     }
     let mut s = String::from("\n## Fine localization (the paper's Tables 6–7)\n\n");
     s.push_str(
-        "Output pose per method (the fine pose when accepted, else the coarse one), median / mean; \"tracking\" \
-         restricts to updates whose filter had converged. MCL is the coarse filter alone.\n\n",
+        "One localizer per method (the daemon's, fine stage and tracking logic included). Headline: the output \
+         pose at every update (the fine pose when accepted, else the coarse one), median / mean; on the map: \
+         ground truth within 5 m of a node; off-map tracking: share of off-map updates published as tracking. \
+         Secondary: \"tracking\" (updates published as tracking) and \"accepted only\" (accepted fine poses). \
+         MCL is the first method's coarse filter.\n\n",
     );
-    s.push_str("| Drive | Method | Updates | Accepted | Position m | Yaw deg | Tracking position m | Tracking yaw deg | Fine ms | Match+RANSAC+ICP ms |\n");
-    s.push_str("|---|---|---:|---:|---|---|---|---|---:|---:|\n");
+    s.push_str("| Drive | Method | Updates | Accepted | Position m | Yaw deg | On-map position m | Off-map tracking | Tracking position m | Tracking yaw deg | Accepted-only position m | Fine ms | Match+RANSAC+ICP ms |\n");
+    s.push_str("|---|---|---:|---:|---|---|---|---:|---|---|---|---:|---:|\n");
     let coarse_row = |s: &mut String, drive: &str, g: &GroupSummary, rs: &[&UpdateRecord]| {
         let tracking: Vec<&UpdateRecord> = rs
             .iter()
@@ -161,9 +173,21 @@ pub fn fine_tables_md(summary: &Summary, records: &[UpdateRecord]) -> String {
             .filter(|r| r.status == crate::localizer::Status::Tracking)
             .collect();
         let t = GroupSummary::of(tracking.iter().copied());
+        let on: Vec<&UpdateRecord> = rs
+            .iter()
+            .copied()
+            .filter(|r| r.truth_to_map_m <= super::stats::ON_MAP_RADIUS_M)
+            .collect();
+        let on = GroupSummary::of(on.iter().copied());
+        let on_pos = on.coarse.map_or("–".into(), |e| {
+            format!("{:.2} / {:.2}", e.position_m.median, e.position_m.mean)
+        });
+        let off = g
+            .off_map_tracking
+            .map_or("–".into(), |v| format!("{:.0} %", 100.0 * v));
         let _ = writeln!(
             s,
-            "| {drive} | MCL | {} | – | {} | {} | – | – |",
+            "| {drive} | MCL | {} | – | {} | {on_pos} | {off} | {} | – | – | – |",
             g.updates,
             cell(Some(g), false),
             cell(Some(&t), false)

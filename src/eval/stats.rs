@@ -93,6 +93,21 @@ pub struct GroupSummary {
     pub within_3m: f64,
     /// Share of updates with status tracking.
     pub tracking: f64,
+    /// Share of the off-map updates (ground truth farther than [`ON_MAP_RADIUS_M`] from every node) published
+    /// as tracking: no map-based pose can be right there; `None` without off-map updates.
+    #[serde(default)]
+    pub off_map_tracking: Option<f64>,
+}
+
+/// The share of off-map updates (by `truth_to_map_m`) whose status is tracking; `None` without any.
+fn off_map_tracking<'a>(
+    rows: impl Iterator<Item = (&'a UpdateRecord, crate::localizer::Status)>,
+) -> Option<f64> {
+    let off: Vec<bool> = rows
+        .filter(|(r, _)| r.truth_to_map_m > ON_MAP_RADIUS_M)
+        .map(|(_, s)| s == crate::localizer::Status::Tracking)
+        .collect();
+    (!off.is_empty()).then(|| off.iter().filter(|t| **t).count() as f64 / off.len() as f64)
 }
 
 impl GroupSummary {
@@ -112,6 +127,7 @@ impl GroupSummary {
             fine: PoseErrors::of(rs.clone(), true),
             within_3m: share(&|r| r.coarse.error_m < 3.0),
             tracking: share(&|r| r.status == crate::localizer::Status::Tracking),
+            off_map_tracking: off_map_tracking(rs.clone().map(|r| (r, r.status))),
         }
     }
 }
@@ -166,12 +182,19 @@ pub struct MethodGroup {
     pub updates: usize,
     /// Share of them whose fine pose was accepted.
     pub accepted: f64,
-    /// Errors of the output pose (fine when accepted, else coarse): what the localizer reports with this method.
+    /// Errors of the output pose at every update (fine when accepted, else coarse): what the localizer running
+    /// this method publishes. The headline figure.
     pub output: Option<PoseErrors>,
-    /// Errors of the accepted fine poses only.
+    /// Output errors over the updates on the map (ground truth within [`ON_MAP_RADIUS_M`] of a node).
+    #[serde(default)]
+    pub on_map: Option<PoseErrors>,
+    /// Errors of the accepted fine poses only (secondary: it leaves out every update the method could not fix).
     pub accepted_only: Option<PoseErrors>,
-    /// Output errors over the updates whose status is tracking (the filter converged).
+    /// Output errors over the updates this method's localizer published as tracking (secondary).
     pub tracking: Option<PoseErrors>,
+    /// Share of the off-map updates this method's localizer published as tracking.
+    #[serde(default)]
+    pub off_map_tracking: Option<f64>,
     /// Rejections by reason.
     pub rejections: BTreeMap<String, usize>,
     /// Wall time of the method per update, milliseconds.
@@ -224,13 +247,21 @@ impl MethodGroup {
                     .filter_map(|(_, f)| f.fine.map(|p| (p.error_m, p.error_deg)))
                     .collect(),
             ),
-            tracking: errors(
+            on_map: errors(
                 pairs
                     .iter()
-                    .filter(|(r, _)| r.status == crate::localizer::Status::Tracking)
+                    .filter(|(r, _)| r.truth_to_map_m <= ON_MAP_RADIUS_M)
                     .map(|(_, f)| (f.output.error_m, f.output.error_deg))
                     .collect(),
             ),
+            tracking: errors(
+                pairs
+                    .iter()
+                    .filter(|(_, f)| f.status == crate::localizer::Status::Tracking)
+                    .map(|(_, f)| (f.output.error_m, f.output.error_deg))
+                    .collect(),
+            ),
+            off_map_tracking: off_map_tracking(pairs.iter().map(|(r, f)| (*r, f.status))),
             rejections,
             time_ms: ErrorStats::of(pairs.iter().map(|(_, f)| f.ms)),
             register_ms: ErrorStats::of(pairs.iter().map(|(_, f)| f.register_ms)),

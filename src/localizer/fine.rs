@@ -532,6 +532,16 @@ impl FineStage {
         })
     }
 
+    /// A stage on the same map and network with another method (its own cache of prepared targets): what an
+    /// evaluation of several methods gives each method's localizer.
+    pub fn with_method(&self, method: FineMethod) -> Result<Self, FineError> {
+        let config = FineConfig {
+            method,
+            ..self.config
+        };
+        Self::new(self.map.clone(), self.local.clone(), config)
+    }
+
     /// The settings.
     pub fn config(&self) -> &FineConfig {
         &self.config
