@@ -13,7 +13,7 @@
 
 use super::config::{RobotConfig, ServiceConfig};
 use super::metrics::Metrics;
-use super::robot::{Command, Robot, ScanJob};
+use super::robot::{Command, Robot, RunQueue, ScanJob};
 use super::shared_map::SharedMap;
 use super::state::{STATE_VERSION, SavedRobot, SavedState, read_state, write_state};
 use super::wire::{
@@ -195,6 +195,8 @@ struct State {
     map: SharedMap,
     node: Node<Svc>,
     pool: rayon::ThreadPool,
+    /// The robots waiting for a worker round, served in turn.
+    run_queue: Arc<RunQueue>,
     server: ControlServer,
     robots: BTreeMap<RobotId, RobotPorts>,
     warned: HashSet<(RobotId, u32)>,
@@ -286,6 +288,7 @@ impl Daemon {
             map,
             node,
             pool,
+            run_queue: Arc::new(RunQueue::default()),
             server,
             robots: BTreeMap::new(),
             warned: HashSet::new(),
@@ -554,6 +557,7 @@ impl State {
             self.config.localizer,
             publisher,
             self.control.metrics.update_latency(id.as_str()),
+            self.run_queue.clone(),
         ));
         tracing::info!(robot = id.as_str(), "robot registered");
         self.control

@@ -68,6 +68,71 @@ fn new_localizer(map: &SharedMap, config: LocalizerConfig) -> Localizer {
     }
 }
 
+/// What one worker round processes.
+struct Round {
+    replacement: Option<Localizer>,
+    commands: Vec<Command>,
+    odometry: Vec<OdomJob>,
+    scan: Option<ScanJob>,
+}
+
+/// Something served in rounds by a [`RunQueue`]: one round of work, true when it needs another.
+pub trait Rounds: Send + Sync + 'static {
+    /// Runs one round.
+    fn round(&self) -> bool;
+}
+
+/// The robots waiting for a worker round, served in turn: a robot with more work after its round goes to the
+/// back, so a robot whose inbox never empties (odometry at 100 Hz, a scan per update) cannot keep a pool
+/// thread to itself. Each queued robot has one job on the pool; a job serves whichever robot is at the front.
+pub struct RunQueue<T: Rounds = Robot> {
+    queue: Mutex<VecDeque<Arc<T>>>,
+}
+
+impl<T: Rounds> Default for RunQueue<T> {
+    fn default() -> Self {
+        Self {
+            queue: Mutex::new(VecDeque::new()),
+        }
+    }
+}
+
+impl<T: Rounds> RunQueue<T> {
+    /// Queues `item` at the back and gives the pool one job for it.
+    pub fn push(self: &Arc<Self>, item: Arc<T>, pool: &rayon::ThreadPool) {
+        lock(&self.queue).push_back(item);
+        let me = Arc::clone(self);
+        pool.spawn(move || me.run_one());
+    }
+
+    fn run_one(self: Arc<Self>) {
+        let Some(item) = lock(&self.queue).pop_front() else {
+            return;
+        };
+        if item.round() {
+            lock(&self.queue).push_back(item);
+            // Inside the pool: the job goes to the same pool.
+            rayon::spawn(move || self.run_one());
+        }
+    }
+
+    /// Items waiting for a round.
+    pub fn len(&self) -> usize {
+        lock(&self.queue).len()
+    }
+
+    /// True when nothing waits.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl Rounds for Robot {
+    fn round(&self) -> bool {
+        self.work_once()
+    }
+}
+
 #[derive(Default)]
 struct Inbox {
     /// A localizer on a reloaded map, swapped in by the worker before anything else.
@@ -121,6 +186,8 @@ pub struct Robot {
     localizer: Mutex<Localizer>,
     inbox: Mutex<Inbox>,
     scheduled: AtomicBool,
+    /// The daemon's run queue this robot takes turns on.
+    run_queue: Arc<RunQueue>,
     published: Mutex<Published>,
     /// Counters.
     pub counters: Counters,
@@ -150,12 +217,14 @@ impl Robot {
         config: LocalizerConfig,
         publisher: Publisher<Svc, PoseEstimate, ()>,
         update_latency: Histogram,
+        run_queue: Arc<RunQueue>,
     ) -> Self {
         Self {
             id,
             localizer: Mutex::new(new_localizer(map, config)),
             inbox: Mutex::new(Inbox::default()),
             scheduled: AtomicBool::new(false),
+            run_queue,
             published: Mutex::new(Published {
                 publisher,
                 seq: 0,
@@ -362,97 +431,110 @@ impl Robot {
         lock(&self.inbox).commands.push(cmd);
     }
 
-    /// Makes sure a worker task will drain the inbox (at most one task per robot runs at a time).
+    /// Makes sure the robot is queued for a worker round (at most one queued or running round per robot).
     pub fn schedule(self: &Arc<Self>, pool: &rayon::ThreadPool) {
         if !self.scheduled.swap(true, Ordering::AcqRel) {
-            let me = Arc::clone(self);
-            pool.spawn(move || me.work());
+            self.run_queue.push(Arc::clone(self), pool);
         }
     }
 
-    /// Worker: drains the inbox until it is empty.
-    fn work(&self) {
-        loop {
-            let (replacement, commands, odometry, scan) = {
-                let mut inbox = lock(&self.inbox);
-                let replacement = inbox.replacement.take();
-                let scan = inbox.scan.take();
-                let cut = match &scan {
-                    // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
-                    Some(s) => inbox.odometry.partition_point(|o| o.stamp_ns <= s.stamp_ns),
-                    None => inbox.odometry.len(),
-                };
-                let odometry: Vec<OdomJob> = inbox.odometry.drain(..cut).collect();
-                let commands = std::mem::take(&mut inbox.commands);
-                if replacement.is_none()
-                    && scan.is_none()
-                    && odometry.is_empty()
-                    && commands.is_empty()
-                {
-                    self.scheduled.store(false, Ordering::Release);
-                    // A message may have arrived between the check and the store; take it if no one else does.
-                    let pending = inbox.scan.is_some()
-                        || !inbox.commands.is_empty()
-                        || !inbox.odometry.is_empty()
-                        || inbox.replacement.is_some();
-                    drop(inbox);
-                    if pending && !self.scheduled.swap(true, Ordering::AcqRel) {
-                        continue;
-                    }
-                    return;
-                }
-                (replacement, commands, odometry, scan)
-            };
-            let mut guard = lock(&self.localizer);
-            if let Some(fresh) = replacement {
-                *guard = fresh;
+    /// Takes what one round processes: the replacement, the commands, the odometry up to the scan, the scan.
+    /// `None` when the inbox is empty (the robot is then no longer scheduled, unless a message raced in).
+    fn take_round(&self) -> Option<Round> {
+        let mut inbox = lock(&self.inbox);
+        let replacement = inbox.replacement.take();
+        let scan = inbox.scan.take();
+        let cut = match &scan {
+            // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
+            Some(s) => inbox.odometry.partition_point(|o| o.stamp_ns <= s.stamp_ns),
+            None => inbox.odometry.len(),
+        };
+        let odometry: Vec<OdomJob> = inbox.odometry.drain(..cut).collect();
+        let commands = std::mem::take(&mut inbox.commands);
+        if replacement.is_some() || scan.is_some() || !odometry.is_empty() || !commands.is_empty() {
+            return Some(Round {
+                replacement,
+                commands,
+                odometry,
+                scan,
+            });
+        }
+        self.scheduled.store(false, Ordering::Release);
+        None
+    }
+
+    /// Worker: one round (at most one scan update), then back to the end of the run queue if more waits, so
+    /// robots take turns on the pool. True when the robot needs another round.
+    fn work_once(&self) -> bool {
+        let Some(round) = self.take_round() else {
+            // A message may have arrived between the check and the store; take it if no one else does.
+            return self.has_pending() && !self.scheduled.swap(true, Ordering::AcqRel);
+        };
+        self.process(round);
+        // Still scheduled: another round if anything arrived meanwhile, else release.
+        if self.has_pending() {
+            return true;
+        }
+        self.scheduled.store(false, Ordering::Release);
+        self.has_pending() && !self.scheduled.swap(true, Ordering::AcqRel)
+    }
+
+    /// Runs one round on the localizer: the replacement, the commands, the odometry, the scan update.
+    fn process(&self, round: Round) {
+        let Round {
+            replacement,
+            commands,
+            odometry,
+            scan,
+        } = round;
+        let mut guard = lock(&self.localizer);
+        if let Some(fresh) = replacement {
+            *guard = fresh;
+        }
+        let loc = &mut *guard;
+        for cmd in commands {
+            match cmd {
+                Command::ResetGlobal => loc.reset_global(),
+                Command::Hint {
+                    pose,
+                    sigma_xy,
+                    sigma_yaw,
+                } => loc.set_pose_hint(&pose, sigma_xy, sigma_yaw),
             }
-            let loc = &mut *guard;
-            for cmd in commands {
-                match cmd {
-                    Command::ResetGlobal => loc.reset_global(),
-                    Command::Hint {
-                        pose,
-                        sigma_xy,
-                        sigma_yaw,
-                    } => loc.set_pose_hint(&pose, sigma_xy, sigma_yaw),
-                }
+        }
+        for o in odometry {
+            // The IPC side ran the same gate: what it refused never got here, except a jump, which is
+            // handed on only so that this gate takes it as its reference too.
+            if let OdometryEvent::Rejected(issue) = loc.on_odometry(o.stamp_ns, &o.pose) {
+                tracing::debug!(
+                    robot = self.id.as_str(),
+                    seq = o.seq,
+                    "odometry not applied: {issue:?}"
+                );
             }
-            for o in odometry {
-                // The IPC side ran the same gate: what it refused never got here, except a jump, which is
-                // handed on only so that this gate takes it as its reference too.
-                if let OdometryEvent::Rejected(issue) = loc.on_odometry(o.stamp_ns, &o.pose) {
-                    tracing::debug!(
+        }
+        if let Some(scan) = scan {
+            let t0 = std::time::Instant::now();
+            match loc.on_scan(scan.stamp_ns, &scan.cloud) {
+                Ok(fix) => {
+                    self.publish_fix(&fix, scan.seq, loc.updates() as u64);
+                    self.update_latency.observe(t0.elapsed().as_secs_f64());
+                }
+                Err(SkipReason::HintRefused { checks, misses }) => {
+                    self.hint_refused(checks, misses)
+                }
+                Err(skip) => {
+                    tracing::trace!(
                         robot = self.id.as_str(),
-                        seq = o.seq,
-                        "odometry not applied: {issue:?}"
-                    );
+                        "scan {} skipped: {skip:?}",
+                        scan.seq
+                    )
                 }
             }
-            if let Some(scan) = scan {
-                let t0 = std::time::Instant::now();
-                match loc.on_scan(scan.stamp_ns, &scan.cloud) {
-                    Ok(fix) => {
-                        self.publish_fix(&fix, scan.seq, loc.updates() as u64);
-                        self.update_latency.observe(t0.elapsed().as_secs_f64());
-                    }
-                    Err(SkipReason::HintRefused { checks, misses }) => {
-                        self.hint_refused(checks, misses)
-                    }
-                    Err(skip) => {
-                        tracing::trace!(
-                            robot = self.id.as_str(),
-                            "scan {} skipped: {skip:?}",
-                            scan.seq
-                        )
-                    }
-                }
-                // Counted after the answer went out: a client that sees the count also has the fix.
-                self.counters
-                    .scans_processed
-                    .fetch_add(1, Ordering::Relaxed);
-            }
-            drop(guard);
+            // Counted after the answer went out: a client that sees the count also has the fix.
+            self.counters
+                .scans_processed
+                .fetch_add(1, Ordering::Relaxed);
         }
     }
 
@@ -512,5 +594,71 @@ impl Robot {
             pose: pose_to_wire(&p.last_pose),
             scans_processed: c.scans_processed.load(Ordering::Relaxed),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    /// A robot stand-in: `left` rounds of work (usize::MAX: a robot whose inbox never empties), and the order
+    /// in which rounds ran.
+    struct Fake {
+        id: usize,
+        left: AtomicUsize,
+        log: Arc<Mutex<Vec<usize>>>,
+    }
+
+    impl Rounds for Fake {
+        fn round(&self) -> bool {
+            lock(&self.log).push(self.id);
+            std::thread::sleep(std::time::Duration::from_millis(1));
+            let left = self.left.load(Ordering::Relaxed);
+            if left == usize::MAX {
+                return lock(&self.log).len() < 200;
+            }
+            self.left.store(left - 1, Ordering::Relaxed);
+            left > 1
+        }
+    }
+
+    #[test]
+    fn robots_take_turns_so_a_busy_one_cannot_starve_the_others() {
+        // One pool thread; robot 0 always has more work (as with 100 Hz odometry and back-to-back scans).
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let queue = Arc::new(RunQueue::<Fake>::default());
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let fakes: Vec<Arc<Fake>> = (0..4)
+            .map(|id| {
+                Arc::new(Fake {
+                    id,
+                    left: AtomicUsize::new(if id == 0 { usize::MAX } else { 5 }),
+                    log: log.clone(),
+                })
+            })
+            .collect();
+        for f in &fakes {
+            queue.push(f.clone(), &pool);
+        }
+        let t0 = std::time::Instant::now();
+        while !queue.is_empty() && t0.elapsed() < std::time::Duration::from_secs(20) {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let log = lock(&log).clone();
+        // Every other robot got all 5 of its rounds within the first 4 × 5 rounds: turns, not draining.
+        let first = &log[..20.min(log.len())];
+        for id in 1..4 {
+            assert_eq!(
+                first.iter().filter(|&&r| r == id).count(),
+                5,
+                "robot {id} in the first 20 rounds: {first:?}"
+            );
+        }
+        // And the order is round-robin from the start.
+        assert_eq!(&log[..8], &[0, 1, 2, 3, 0, 1, 2, 3]);
     }
 }
