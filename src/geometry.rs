@@ -70,7 +70,10 @@ pub fn pose_from_3x4(rows: &[f64; 12]) -> Result<Pose, GeometryError> {
     }
     // Nearest rotation in the Frobenius sense: U·Vᵀ of the SVD, with the sign fixed so det = +1.
     let svd = m.svd(true, true);
-    let (u, v_t) = (svd.u.expect("svd u"), svd.v_t.expect("svd v_t"));
+    // Both factors were asked for; a missing one is reported as a matrix that is not a rotation.
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Err(GeometryError::NotARotation(dev));
+    };
     let mut fix = Matrix3::identity();
     if (u * v_t).determinant() < 0.0 {
         fix[(2, 2)] = -1.0;

@@ -42,22 +42,20 @@ pub fn decode_velodyne_sync(bytes: &[u8], path: &Path) -> Result<PointCloud, Clo
         ));
     }
     let n = bytes.len() / NCLT_RECORD_BYTES;
-    let mut cloud = PointCloud {
-        points: Vec::with_capacity(n),
-        intensity: Some(Vec::with_capacity(n)),
-        ring: Some(Vec::with_capacity(n)),
-    };
-    let (intensity, ring) = (
-        cloud.intensity.as_mut().unwrap(),
-        cloud.ring.as_mut().unwrap(),
-    );
+    let mut points = Vec::with_capacity(n);
+    let mut intensity = Vec::with_capacity(n);
+    let mut ring = Vec::with_capacity(n);
     for rec in bytes.chunks_exact(NCLT_RECORD_BYTES) {
         let w = |i: usize| decode_coord(u16::from_le_bytes([rec[i], rec[i + 1]])) as f32;
-        cloud.points.push(Point3::new(w(0), w(2), w(4)));
+        points.push(Point3::new(w(0), w(2), w(4)));
         intensity.push(rec[6] as f32);
         ring.push(rec[7] as u16);
     }
-    Ok(cloud)
+    Ok(PointCloud {
+        points,
+        intensity: Some(intensity),
+        ring: Some(ring),
+    })
 }
 
 /// Encodes a cloud as `velodyne_sync` bytes. Intensity is clamped to 0–255 (0 when absent), ring to 0–255.

@@ -268,7 +268,7 @@ impl IcpTarget {
                         .tree
                         .query(p)
                         .nearest_n::<SquaredEuclidean<f32>>(
-                            std::num::NonZeroUsize::new(GRAPH_K + 1).expect("non-zero"),
+                            std::num::NonZeroUsize::MIN.saturating_add(GRAPH_K),
                         )
                         .execute();
                     let mut row: Vec<u32> = near
