@@ -12,6 +12,7 @@
 //! file (saved poses) around a restart.
 
 use super::config::{RobotConfig, ServiceConfig};
+use super::control;
 use super::metrics::Metrics;
 use super::robot::{Command, Robot, RunQueue, ScanJob};
 use super::shared_map::SharedMap;
@@ -31,8 +32,8 @@ use iceoryx2::service::port_factory::{event, publish_subscribe, request_response
 use iceoryx2::waitset::WaitSetRunResult;
 use mcl_dlf_proto::{
     CONTROL_SERVICE, ControlRequest, ControlResponse, ErrorCode, LidarPoint, MAX_STATUS_ROBOTS,
-    Odometry, PROTOCOL_VERSION, PoseEstimate, RequestKind, RobotId, ScanHeader, Topic,
-    WAKE_EVENT_SERVICE, pack_id_string, robot_service_name,
+    Odometry, PoseEstimate, RobotId, ScanHeader, Topic, WAKE_EVENT_SERVICE, pack_id_string,
+    robot_service_name,
 };
 use std::collections::{BTreeMap, HashSet};
 use std::path::PathBuf;
@@ -500,6 +501,56 @@ fn pose_to_wire_arr(p: &crate::geometry::Pose) -> [f64; 7] {
     ]
 }
 
+/// The daemon's robots as the control protocol sees them (`control::handle` decides, this carries it out).
+impl control::Registry for State {
+    fn contains(&self, id: &RobotId) -> bool {
+        self.robots.contains_key(id)
+    }
+
+    fn count(&self) -> usize {
+        self.robots.len()
+    }
+
+    fn max_robots(&self) -> usize {
+        self.config.ipc.max_robots
+    }
+
+    fn register(&mut self, id: RobotId) -> Result<(), String> {
+        State::register(self, id).map_err(|e| e.to_string())
+    }
+
+    fn unregister(&mut self, id: &RobotId) -> bool {
+        if self.robots.remove(id).is_none() {
+            return false;
+        }
+        self.control
+            .robots
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .retain(|r| r.id() != id);
+        self.control.metrics.remove(id.as_str());
+        tracing::info!(robot = id.as_str(), "robot unregistered");
+        true
+    }
+
+    fn command(&mut self, id: &RobotId, cmd: Command) -> bool {
+        let Some(p) = self.robots.get(id) else {
+            return false;
+        };
+        p.robot.command(cmd);
+        p.robot.schedule(&self.pool);
+        true
+    }
+
+    fn status(&self, req: &ControlRequest, only: Option<RobotId>) -> ControlResponse {
+        self.status_response(req, only)
+    }
+
+    fn note_error(&mut self, code: ErrorCode) {
+        self.note_control_error(code);
+    }
+}
+
 impl State {
     /// Creates a robot's services and ports.
     fn register(&mut self, id: RobotId) -> Result<(), ServiceError> {
@@ -698,111 +749,12 @@ impl State {
                 }
             };
             let request = *active.payload();
-            let response = self.handle_request(&request);
+            let response = control::handle(self, &request);
             self.requests_served += 1;
             if let Err(e) = active.send_copy(response) {
                 tracing::warn!("answering a control request failed: {e:?}");
             }
         }
-    }
-
-    /// Answers one control request. Any byte pattern is a valid `ControlRequest`; each field is checked.
-    fn handle_request(&mut self, req: &ControlRequest) -> ControlResponse {
-        let answer = |code| ControlResponse::answering(req.kind, req.request_id, code);
-        if req.protocol_version != PROTOCOL_VERSION {
-            self.note_control_error(ErrorCode::ProtocolVersionMismatch);
-            return answer(ErrorCode::ProtocolVersionMismatch);
-        }
-        let Some(kind) = RequestKind::from_u32(req.kind) else {
-            self.note_control_error(ErrorCode::UnknownRequest);
-            return answer(ErrorCode::UnknownRequest);
-        };
-        let all_zero = req.robot_id.bytes.iter().all(|&b| b == 0);
-        if kind == RequestKind::Status && all_zero {
-            return self.status_response(req, None);
-        }
-        if req.robot_id.validate().is_err() {
-            self.note_control_error(ErrorCode::InvalidRobotId);
-            return answer(ErrorCode::InvalidRobotId);
-        }
-        let id = req.robot_id;
-        let code = match kind {
-            RequestKind::Register => {
-                if self.robots.contains_key(&id) {
-                    ErrorCode::RobotExists
-                } else if self.robots.len() >= self.config.ipc.max_robots {
-                    ErrorCode::TooManyRobots
-                } else {
-                    match self.register(id) {
-                        Ok(()) => ErrorCode::Ok,
-                        Err(e) => {
-                            tracing::error!(robot = id.as_str(), "registering failed: {e}");
-                            ErrorCode::Internal
-                        }
-                    }
-                }
-            }
-            RequestKind::Unregister => match self.robots.remove(&id) {
-                Some(_) => {
-                    self.control
-                        .robots
-                        .lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .retain(|r| *r.id() != id);
-                    self.control.metrics.remove(id.as_str());
-                    tracing::info!(robot = id.as_str(), "robot unregistered");
-                    ErrorCode::Ok
-                }
-                None => ErrorCode::UnknownRobot,
-            },
-            RequestKind::ResetGlobal => match self.robots.get(&id) {
-                Some(p) => {
-                    p.robot.command(Command::ResetGlobal);
-                    p.robot.schedule(&self.pool);
-                    tracing::info!(robot = id.as_str(), "reset to global localization");
-                    ErrorCode::Ok
-                }
-                None => ErrorCode::UnknownRobot,
-            },
-            RequestKind::SetPoseHint => match (self.robots.get(&id), pose_from_wire(&req.pose)) {
-                (None, _) => ErrorCode::UnknownRobot,
-                (Some(_), None) => ErrorCode::InvalidPose,
-                (Some(_), Some(_))
-                    if !(req.sigma_xy.is_finite()
-                        && req.sigma_xy > 0.0
-                        && req.sigma_yaw.is_finite()
-                        && req.sigma_yaw > 0.0) =>
-                {
-                    ErrorCode::InvalidArgument
-                }
-                (Some(p), Some(pose)) => {
-                    p.robot.command(Command::Hint {
-                        pose,
-                        sigma_xy: req.sigma_xy,
-                        sigma_yaw: req.sigma_yaw,
-                    });
-                    p.robot.schedule(&self.pool);
-                    tracing::info!(robot = id.as_str(), "initial-pose hint set");
-                    ErrorCode::Ok
-                }
-            },
-            RequestKind::Status => {
-                if self.robots.contains_key(&id) {
-                    return self.status_response(req, Some(id));
-                }
-                self.note_control_error(ErrorCode::UnknownRobot);
-                return answer(ErrorCode::UnknownRobot);
-            }
-        };
-        if code != ErrorCode::Ok {
-            self.note_control_error(code);
-        }
-        let mut r = self.status_response(req, Some(id));
-        r.error = code as u32;
-        if !self.robots.contains_key(&id) {
-            r.robot_count = 0;
-        }
-        r
     }
 
     fn note_control_error(&mut self, code: ErrorCode) {

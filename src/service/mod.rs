@@ -4,6 +4,7 @@
 //! - [`shared_map`]: loading the map and descriptor once ([`shared_map::load_map_and_descriptor`]).
 //! - [`wire`]: wire ↔ library conversions and the input checks (pure).
 //! - [`robot`]: one robot's localizer, inbox and worker on the compute pool.
+//! - [`control`]: the control protocol, a pure function of the request and a robot registry.
 //! - [`daemon`]: the IPC thread: a WaitSet on the wake-up event, the control server, per-robot ports.
 //! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
 //! - [`state`]: the state file of saved robot poses; [`notify`]: systemd notifications; [`metrics`]: Prometheus.
@@ -12,6 +13,7 @@
 //! panic or exit on client input: every bad input is answered with an `ErrorCode`.
 
 pub mod config;
+pub mod control;
 pub mod daemon;
 pub mod metrics;
 pub mod notify;
