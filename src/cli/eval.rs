@@ -60,15 +60,28 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
-/// The localizer settings of an `--config` file: the daemon's config file (its `[localizer]` tables, the whole
-/// file checked as `serve` checks it), or a file with the localizer keys at the top level. Unknown keys and
+/// The localizer settings of an `--config` file: the daemon's config file (any of its top-level keys present: its
+/// `[localizer]` tables, the whole file checked as `serve` checks it), or a file with the localizer keys at the
+/// top level. Unknown keys and
 /// out-of-range values are errors that name the key.
 fn read_localizer_config(path: &std::path::Path) -> Result<LocalizerConfig> {
     let text =
         std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let table: toml::Table =
         toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let config = if table.contains_key("localizer") {
+    const DAEMON_KEYS: [&str; 10] = [
+        "localizer",
+        "map",
+        "weights",
+        "state_dir",
+        "ipc",
+        "workers",
+        "worker_nice",
+        "robots",
+        "resume",
+        "metrics",
+    ];
+    let config = if DAEMON_KEYS.iter().any(|k| table.contains_key(*k)) {
         ServiceConfig::load(Some(path))?.localizer
     } else {
         let c: LocalizerConfig =
@@ -86,6 +99,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if methods.len() < a.fine.len() && !methods.is_empty() {
         bail!("invalid option --fine: none cannot be combined with other methods");
     }
+    // The settings first: a typo stops the run before anything is loaded.
+    let mut config = match &a.config {
+        Some(p) => read_localizer_config(p)?,
+        None => LocalizerConfig::default(),
+    };
     let map = Arc::new(Map::open(&a.map)?);
     let kind = match &a.descriptor {
         Some(d) => parse_kind(d)?,
@@ -98,10 +116,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let (descriptor, weights_id) = build_descriptor(kind, global_weights)?;
     map.check_descriptor(kind, &weights_id)?;
     let nodes = Arc::new(map.nodes_for_mcl()?);
-    let mut config = match &a.config {
-        Some(p) => read_localizer_config(p)?,
-        None => LocalizerConfig::default(),
-    };
     config.mcl.seed = a.seed;
     let fine = if methods.is_empty() {
         None
