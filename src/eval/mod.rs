@@ -355,13 +355,7 @@ pub fn replay_session_fine(
     fine: Option<&FineEval>,
     tick: &dyn Fn(),
 ) -> Result<SessionRun, EvalError> {
-    let odometry = session
-        .odometry
-        .as_ref()
-        .ok_or_else(|| EvalError::NoOdometry(session.name.clone()))?;
-    if session.ground_truth.len() != session.len() {
-        return Err(EvalError::NoGroundTruth(session.name.clone()));
-    }
+    let odometry = drive_odometry(session)?;
     let mut runs = match fine.filter(|f| !f.methods.is_empty()) {
         Some(fe) => fe.localizers(&nodes, &descriptor, config)?,
         None => vec![(
@@ -391,15 +385,7 @@ pub fn replay_session_fine(
     for (i, odo) in odometry.iter().enumerate().take(n) {
         tick();
         let stamp = session.scans[i].stamp_ns;
-        for (k, (_, l)) in runs.iter_mut().enumerate() {
-            if let OdometryEvent::Rejected(issue) = l.on_odometry(stamp, odo)
-                && k == 0
-            {
-                *run.odometry_rejected
-                    .entry(odometry_issue_name(&issue).into())
-                    .or_default() += 1;
-            }
-        }
+        feed_odometry(&mut runs, stamp, odo, &mut run.odometry_rejected);
         if !runs.iter().any(|(_, l)| l.update_due()) {
             continue;
         }
@@ -418,13 +404,8 @@ pub fn replay_session_fine(
         };
         iteration += 1;
         let truth = &session.ground_truth[i];
-        let fine_methods: Vec<FineRecord> = if with_fine {
-            runs.iter()
-                .zip(&fixes)
-                .filter_map(|((name, _), f)| {
-                    f.as_ref().ok().map(|f| FineRecord::of_fix(name, f, truth))
-                })
-                .collect()
+        let fine_methods = if with_fine {
+            fine_records(&runs, &fixes, truth)
         } else {
             Vec::new()
         };
@@ -449,6 +430,49 @@ pub fn replay_session_fine(
         }
     }
     Ok(run)
+}
+
+/// The drive's per-scan odometry; a drive without it, or without ground truth for every scan, cannot be
+/// evaluated.
+fn drive_odometry(session: &Session) -> Result<&[Pose], EvalError> {
+    let odometry = session
+        .odometry
+        .as_ref()
+        .ok_or_else(|| EvalError::NoOdometry(session.name.clone()))?;
+    if session.ground_truth.len() != session.len() {
+        return Err(EvalError::NoGroundTruth(session.name.clone()));
+    }
+    Ok(odometry)
+}
+
+/// Feeds one odometry pose to every localizer; the first one's refusals are counted by issue.
+fn feed_odometry(
+    runs: &mut [(String, Localizer)],
+    stamp: i64,
+    odo: &Pose,
+    rejected: &mut BTreeMap<String, usize>,
+) {
+    for (k, (_, l)) in runs.iter_mut().enumerate() {
+        if let OdometryEvent::Rejected(issue) = l.on_odometry(stamp, odo)
+            && k == 0
+        {
+            *rejected
+                .entry(odometry_issue_name(&issue).into())
+                .or_default() += 1;
+        }
+    }
+}
+
+/// Each method's localizer's fix on this scan, scored (a localizer that did not update is left out).
+fn fine_records(
+    runs: &[(String, Localizer)],
+    fixes: &[Result<Fix, SkipReason>],
+    truth: &Pose,
+) -> Vec<FineRecord> {
+    runs.iter()
+        .zip(fixes)
+        .filter_map(|((name, _), f)| f.as_ref().ok().map(|f| FineRecord::of_fix(name, f, truth)))
+        .collect()
 }
 
 /// The record of the first localizer's fix on scan `i`.
