@@ -880,10 +880,14 @@ impl State {
         };
         let same_map = reload.map.map_id == self.map.map_id;
         if !same_map {
-            for ports in self.robots.values() {
+            // A fresh localizer with the new settings: the IPC side's gate starts afresh with the same limits.
+            // (With the same map the robots keep their localizers, and their gates keep the old limits.)
+            let limits = reload.config.localizer.odometry_limits();
+            for ports in self.robots.values_mut() {
                 ports
                     .robot
                     .replace_map(&reload.map, reload.config.localizer);
+                ports.odom_gate = OdometryGate::new(limits);
                 ports.robot.schedule(&self.pool);
             }
         }
