@@ -217,7 +217,8 @@ impl FineConfig {
         p
     }
 
-    fn validate(&self) -> Result<(), FineError> {
+    /// Checks the ranges of the settings; the error names the key.
+    pub fn validate(&self) -> Result<(), FineError> {
         let bad =
             |name: &'static str, reason: String| Err(FineError::InvalidConfig { name, reason });
         if !(self.voxel.is_finite() && self.voxel > 0.0) {
@@ -529,6 +530,16 @@ impl FineStage {
             misses: AtomicU64::new(0),
             evictions: AtomicU64::new(0),
         })
+    }
+
+    /// A stage on the same map and network with another method (its own cache of prepared targets): what an
+    /// evaluation of several methods gives each method's localizer.
+    pub fn with_method(&self, method: FineMethod) -> Result<Self, FineError> {
+        let config = FineConfig {
+            method,
+            ..self.config
+        };
+        Self::new(self.map.clone(), self.local.clone(), config)
     }
 
     /// The settings.

@@ -8,92 +8,23 @@
 //! Frames follow REP-105: the localizer keeps `T_map_odom`, so every odometry pose can be turned into a fused
 //! map pose `T_map_odom · T_odom_base` between fixes.
 
+pub mod config;
 pub mod fine;
+pub mod gate;
+pub mod tracker;
 
+pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
+pub use gate::{Admitted, OdometryGate, OdometryIssue, OdometryLimits};
+pub use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
 
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs, pose_from_xy_yaw, wrap_angle, yaw_of};
 use crate::mcl::estimate::Estimate;
-use crate::mcl::{MapNodes, MclError, MclParams, OdometryDelta, ParticleFilter};
+use crate::mcl::{MapNodes, MclError, OdometryDelta, ParticleFilter};
 use crate::net::descriptor::PlaceDescriptor;
 use std::sync::Arc;
 use std::time::Instant;
-
-/// Localizer settings; every field has a default.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
-pub struct LocalizerConfig {
-    /// Odometry travel between MCL updates, metres (the paper: 1 m).
-    pub update_distance: f64,
-    /// Scans with fewer finite points are skipped.
-    pub min_scan_points: usize,
-    /// Odometry messages further apart than this are a gap: the increment is not applied, seconds.
-    pub max_odometry_gap_s: f64,
-    /// An increment faster than this is a jump: not applied, m/s.
-    pub max_speed: f64,
-    /// An increment turning faster than this is a jump: not applied, rad/s.
-    pub max_yaw_rate: f64,
-    /// Consecutive non-converged updates after which a tracking robot counts as lost.
-    pub lost_after_updates: usize,
-    /// Consecutive tracking updates without support after which the robot counts as lost (a kidnapped robot's
-    /// particles stay converged around the old place, so convergence alone cannot tell); 0 disables. Support is
-    /// an accepted fine registration, or a map node among the query's `support_candidates` best descriptor
-    /// matches within `support_radius_m` of the estimate.
-    pub lost_after_unsupported: usize,
-    /// See `lost_after_unsupported`, metres.
-    pub support_radius_m: f64,
-    /// How many of the best descriptor matches count for support (the best one by default: the B matches
-    /// of the observation model spread over similar-looking places, and on a small map some always fall near
-    /// a kidnapped robot's old estimate).
-    pub support_candidates: usize,
-    /// Re-initialise globally when the robot becomes lost.
-    pub reinit_when_lost: bool,
-    /// Consecutive accepted fine registrations, each agreeing with the previous one moved by odometry, that
-    /// count as convergence even while the particle cloud is still wide (0: only the particle spread decides).
-    /// The registration checks the hypothesis geometrically, which the spread of a cloud shaped by motion
-    /// noise cannot, so a re-localized robot reports `tracking` a few metres after its first correct fix.
-    pub confirm_tracking_after: usize,
-    /// While tracking without support, or not yet tracking, and the fine registration at the estimate failed,
-    /// also register the scan against the best place-recognition candidate away from the estimate (needs a
-    /// global fine method: dlf, dlf+icp, fpfh, fpfh+icp). After `relocalize_after` such registrations, accepted
-    /// and agreeing with each other through odometry, the particles are re-seeded at the verified place (a
-    /// tracked robot reports `lost` for that fix: its old track is dropped). A kidnapped robot is found again
-    /// within a few updates instead of waiting out `lost_after_unsupported` and a global search that an
-    /// aliased map can send to the wrong place.
-    pub relocalize_after: usize,
-    /// Spread of the particles re-seeded at a verified place: position (m) and yaw (rad) standard deviations.
-    pub relocalize_sigma_xy: f64,
-    /// See `relocalize_sigma_xy`, radians.
-    pub relocalize_sigma_yaw: f64,
-    /// The particle filter.
-    pub mcl: MclParams,
-    /// The fine stage (`[localizer.fine]`); used when a [`FineStage`] is attached with [`Localizer::with_fine`].
-    pub fine: FineConfig,
-}
-
-impl Default for LocalizerConfig {
-    fn default() -> Self {
-        Self {
-            update_distance: 1.0,
-            min_scan_points: 200,
-            max_odometry_gap_s: 2.0,
-            max_speed: 10.0,
-            max_yaw_rate: 4.0,
-            lost_after_updates: 5,
-            lost_after_unsupported: 3,
-            support_radius_m: 10.0,
-            support_candidates: 1,
-            reinit_when_lost: true,
-            confirm_tracking_after: 2,
-            relocalize_after: 2,
-            relocalize_sigma_xy: 1.0,
-            relocalize_sigma_yaw: 0.15,
-            mcl: MclParams::default(),
-            fine: FineConfig::default(),
-        }
-    }
-}
 
 /// Localization status of a robot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -117,19 +48,6 @@ pub enum FixSource {
     Coarse,
     /// The coarse estimate refined by scan registration.
     Fine,
-}
-
-/// What went wrong with an odometry message that was not applied.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum OdometryIssue {
-    /// A NaN or infinite value.
-    NonFinite,
-    /// The stamp is not after the previous one.
-    TimeNotIncreasing { previous: StampNs, got: StampNs },
-    /// Too long since the previous message, seconds.
-    Gap { dt_s: f64 },
-    /// Implausibly fast motion since the previous message.
-    Jump { distance_m: f64, dt_s: f64 },
 }
 
 /// Result of feeding one odometry message.
@@ -156,6 +74,14 @@ pub enum SkipReason {
     Descriptor(String),
     /// The filter refused the input.
     Filter(String),
+    /// The pose hint was refused: too many of its checked fixes had no place-recognition match nearby. The
+    /// filter is back in global localization and this update's fix must not be used.
+    HintRefused {
+        /// Fixes checked.
+        checks: usize,
+        /// Of which without a nearby match.
+        misses: usize,
+    },
 }
 
 /// Quality figures of a fix.
@@ -225,38 +151,32 @@ impl Fix {
     }
 }
 
-/// The per-robot pipeline.
+/// The per-robot pipeline: coarse update → refinement → [`Tracker::step`].
 pub struct Localizer {
     config: LocalizerConfig,
     nodes: Arc<MapNodes>,
     descriptor: Arc<dyn PlaceDescriptor>,
     filter: ParticleFilter,
-    last_odom: Option<(StampNs, Pose)>,
+    /// The odometry gate (the same rules as the daemon's IPC side) and the reference message.
+    gate: OdometryGate,
     pending: Pose,
     travelled: f64,
     t_map_odom: Pose,
-    status: Status,
     updates: usize,
-    not_converged_streak: usize,
-    unsupported_streak: usize,
-    /// Consecutive accepted fine fixes, each consistent with the previous one through odometry.
-    fine_streak: usize,
-    /// The map pose of the last accepted fine fix (cleared by any update without one).
-    last_fine_pose: Option<Pose>,
-    /// A verified place away from the estimate (map pose of the scan there) and how many consecutive
-    /// unsupported updates confirmed it.
-    relocalization: Option<(Pose, usize)>,
+    /// The status machine.
+    tracker: Tracker,
     fine: Option<Arc<FineStage>>,
     /// The previous update's coarse (x, y), cleared by (re-)initialisation.
     prev_coarse: Option<[f64; 2]>,
 }
 
-/// Two map poses of the robot agree: within 1.5 m and 0.2 rad (odometry drift over an update plus the fine
-/// stage's error, with margin; a wrong place is metres or a large turn away).
-fn poses_agree(a: &Pose, b: &Pose) -> bool {
-    let (ax, ay, ayaw) = planar(a);
-    let (bx, by, byaw) = planar(b);
-    (ax - bx).hypot(ay - by) <= 1.5 && wrap_angle(ayaw - byaw).abs() <= 0.2
+/// What the coarse stage of one update produced.
+struct Coarse {
+    fix: Fix,
+    /// The filter's B best descriptor matches, nearest first.
+    candidates: Vec<(usize, f32)>,
+    /// The odometry increment since the previous update.
+    increment: Pose,
 }
 
 /// Travel below which consecutive coarse positions or an odometry increment do not define a heading, metres.
@@ -291,17 +211,12 @@ impl Localizer {
             nodes,
             descriptor,
             filter,
-            last_odom: None,
+            gate: OdometryGate::new(config.odometry_limits()),
             pending: Pose::identity(),
             travelled: 0.0,
             t_map_odom: Pose::identity(),
-            status: Status::Initializing,
             updates: 0,
-            not_converged_streak: 0,
-            unsupported_streak: 0,
-            fine_streak: 0,
-            last_fine_pose: None,
-            relocalization: None,
+            tracker: Tracker::new(config.tracker_rules(None)),
             fine: None,
             prev_coarse: None,
         }
@@ -309,6 +224,7 @@ impl Localizer {
 
     /// Attaches the shared fine stage: every update is then refined with its method (see [`FineConfig`]).
     pub fn with_fine(mut self, fine: Arc<FineStage>) -> Self {
+        self.tracker = Tracker::new(self.config.tracker_rules(fine.config().method.method()));
         self.fine = Some(fine);
         self
     }
@@ -320,7 +236,12 @@ impl Localizer {
 
     /// Current status.
     pub fn status(&self) -> Status {
-        self.status
+        self.tracker.status()
+    }
+
+    /// The status machine (its state carries the hint check and the relocalization votes).
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
     }
 
     /// The particle filter (for snapshots and plots).
@@ -336,9 +257,9 @@ impl Localizer {
     /// Whether the next scan would run an MCL update (odometry received and enough travel, or not yet
     /// initialised); lets a replay skip reading scans that would only be answered `NotDue`.
     pub fn update_due(&self) -> bool {
-        self.last_odom.is_some()
+        self.gate.last().is_some()
             && (self.updates == 0
-                || self.status == Status::Initializing
+                || self.status() == Status::Initializing
                 || self.travelled >= self.config.update_distance)
     }
 
@@ -355,74 +276,108 @@ impl Localizer {
     /// Back to global localization (kidnapped robot, the paper's periodic re-initialisation).
     pub fn reset_global(&mut self) {
         self.filter.init_global();
-        self.status = Status::Initializing;
-        self.forget_track();
-    }
-
-    /// Clears everything that belongs to the current track (after a re-initialisation of the particles).
-    fn forget_track(&mut self) {
-        self.not_converged_streak = 0;
-        self.unsupported_streak = 0;
-        self.fine_streak = 0;
-        self.last_fine_pose = None;
-        self.relocalization = None;
+        self.tracker.reset();
         self.prev_coarse = None;
     }
 
-    /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map.
-    pub fn set_pose_hint(&mut self, map_pose: &Pose, sigma_xy: f64, sigma_yaw: f64) {
-        let (x, y, yaw) = planar(map_pose);
+    fn particles_around(&mut self, p: &Pose, sigma_xy: f64, sigma_yaw: f64) {
+        let (x, y, yaw) = planar(p);
         let count = (self.nodes.len() * self.config.mcl.particles_per_node.max(1)).clamp(500, 5000);
         self.filter
             .init_around(x, y, yaw, sigma_xy, sigma_yaw, count);
-        self.status = Status::Converging;
-        self.forget_track();
+        self.prev_coarse = None;
+    }
+
+    /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map. The
+    /// status is `converging` while the hint is verified against place recognition (see [`tracker`]); a hint
+    /// that fails is dropped for global localization and that update answers [`SkipReason::HintRefused`].
+    pub fn set_pose_hint(&mut self, map_pose: &Pose, sigma_xy: f64, sigma_yaw: f64) {
+        self.particles_around(map_pose, sigma_xy, sigma_yaw);
+        self.tracker.verify_hint(*map_pose);
     }
 
     /// Feeds one odometry pose `T_odom_base`; implausible increments are reported and not applied.
     pub fn on_odometry(&mut self, stamp: StampNs, t_odom_base: &Pose) -> OdometryEvent {
-        let finite = t_odom_base.translation.vector.iter().all(|v| v.is_finite())
-            && t_odom_base.rotation.coords.iter().all(|v| v.is_finite());
-        if !finite {
-            return OdometryEvent::Rejected(OdometryIssue::NonFinite);
+        match self.gate.admit(None, stamp, t_odom_base) {
+            Ok(Admitted::First) => OdometryEvent::First,
+            Ok(Admitted::Increment {
+                increment,
+                distance_m,
+            }) => {
+                self.pending *= increment;
+                self.travelled += distance_m;
+                OdometryEvent::Applied
+            }
+            Err(issue) => OdometryEvent::Rejected(issue),
         }
-        let Some((prev_stamp, prev)) = self.last_odom else {
-            self.last_odom = Some((stamp, *t_odom_base));
-            return OdometryEvent::First;
-        };
-        if stamp <= prev_stamp {
-            return OdometryEvent::Rejected(OdometryIssue::TimeNotIncreasing {
-                previous: prev_stamp,
-                got: stamp,
-            });
-        }
-        let dt_s = (stamp - prev_stamp) as f64 * 1e-9;
-        let inc = prev.inverse() * t_odom_base;
-        let dist = inc.translation.vector.xy().norm();
-        let dyaw = wrap_angle(yaw_of(&inc)).abs();
-        self.last_odom = Some((stamp, *t_odom_base));
-        if dt_s > self.config.max_odometry_gap_s {
-            return OdometryEvent::Rejected(OdometryIssue::Gap { dt_s });
-        }
-        if dist > self.config.max_speed * dt_s || dyaw > self.config.max_yaw_rate * dt_s {
-            return OdometryEvent::Rejected(OdometryIssue::Jump {
-                distance_m: dist,
-                dt_s,
-            });
-        }
-        self.pending *= inc;
-        self.travelled += dist;
-        OdometryEvent::Applied
     }
 
-    /// Feeds one scan (sensor frame = base frame, REP-103). Runs an MCL update when enough odometry travel has
-    /// accumulated (or for the first scan), otherwise says why not.
+    /// Feeds one scan (sensor frame = base frame, REP-103). Runs an update when enough odometry travel has
+    /// accumulated (or for the first scan), otherwise says why not: the coarse stage (descriptor, MCL), the
+    /// refinement (fine registration at the estimate, and a relocalization candidate when the tracker asks for
+    /// one), then the tracker's step and its action.
     pub fn on_scan(&mut self, stamp: StampNs, scan: &PointCloud) -> Result<Fix, SkipReason> {
-        let Some((_, t_odom_base)) = self.last_odom else {
+        let t_odom_base = self.check_due(scan)?;
+        let (clean, _) = scan.without_non_finite();
+        let was_tracking = self.tracker.status() == Status::Tracking;
+        let mut coarse = self.coarse_update(stamp, &clean, t_odom_base)?;
+        let stage = self.fine.clone();
+        let mut query = stage.as_ref().map(|s| s.query(&clean));
+        if let (Some(stage), Some(q)) = (&stage, query.as_mut())
+            && (was_tracking || coarse.fix.estimate.converged || !stage.config().only_when_tracking)
+        {
+            let t = Instant::now();
+            if let Some(outcome) = q.refine(&coarse.fix.fine_guess()) {
+                coarse.fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
+                apply_fine(&mut coarse.fix, outcome, &t_odom_base);
+                self.t_map_odom = coarse.fix.t_map_odom;
+            }
+        }
+        let mut evidence = self.evidence(&coarse);
+        let mut relocated = None;
+        if self.tracker.wants_candidate(&evidence)
+            && let (Some(stage), Some(q)) = (&stage, query.as_mut())
+        {
+            relocated = self.verify_candidate(stage, q, &coarse);
+            evidence.candidate = relocated.as_ref().and_then(|o| o.pose);
+        }
+        let step = self.tracker.step(&evidence);
+        let mut fix = coarse.fix;
+        fix.status = step.status;
+        match step.action {
+            TrackerAction::None => {}
+            TrackerAction::Reseed(p) => {
+                // The verified place is where the robot is; the fix is that registration.
+                let (sxy, syaw) = (
+                    self.config.relocalize_sigma_xy,
+                    self.config.relocalize_sigma_yaw,
+                );
+                self.particles_around(&p, sxy, syaw);
+                if let Some(outcome) = relocated {
+                    apply_fine(&mut fix, outcome, &t_odom_base);
+                    self.t_map_odom = fix.t_map_odom;
+                }
+            }
+            TrackerAction::ReinitGlobal => {
+                self.filter.init_global();
+                self.prev_coarse = None;
+            }
+            TrackerAction::RefuseHint { checks, misses } => {
+                self.filter.init_global();
+                self.prev_coarse = None;
+                return Err(SkipReason::HintRefused { checks, misses });
+            }
+        }
+        Ok(fix)
+    }
+
+    /// The checks before an update: odometry received, enough travel, enough finite points; gives `T_odom_base`.
+    fn check_due(&self, scan: &PointCloud) -> Result<Pose, SkipReason> {
+        let Some((_, t_odom_base)) = self.gate.last() else {
             return Err(SkipReason::NoOdometry);
         };
         if self.updates > 0
-            && self.status != Status::Initializing
+            && self.status() != Status::Initializing
             && self.travelled < self.config.update_distance
         {
             return Err(SkipReason::NotDue {
@@ -440,11 +395,21 @@ impl Localizer {
                 need: self.config.min_scan_points,
             });
         }
+        Ok(t_odom_base)
+    }
+
+    /// The coarse stage: descriptor, MCL predict (the pending odometry) and update, the estimate; the fix is
+    /// the coarse one with the status before this update.
+    fn coarse_update(
+        &mut self,
+        stamp: StampNs,
+        clean: &PointCloud,
+        t_odom_base: Pose,
+    ) -> Result<Coarse, SkipReason> {
         let t0 = Instant::now();
-        let (clean, _) = scan.without_non_finite();
         let descriptor = self
             .descriptor
-            .describe(&clean)
+            .describe(clean)
             .map_err(|e| SkipReason::Descriptor(e.to_string()))?;
         let descriptor_ms = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
@@ -469,13 +434,12 @@ impl Localizer {
             .prev_coarse
             .and_then(|from| heading_yaw(from, [est.x, est.y], &increment));
         self.prev_coarse = Some([est.x, est.y]);
-        let was_tracking = self.status == Status::Tracking;
-        let mut fix = Fix {
+        let fix = Fix {
             stamp_ns: stamp,
             pose,
             t_map_odom: self.t_map_odom,
             covariance: covariance_6x6(&est),
-            status: self.status,
+            status: self.tracker.status(),
             source: FixSource::Coarse,
             quality: Quality {
                 spread_m: est.spread_m,
@@ -494,182 +458,128 @@ impl Localizer {
             heading_yaw: heading,
             fine: None,
         };
-        let stage = self.fine.clone();
-        let mut query = stage.as_ref().map(|s| s.query(&clean));
-        if let (Some(stage), Some(q)) = (&stage, query.as_mut())
-            && (was_tracking || est.converged || !stage.config().only_when_tracking)
-        {
-            let t = Instant::now();
-            if let Some(outcome) = q.refine(&fix.fine_guess()) {
-                fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
-                apply_fine(&mut fix, outcome, &t_odom_base);
-                self.t_map_odom = fix.t_map_odom;
-            }
-        }
-        let accepted_pose = fix
+        Ok(Coarse {
+            fix,
+            candidates: stats.candidates,
+            increment,
+        })
+    }
+
+    /// Whether any of the `k` best descriptor matches lies within `radius` of `at`.
+    fn matched_near(
+        &self,
+        candidates: &[(usize, f32)],
+        k: usize,
+        at: [f64; 2],
+        radius: f64,
+    ) -> bool {
+        candidates.iter().take(k.max(1)).any(|&(j, _)| {
+            let [nx, ny] = self.nodes.position(j);
+            (nx - at[0]).hypot(ny - at[1]) <= radius
+        })
+    }
+
+    /// What the update says about the track (the candidate is looked for afterwards, if the tracker asks).
+    fn evidence(&self, c: &Coarse) -> Evidence {
+        let est = &c.fix.estimate;
+        let fine_pose = c
+            .fix
             .fine
             .as_ref()
             .filter(|o| o.accepted())
             .and_then(|o| o.pose);
-        match accepted_pose {
-            Some(p) => {
-                let consistent = self
-                    .last_fine_pose
-                    .is_some_and(|prev| poses_agree(&(prev * increment), &p));
-                self.fine_streak = if consistent { self.fine_streak + 1 } else { 1 };
-                self.last_fine_pose = Some(p);
-            }
-            None => {
-                self.fine_streak = 0;
-                self.last_fine_pose = None;
-            }
-        }
-        let confirmed = self.config.confirm_tracking_after > 0
-            && self.fine_streak >= self.config.confirm_tracking_after;
-        // Entering `tracking` with a fine stage also needs the registration to agree: a particle cloud can
-        // converge on a look-alike place, above all while the robot drives off the map.
-        let fine_runs = stage
-            .as_ref()
-            .is_some_and(|s| s.config().method.method().is_some());
-        let converged = if was_tracking || !fine_runs {
-            est.converged || confirmed
-        } else {
-            confirmed || (est.converged && accepted_pose.is_some())
-        };
-        self.status = self.next_status(converged);
-        fix.status = self.status;
         // Support: the fine registration accepted, or place recognition agreeing with the estimate. Either one
         // alone fails now and then on a correct track (a changed scene, an aliased place); a kidnapped robot
         // loses both at once.
-        let r2 = self.config.support_radius_m.powi(2);
-        let recognised_here = stats
-            .candidates
-            .iter()
-            .take(self.config.support_candidates.max(1))
-            .any(|&(j, _)| {
-                let [x, y] = self.nodes.position(j);
-                (x - est.x).powi(2) + (y - est.y).powi(2) <= r2
-            });
-        let supported = accepted_pose.is_some() || recognised_here;
-        if self.status == Status::Tracking && !supported {
-            self.unsupported_streak += 1;
-        } else {
-            self.unsupported_streak = 0;
-        }
-        let mut relocated = None;
-        // Relocalization: a track without support, or no track yet, and a verified place elsewhere.
-        let tracking = self.status == Status::Tracking;
-        if (!tracking || !supported)
-            && accepted_pose.is_none()
-            && self.config.relocalize_after > 0
-            && let (Some(stage), Some(q)) = (&stage, query.as_mut())
-            && stage
-                .config()
-                .method
-                .method()
-                .is_some_and(|m| m.is_global())
-        {
-            let candidate = stats.candidates.iter().map(|&(j, _)| j).find(|&j| {
-                let [x, y] = self.nodes.position(j);
-                (x - est.x).powi(2) + (y - est.y).powi(2) > r2
-            });
-            let verified = candidate.and_then(|j| {
-                let guess = FineGuess {
-                    coarse: stage.node_pose(j),
-                    heading_yaw: None,
-                    node: j,
-                };
-                q.refine(&guess).filter(|o| o.accepted())
-            });
-            tracing::debug!(
-                candidate = ?candidate,
-                verified = verified.is_some(),
-                "unsupported update: relocalization candidate checked"
+        let k = self.config.support_candidates;
+        let recognised_here = self.matched_near(
+            &c.candidates,
+            k,
+            [est.x, est.y],
+            self.config.support_radius_m,
+        );
+        // A pose hint is checked against the same global matches (the descriptor is computed once).
+        let at = [c.fix.pose.translation.x, c.fix.pose.translation.y];
+        let hint_agrees = c.candidates.is_empty()
+            || self.matched_near(
+                &c.candidates,
+                tracker::HINT_TOP_K,
+                at,
+                tracker::HINT_RADIUS_M,
             );
-            match verified.as_ref().and_then(|o| o.pose) {
-                Some(p) => {
-                    let votes = match self.relocalization {
-                        Some((prev, v)) if poses_agree(&(prev * increment), &p) => v + 1,
-                        _ => 1,
-                    };
-                    self.relocalization = Some((p, votes));
-                    if votes >= self.config.relocalize_after {
-                        relocated = verified;
-                    }
-                }
-                None => self.relocalization = None,
-            }
-        } else {
-            self.relocalization = None;
+        Evidence {
+            converged: est.converged,
+            fine_pose,
+            recognised_here,
+            increment: c.increment,
+            candidate: None,
+            hint_agrees,
         }
-        if let Some(outcome) = relocated {
-            // The old track is lost; the verified place is where the robot is.
-            let p = outcome.pose.unwrap_or(fix.pose);
-            let (x, y, yaw) = planar(&p);
-            let count =
-                (self.nodes.len() * self.config.mcl.particles_per_node.max(1)).clamp(500, 5000);
-            self.filter.init_around(
-                x,
-                y,
-                yaw,
-                self.config.relocalize_sigma_xy,
-                self.config.relocalize_sigma_yaw,
-                count,
-            );
-            self.forget_track();
-            self.fine_streak = 1;
-            self.last_fine_pose = Some(p);
-            apply_fine(&mut fix, outcome, &t_odom_base);
-            self.t_map_odom = fix.t_map_odom;
-            // A tracked robot lost its track (kidnapped); one still searching has found a candidate to confirm.
-            self.status = if tracking {
-                Status::Lost
-            } else {
-                Status::Converging
-            };
-            fix.status = self.status;
-            return Ok(fix);
-        }
-        if self.config.lost_after_unsupported > 0
-            && self.unsupported_streak >= self.config.lost_after_unsupported
-        {
-            self.status = Status::Lost;
-            fix.status = Status::Lost;
-        }
-        if self.status == Status::Lost && self.config.reinit_when_lost {
-            self.filter.init_global();
-            self.forget_track();
-        }
-        Ok(fix)
     }
 
-    fn next_status(&mut self, converged: bool) -> Status {
-        if converged {
-            self.not_converged_streak = 0;
-            return Status::Tracking;
-        }
-        self.not_converged_streak += 1;
-        match self.status {
-            Status::Tracking | Status::Lost
-                if self.not_converged_streak >= self.config.lost_after_updates =>
-            {
-                Status::Lost
-            }
-            Status::Tracking => Status::Tracking,
-            _ => Status::Converging,
-        }
+    /// Registers the scan against the best place-recognition candidate away from the estimate (outside
+    /// `support_radius_m`); the outcome when accepted.
+    fn verify_candidate(
+        &self,
+        stage: &FineStage,
+        q: &mut fine::FineQuery<'_>,
+        c: &Coarse,
+    ) -> Option<FineOutcome> {
+        let est = &c.fix.estimate;
+        let r2 = self.config.support_radius_m.powi(2);
+        let candidate = c.candidates.iter().map(|&(j, _)| j).find(|&j| {
+            let [x, y] = self.nodes.position(j);
+            (x - est.x).powi(2) + (y - est.y).powi(2) > r2
+        });
+        let verified = candidate.and_then(|j| {
+            let guess = FineGuess {
+                coarse: stage.node_pose(j),
+                heading_yaw: None,
+                node: j,
+            };
+            q.refine(&guess).filter(|o| o.accepted())
+        });
+        tracing::debug!(
+            candidate = ?candidate,
+            verified = verified.is_some(),
+            "unsupported update: relocalization candidate checked"
+        );
+        verified
     }
 }
 
-/// Records a fine outcome in a fix: when accepted, the fix's pose becomes the fine pose, its source `Fine` and its
-/// `t_map_odom` follows from the fine pose; otherwise the fix stays coarse and carries the reason.
+/// Records a fine outcome in a fix: when accepted, the fix's pose becomes the fine pose, its source `Fine`, its
+/// covariance the registration's ([`fine_covariance`]) and its `t_map_odom` follows from the fine pose; otherwise
+/// the fix stays coarse and carries the reason.
 pub fn apply_fine(fix: &mut Fix, outcome: FineOutcome, t_odom_base: &Pose) {
     if let (true, Some(pose)) = (outcome.accepted(), outcome.pose) {
         fix.pose = pose;
         fix.source = FixSource::Fine;
         fix.t_map_odom = pose * t_odom_base.inverse();
+        fix.covariance = fine_covariance(&outcome, &fix.covariance);
     }
     fix.fine = Some(outcome);
+}
+
+/// Smallest position standard deviation a fine fix claims, metres (the map nodes' own pose error).
+const FINE_MIN_SIGMA_XY_M: f64 = 0.05;
+/// Lever arm that turns a position error into a yaw error, metres (a typical distance of the matched points).
+const FINE_YAW_LEVER_M: f64 = 10.0;
+
+/// The covariance of an accepted fine fix: σ_xy = max(inlier RMSE, 5 cm) / √fitness (fewer matched points, less
+/// certainty) in x and y, σ_yaw = σ_xy / 10 m, uncorrelated; z, roll and pitch keep the coarse values. A
+/// registration has no covariance of its own here, so this is a scale, not a calibrated estimate.
+pub fn fine_covariance(outcome: &FineOutcome, coarse: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+    let sigma_xy = outcome.rmse.max(FINE_MIN_SIGMA_XY_M) / outcome.fitness.clamp(0.05, 1.0).sqrt();
+    let sigma_yaw = sigma_xy / FINE_YAW_LEVER_M;
+    let mut c = [[0.0; 6]; 6];
+    for i in 2..5 {
+        c[i][i] = coarse[i][i];
+    }
+    c[0][0] = sigma_xy * sigma_xy;
+    c[1][1] = sigma_xy * sigma_xy;
+    c[5][5] = sigma_yaw * sigma_yaw;
+    c
 }
 
 /// The planar (x, y, yaw) covariance of the estimate embedded in 6×6 over (x, y, z, roll, pitch, yaw); z, roll

@@ -12,14 +12,17 @@
 //! file (saved poses) around a restart.
 
 use super::config::{RobotConfig, ServiceConfig};
+use super::control;
 use super::metrics::Metrics;
-use super::robot::{Command, Robot, ScanJob};
+use super::robot::{Command, Robot, RunQueue, ScanJob};
 use super::shared_map::SharedMap;
 use super::state::{STATE_VERSION, SavedRobot, SavedState, read_state, write_state};
-use super::wire::{StreamCursor, check_odometry, check_scan, pose_from_wire, scan_to_cloud};
+use super::wire::{
+    OdometryVerdict, StreamCursor, check_odometry, check_scan, pose_from_wire, scan_to_cloud,
+};
 use super::{ServiceError, Svc};
 use crate::geometry::pose_from_xy_yaw;
-use crate::localizer::Status;
+use crate::localizer::{OdometryGate, Status};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
@@ -29,8 +32,8 @@ use iceoryx2::service::port_factory::{event, publish_subscribe, request_response
 use iceoryx2::waitset::WaitSetRunResult;
 use mcl_dlf_proto::{
     CONTROL_SERVICE, ControlRequest, ControlResponse, ErrorCode, LidarPoint, MAX_STATUS_ROBOTS,
-    Odometry, PROTOCOL_VERSION, PoseEstimate, RequestKind, RobotId, ScanHeader, Topic,
-    WAKE_EVENT_SERVICE, pack_id_string, robot_service_name,
+    Odometry, PoseEstimate, RobotId, ScanHeader, Topic, WAKE_EVENT_SERVICE, pack_id_string,
+    robot_service_name,
 };
 use std::collections::{BTreeMap, HashSet};
 use std::path::PathBuf;
@@ -175,7 +178,8 @@ struct RobotPorts {
     scan: ScanSubscriber,
     odom: OdomSubscriber,
     scan_cursor: StreamCursor,
-    odom_cursor: StreamCursor,
+    /// The odometry gate of the IPC side: the localizer's rules, applied before anything is fused or published.
+    odom_gate: OdometryGate,
     _services: RobotServices,
 }
 
@@ -192,6 +196,8 @@ struct State {
     map: SharedMap,
     node: Node<Svc>,
     pool: rayon::ThreadPool,
+    /// The robots waiting for a worker round, served in turn.
+    run_queue: Arc<RunQueue>,
     server: ControlServer,
     robots: BTreeMap<RobotId, RobotPorts>,
     warned: HashSet<(RobotId, u32)>,
@@ -283,6 +289,7 @@ impl Daemon {
             map,
             node,
             pool,
+            run_queue: Arc::new(RunQueue::default()),
             server,
             robots: BTreeMap::new(),
             warned: HashSet::new(),
@@ -303,7 +310,10 @@ impl Daemon {
         for r in robots_cfg {
             let id = RobotId::new(&r.id).map_err(|e| ServiceError::Config {
                 path: "robots".into(),
-                reason: format!("{:?}: {e}", r.id),
+                source: super::config::ConfigError::Invalid {
+                    key: format!("robots.id {:?}", r.id),
+                    reason: e.to_string(),
+                },
             })?;
             state.register(id)?;
             if let Some([x, y, yaw]) = r.initial_pose
@@ -458,24 +468,19 @@ impl Daemon {
     }
 }
 
-unsafe extern "C" {
-    fn setpriority(which: i32, who: u32, prio: i32) -> i32;
-    fn getpriority(which: i32, who: u32) -> i32;
-    fn gettid() -> i32;
-}
-
 /// Raises the calling thread's nice value by `delta` (Linux keeps a nice value per thread), so compute on the
 /// workers never delays the IPC thread's odometry answers on a busy machine. A failure is logged and ignored.
 fn lower_thread_priority(delta: i32) {
     if delta <= 0 {
         return;
     }
-    // SAFETY: gettid has no preconditions; get/setpriority(PRIO_PROCESS = 0, tid, ..) read and change only this
-    // thread's nice value and report failure through their return value.
+    // SAFETY: gettid has no preconditions; get/setpriority(PRIO_PROCESS, tid, ..) read and change only this
+    // thread's nice value and report failure through their return value (getpriority's -1 is also a valid
+    // nice value, so errno is not consulted: a wrong base only makes the new value less nice, never invalid).
     let rc = unsafe {
-        let tid = gettid() as u32;
-        let current = getpriority(0, tid);
-        setpriority(0, tid, (current + delta).min(19))
+        let tid = libc::gettid() as libc::id_t;
+        let current = libc::getpriority(libc::PRIO_PROCESS, tid);
+        libc::setpriority(libc::PRIO_PROCESS, tid, (current + delta).min(19))
     };
     if rc != 0 {
         tracing::debug!("worker thread: setpriority({delta}) failed");
@@ -494,6 +499,56 @@ fn pose_to_wire_arr(p: &crate::geometry::Pose) -> [f64; 7] {
         w.orientation[2],
         w.orientation[3],
     ]
+}
+
+/// The daemon's robots as the control protocol sees them (`control::handle` decides, this carries it out).
+impl control::Registry for State {
+    fn contains(&self, id: &RobotId) -> bool {
+        self.robots.contains_key(id)
+    }
+
+    fn count(&self) -> usize {
+        self.robots.len()
+    }
+
+    fn max_robots(&self) -> usize {
+        self.config.ipc.max_robots
+    }
+
+    fn register(&mut self, id: RobotId) -> Result<(), String> {
+        State::register(self, id).map_err(|e| e.to_string())
+    }
+
+    fn unregister(&mut self, id: &RobotId) -> bool {
+        if self.robots.remove(id).is_none() {
+            return false;
+        }
+        self.control
+            .robots
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .retain(|r| r.id() != id);
+        self.control.metrics.remove(id.as_str());
+        tracing::info!(robot = id.as_str(), "robot unregistered");
+        true
+    }
+
+    fn command(&mut self, id: &RobotId, cmd: Command) -> bool {
+        let Some(p) = self.robots.get(id) else {
+            return false;
+        };
+        p.robot.command(cmd);
+        p.robot.schedule(&self.pool);
+        true
+    }
+
+    fn status(&self, req: &ControlRequest, only: Option<RobotId>) -> ControlResponse {
+        self.status_response(req, only)
+    }
+
+    fn note_error(&mut self, code: ErrorCode) {
+        self.note_control_error(code);
+    }
 }
 
 impl State {
@@ -553,6 +608,7 @@ impl State {
             self.config.localizer,
             publisher,
             self.control.metrics.update_latency(id.as_str()),
+            self.run_queue.clone(),
         ));
         tracing::info!(robot = id.as_str(), "robot registered");
         self.control
@@ -567,7 +623,7 @@ impl State {
                 scan,
                 odom,
                 scan_cursor: StreamCursor::default(),
-                odom_cursor: StreamCursor::default(),
+                odom_gate: OdometryGate::new(self.config.localizer.odometry_limits()),
                 _services: RobotServices {
                     _scan: scan_service,
                     _odom: odom_service,
@@ -614,16 +670,16 @@ impl State {
                 Ok(Some(sample)) => {
                     let msg = *sample.payload();
                     drop(sample);
-                    match check_odometry(&msg, &id, &ports.odom_cursor) {
-                        Ok(pose) => {
-                            ports
-                                .odom_cursor
-                                .advance(msg.header.seq, msg.header.stamp_ns);
-                            schedule |=
-                                robot.on_odometry(msg.header.stamp_ns, msg.header.seq, pose);
+                    let (stamp, seq) = (msg.header.stamp_ns, msg.header.seq);
+                    match check_odometry(&msg, &id, &mut ports.odom_gate) {
+                        OdometryVerdict::Accept(pose) => {
+                            schedule |= robot.on_odometry(stamp, seq, pose);
                         }
-                        Err(code) => {
-                            robot.reject(code, false, msg.header.stamp_ns, msg.header.seq);
+                        OdometryVerdict::Reject { code, rebase } => {
+                            robot.reject(code, false, stamp, seq);
+                            if let Some(pose) = rebase {
+                                robot.rebase_odometry(stamp, seq, pose);
+                            }
                             rejections.push((code, "odometry"));
                         }
                     }
@@ -693,111 +749,12 @@ impl State {
                 }
             };
             let request = *active.payload();
-            let response = self.handle_request(&request);
+            let response = control::handle(self, &request);
             self.requests_served += 1;
             if let Err(e) = active.send_copy(response) {
                 tracing::warn!("answering a control request failed: {e:?}");
             }
         }
-    }
-
-    /// Answers one control request. Any byte pattern is a valid `ControlRequest`; each field is checked.
-    fn handle_request(&mut self, req: &ControlRequest) -> ControlResponse {
-        let answer = |code| ControlResponse::answering(req.kind, req.request_id, code);
-        if req.protocol_version != PROTOCOL_VERSION {
-            self.note_control_error(ErrorCode::ProtocolVersionMismatch);
-            return answer(ErrorCode::ProtocolVersionMismatch);
-        }
-        let Some(kind) = RequestKind::from_u32(req.kind) else {
-            self.note_control_error(ErrorCode::UnknownRequest);
-            return answer(ErrorCode::UnknownRequest);
-        };
-        let all_zero = req.robot_id.bytes.iter().all(|&b| b == 0);
-        if kind == RequestKind::Status && all_zero {
-            return self.status_response(req, None);
-        }
-        if req.robot_id.validate().is_err() {
-            self.note_control_error(ErrorCode::InvalidRobotId);
-            return answer(ErrorCode::InvalidRobotId);
-        }
-        let id = req.robot_id;
-        let code = match kind {
-            RequestKind::Register => {
-                if self.robots.contains_key(&id) {
-                    ErrorCode::RobotExists
-                } else if self.robots.len() >= self.config.ipc.max_robots {
-                    ErrorCode::TooManyRobots
-                } else {
-                    match self.register(id) {
-                        Ok(()) => ErrorCode::Ok,
-                        Err(e) => {
-                            tracing::error!(robot = id.as_str(), "registering failed: {e}");
-                            ErrorCode::Internal
-                        }
-                    }
-                }
-            }
-            RequestKind::Unregister => match self.robots.remove(&id) {
-                Some(_) => {
-                    self.control
-                        .robots
-                        .lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .retain(|r| *r.id() != id);
-                    self.control.metrics.remove(id.as_str());
-                    tracing::info!(robot = id.as_str(), "robot unregistered");
-                    ErrorCode::Ok
-                }
-                None => ErrorCode::UnknownRobot,
-            },
-            RequestKind::ResetGlobal => match self.robots.get(&id) {
-                Some(p) => {
-                    p.robot.command(Command::ResetGlobal);
-                    p.robot.schedule(&self.pool);
-                    tracing::info!(robot = id.as_str(), "reset to global localization");
-                    ErrorCode::Ok
-                }
-                None => ErrorCode::UnknownRobot,
-            },
-            RequestKind::SetPoseHint => match (self.robots.get(&id), pose_from_wire(&req.pose)) {
-                (None, _) => ErrorCode::UnknownRobot,
-                (Some(_), None) => ErrorCode::InvalidPose,
-                (Some(_), Some(_))
-                    if !(req.sigma_xy.is_finite()
-                        && req.sigma_xy > 0.0
-                        && req.sigma_yaw.is_finite()
-                        && req.sigma_yaw > 0.0) =>
-                {
-                    ErrorCode::InvalidArgument
-                }
-                (Some(p), Some(pose)) => {
-                    p.robot.command(Command::Hint {
-                        pose,
-                        sigma_xy: req.sigma_xy,
-                        sigma_yaw: req.sigma_yaw,
-                    });
-                    p.robot.schedule(&self.pool);
-                    tracing::info!(robot = id.as_str(), "initial-pose hint set");
-                    ErrorCode::Ok
-                }
-            },
-            RequestKind::Status => {
-                if self.robots.contains_key(&id) {
-                    return self.status_response(req, Some(id));
-                }
-                self.note_control_error(ErrorCode::UnknownRobot);
-                return answer(ErrorCode::UnknownRobot);
-            }
-        };
-        if code != ErrorCode::Ok {
-            self.note_control_error(code);
-        }
-        let mut r = self.status_response(req, Some(id));
-        r.error = code as u32;
-        if !self.robots.contains_key(&id) {
-            r.robot_count = 0;
-        }
-        r
     }
 
     fn note_control_error(&mut self, code: ErrorCode) {
@@ -923,10 +880,14 @@ impl State {
         };
         let same_map = reload.map.map_id == self.map.map_id;
         if !same_map {
-            for ports in self.robots.values() {
+            // A fresh localizer with the new settings: the IPC side's gate starts afresh with the same limits.
+            // (With the same map the robots keep their localizers, and their gates keep the old limits.)
+            let limits = reload.config.localizer.odometry_limits();
+            for ports in self.robots.values_mut() {
                 ports
                     .robot
                     .replace_map(&reload.map, reload.config.localizer);
+                ports.odom_gate = OdometryGate::new(limits);
                 ports.robot.schedule(&self.pool);
             }
         }

@@ -6,12 +6,12 @@
 
 use super::Svc;
 use super::shared_map::SharedMap;
-use super::wire::{covariance_to_wire, pose_to_wire, source_to_wire, status_to_wire};
+use super::wire::{
+    covariance_to_wire, pose_to_wire, quality_to_wire, source_to_wire, status_to_wire,
+};
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs};
-use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, OdometryIssue, Status};
-use crate::mcl::MapNodes;
-use crate::net::descriptor::PlaceDescriptor;
+use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, SkipReason, Status};
 use iceoryx2::port::publisher::Publisher;
 use mcl_dlf_proto::{
     ErrorCode, PROTOCOL_VERSION, PoseEstimate, PoseSource, RobotId, RobotStatus, WireQuality,
@@ -20,15 +20,6 @@ use prometheus_client::metrics::histogram::Histogram;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-
-/// Fixes after a pose hint that are checked against global place recognition.
-pub const HINT_CHECKS: usize = 6;
-/// A hint is rejected when this many of its checked fixes have no top-[`HINT_TOP_K`] match nearby.
-pub const HINT_MISSES: usize = 4;
-/// Global matches consulted per checked fix.
-pub const HINT_TOP_K: usize = 5;
-/// A checked fix agrees with place recognition when a top match lies within this distance, metres.
-pub const HINT_RADIUS_M: f64 = 10.0;
 
 /// Odometry messages queued before the IPC thread wakes the worker for them alone.
 pub const ODOMETRY_BATCH: usize = 32;
@@ -67,64 +58,85 @@ struct OdomJob {
     pose: Pose,
 }
 
-/// Verification of a pose hint: a filter started around a wrong hint can only converge near it, so the first
-/// [`HINT_CHECKS`] fixes are compared with global place recognition (the scan's descriptor against every node);
-/// when [`HINT_MISSES`] of them have no good match near the estimate, the hint is dropped for global
-/// localization.
-#[derive(Debug, Clone, Copy, Default)]
-struct HintCheck {
-    checked: usize,
-    misses: usize,
+/// The robot's localizer on the shared map (the pose-hint check is the localizer's, see
+/// `localizer::tracker`).
+fn new_localizer(map: &SharedMap, config: LocalizerConfig) -> Localizer {
+    let l = Localizer::new(map.nodes.clone(), map.descriptor.clone(), config);
+    match &map.fine {
+        Some(stage) => l.with_fine(stage.clone()),
+        None => l,
+    }
 }
 
-/// What the worker owns: the localizer, the map it runs on, and an open hint check.
-struct Worker {
-    loc: Localizer,
-    nodes: Arc<MapNodes>,
-    descriptor: Arc<dyn PlaceDescriptor>,
-    hint_check: Option<HintCheck>,
+/// What one worker round processes.
+struct Round {
+    replacement: Option<Localizer>,
+    commands: Vec<Command>,
+    odometry: Vec<OdomJob>,
+    scan: Option<ScanJob>,
 }
 
-impl Worker {
-    fn new(map: &SharedMap, config: LocalizerConfig) -> Self {
+/// Something served in rounds by a [`RunQueue`]: one round of work, true when it needs another.
+pub trait Rounds: Send + Sync + 'static {
+    /// Runs one round.
+    fn round(&self) -> bool;
+}
+
+/// The robots waiting for a worker round, served in turn: a robot with more work after its round goes to the
+/// back, so a robot whose inbox never empties (odometry at 100 Hz, a scan per update) cannot keep a pool
+/// thread to itself. Each queued robot has one job on the pool; a job serves whichever robot is at the front.
+pub struct RunQueue<T: Rounds = Robot> {
+    queue: Mutex<VecDeque<Arc<T>>>,
+}
+
+impl<T: Rounds> Default for RunQueue<T> {
+    fn default() -> Self {
         Self {
-            loc: {
-                let l = Localizer::new(map.nodes.clone(), map.descriptor.clone(), config);
-                match &map.fine {
-                    Some(stage) => l.with_fine(stage.clone()),
-                    None => l,
-                }
-            },
-            nodes: map.nodes.clone(),
-            descriptor: map.descriptor.clone(),
-            hint_check: None,
+            queue: Mutex::new(VecDeque::new()),
+        }
+    }
+}
+
+impl<T: Rounds> RunQueue<T> {
+    /// Queues `item` at the back and gives the pool one job for it.
+    pub fn push(self: &Arc<Self>, item: Arc<T>, pool: &rayon::ThreadPool) {
+        lock(&self.queue).push_back(item);
+        let me = Arc::clone(self);
+        pool.spawn(move || me.run_one());
+    }
+
+    fn run_one(self: Arc<Self>) {
+        let Some(item) = lock(&self.queue).pop_front() else {
+            return;
+        };
+        if item.round() {
+            lock(&self.queue).push_back(item);
+            // Inside the pool: the job goes to the same pool.
+            rayon::spawn(move || self.run_one());
         }
     }
 
-    /// Whether a fix at `(x, y)` for `scan` agrees with global place recognition (errors count as agreement: the
-    /// check must never reject a hint because of itself).
-    fn agrees(&self, scan: &PointCloud, x: f64, y: f64) -> bool {
-        let Ok(query) = self.descriptor.describe(scan) else {
-            return true;
-        };
-        if query.len() != self.nodes.descriptors().dim() {
-            return true;
-        }
-        self.nodes
-            .descriptors()
-            .nearest(&query, HINT_TOP_K)
-            .iter()
-            .any(|&(i, _)| {
-                let [nx, ny] = self.nodes.position(i);
-                (nx - x).hypot(ny - y) <= HINT_RADIUS_M
-            })
+    /// Items waiting for a round.
+    pub fn len(&self) -> usize {
+        lock(&self.queue).len()
+    }
+
+    /// True when nothing waits.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl Rounds for Robot {
+    fn round(&self) -> bool {
+        self.work_once()
     }
 }
 
 #[derive(Default)]
 struct Inbox {
     /// A localizer on a reloaded map, swapped in by the worker before anything else.
-    replacement: Option<Worker>,
+    replacement: Option<Localizer>,
     scan: Option<ScanJob>,
     odometry: VecDeque<OdomJob>,
     commands: Vec<Command>,
@@ -139,6 +151,8 @@ pub struct Counters {
     pub scans_dropped: AtomicU64,
     /// Scans rejected as bad input.
     pub scans_rejected: AtomicU64,
+    /// Scans the worker took up (updated or skipped).
+    pub scans_processed: AtomicU64,
     /// Odometry messages received.
     pub odometry_received: AtomicU64,
     /// Odometry messages rejected.
@@ -169,9 +183,11 @@ struct Published {
 /// One robot served by the daemon.
 pub struct Robot {
     id: RobotId,
-    localizer: Mutex<Worker>,
+    localizer: Mutex<Localizer>,
     inbox: Mutex<Inbox>,
     scheduled: AtomicBool,
+    /// The daemon's run queue this robot takes turns on.
+    run_queue: Arc<RunQueue>,
     published: Mutex<Published>,
     /// Counters.
     pub counters: Counters,
@@ -201,12 +217,14 @@ impl Robot {
         config: LocalizerConfig,
         publisher: Publisher<Svc, PoseEstimate, ()>,
         update_latency: Histogram,
+        run_queue: Arc<RunQueue>,
     ) -> Self {
         Self {
             id,
-            localizer: Mutex::new(Worker::new(map, config)),
+            localizer: Mutex::new(new_localizer(map, config)),
             inbox: Mutex::new(Inbox::default()),
             scheduled: AtomicBool::new(false),
+            run_queue,
             published: Mutex::new(Published {
                 publisher,
                 seq: 0,
@@ -302,6 +320,17 @@ impl Robot {
         inbox.odometry.len() >= ODOMETRY_BATCH
     }
 
+    /// IPC thread: an odometry message the gate refused but took as its new reference (a jump, already answered
+    /// with a rejection). Queued for the worker without publishing anything, so that the localizer's gate sees
+    /// the same reference.
+    pub fn rebase_odometry(&self, stamp_ns: StampNs, seq: u64, t_odom_base: Pose) {
+        lock(&self.inbox).odometry.push_back(OdomJob {
+            stamp_ns,
+            seq,
+            pose: t_odom_base,
+        });
+    }
+
     /// True when odometry, a scan or a command waits for the worker.
     pub fn has_pending(&self) -> bool {
         let inbox = lock(&self.inbox);
@@ -319,7 +348,7 @@ impl Robot {
     /// IPC thread, on a reload with another map: the worker swaps in a localizer on the new map (global
     /// localization) before its next input; odometry keeps being fused with identity until the first fix.
     pub fn replace_map(&self, map: &SharedMap, config: LocalizerConfig) {
-        let fresh = Worker::new(map, config);
+        let fresh = new_localizer(map, config);
         {
             let mut p = lock(&self.published);
             p.status = Status::Initializing;
@@ -402,160 +431,123 @@ impl Robot {
         lock(&self.inbox).commands.push(cmd);
     }
 
-    /// Makes sure a worker task will drain the inbox (at most one task per robot runs at a time).
+    /// Makes sure the robot is queued for a worker round (at most one queued or running round per robot).
     pub fn schedule(self: &Arc<Self>, pool: &rayon::ThreadPool) {
         if !self.scheduled.swap(true, Ordering::AcqRel) {
-            let me = Arc::clone(self);
-            pool.spawn(move || me.work());
+            self.run_queue.push(Arc::clone(self), pool);
         }
     }
 
-    /// Worker: drains the inbox until it is empty.
-    fn work(&self) {
-        loop {
-            let (replacement, commands, odometry, scan) = {
-                let mut inbox = lock(&self.inbox);
-                let replacement = inbox.replacement.take();
-                let scan = inbox.scan.take();
-                let cut = match &scan {
-                    // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
-                    Some(s) => inbox.odometry.partition_point(|o| o.stamp_ns <= s.stamp_ns),
-                    None => inbox.odometry.len(),
-                };
-                let odometry: Vec<OdomJob> = inbox.odometry.drain(..cut).collect();
-                let commands = std::mem::take(&mut inbox.commands);
-                if replacement.is_none()
-                    && scan.is_none()
-                    && odometry.is_empty()
-                    && commands.is_empty()
-                {
-                    self.scheduled.store(false, Ordering::Release);
-                    // A message may have arrived between the check and the store; take it if no one else does.
-                    let pending = inbox.scan.is_some()
-                        || !inbox.commands.is_empty()
-                        || !inbox.odometry.is_empty()
-                        || inbox.replacement.is_some();
-                    drop(inbox);
-                    if pending && !self.scheduled.swap(true, Ordering::AcqRel) {
-                        continue;
-                    }
-                    return;
-                }
-                (replacement, commands, odometry, scan)
-            };
-            let mut guard = lock(&self.localizer);
-            if let Some(fresh) = replacement {
-                *guard = fresh;
-            }
-            let w = &mut *guard;
-            for cmd in commands {
-                match cmd {
-                    Command::ResetGlobal => {
-                        w.loc.reset_global();
-                        w.hint_check = None;
-                    }
-                    Command::Hint {
-                        pose,
-                        sigma_xy,
-                        sigma_yaw,
-                    } => {
-                        w.loc.set_pose_hint(&pose, sigma_xy, sigma_yaw);
-                        w.hint_check = Some(HintCheck::default());
-                    }
-                }
-            }
-            for o in odometry {
-                match w.loc.on_odometry(o.stamp_ns, &o.pose) {
-                    OdometryEvent::First | OdometryEvent::Applied => {}
-                    OdometryEvent::Rejected(OdometryIssue::Gap { dt_s }) => {
-                        tracing::debug!(robot = self.id.as_str(), "odometry gap of {dt_s:.2} s");
-                    }
-                    OdometryEvent::Rejected(OdometryIssue::Jump { distance_m, dt_s }) => {
-                        tracing::debug!(
-                            robot = self.id.as_str(),
-                            "odometry jump of {distance_m:.2} m in {dt_s:.3} s"
-                        );
-                        self.reject_late(ErrorCode::OdometryJump, o);
-                    }
-                    OdometryEvent::Rejected(OdometryIssue::TimeNotIncreasing { .. }) => {
-                        self.reject_late(ErrorCode::TimestampBackwards, o);
-                    }
-                    OdometryEvent::Rejected(OdometryIssue::NonFinite) => {
-                        self.reject_late(ErrorCode::InvalidPose, o);
-                    }
-                }
-            }
-            if let Some(scan) = scan {
-                let t0 = std::time::Instant::now();
-                match w.loc.on_scan(scan.stamp_ns, &scan.cloud) {
-                    Ok(fix) => {
-                        if self.hint_rejected(w, &fix, &scan.cloud) {
-                            continue;
-                        }
-                        self.publish_fix(&fix, scan.seq, w.loc.updates() as u64);
-                        self.update_latency.observe(t0.elapsed().as_secs_f64());
-                    }
-                    Err(skip) => {
-                        tracing::trace!(
-                            robot = self.id.as_str(),
-                            "scan {} skipped: {skip:?}",
-                            scan.seq
-                        )
-                    }
-                }
-            }
-            drop(guard);
-        }
-    }
-
-    /// Runs the open hint check on a fix; true when the hint was just rejected (the filter is back in global
-    /// localization and the fix must not be published).
-    fn hint_rejected(&self, w: &mut Worker, fix: &Fix, scan: &PointCloud) -> bool {
-        let Some(mut check) = w.hint_check else {
-            return false;
+    /// Takes what one round processes: the replacement, the commands, the odometry up to the scan, the scan.
+    /// `None` when the inbox is empty (the robot is then no longer scheduled, unless a message raced in).
+    fn take_round(&self) -> Option<Round> {
+        let mut inbox = lock(&self.inbox);
+        let replacement = inbox.replacement.take();
+        let scan = inbox.scan.take();
+        let cut = match &scan {
+            // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
+            Some(s) => inbox.odometry.partition_point(|o| o.stamp_ns <= s.stamp_ns),
+            None => inbox.odometry.len(),
         };
-        let (x, y) = (fix.pose.translation.x, fix.pose.translation.y);
-        check.checked += 1;
-        if !w.agrees(scan, x, y) {
-            check.misses += 1;
+        let odometry: Vec<OdomJob> = inbox.odometry.drain(..cut).collect();
+        let commands = std::mem::take(&mut inbox.commands);
+        if replacement.is_some() || scan.is_some() || !odometry.is_empty() || !commands.is_empty() {
+            return Some(Round {
+                replacement,
+                commands,
+                odometry,
+                scan,
+            });
         }
-        if check.misses >= HINT_MISSES {
-            tracing::warn!(
-                robot = self.id.as_str(),
-                "pose hint rejected: {} of {} fixes near ({x:.1}, {y:.1}) disagree with place recognition; \
-                 global localization",
-                check.misses,
-                check.checked
-            );
-            w.loc.reset_global();
-            w.hint_check = None;
-            let mut p = lock(&self.published);
-            p.status = Status::Initializing;
-            p.anchor = None;
+        self.scheduled.store(false, Ordering::Release);
+        None
+    }
+
+    /// Worker: one round (at most one scan update), then back to the end of the run queue if more waits, so
+    /// robots take turns on the pool. True when the robot needs another round.
+    fn work_once(&self) -> bool {
+        let Some(round) = self.take_round() else {
+            // A message may have arrived between the check and the store; take it if no one else does.
+            return self.has_pending() && !self.scheduled.swap(true, Ordering::AcqRel);
+        };
+        self.process(round);
+        // Still scheduled: another round if anything arrived meanwhile, else release.
+        if self.has_pending() {
             return true;
         }
-        w.hint_check = (check.checked < HINT_CHECKS).then_some(check);
-        false
+        self.scheduled.store(false, Ordering::Release);
+        self.has_pending() && !self.scheduled.swap(true, Ordering::AcqRel)
     }
 
-    /// An odometry message the localizer refused after the IPC thread had accepted (and counted) it.
-    fn reject_late(&self, error: ErrorCode, o: OdomJob) {
-        self.counters
-            .odometry_rejected
-            .fetch_add(1, Ordering::Relaxed);
-        self.counters
-            .last_error
-            .store(error as u32, Ordering::Relaxed);
-        let mut p = lock(&self.published);
-        let pose = p.last_pose;
-        self.publish(
-            &mut p,
-            PoseSource::Rejection,
-            error,
-            o.stamp_ns,
-            o.seq,
-            pose,
+    /// Runs one round on the localizer: the replacement, the commands, the odometry, the scan update.
+    fn process(&self, round: Round) {
+        let Round {
+            replacement,
+            commands,
+            odometry,
+            scan,
+        } = round;
+        let mut guard = lock(&self.localizer);
+        if let Some(fresh) = replacement {
+            *guard = fresh;
+        }
+        let loc = &mut *guard;
+        for cmd in commands {
+            match cmd {
+                Command::ResetGlobal => loc.reset_global(),
+                Command::Hint {
+                    pose,
+                    sigma_xy,
+                    sigma_yaw,
+                } => loc.set_pose_hint(&pose, sigma_xy, sigma_yaw),
+            }
+        }
+        for o in odometry {
+            // The IPC side ran the same gate: what it refused never got here, except a jump, which is
+            // handed on only so that this gate takes it as its reference too.
+            if let OdometryEvent::Rejected(issue) = loc.on_odometry(o.stamp_ns, &o.pose) {
+                tracing::debug!(
+                    robot = self.id.as_str(),
+                    seq = o.seq,
+                    "odometry not applied: {issue:?}"
+                );
+            }
+        }
+        if let Some(scan) = scan {
+            let t0 = std::time::Instant::now();
+            match loc.on_scan(scan.stamp_ns, &scan.cloud) {
+                Ok(fix) => {
+                    self.publish_fix(&fix, scan.seq, loc.updates() as u64);
+                    self.update_latency.observe(t0.elapsed().as_secs_f64());
+                }
+                Err(SkipReason::HintRefused { checks, misses }) => {
+                    self.hint_refused(checks, misses)
+                }
+                Err(skip) => {
+                    tracing::trace!(
+                        robot = self.id.as_str(),
+                        "scan {} skipped: {skip:?}",
+                        scan.seq
+                    )
+                }
+            }
+            // Counted after the answer went out: a client that sees the count also has the fix.
+            self.counters
+                .scans_processed
+                .fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// The localizer refused the pose hint (its fixes disagree with place recognition): back in global
+    /// localization, nothing published for that update.
+    fn hint_refused(&self, checks: usize, misses: usize) {
+        tracing::warn!(
+            robot = self.id.as_str(),
+            "pose hint rejected: {misses} of {checks} fixes disagree with place recognition; global localization"
         );
+        let mut p = lock(&self.published);
+        p.status = Status::Initializing;
+        p.anchor = None;
     }
 
     fn publish_fix(&self, fix: &Fix, scan_seq: u64, updates: u64) {
@@ -569,16 +561,7 @@ impl Robot {
         p.anchor = None;
         p.fix_stamp_ns = fix.stamp_ns;
         p.covariance = covariance_to_wire(&fix.covariance);
-        p.quality = WireQuality {
-            particle_spread_m: fix.quality.spread_m,
-            global_spread_m: fix.quality.global_spread_m,
-            cluster_weight: fix.quality.cluster_weight,
-            n_eff: fix.quality.n_eff,
-            fitness: 0.0,
-            inlier_rmse_m: 0.0,
-            inliers: 0,
-            nearest_node: u32::try_from(fix.quality.nearest_node).unwrap_or(u32::MAX),
-        };
+        p.quality = quality_to_wire(fix);
         p.last_pose = fix.pose;
         p.last_stamp_ns = fix.stamp_ns;
         p.updates = updates;
@@ -609,6 +592,73 @@ impl Robot {
             poses_published: c.poses_published.load(Ordering::Relaxed),
             last_fix_stamp_ns: p.fix_stamp_ns,
             pose: pose_to_wire(&p.last_pose),
+            scans_processed: c.scans_processed.load(Ordering::Relaxed),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    /// A robot stand-in: `left` rounds of work (usize::MAX: a robot whose inbox never empties), and the order
+    /// in which rounds ran.
+    struct Fake {
+        id: usize,
+        left: AtomicUsize,
+        log: Arc<Mutex<Vec<usize>>>,
+    }
+
+    impl Rounds for Fake {
+        fn round(&self) -> bool {
+            lock(&self.log).push(self.id);
+            std::thread::sleep(std::time::Duration::from_millis(1));
+            let left = self.left.load(Ordering::Relaxed);
+            if left == usize::MAX {
+                return lock(&self.log).len() < 200;
+            }
+            self.left.store(left - 1, Ordering::Relaxed);
+            left > 1
+        }
+    }
+
+    #[test]
+    fn robots_take_turns_so_a_busy_one_cannot_starve_the_others() {
+        // One pool thread; robot 0 always has more work (as with 100 Hz odometry and back-to-back scans).
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let queue = Arc::new(RunQueue::<Fake>::default());
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let fakes: Vec<Arc<Fake>> = (0..4)
+            .map(|id| {
+                Arc::new(Fake {
+                    id,
+                    left: AtomicUsize::new(if id == 0 { usize::MAX } else { 5 }),
+                    log: log.clone(),
+                })
+            })
+            .collect();
+        for f in &fakes {
+            queue.push(f.clone(), &pool);
+        }
+        let t0 = std::time::Instant::now();
+        while !queue.is_empty() && t0.elapsed() < std::time::Duration::from_secs(20) {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let log = lock(&log).clone();
+        // Every other robot got all 5 of its rounds within the first 4 × 5 rounds: turns, not draining.
+        let first = &log[..20.min(log.len())];
+        for id in 1..4 {
+            assert_eq!(
+                first.iter().filter(|&&r| r == id).count(),
+                5,
+                "robot {id} in the first 20 rounds: {first:?}"
+            );
+        }
+        // And the order is round-robin from the start.
+        assert_eq!(&log[..8], &[0, 1, 2, 3, 0, 1, 2, 3]);
     }
 }
