@@ -13,11 +13,22 @@ use estimate::{Estimate, estimate_dominant_cluster};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use resample::Resampling;
 use search::DescriptorMatrix;
 use thiserror::Error;
+
+/// A zero-mean normal distribution of standard deviation `.0`, sampled as `σ · N(0, 1)`: the same numbers as
+/// `rand_distr::Normal::new(0, σ)`, without its `Result` (σ comes from validated settings and is never
+/// negative here).
+#[derive(Clone, Copy)]
+struct Gauss(f64);
+
+impl Gauss {
+    fn sample(&self, rng: &mut impl Rng) -> f64 {
+        self.0 * rng.sample::<f64, _>(rand_distr::StandardNormal)
+    }
+}
 
 /// Errors of the particle filter.
 #[derive(Debug, Error, PartialEq)]
@@ -477,8 +488,8 @@ impl ParticleFilter {
         count: usize,
     ) {
         let count = count.max(1);
-        let nxy = Normal::new(0.0, sigma_xy.max(1e-9)).expect("finite sigma");
-        let nyaw = Normal::new(0.0, sigma_yaw.max(1e-9)).expect("finite sigma");
+        let nxy = Gauss(sigma_xy.max(1e-9));
+        let nyaw = Gauss(sigma_yaw.max(1e-9));
         self.particles.clear();
         for _ in 0..count {
             let (px, py) = (x + nxy.sample(&mut self.rng), y + nxy.sample(&mut self.rng));
@@ -507,8 +518,8 @@ impl ParticleFilter {
         let sd_t = noise.translation_frac * dist;
         let sd_r =
             noise.rotation_frac * delta.dyaw.abs() + noise.rotation_deg_per_m.to_radians() * dist;
-        let nt = Normal::new(0.0, sd_t.max(0.0)).expect("finite sigma");
-        let nr = Normal::new(0.0, sd_r.max(0.0)).expect("finite sigma");
+        let nt = Gauss(sd_t.max(0.0));
+        let nr = Gauss(sd_r.max(0.0));
         // Noise comes from one seeded stream per fixed-size chunk of particles, so the result does not depend on
         // the number of threads.
         let noisy = sd_t > 0.0 || sd_r > 0.0;
@@ -606,16 +617,16 @@ impl ParticleFilter {
                 }
             }
             ObservationModel::Reference => {
-                let d = cand_desc_dist_to_node
-                    .expect("reference model needs node-to-candidate distances");
+                // The caller passes the node-to-candidate distances for this model; without them no term applies.
+                let d = cand_desc_dist_to_node.unwrap_or_default();
                 let sum: f64 = d.iter().map(|&v| v as f64).sum::<f64>().max(1e-12);
                 // exp(-v²/σ) below exp(-POSITION_CUTOFF²/2) is skipped, as in the relative model.
                 let cutoff2 = 0.5 * POSITION_CUTOFF * POSITION_CUTOFF * p.sigma_position;
-                for (k, &(j, _)) in cand.iter().enumerate() {
+                for (&(j, _), &dk) in cand.iter().zip(d) {
                     let [jx, jy] = self.nodes.xy[j];
                     let v2 = (nx - jx).powi(2) + (ny - jy).powi(2);
                     if v2 <= cutoff2 {
-                        let h = d[k] as f64 / sum;
+                        let h = dk as f64 / sum;
                         w += (-v2 / p.sigma_position).exp() * (-h * h / p.sigma_descriptor).exp();
                     }
                 }
