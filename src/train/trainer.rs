@@ -13,7 +13,6 @@ use super::proxies::{PlaceProxies, proxy_nca};
 use super::recall::{RecallReport, recall_euclidean};
 use super::sampler::{BatchSampler, batches as epoch_batches, mined_batch};
 use super::tuples::{TrainingTuples, TupleRadii};
-use crate::cloud::PointCloud;
 use crate::dataset::Session;
 use crate::net::config::MinkConfig;
 use crate::net::descriptor::Orientation;
@@ -278,59 +277,6 @@ pub struct TrainReport {
     pub val_skipped: usize,
     /// The options used.
     pub options: TrainOptions,
-}
-
-fn read_scan(sessions: &[Session], item: (usize, usize)) -> Result<PointCloud, TrainError> {
-    sessions[item.0]
-        .read_scan(item.1)
-        .map_err(|e| TrainError::Data(format!("{}: {e}", sessions[item.0].name)))
-}
-
-/// Descriptors of a scan set with the inference snapshot of the network, in batches.
-pub fn describe_set(
-    net: &FastNet,
-    pre: &GlobalPreprocess,
-    sessions: &[Session],
-    set: &ScanSet,
-    batch: usize,
-) -> Result<Vec<f32>, TrainError> {
-    let mut out = Vec::new();
-    for chunk in set.items.chunks(batch.max(1)) {
-        let coords = chunk
-            .par_iter()
-            .map(|&it| {
-                let c = read_scan(sessions, it)?;
-                pre.voxelize(&c)
-                    .map_err(|e| TrainError::Data(e.to_string()))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let input =
-            SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))?;
-        for d in net
-            .descriptors(&input)
-            .map_err(|e| TrainError::Data(e.to_string()))?
-        {
-            out.extend(d);
-        }
-    }
-    Ok(out)
-}
-
-/// Recall of `model` with `db` as database and `queries` as queries (10 m positives by default).
-pub fn validate(
-    model: &MinkUNeXt,
-    pre: &GlobalPreprocess,
-    db_sessions: &[Session],
-    db: &ScanSet,
-    q_sessions: &[Session],
-    queries: &ScanSet,
-    radius: f64,
-) -> Result<RecallReport, TrainError> {
-    let net = FastNet::new(model).map_err(|e| TrainError::Data(e.to_string()))?;
-    let dim = model.config.out_dim();
-    let d = describe_set(&net, pre, db_sessions, db, 16)?;
-    let q = describe_set(&net, pre, q_sessions, queries, 16)?;
-    Ok(recall_euclidean(&d, &db.xy, &q, &queries.xy, dim, radius))
 }
 
 /// Paths of a run's files next to the output weights `W`: `W` (final weights), `W.ckpt.safetensors`,
