@@ -82,7 +82,8 @@ fn main() -> ExitCode {
 
 /// Candle's element-wise ops run on their own pool of pinned, spinning threads beside rayon's. On two cores
 /// that pool and rayon's (which runs the sparse convolutions, where the arithmetic is) fight for the same CPUs:
-/// a training step took 2.0x as long with it (the `train_step` bench prints both). Unless the user chose a
+/// on a busy machine 12 training batches took 10.4 s forward and 36.5 s backward with it, 6.2 s and 16.6 s
+/// without (`mcl-dlf train`, session 7). Unless the user chose a
 /// count, candle runs its element-wise ops on the calling thread. Called first thing in `main`, before any
 /// other thread exists.
 fn single_threaded_candle_ops() {
