@@ -181,7 +181,7 @@ fn short_run_lowers_loss_and_raises_recall() {
 /// The recipe the shipped model was trained with (north-up clouds, mined hard negatives) against the honest
 /// baseline: epoch 0 is the initial network with its BatchNorm statistics estimated.
 #[test]
-fn north_up_mined_run_beats_the_initial_network_with_estimated_statistics() {
+fn north_up_mined_multi_staged_run_beats_the_initial_network_with_estimated_statistics() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("n.safetensors");
     let model = MinkUNeXt::init(MinkConfig::Tiny, 1).unwrap();
@@ -200,8 +200,12 @@ fn north_up_mined_run_beats_the_initial_network_with_estimated_statistics() {
         epochs: 3,
         max_batches_per_epoch: 10,
         val_spacing_m: 3.0,
+        // Multi-staged backpropagation over two chunks per batch, and half the index refreshed per epoch.
+        stage_chunk: 4,
+        refresh_share: 0.5,
         ..quick_options()
     };
+    assert!(opts.batch_size > opts.stage_chunk);
     let mut losses = Vec::new();
     let report = run_with(&model, &out, &opts, false, |_, _, _, l| losses.push(l));
     let h = &report.history;

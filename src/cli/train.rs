@@ -146,6 +146,16 @@ pub struct TrainArgs {
     /// that epoch 0 of the history is the honest baseline. `--epochs 0` writes that baseline network.
     #[arg(long, default_value_t = 20)]
     pub estimate_bn: usize,
+    /// Multi-staged backpropagation: the loss ranks the whole --batch-size batch exactly, the gradient flowing
+    /// through chunks of this many scans (one chunk's graph in memory; BatchNorm statistics per chunk). 0 = one
+    /// graph per batch. E.g. `--batch-size 128 --stage-chunk 16`.
+    #[arg(long, default_value_t = 0)]
+    pub stage_chunk: usize,
+    /// Share of the (non-validation) training scans whose hard-negative index rows are recomputed at every
+    /// epoch's end, (0, 1]; mined batches overwrite their own rows at every step, and the validation
+    /// database is always recomputed.
+    #[arg(long, default_value_t = 1.0)]
+    pub refresh_share: f64,
     /// Continue from the checkpoint beside --out.
     #[arg(long)]
     pub resume: bool,
@@ -275,6 +285,8 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         mine_every: args.mine_every,
         val_max_queries: args.val_max_queries,
         estimate_bn_batches: args.estimate_bn,
+        stage_chunk: args.stage_chunk,
+        refresh_share: args.refresh_share,
         ..TrainOptions::default()
     };
     opts.adam.lr = args.lr;

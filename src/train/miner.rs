@@ -30,6 +30,28 @@ impl HardNegativeMiner {
         self.refreshed_at = step;
     }
 
+    /// Overwrites the embeddings of the scans `rows` (`rows.len() × dim`, row-major), e.g. with those a
+    /// training batch or a partial refresh just computed; the rest stay as they were. A no-op before the first
+    /// refresh; rows out of range or a length mismatch are an error.
+    pub fn set_rows(&mut self, rows: &[usize], emb: &[f32]) -> Result<(), super::TrainError> {
+        if self.is_empty() {
+            return Ok(());
+        }
+        if emb.len() != rows.len() * self.dim || rows.iter().any(|&r| r >= self.len()) {
+            return Err(super::TrainError::Shape(format!(
+                "{} values for {} rows of {} (index of {})",
+                emb.len(),
+                rows.len(),
+                self.dim,
+                self.len()
+            )));
+        }
+        for (&r, e) in rows.iter().zip(emb.chunks_exact(self.dim)) {
+            self.emb[r * self.dim..(r + 1) * self.dim].copy_from_slice(e);
+        }
+        Ok(())
+    }
+
     /// Number of indexed scans.
     pub fn len(&self) -> usize {
         self.emb.len() / self.dim.max(1)
@@ -115,5 +137,21 @@ mod tests {
         }
         assert!(miner.hardest_negatives(500, &tuples, 3).is_empty());
         assert_eq!(miner.refreshed_at, 3);
+    }
+
+    #[test]
+    fn set_rows_overwrites_only_the_given_rows_and_checks_sizes() {
+        let mut m = HardNegativeMiner::new(2);
+        // Before the first refresh there is nothing to overwrite.
+        m.set_rows(&[0], &[1.0, 2.0]).unwrap();
+        assert!(m.is_empty());
+        m.refresh(vec![0.0; 8], 3);
+        m.set_rows(&[2, 0], &[5.0, 6.0, 7.0, 8.0]).unwrap();
+        assert_eq!(m.row(0), &[7.0, 8.0]);
+        assert_eq!(m.row(1), &[0.0, 0.0]);
+        assert_eq!(m.row(2), &[5.0, 6.0]);
+        assert_eq!(m.row(3), &[0.0, 0.0]);
+        assert!(m.set_rows(&[4], &[1.0, 1.0]).is_err());
+        assert!(m.set_rows(&[1], &[1.0]).is_err());
     }
 }

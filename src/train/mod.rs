@@ -15,6 +15,7 @@ pub mod optim;
 pub mod plot;
 pub mod proxies;
 pub mod recall;
+mod run;
 pub mod sampler;
 pub mod trainer;
 pub mod tuples;

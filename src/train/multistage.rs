@@ -15,13 +15,15 @@ use crate::net::minkunext::{MinkUNeXt, Mode, SparseInput};
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 
-/// The loss value and the parameter gradients of `loss(all embeddings)` over the chunks `inputs`, computed in
-/// three stages (see the module docs). `loss` gets the `(B, D)` embeddings of all chunks, in order.
+/// The loss value, the parameter gradients of `loss(all embeddings)` over the chunks `inputs`, computed in
+/// three stages (see the module docs), and the embeddings themselves (detached). `loss` gets the `(B, D)`
+/// embeddings of all chunks, in order. Only the model's parameters keep a gradient between chunks, so the memory
+/// held is one chunk's graph.
 pub fn multi_staged_grads(
     model: &MinkUNeXt,
     inputs: &[SparseInput],
     loss: impl Fn(&Tensor) -> Result<Tensor, TrainError>,
-) -> Result<(f64, GradStore), TrainError> {
+) -> Result<(f64, GradStore, Tensor), TrainError> {
     let net = |e: crate::net::NetError| TrainError::Data(e.to_string());
     // Stage 1: embeddings without a graph; the running statistics are restored so that stage 3 counts once.
     let stats = model.batch_norm_state().map_err(net)?;
@@ -40,6 +42,7 @@ pub fn multi_staged_grads(
         .cloned()
         .ok_or_else(|| TrainError::Data("the loss does not depend on the embeddings".into()))?;
     // Stage 3: each chunk with its graph, backpropagating its slice of the embedding gradient.
+    let vars = model.varmap().all_vars();
     let mut grads = GradStore::default();
     let mut start = 0;
     for (input, e) in inputs.iter().zip(&chunks) {
@@ -47,10 +50,19 @@ pub fn multi_staged_grads(
         let g = g_all.narrow(0, start, n)?;
         start += n;
         let emb = model.forward(input, Mode::Train).map_err(net)?;
-        let surrogate = (emb * g)?.sum_all()?;
-        grads.extend(surrogate.backward()?)?;
+        let mut chunk_grads = (emb * g)?.sum_all()?.backward()?;
+        for v in &vars {
+            let Some(cg) = chunk_grads.remove(v.as_tensor()) else {
+                continue;
+            };
+            let sum = match grads.get(v.as_tensor()) {
+                Some(prev) => (prev + cg)?,
+                None => cg,
+            };
+            grads.insert(v.as_tensor(), sum);
+        }
     }
-    Ok((value, grads))
+    Ok((value, grads, all.as_tensor().detach()))
 }
 
 #[cfg(test)]
@@ -112,7 +124,8 @@ mod tests {
         let single = l.backward().unwrap();
         let single_stats = model.batch_norm_state().unwrap();
         model.restore_batch_norm_state(&stats).unwrap();
-        let (value, staged) = multi_staged_grads(&model, &chunks, loss).unwrap();
+        let (value, staged, staged_emb) = multi_staged_grads(&model, &chunks, loss).unwrap();
+        assert_eq!(staged_emb.dims2().unwrap(), (6, model.config.out_dim()));
         assert!(
             (value - single_value).abs() < 1e-6,
             "{value} vs {single_value}"

@@ -5,26 +5,21 @@
 use super::TrainError;
 use super::augment::{AugmentParams, augment};
 use super::cache::{CloudCache, Heading};
-use super::loss::{SmoothApParams, batch_hard_triplet_against, truncated_smooth_ap_against};
-use super::memory::CrossBatchMemory;
-use super::miner::HardNegativeMiner;
-use super::optim::{AdamW, AdamWParams, LrSchedule};
-use super::proxies::{PlaceProxies, proxy_nca};
-use super::recall::{RecallReport, recall_euclidean};
-use super::sampler::{BatchSampler, batches as epoch_batches, mined_batch};
+use super::optim::AdamWParams;
+use super::run::Run;
+use super::sampler::BatchSampler;
 use super::tuples::{TrainingTuples, TupleRadii};
 use crate::dataset::Session;
 use crate::net::config::MinkConfig;
 use crate::net::descriptor::Orientation;
 use crate::net::infer::FastNet;
-use crate::net::minkunext::{MinkUNeXt, Mode, SparseInput};
+use crate::net::minkunext::{MinkUNeXt, SparseInput};
 use crate::net::preprocess::GlobalPreprocess;
 use crate::net::weights;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 /// The metric-learning loss.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -91,6 +86,13 @@ pub struct TrainOptions {
     /// initial network with its statistics estimated, not an un-normalised one (0 = off).
     #[serde(default)]
     pub estimate_bn_batches: usize,
+    /// Multi-staged backpropagation ([`super::multistage`]) in chunks of this many scans, so that the loss
+    /// ranks a whole large batch exactly with the memory of one chunk's graph (0 = one graph per batch).
+    /// BatchNorm sees one chunk at a time, as in the reference.
+    pub stage_chunk: usize,
+    /// Share of the non-validation scans whose index rows are recomputed at each epoch's end, (0, 1]; the
+    /// validation database is always recomputed, and mined batches overwrite their own rows at every step.
+    pub refresh_share: f64,
 }
 
 mod orientation_serde {
@@ -127,6 +129,8 @@ impl Default for TrainOptions {
             mine_every: 0,
             val_max_queries: 0,
             estimate_bn_batches: 0,
+            stage_chunk: 0,
+            refresh_share: 1.0,
         }
     }
 }
@@ -343,17 +347,17 @@ pub fn train(
 const NORMALISED_UNIT_M: f32 = 50.0;
 
 /// Everything a run prepares once: the scan set, its tuples, the cached clouds, the validation queries.
-struct Prepared {
-    set: ScanSet,
-    tuples: TrainingTuples,
-    cache: CloudCache,
+pub(crate) struct Prepared {
+    pub(crate) set: ScanSet,
+    pub(crate) tuples: TrainingTuples,
+    pub(crate) cache: CloudCache,
     /// Indices into `set` of the target site's scans (the validation database).
-    db: Vec<usize>,
+    pub(crate) db: Vec<usize>,
     /// The validation queries and their cached clouds (as the sensor saw them).
-    queries: ScanSet,
-    query_cache: CloudCache,
-    extra_site_scans: usize,
-    scans_without_positive: usize,
+    pub(crate) queries: ScanSet,
+    pub(crate) query_cache: CloudCache,
+    pub(crate) extra_site_scans: usize,
+    pub(crate) scans_without_positive: usize,
 }
 
 fn prepare(
@@ -490,105 +494,13 @@ pub fn batch_input(
     SparseInput::from_clouds(&coords).map_err(|e| TrainError::Data(e.to_string()))
 }
 
-/// Estimates the BatchNorm running statistics with `opts.estimate_bn_batches` training-mode forward passes over
-/// random pair batches (augmented as in training); no weight changes.
-fn estimate_batch_norm(
-    model: &MinkUNeXt,
-    pre: &GlobalPreprocess,
-    prep: &Prepared,
-    opts: &TrainOptions,
-) -> Result<(), TrainError> {
-    if opts.estimate_bn_batches == 0 {
-        return Ok(());
-    }
-    let mut batches = Vec::new();
-    let mut round = 0u64;
-    while batches.len() < opts.estimate_bn_batches && round < 64 {
-        let more = epoch_batches(
-            BatchSampler::Random,
-            &prep.tuples,
-            &prep.set.xy,
-            &prep.set.drive,
-            opts.batch_size,
-            opts.seed ^ 0xB47C ^ (round << 32),
-        );
-        if more.is_empty() {
-            break;
-        }
-        batches.extend(more);
-        round += 1;
-    }
-    for (k, batch) in batches.iter().take(opts.estimate_bn_batches).enumerate() {
-        let input = batch_input(
-            pre,
-            &prep.cache,
-            batch,
-            &opts.augment,
-            opts.seed ^ 0xB47C ^ k as u64,
-        )?;
-        model
-            .forward(&input, Mode::Train)
-            .map_err(|e| TrainError::Data(e.to_string()))?;
-    }
-    Ok(())
-}
-
-/// Refreshes the miner with the current embeddings of every training scan.
-fn refresh_index(
-    model: &MinkUNeXt,
-    pre: &GlobalPreprocess,
-    prep: &Prepared,
-    miner: &mut HardNegativeMiner,
-    step: usize,
-) -> Result<(), TrainError> {
-    let net = FastNet::new(model).map_err(|e| TrainError::Data(e.to_string()))?;
-    let all: Vec<usize> = (0..prep.set.len()).collect();
-    let emb = describe_cached(&net, pre, &prep.cache, &all, &[0.0])?;
-    miner.refresh(emb, step);
-    Ok(())
-}
-
-/// Validation recall: the target site's training scans (from the current index) as the database, the
-/// validation queries turned by the orientation's query yaws.
-fn validate_cached(
-    model: &MinkUNeXt,
-    pre: &GlobalPreprocess,
-    prep: &Prepared,
-    miner: &HardNegativeMiner,
-    opts: &TrainOptions,
-) -> Result<RecallReport, TrainError> {
-    let net = FastNet::new(model).map_err(|e| TrainError::Data(e.to_string()))?;
-    let dim = model.config.out_dim();
-    let d: Vec<f32> = prep
-        .db
-        .iter()
-        .flat_map(|&k| miner.row(k).iter().copied())
-        .collect();
-    let db_xy: Vec<[f64; 2]> = prep.db.iter().map(|&k| prep.set.xy[k]).collect();
-    let all: Vec<usize> = (0..prep.queries.len()).collect();
-    let q = describe_cached(
-        &net,
-        pre,
-        &prep.query_cache,
-        &all,
-        &opts.orientation.query_yaws(),
-    )?;
-    Ok(recall_euclidean(
-        &d,
-        &db_xy,
-        &q,
-        &prep.queries.xy,
-        dim,
-        opts.radii.pos_radius,
-    ))
-}
-
 /// Trains `model` in place on drives of several sites: `site_of_session[i]` is the site of
 /// `train_sessions[i]`; site 0 is the target site, whose drives are the validation database (the validation
 /// session is recorded there too). Drives of other sites add places and conditions (pretraining data).
 ///
-/// The clouds are preprocessed once ([`CloudCache`]); every epoch starts by refreshing the hard-negative index
-/// (which also gives the validation database), and the `Mined` sampler refreshes it every `mine_every` steps.
+/// The clouds are preprocessed once ([`CloudCache`]); the epochs run in [`Run`]: every epoch ends by refreshing
+/// the hard-negative index (which also gives the validation database), and the `Mined` sampler refreshes it
+/// every `mine_every` steps.
 #[allow(clippy::too_many_arguments)]
 pub fn train_sites(
     model: &MinkUNeXt,
@@ -603,204 +515,19 @@ pub fn train_sites(
 ) -> Result<TrainReport, TrainError> {
     let pre = GlobalPreprocess::default();
     let prep = prepare(&pre, train_sessions, site_of_session, val_sessions, opts)?;
-    let vars: Vec<(String, candle_core::Var)> = {
-        let data = model
-            .varmap()
-            .data()
-            .lock()
-            .map_err(|_| TrainError::Data("poisoned var map".into()))?;
-        let mut v: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
-    let mut opt = AdamW::new(vars, opts.adam)?;
-    let mut proxies = proxy_state(opts, &prep.set, model)?;
-    let batches_per_epoch = {
-        let n = epoch_batches(
-            opts.sampler,
-            &prep.tuples,
-            &prep.set.xy,
-            &prep.set.drive,
-            opts.batch_size,
-            opts.seed,
-        )
-        .len();
-        if opts.max_batches_per_epoch > 0 {
-            n.min(opts.max_batches_per_epoch)
-        } else {
-            n
-        }
-    };
-    let schedule = LrSchedule::WarmupCosine {
-        warmup_steps: opts.warmup_steps,
-        total_steps: batches_per_epoch * opts.epochs,
-        final_frac: 0.05,
-    };
-    let mut history: Vec<EpochRecord> = Vec::new();
-    let mut first_epoch = 1;
-    if resume && paths.checkpoint.exists() {
-        let (ck, _) = weights::load(&paths.checkpoint, model.config)
-            .map_err(|e| TrainError::Data(e.to_string()))?;
-        model
-            .copy_from(&ck)
-            .map_err(|e| TrainError::Data(format!("checkpoint: {e}")))?;
-        opt.load_state(&paths.optimizer)?;
-        let text = std::fs::read_to_string(&paths.history)
-            .map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
-        history =
-            serde_json::from_str(&text).map_err(|e| TrainError::Data(format!("history: {e}")))?;
-        first_epoch = history.last().map_or(1, |h| h.epoch + 1);
-        if let Some((pp, popt, _)) = proxies.as_mut() {
-            pp.load(&paths.proxies)?;
-            popt.load_state(&paths.proxy_optimizer)?;
-        }
-    }
-    let mut miner = HardNegativeMiner::new(model.config.out_dim());
-    let mut last_val = RecallReport {
-        recall_at_1: 0.0,
-        recall_at_1pct: 0.0,
-        queries: 0,
-        skipped_no_positive: 0,
-        top_k_1pct: 0,
-        median_wrong_top1_m: None,
+    let mut run = Run::new(model, &pre, &prep, opts)?;
+    let mut history = if resume && paths.checkpoint.exists() {
+        run.resume(paths)?
+    } else {
+        Vec::new()
     };
     if history.is_empty() {
-        let t = Instant::now();
-        estimate_batch_norm(model, &pre, &prep, opts)?;
-        refresh_index(model, &pre, &prep, &mut miner, 0)?;
-        last_val = validate_cached(model, &pre, &prep, &miner, opts)?;
-        history.push(EpochRecord {
-            epoch: 0,
-            loss: f64::NAN,
-            recall_at_1: last_val.recall_at_1,
-            recall_at_1pct: last_val.recall_at_1pct,
-            lr: 0.0,
-            seconds: t.elapsed().as_secs_f64(),
-            time: StepTimes::default(),
-        });
+        history.push(run.baseline()?);
     }
-    // Filled afresh on resume: remembered embeddings are a cache of recent batches, not state to restore.
-    let mut memory = CrossBatchMemory::new(opts.memory, model.config.out_dim());
+    let first_epoch = history.last().map_or(1, |h| h.epoch + 1);
     for epoch in first_epoch..=opts.epochs {
-        let t0 = Instant::now();
-        let mut times = StepTimes::default();
-        // The index at the epoch's start is the one the last validation computed from the weights the
-        // checkpoint holds; a resumed run computes it from the checkpoint, so it mines alike.
-        if miner.is_empty() {
-            let t = Instant::now();
-            refresh_index(model, &pre, &prep, &mut miner, opt.step)?;
-            times.mine += t.elapsed().as_secs_f64();
-        }
-        let mut batches = epoch_batches(
-            opts.sampler,
-            &prep.tuples,
-            &prep.set.xy,
-            &prep.set.drive,
-            opts.batch_size,
-            opts.seed ^ (epoch as u64 * 0x9E37),
-        );
-        batches.truncate(batches_per_epoch);
-        let (mut loss_sum, mut loss_n) = (0.0, 0usize);
-        let mut lr = opts.adam.lr;
-        let n_batches = batches.len();
-        for (bi, random_batch) in batches.into_iter().enumerate() {
-            let step_seed = opts.seed ^ ((epoch as u64) << 40) ^ ((bi as u64) << 20);
-            let batch = match opts.sampler {
-                BatchSampler::Mined { top, share } => {
-                    if opts.mine_every > 0 && bi > 0 && bi % opts.mine_every == 0 {
-                        let t = Instant::now();
-                        refresh_index(model, &pre, &prep, &mut miner, opt.step)?;
-                        times.mine += t.elapsed().as_secs_f64();
-                    }
-                    let mut rng = ChaCha8Rng::seed_from_u64(step_seed ^ 0x5EED);
-                    mined_batch(
-                        &prep.tuples,
-                        &prep.set.drive,
-                        &miner,
-                        opts.batch_size,
-                        top,
-                        share,
-                        &mut rng,
-                    )
-                }
-                _ => random_batch,
-            };
-            let t = Instant::now();
-            let input = batch_input(&pre, &prep.cache, &batch, &opts.augment, step_seed)?;
-            times.augment_voxelize += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let emb = model
-                .forward(&input, Mode::Train)
-                .map_err(|e| TrainError::Data(e.to_string()))?;
-            times.forward += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let loss = match (opts.loss, proxies.as_mut()) {
-                (LossKind::Proxy { temperature, .. }, Some((pp, _, _))) => {
-                    pp.seed(&batch, &emb)?;
-                    let (pos, neg) = pp.masks(&batch);
-                    proxy_nca(&emb, pp.weights.as_tensor(), &pos, &neg, temperature)
-                }
-                (loss_kind, _) => {
-                    let (keys, pos, neg) = memory.keys_and_masks(&batch, &emb, &prep.tuples)?;
-                    in_batch_loss(loss_kind, &emb, &keys, &pos, &neg)
-                }
-            };
-            let loss = match loss {
-                Ok(l) => l,
-                Err(TrainError::NoValidTuples) => continue,
-                Err(e) => return Err(e),
-            };
-            let value = loss.to_scalar::<f32>()? as f64;
-            let grads = loss.backward()?;
-            times.backward += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            memory.push(&batch, &emb)?;
-            lr = schedule.rate(opts.adam.lr, opt.step);
-            opt.step(&grads, lr)?;
-            if let Some((_, popt, mult)) = proxies.as_mut() {
-                popt.step(&grads, lr * *mult)?;
-            }
-            times.step += t.elapsed().as_secs_f64();
-            times.samples += batch.len();
-            loss_sum += value;
-            loss_n += 1;
-            on_batch(epoch, bi + 1, n_batches, value);
-        }
-        let t = Instant::now();
-        refresh_index(model, &pre, &prep, &mut miner, opt.step)?;
-        last_val = validate_cached(model, &pre, &prep, &miner, opts)?;
-        times.validate += t.elapsed().as_secs_f64();
-        history.push(EpochRecord {
-            epoch,
-            loss: if loss_n > 0 {
-                loss_sum / loss_n as f64
-            } else {
-                f64::NAN
-            },
-            recall_at_1: last_val.recall_at_1,
-            recall_at_1pct: last_val.recall_at_1pct,
-            lr,
-            seconds: t0.elapsed().as_secs_f64(),
-            time: times,
-        });
-        let provenance = format!("training epoch {epoch}/{} ({name})", opts.epochs);
-        weights::save_oriented(
-            model,
-            &paths.checkpoint,
-            name,
-            &provenance,
-            opts.orientation,
-        )
-        .map_err(|e| TrainError::Data(e.to_string()))?;
-        opt.save_state(&paths.optimizer)?;
-        if let Some((pp, popt, _)) = proxies.as_ref() {
-            pp.save(&paths.proxies)?;
-            popt.save_state(&paths.proxy_optimizer)?;
-        }
-        let json =
-            serde_json::to_string_pretty(&history).map_err(|e| TrainError::Data(e.to_string()))?;
-        std::fs::write(&paths.history, json)
-            .map_err(|e| TrainError::Data(format!("{}: {e}", paths.history.display())))?;
+        history.push(run.epoch(epoch, &mut on_batch)?);
+        run.save_checkpoint(paths, &history, name)?;
     }
     let provenance = format!(
         "trained {} epochs ({name}); options {}",
@@ -814,69 +541,10 @@ pub fn train_sites(
         train_scans: prep.set.len(),
         extra_site_scans: prep.extra_site_scans,
         scans_without_positive: prep.scans_without_positive,
-        val_queries: last_val.queries,
-        val_skipped: last_val.skipped_no_positive,
+        val_queries: run.last_val.queries,
+        val_skipped: run.last_val.skipped_no_positive,
         options: opts.clone(),
     })
-}
-
-type ProxyState = (PlaceProxies, AdamW, f64);
-
-/// The place proxies and their optimiser, for the proxy loss.
-fn proxy_state(
-    opts: &TrainOptions,
-    set: &ScanSet,
-    model: &MinkUNeXt,
-) -> Result<Option<ProxyState>, TrainError> {
-    let LossKind::Proxy {
-        spacing_m, lr_mult, ..
-    } = opts.loss
-    else {
-        return Ok(None);
-    };
-    if !(lr_mult.is_finite() && lr_mult > 0.0) {
-        return Err(TrainError::Data(format!(
-            "proxy learning-rate multiple must be positive, got {lr_mult}"
-        )));
-    }
-    let pp = PlaceProxies::build(&set.xy, opts.radii, spacing_m, model.config.out_dim())?;
-    let popt = AdamW::new(
-        vec![("proxies".into(), pp.weights.clone())],
-        AdamWParams {
-            weight_decay: 0.0,
-            ..opts.adam
-        },
-    )?;
-    Ok(Some((pp, popt, lr_mult)))
-}
-
-/// The loss of a batch ranked among `keys` (itself, then any remembered embeddings).
-fn in_batch_loss(
-    kind: LossKind,
-    emb: &candle_core::Tensor,
-    keys: &candle_core::Tensor,
-    pos: &[bool],
-    neg: &[bool],
-) -> Result<candle_core::Tensor, TrainError> {
-    match kind {
-        LossKind::SmoothAp {
-            tau,
-            positives_per_query,
-        } => truncated_smooth_ap_against(
-            emb,
-            keys,
-            pos,
-            neg,
-            &SmoothApParams {
-                tau,
-                positives_per_query,
-            },
-        ),
-        LossKind::Triplet { margin } => batch_hard_triplet_against(emb, keys, pos, neg, margin),
-        LossKind::Proxy { .. } => Err(TrainError::Data(
-            "the proxy loss ranks against place proxies, not the batch".into(),
-        )),
-    }
 }
 
 /// The configuration a weights file declares, checked against the requested one.
