@@ -181,7 +181,7 @@ fn short_run_lowers_loss_and_raises_recall() {
 /// The recipe the shipped model was trained with (north-up clouds, mined hard negatives) against the honest
 /// baseline: epoch 0 is the initial network with its BatchNorm statistics estimated.
 #[test]
-fn north_up_mined_multi_staged_run_beats_the_initial_network_with_estimated_statistics() {
+fn north_up_mined_run_beats_the_initial_network_with_estimated_statistics() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("n.safetensors");
     let model = MinkUNeXt::init(MinkConfig::Tiny, 1).unwrap();
@@ -200,12 +200,8 @@ fn north_up_mined_multi_staged_run_beats_the_initial_network_with_estimated_stat
         epochs: 3,
         max_batches_per_epoch: 10,
         val_spacing_m: 3.0,
-        // Multi-staged backpropagation over two chunks per batch, and half the index refreshed per epoch.
-        stage_chunk: 4,
-        refresh_share: 0.5,
         ..quick_options()
     };
-    assert!(opts.batch_size > opts.stage_chunk);
     let mut losses = Vec::new();
     let report = run_with(&model, &out, &opts, false, |_, _, _, l| losses.push(l));
     let h = &report.history;
@@ -225,6 +221,57 @@ fn north_up_mined_multi_staged_run_beats_the_initial_network_with_estimated_stat
     assert_eq!(
         info.orientation().unwrap(),
         mcl_dlf::net::descriptor::Orientation::NorthUp { rotations: 8 }
+    );
+}
+
+/// The multi-staged loop (two chunks per batch) with a partial index refresh trains: every step's loss is a
+/// proper Smooth AP value, the weights move, and the three stages are timed as the backward pass. (That its
+/// gradients equal single-stage ones is `train::multistage`'s unit test.)
+#[test]
+fn multi_staged_mined_run_steps_with_a_partial_index_refresh() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m.safetensors");
+    let model = MinkUNeXt::init(MinkConfig::Tiny, 2).unwrap();
+    let kernels = |m: &MinkUNeXt| -> Vec<f32> {
+        m.state_dict()
+            .unwrap()
+            .iter()
+            .filter(|(n, _)| n.ends_with(".kernel"))
+            .flat_map(|(_, t)| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    };
+    let before = kernels(&model);
+    let opts = TrainOptions {
+        sampler: mcl_dlf::train::sampler::BatchSampler::Mined {
+            top: 4,
+            share: 0.75,
+        },
+        stage_chunk: 4,
+        refresh_share: 0.5,
+        epochs: 1,
+        max_batches_per_epoch: 3,
+        val_spacing_m: 6.0,
+        ..quick_options()
+    };
+    assert!(opts.batch_size > opts.stage_chunk);
+    let mut losses = Vec::new();
+    let report = run_with(&model, &out, &opts, false, |_, _, _, l| losses.push(l));
+    assert_eq!(losses.len(), 3, "{losses:?}");
+    assert!(
+        losses.iter().all(|l| l.is_finite() && *l > 0.0 && *l < 1.0),
+        "{losses:?}"
+    );
+    let t = report.history[1].time;
+    assert!(
+        t.forward == 0.0 && t.backward > 0.0 && t.samples == 3 * opts.batch_size,
+        "{t:?}"
+    );
+    let after = kernels(&model);
+    let moved = before.iter().zip(&after).filter(|(a, b)| a != b).count();
+    assert!(
+        moved > before.len() / 2,
+        "{moved} of {} weights moved",
+        before.len()
     );
 }
 

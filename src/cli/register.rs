@@ -36,9 +36,25 @@ pub struct RegisterArgs {
     /// Initial guess of T_target_source as x,y,z (metres) and yaw (degrees); icp uses identity without it.
     #[arg(long, value_parser = parse_init, allow_hyphen_values = true)]
     pub init: Option<[f64; 4]>,
-    /// ICP voxel size in metres (features use 1.5 × this).
+    /// ICP voxel size in metres (FPFH features use 1.5 × this).
     #[arg(long, default_value_t = 0.3)]
     pub voxel: f32,
+    /// dlf / dlf+icp: voxel size of the network's input, metres (the library default). The network's cost
+    /// grows with the voxel count: a full 122k-point KITTI scan within 50 m is 37k voxels at 0.1 m and 19k at
+    /// 0.2 m, but 0.2 m leaves the shipped model's features too few inliers on KITTI 199 turned 180° → 198.
+    #[arg(long, default_value_t = 0.1)]
+    pub dlf_voxel: f32,
+    /// dlf / dlf+icp: the network's grid, metres per coordinate unit (its first level; each further level doubles
+    /// it, so the layer's cell is this × the layer's stride).
+    #[arg(long, default_value_t = 0.01)]
+    pub dlf_quantization: f64,
+    /// dlf / dlf+icp: points beyond this range feed no local feature, metres.
+    #[arg(long, default_value_t = 50.0)]
+    pub dlf_range: f32,
+    /// Feature matching: at most this many source features, spread evenly, are matched against every target
+    /// feature (0 = all). The matching costs source × target × dim; RANSAC needs a few hundred good matches.
+    #[arg(long, default_value_t = 6000)]
+    pub max_match_points: usize,
     /// Scan file format of both files, overriding the guess from the names.
     #[arg(long)]
     pub format: Option<CloudFormat>,
@@ -69,7 +85,7 @@ fn register_dlf(
     method: Method,
     layer: LocalLayer,
     cfg: &PipelineConfig,
-) -> Result<Registration> {
+) -> Result<(Registration, [usize; 2])> {
     let t0 = Instant::now();
     let features = |c: &mcl_dlf::cloud::PointCloud, what: &'static str| -> Result<Features> {
         let lf = net.local_features(&c.without_non_finite().0, layer.name())?;
@@ -90,13 +106,20 @@ fn register_dlf(
     r.timings.features_ms = features_ms;
     r.timings.preprocess_ms = preprocess_ms;
     r.timings.total_ms = t0.elapsed().as_secs_f64() * 1e3;
-    Ok(r)
+    Ok((r, [fs.len(), ft.len()]))
 }
 
 /// Runs `register`.
 pub fn run(args: RegisterArgs) -> Result<()> {
-    if args.voxel.is_nan() || args.voxel <= 0.0 {
-        bail!("--voxel must be positive, got {}", args.voxel);
+    for (name, v) in [
+        ("--voxel", args.voxel),
+        ("--dlf-voxel", args.dlf_voxel),
+        ("--dlf-range", args.dlf_range),
+        ("--dlf-quantization", args.dlf_quantization as f32),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            bail!("{name} must be positive, got {v}");
+        }
     }
     let t0 = Instant::now();
     let source = read_cloud(&args.source, args.format)
@@ -110,7 +133,8 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         .init
         .map(|[x, y, z, yaw]| pose_from_xyz_rpy(x, y, z, 0.0, 0.0, yaw.to_radians()))
         .or_else(|| (args.method == Method::Icp).then(nalgebra::Isometry3::identity));
-    let cfg = PipelineConfig::for_voxel(args.voxel);
+    let mut cfg = PipelineConfig::for_voxel(args.voxel);
+    cfg.matching.max_points = args.max_match_points;
     let context = || {
         format!(
             "{} {} → {}",
@@ -119,7 +143,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
             args.target.display()
         )
     };
-    let r = if args.method.needs_network() {
+    let (r, features) = if args.method.needs_network() {
         let Some(w) = &args.weights else {
             bail!(
                 "--method {} needs --weights W (the MinkUNeXt network for local features)",
@@ -128,7 +152,10 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         };
         let (model, _) = mcl_dlf::net::weights::load_any(w)
             .with_context(|| format!("loading weights {}", w.display()))?;
-        let net = MinkUNeXtDescriptor::new(model);
+        let mut net = MinkUNeXtDescriptor::new(model);
+        net.local.voxel = args.dlf_voxel;
+        net.local.max_range = args.dlf_range;
+        net.local.quantization = args.dlf_quantization;
         register_dlf(&net, &source, &target, args.method, args.layer, &cfg).with_context(context)?
     } else {
         if args.weights.is_some() {
@@ -137,7 +164,11 @@ pub fn run(args: RegisterArgs) -> Result<()> {
                 args.method
             );
         }
-        register_clouds(&source, &target, args.method, init.as_ref(), &cfg).with_context(context)?
+        (
+            register_clouds(&source, &target, args.method, init.as_ref(), &cfg)
+                .with_context(context)?,
+            [0, 0],
+        )
     };
     let m = pose_to_4x4(&r.transform);
     if args.json {
@@ -149,6 +180,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
             "inliers": r.inliers,
             "iterations": r.iterations,
             "correspondences": r.correspondences,
+            "features": {"source": features[0], "target": features[1]},
             "time_ms": r.timings.total_ms,
             "read_ms": read_ms,
             "timings": r.timings,
@@ -169,6 +201,9 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         println!("iterations  {}", r.iterations);
         if r.correspondences > 0 {
             println!("matches     {}", r.correspondences);
+        }
+        if features[0] > 0 {
+            println!("features    {} source, {} target", features[0], features[1]);
         }
         let t = &r.timings;
         println!(

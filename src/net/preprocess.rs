@@ -98,7 +98,7 @@ impl Default for LocalPreprocess {
             max_range: 50.0,
             voxel: 0.1,
             ground_threshold: 0.1,
-            ground_iterations: 1000,
+            ground_iterations: 200,
             seed: 0,
             quantization: 0.01,
         }
