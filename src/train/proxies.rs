@@ -160,7 +160,9 @@ impl PlaceProxies {
                 if rows.is_none() {
                     rows = Some(emb.detach().to_dtype(DType::F32)?.to_vec2()?);
                 }
-                let row = &rows.as_ref().expect("rows read above")[k];
+                let Some(row) = rows.as_ref().and_then(|r| r.get(k)) else {
+                    continue;
+                };
                 let e = sums.entry(c).or_insert_with(|| (vec![0.0; d], 0));
                 for (s, v) in e.0.iter_mut().zip(row) {
                     *s += v;

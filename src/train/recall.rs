@@ -33,18 +33,21 @@ pub fn recall_with_ranker(
     rank: impl Fn(usize, usize) -> Vec<usize> + Sync,
 ) -> RecallReport {
     let k = ((db_xy.len() as f64 / 100.0).round() as usize).max(1);
+    let empty = RecallReport {
+        recall_at_1: 0.0,
+        recall_at_1pct: 0.0,
+        queries: 0,
+        skipped_no_positive: query_xy.len(),
+        top_k_1pct: k,
+        median_wrong_top1_m: None,
+    };
+    // An empty database: no query has a positive.
     if db_xy.is_empty() {
-        return RecallReport {
-            recall_at_1: 0.0,
-            recall_at_1pct: 0.0,
-            queries: 0,
-            skipped_no_positive: query_xy.len(),
-            top_k_1pct: k,
-            median_wrong_top1_m: None,
-        };
+        return empty;
     }
-    let tree: ImmutableKdTree<f64, 2> =
-        ImmutableKdTree::new_from_slice(db_xy).expect("non-empty database");
+    let Ok(tree) = ImmutableKdTree::<f64, 2>::new_from_slice(db_xy) else {
+        return empty;
+    };
     let r2 = radius * radius;
     let results: Vec<Option<(bool, bool, f64)>> = query_xy
         .par_iter()

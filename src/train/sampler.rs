@@ -190,8 +190,9 @@ pub fn local_batches(
     anchors.shuffle(&mut rng);
     let n_batches = anchors.len() / pairs_per_batch;
     let anchor_xy: Vec<[f64; 2]> = anchors.iter().map(|&i| xy[i]).collect();
-    let tree: ImmutableKdTree<f64, 2> =
-        ImmutableKdTree::new_from_slice(&anchor_xy).expect("k-d tree of a non-empty anchor set");
+    let Ok(tree) = ImmutableKdTree::<f64, 2>::new_from_slice(&anchor_xy) else {
+        return Vec::new();
+    };
     let neg2 = tuples.radii.neg_radius * tuples.radii.neg_radius;
     let far_enough = |taken: &[usize], c: usize| {
         taken.iter().all(|&a| {

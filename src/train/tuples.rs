@@ -39,15 +39,17 @@ impl TrainingTuples {
             radii.pos_radius <= radii.neg_radius,
             "pos_radius must not exceed neg_radius"
         );
+        let no_tuples = || Self {
+            positives: vec![],
+            non_negatives: vec![],
+            radii,
+        };
         if xy.is_empty() {
-            return Self {
-                positives: vec![],
-                non_negatives: vec![],
-                radii,
-            };
+            return no_tuples();
         }
-        let tree: ImmutableKdTree<f64, 2> =
-            ImmutableKdTree::new_from_slice(xy).expect("k-d tree of non-empty positions");
+        let Ok(tree) = ImmutableKdTree::<f64, 2>::new_from_slice(xy) else {
+            return no_tuples();
+        };
         let within = |q: &[f64; 2], r: f64| -> Vec<(u32, f64)> {
             tree.query(q)
                 .within::<SquaredEuclidean<f64>>(r * r)
