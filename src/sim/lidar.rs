@@ -1,4 +1,4 @@
-//! LiDAR models (Velodyne HDL-32E, Ouster OS1-128) and scan rendering against a [`Scene`].
+//! LiDAR models (Velodyne HDL-32E and HDL-64E, Ouster OS1-128) and scan rendering against a [`Scene`].
 //!
 //! A scan is one instantaneous revolution (no motion distortion, like NCLT's `velodyne_sync`) in the sensor frame
 //! (REP-103: x forward, y left, z up). Noise, dropouts and leaf returns come from a counter-based hash of
@@ -20,11 +20,31 @@ pub const HDL32E_VERTICAL_DEG: [f32; 32] = [
     6.67, -13.33, 8.00, -12.00, 9.33, -10.67, 10.67,
 ];
 
+/// HDL-64E (S2/S3) vertical angles, degrees, top to bottom: the upper block's 32 lasers evenly from +2.0° to
+/// −8.33° (≈ 1/3° apart), the lower block's 32 from −8.83° to −24.33° (0.5° apart), as the KITTI car carries it.
+pub fn hdl64e_vertical_deg() -> [f32; 64] {
+    let mut a = [0f32; 64];
+    for (i, v) in a.iter_mut().enumerate() {
+        *v = if i < 32 {
+            2.0 - (2.0 + 8.33) * i as f32 / 31.0
+        } else {
+            -8.83 - 0.5 * (i - 32) as f32
+        };
+    }
+    a
+}
+
 /// Which sensor to simulate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum SensorKind {
     /// Velodyne HDL-32E: 32 beams, `azimuth_steps` firings per turn (2170 ≈ 10 Hz), 100 m.
     Hdl32e {
+        /// Firings per revolution.
+        azimuth_steps: u32,
+    },
+    /// Velodyne HDL-64E: 64 beams from +2° to −24.3° ([`hdl64e_vertical_deg`]), `azimuth_steps` firings per
+    /// turn (2083 ≈ 10 Hz), 120 m, more dropouts than the HDL-32E (dark and wet surfaces).
+    Hdl64e {
         /// Firings per revolution.
         azimuth_steps: u32,
     },
@@ -40,13 +60,18 @@ impl SensorKind {
     pub const HDL32E: SensorKind = SensorKind::Hdl32e {
         azimuth_steps: 2170,
     };
+    /// HDL-64E at 10 Hz (≈ 133k rays per turn).
+    pub const HDL64E: SensorKind = SensorKind::Hdl64e {
+        azimuth_steps: 2083,
+    };
     /// OS1-128 with 1024 columns.
     pub const OS1_128: SensorKind = SensorKind::Os1_128 { columns: 1024 };
 
-    /// Parses `hdl32e` or `os1-128` (optionally `os1-128:2048`).
+    /// Parses `hdl32e`, `hdl64e` or `os1-128` (optionally `os1-128:2048`).
     pub fn parse(name: &str) -> Option<Self> {
         match name {
             "hdl32e" => Some(Self::HDL32E),
+            "hdl64e" => Some(Self::HDL64E),
             "os1-128" | "os1-128:1024" => Some(Self::OS1_128),
             "os1-128:2048" => Some(Self::Os1_128 { columns: 2048 }),
             _ => None,
@@ -57,6 +82,7 @@ impl SensorKind {
     pub fn name(&self) -> String {
         match self {
             SensorKind::Hdl32e { .. } => "hdl32e".into(),
+            SensorKind::Hdl64e { .. } => "hdl64e".into(),
             SensorKind::Os1_128 { columns } => format!("os1-128:{columns}"),
         }
     }
@@ -93,6 +119,18 @@ impl Lidar {
                 max_range: 100.0,
                 range_sigma: 0.02,
                 dropout: 0.01,
+            },
+            SensorKind::Hdl64e { azimuth_steps } => Lidar {
+                kind,
+                elevations: hdl64e_vertical_deg()
+                    .iter()
+                    .map(|d| d.to_radians())
+                    .collect(),
+                columns: azimuth_steps,
+                min_range: 0.9,
+                max_range: 120.0,
+                range_sigma: 0.02,
+                dropout: 0.03,
             },
             SensorKind::Os1_128 { columns } => Lidar {
                 kind,
@@ -261,6 +299,15 @@ mod tests {
             Some(SensorKind::Os1_128 { columns: 2048 })
         );
         assert_eq!(SensorKind::parse("vlp16"), None);
+        let v = Lidar::new(SensorKind::HDL64E);
+        assert_eq!(v.elevations.len(), 64);
+        assert_eq!(v.rays_per_scan(), 64 * 2083);
+        let deg: Vec<f32> = v.elevations.iter().map(|e| e.to_degrees()).collect();
+        assert!((deg[0] - 2.0).abs() < 1e-4 && (deg[31] + 8.33).abs() < 1e-4);
+        assert!((deg[32] + 8.83).abs() < 1e-4 && (deg[63] + 24.33).abs() < 1e-4);
+        assert!(deg.windows(2).all(|w| w[1] < w[0]), "top to bottom");
+        assert_eq!(SensorKind::parse("hdl64e"), Some(SensorKind::HDL64E));
+        assert_eq!(SensorKind::HDL64E.name(), "hdl64e");
     }
 
     #[test]

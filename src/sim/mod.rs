@@ -32,7 +32,7 @@ pub enum SimError {
     #[error("unknown world preset {0:?} (expected tiny, demo or campus)")]
     UnknownPreset(String),
     /// The sensor name is not known.
-    #[error("unknown sensor {0:?} (expected hdl32e, os1-128 or os1-128:2048)")]
+    #[error("unknown sensor {0:?} (expected hdl32e, hdl64e, os1-128 or os1-128:2048)")]
     UnknownSensor(String),
     /// An option is out of range.
     #[error("invalid option --{name}: {reason}")]
@@ -117,7 +117,9 @@ impl SimOptions {
     /// Checks ranges; returns the scan trigger.
     pub fn validate(&self) -> Result<ScanTrigger, SimError> {
         match self.sensor {
-            SensorKind::Hdl32e { azimuth_steps } if !(90..=20_000).contains(&azimuth_steps) => {
+            SensorKind::Hdl32e { azimuth_steps } | SensorKind::Hdl64e { azimuth_steps }
+                if !(90..=20_000).contains(&azimuth_steps) =>
+            {
                 return Err(SimError::InvalidOption {
                     name: "sensor",
                     reason: format!("{azimuth_steps} azimuth steps is not in 90..=20000"),
