@@ -26,6 +26,8 @@ pub trait Registry {
     fn status(&self, req: &ControlRequest, only: Option<RobotId>) -> ControlResponse;
     /// Counts and logs a refused request.
     fn note_error(&mut self, code: ErrorCode);
+    /// Counts a request answered (whatever the answer).
+    fn note_served(&mut self) {}
 }
 
 /// Answers one control request.

@@ -4,24 +4,31 @@
 //! - [`shared_map`]: loading the map and descriptor once ([`shared_map::load_map_and_descriptor`]).
 //! - [`wire`]: wire ↔ library conversions and the input checks (pure).
 //! - [`robot`]: one robot's localizer, inbox and worker on the compute pool.
+//! - [`registry`]: the one robot registry (the IPC thread's ports by robot, and the same robots for other threads).
 //! - [`control`]: the control protocol, a pure function of the request and a robot registry.
-//! - [`daemon`]: the IPC thread: a WaitSet on the wake-up event, the control server, per-robot ports.
+//! - [`ports`]: opening and draining the iceoryx2 ports (wake-up event, control server, per-robot services).
+//! - [`state`]: the state file of saved robot poses, and what to resume from it.
+//! - [`handle`]: the control plane's handle on the IPC thread (stop, reload, heartbeat, status line).
+//! - [`daemon`]: the IPC thread, as wiring: a WaitSet on the wake-up event and the housekeeping tick.
 //! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
-//! - [`state`]: the state file of saved robot poses; [`notify`]: systemd notifications; [`metrics`]: Prometheus.
+//! - [`notify`]: systemd notifications; [`metrics`]: Prometheus.
 //!
 //! Nothing outside `service` imports it; it uses the localizer and never the other way round. It must never
 //! panic or exit on client input: every bad input is answered with an `ErrorCode`.
 
 pub mod config;
-pub mod control;
-pub mod daemon;
-pub mod metrics;
-pub mod notify;
-pub mod robot;
-pub mod shared_map;
-pub mod state;
+pub(crate) mod control;
+pub(crate) mod daemon;
+pub(crate) mod handle;
+pub(crate) mod metrics;
+pub(crate) mod notify;
+pub(crate) mod ports;
+pub(crate) mod registry;
+pub(crate) mod robot;
+pub(crate) mod shared_map;
+pub(crate) mod state;
 pub mod supervisor;
-pub mod wire;
+pub(crate) mod wire;
 
 use std::path::PathBuf;
 use thiserror::Error;
@@ -109,6 +116,14 @@ pub enum ServiceError {
         /// What was being done.
         what: String,
         /// The iceoryx2 error.
+        reason: String,
+    },
+    /// A robot could not be added to the registry (registered already, or the registry is full).
+    #[error("robot {robot}: {reason}")]
+    Registry {
+        /// The robot id.
+        robot: String,
+        /// Why.
         reason: String,
     },
     /// The compute pool could not be built.

@@ -38,17 +38,13 @@ impl SdNotify {
         Self { target, watchdog }
     }
 
-    /// A notifier that sends nothing (tests, or running outside a service manager).
+    /// A notifier that sends nothing (tests).
+    #[cfg(test)]
     pub fn disabled() -> Self {
         Self {
             target: None,
             watchdog: None,
         }
-    }
-
-    /// Whether a notification socket is configured.
-    pub fn enabled(&self) -> bool {
-        self.target.is_some()
     }
 
     /// The watchdog interval the service manager expects (`WatchdogSec=`), if any.

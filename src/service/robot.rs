@@ -116,14 +116,10 @@ impl<T: Rounds> RunQueue<T> {
         }
     }
 
-    /// Items waiting for a round.
-    pub fn len(&self) -> usize {
-        lock(&self.queue).len()
-    }
-
-    /// True when nothing waits.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
+    /// True when nothing waits (tests).
+    #[cfg(test)]
+    fn is_empty(&self) -> bool {
+        lock(&self.queue).is_empty()
     }
 }
 

@@ -2,10 +2,16 @@
 //! (temporary file, fsync, rename, fsync of the folder) and read at start to resume the robots. A state file
 //! belongs to one map (by id); it is ignored for another map.
 //!
-//! This module reads and writes the file only; deciding what to do with a saved pose is the daemon's job.
+//! This module reads and writes the file, and decides, as pure functions, what goes into it
+//! ([`saved_robot`]) and what the daemon does with it at start ([`resume_plan`]); the daemon carries that out.
 
 use super::ServiceError;
+use super::wire::{pose_from_wire, pose_to_wire, status_to_wire};
+use crate::geometry::{Pose, StampNs};
+use crate::localizer::Status;
+use mcl_dlf_proto::{RobotId, WirePose};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -110,6 +116,119 @@ pub fn read_state(dir: &Path) -> Result<Option<SavedState>, ServiceError> {
     Ok(Some(state))
 }
 
+impl SavedState {
+    /// The state of `robots` on map `map_id`, saved now.
+    pub(crate) fn now(map_id: &str, weights_id: &str, robots: Vec<SavedRobot>) -> Self {
+        Self {
+            version: STATE_VERSION,
+            map_id: map_id.to_string(),
+            weights_id: weights_id.to_string(),
+            saved_unix_ns: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)),
+            robots,
+        }
+    }
+}
+
+/// What a robot reports of itself for the state file: last fused map pose, its stamp, status, updates run.
+pub(crate) type LastState = (Pose, StampNs, Status, u64);
+
+/// A pose as the state file's `[x, y, z, qx, qy, qz, qw]`.
+pub(crate) fn pose_to_saved(p: &Pose) -> [f64; 7] {
+    let w = pose_to_wire(p);
+    let ([x, y, z], [qx, qy, qz, qw]) = (w.position, w.orientation);
+    [x, y, z, qx, qy, qz, qw]
+}
+
+/// The state file's `[x, y, z, qx, qy, qz, qw]` as a pose; `None` when it is not one (zero quaternion, NaN).
+pub(crate) fn pose_from_saved(a: &[f64; 7]) -> Option<Pose> {
+    let [x, y, z, qx, qy, qz, qw] = *a;
+    pose_from_wire(&WirePose {
+        position: [x, y, z],
+        orientation: [qx, qy, qz, qw],
+    })
+}
+
+/// The entry of robot `id` for the state file: its own last state, or, while it has run no update since it was
+/// resumed, the entry it was resumed from (a stop before its first fix keeps the prior instead of losing it).
+pub(crate) fn saved_robot(
+    id: &RobotId,
+    last: LastState,
+    resumed_from: Option<&SavedRobot>,
+) -> SavedRobot {
+    let (pose, stamp_ns, status, updates) = last;
+    if updates == 0
+        && let Some(old) = resumed_from
+    {
+        return old.clone();
+    }
+    SavedRobot {
+        id: id.as_str().to_string(),
+        status: status_to_wire(status).as_str().to_string(),
+        pose: pose_to_saved(&pose),
+        stamp_ns,
+        updates,
+    }
+}
+
+/// What the daemon does with one robot of a state file: register it, and start it from `prior` when there is one.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct ResumeStep {
+    /// The robot.
+    pub(crate) id: RobotId,
+    /// The saved pose to start from (the robot was tracking), or `None` (it starts in global localization).
+    pub(crate) prior: Option<Pose>,
+    /// The entry it comes from (kept until the robot has a fix of its own).
+    pub(crate) entry: SavedRobot,
+}
+
+/// Why a state file is not used at all.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub(crate) enum NoResume {
+    /// The poses are in another map.
+    #[error("the state file is for map {saved}, serving {serving}")]
+    OtherMap {
+        /// The state file's map id.
+        saved: String,
+        /// The map being served.
+        serving: String,
+    },
+}
+
+/// The robots of `saved` to resume on map `map_id`, in file order: every entry with a valid id (others are
+/// logged and skipped), with its pose as the prior where it was tracking with a valid pose. A state file of
+/// another map gives none.
+pub(crate) fn resume_plan(saved: SavedState, map_id: &str) -> Result<Vec<ResumeStep>, NoResume> {
+    if saved.map_id != map_id {
+        return Err(NoResume::OtherMap {
+            saved: saved.map_id,
+            serving: map_id.to_string(),
+        });
+    }
+    let mut seen = BTreeMap::new();
+    let mut steps = Vec::new();
+    for entry in saved.robots {
+        let Ok(id) = RobotId::new(&entry.id) else {
+            tracing::warn!("state file: invalid robot id {:?} skipped", entry.id);
+            continue;
+        };
+        if seen.insert(id, ()).is_some() {
+            tracing::warn!(
+                "state file: robot {:?} listed twice, the first kept",
+                entry.id
+            );
+            continue;
+        }
+        let prior = match entry.status.as_str() {
+            "tracking" => pose_from_saved(&entry.pose),
+            _ => None,
+        };
+        steps.push(ResumeStep { id, prior, entry });
+    }
+    Ok(steps)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -166,5 +285,76 @@ mod tests {
         std::fs::write(&file, "x").unwrap();
         let e = write_state(&file.join("sub"), &sample()).unwrap_err();
         assert!(matches!(e, ServiceError::State { .. }), "{e}");
+    }
+
+    fn robot(id: &str, status: &str, pose: [f64; 7]) -> SavedRobot {
+        SavedRobot {
+            id: id.into(),
+            status: status.into(),
+            pose,
+            stamp_ns: 1,
+            updates: 2,
+        }
+    }
+
+    #[test]
+    fn the_plan_resumes_tracking_robots_on_the_same_map_only() {
+        let ok = [3.0, 4.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let mut s = sample();
+        s.robots = vec![
+            robot("t", "tracking", ok),
+            robot("c", "converging", ok),
+            robot(
+                "bad id with spaces and far too long to be a robot id",
+                "tracking",
+                ok,
+            ),
+            robot("z", "tracking", [0.0; 7]),
+            robot("t", "lost", ok),
+        ];
+        let plan = resume_plan(s.clone(), "map:m:0123").unwrap();
+        let ids: Vec<_> = plan.iter().map(|p| p.id.as_str().to_string()).collect();
+        assert_eq!(ids, ["t", "c", "z"]);
+        let prior = plan[0]
+            .prior
+            .expect("a tracking robot resumes from its pose");
+        assert!(
+            (prior.translation.x - 3.0).abs() < 1e-12 && (prior.translation.y - 4.0).abs() < 1e-12
+        );
+        assert_eq!(plan[0].entry.status, "tracking");
+        // Not tracking, or no valid pose: registered, no prior.
+        assert_eq!((plan[1].prior, plan[2].prior), (None, None));
+        assert_eq!(
+            resume_plan(s, "map:other"),
+            Err(NoResume::OtherMap {
+                saved: "map:m:0123".into(),
+                serving: "map:other".into()
+            })
+        );
+    }
+
+    #[test]
+    fn a_robot_without_an_update_since_resuming_keeps_its_saved_entry() {
+        let id = RobotId::new("r1").unwrap();
+        let pose = crate::geometry::pose_from_xy_yaw(5.0, 6.0, 0.5);
+        let old = robot("r1", "tracking", [1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        assert_eq!(
+            saved_robot(&id, (pose, 9, Status::Converging, 0), Some(&old)),
+            old
+        );
+        let fresh = saved_robot(&id, (pose, 9, Status::Tracking, 4), Some(&old));
+        assert_eq!(
+            (fresh.status.as_str(), fresh.stamp_ns, fresh.updates),
+            ("tracking", 9, 4)
+        );
+        let back = pose_from_saved(&fresh.pose).unwrap();
+        assert!((back.translation.vector - pose.translation.vector).norm() < 1e-12);
+        assert!(back.rotation.angle_to(&pose.rotation) < 1e-12);
+        // Never resumed: its own state even before the first update.
+        let none = saved_robot(&id, (pose, 0, Status::Initializing, 0), None);
+        assert_eq!(none.status, "initializing");
+        let s = SavedState::now("m", "w", vec![none]);
+        assert_eq!((s.version, s.robots.len()), (STATE_VERSION, 1));
+        assert!(s.saved_unix_ns > 0);
     }
 }

@@ -13,7 +13,9 @@
 
 use super::ServiceError;
 use super::config::ServiceConfig;
-use super::daemon::{ControlHandle, Daemon, Reload, RunExit};
+use super::daemon::Daemon;
+pub use super::handle::RunExit;
+use super::handle::{ControlHandle, Reload};
 use super::notify::SdNotify;
 use super::shared_map::load_map_and_descriptor;
 use std::path::PathBuf;
