@@ -108,25 +108,7 @@ pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunEx
         .map_err(runtime_err)?;
     // Signal handlers go in before the map loads and the IPC services exist, so a signal never meets the default
     // action (one that arrives while loading is handled as soon as the daemon runs).
-    let (sigterm, sigint, sighup, metrics) = {
-        let _guard = rt.enter();
-        let sig = |k| signal(k).map_err(runtime_err);
-        let listener = match metrics_addr {
-            Some(a) => Some(rt.block_on(tokio::net::TcpListener::bind(a)).map_err(|e| {
-                ServiceError::Io {
-                    path: format!("metrics.listen {a}").into(),
-                    source: e,
-                }
-            })?),
-            None => None,
-        };
-        (
-            sig(SignalKind::terminate())?,
-            sig(SignalKind::interrupt())?,
-            sig(SignalKind::hangup())?,
-            listener,
-        )
-    };
+    let (sigterm, sigint, sighup, metrics) = plane_inputs(&rt, metrics_addr)?;
     let t0 = std::time::Instant::now();
     let map = load_map_and_descriptor(&config)?;
     tracing::info!(
@@ -159,13 +141,7 @@ pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunEx
     notify.ready(&control.summary());
     let exit = daemon.run();
     notify.stopping("stopping: draining updates and saving robot poses");
-    if !daemon.drain_workers(drain_timeout) {
-        tracing::warn!(
-            "updates still running after {:.1} s; saving the poses published so far",
-            drain_timeout.as_secs_f64()
-        );
-    }
-    let saved = daemon.save_state();
+    let saved = finish_updates_and_save(&daemon, drain_timeout);
     shutdown.notify_one();
     if plane_thread.join().is_err() {
         tracing::error!("the control-plane thread panicked");
@@ -178,6 +154,45 @@ pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunEx
         path.display()
     );
     Ok(exit)
+}
+
+/// The control plane's inputs, made inside `rt`: SIGTERM, SIGINT and SIGHUP handlers and the metrics socket.
+fn plane_inputs(
+    rt: &tokio::runtime::Runtime,
+    metrics_addr: Option<std::net::SocketAddr>,
+) -> Result<(Signal, Signal, Signal, Option<tokio::net::TcpListener>), ServiceError> {
+    let _guard = rt.enter();
+    let sig = |k| signal(k).map_err(runtime_err);
+    let listener =
+        match metrics_addr {
+            Some(a) => Some(rt.block_on(tokio::net::TcpListener::bind(a)).map_err(|e| {
+                ServiceError::Io {
+                    path: format!("metrics.listen {a}").into(),
+                    source: e,
+                }
+            })?),
+            None => None,
+        };
+    Ok((
+        sig(SignalKind::terminate())?,
+        sig(SignalKind::interrupt())?,
+        sig(SignalKind::hangup())?,
+        listener,
+    ))
+}
+
+/// After the loop: waits (up to `drain_timeout`) for the updates in flight, then writes the state file.
+fn finish_updates_and_save(
+    daemon: &Daemon,
+    drain_timeout: Duration,
+) -> Result<PathBuf, ServiceError> {
+    if !daemon.drain_workers(drain_timeout) {
+        tracing::warn!(
+            "updates still running after {:.1} s; saving the poses published so far",
+            drain_timeout.as_secs_f64()
+        );
+    }
+    daemon.save_state()
 }
 
 impl Plane {
