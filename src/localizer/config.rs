@@ -91,7 +91,10 @@ pub struct LocalizerConfig {
 
 impl LocalizerConfig {
     /// The rules of the status machine with the fine method `fine` (`None`: no fine stage).
-    pub fn tracker_rules(&self, fine: Option<crate::register::Method>) -> super::TrackerRules {
+    pub(crate) fn tracker_rules(
+        &self,
+        fine: Option<crate::register::Method>,
+    ) -> super::TrackerRules {
         super::TrackerRules {
             lost_after_updates: self.lost_after_updates,
             lost_after_unsupported: self.lost_after_unsupported,
@@ -104,7 +107,7 @@ impl LocalizerConfig {
     }
 
     /// The limits of the odometry gate.
-    pub fn odometry_limits(&self) -> OdometryLimits {
+    pub(crate) fn odometry_limits(&self) -> OdometryLimits {
         OdometryLimits {
             max_gap_s: self.max_odometry_gap_s,
             max_speed: self.max_speed,

@@ -10,13 +10,14 @@
 
 pub mod config;
 pub mod fine;
-pub mod gate;
-pub mod tracker;
+pub(crate) mod gate;
+pub(crate) mod tracker;
 
 pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
-pub use gate::{Admitted, OdometryGate, OdometryIssue, OdometryLimits};
-pub use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
+pub use gate::OdometryIssue;
+pub(crate) use gate::{Admitted, OdometryGate, OdometryLimits};
+pub(crate) use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
 
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs, pose_from_xy_yaw, wrap_angle, yaw_of};
@@ -142,7 +143,7 @@ pub struct Fix {
 
 impl Fix {
     /// The input of a fine refinement of this fix: the coarse pose, the heading yaw and the nearest node.
-    pub fn fine_guess(&self) -> FineGuess {
+    pub(crate) fn fine_guess(&self) -> FineGuess {
         FineGuess {
             coarse: pose_from_xy_yaw(self.estimate.x, self.estimate.y, self.estimate.yaw),
             heading_yaw: self.heading_yaw,
@@ -237,11 +238,6 @@ impl Localizer {
     /// Current status.
     pub fn status(&self) -> Status {
         self.tracker.status()
-    }
-
-    /// The status machine (its state carries the hint check and the relocalization votes).
-    pub fn tracker(&self) -> &Tracker {
-        &self.tracker
     }
 
     /// The particle filter (for snapshots and plots).
@@ -551,7 +547,7 @@ impl Localizer {
 /// Records a fine outcome in a fix: when accepted, the fix's pose becomes the fine pose, its source `Fine`, its
 /// covariance the registration's ([`fine_covariance`]) and its `t_map_odom` follows from the fine pose; otherwise
 /// the fix stays coarse and carries the reason.
-pub fn apply_fine(fix: &mut Fix, outcome: FineOutcome, t_odom_base: &Pose) {
+pub(crate) fn apply_fine(fix: &mut Fix, outcome: FineOutcome, t_odom_base: &Pose) {
     if let (true, Some(pose)) = (outcome.accepted(), outcome.pose) {
         fix.pose = pose;
         fix.source = FixSource::Fine;
@@ -569,7 +565,7 @@ const FINE_YAW_LEVER_M: f64 = 10.0;
 /// The covariance of an accepted fine fix: σ_xy = max(inlier RMSE, 5 cm) / √fitness (fewer matched points, less
 /// certainty) in x and y, σ_yaw = σ_xy / 10 m, uncorrelated; z, roll and pitch keep the coarse values. A
 /// registration has no covariance of its own here, so this is a scale, not a calibrated estimate.
-pub fn fine_covariance(outcome: &FineOutcome, coarse: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+pub(crate) fn fine_covariance(outcome: &FineOutcome, coarse: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
     let sigma_xy = outcome.rmse.max(FINE_MIN_SIGMA_XY_M) / outcome.fitness.clamp(0.05, 1.0).sqrt();
     let sigma_yaw = sigma_xy / FINE_YAW_LEVER_M;
     let mut c = [[0.0; 6]; 6];

@@ -69,7 +69,8 @@ pub struct Evidence {
 }
 
 impl Evidence {
-    /// Evidence of a converged update supported by place recognition, with no fine stage (for tests and tools).
+    /// Evidence of a converged update supported by place recognition, with no fine stage (the tests' tables).
+    #[cfg(test)]
     pub fn coarse(converged: bool, recognised_here: bool) -> Self {
         Self {
             converged,
@@ -177,7 +178,8 @@ impl Tracker {
         }
     }
 
-    /// The current state.
+    /// The current state (the tests look into it).
+    #[cfg(test)]
     pub fn state(&self) -> &State {
         &self.state
     }
