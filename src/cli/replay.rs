@@ -330,100 +330,181 @@ fn status_name(v: u32) -> &'static str {
     WireStatus::from_u32(v).map_or("unknown", |s| s.as_str())
 }
 
-pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
-    let speed: Option<f64> = match args.rate.as_str() {
-        "max" => None,
-        r => {
-            let v: f64 = r
-                .parse()
-                .map_err(|_| anyhow::anyhow!("--rate must be a number or `max`, got {r:?}"))?;
-            anyhow::ensure!(v.is_finite() && v > 0.0, "--rate must be positive");
-            Some(v)
-        }
-    };
-    let session = open_session(&args)?;
-    let first = args.start_scan;
-    anyhow::ensure!(
-        first < session.len(),
-        "--start-scan {first}: the session has {} scans",
-        session.len()
-    );
-    let n_scans = args
-        .max_scans
-        .map_or(session.len(), |m| first.saturating_add(m))
-        .min(session.len());
-    anyhow::ensure!(n_scans > first, "no scans to stream");
-    let span = (
-        session.scans[first].stamp_ns,
-        session.scans[n_scans - 1].stamp_ns,
-    );
-    let odometry = odometry_stream(&session, span, !args.odometry_per_scan)?;
-    let mut events: Vec<(StampNs, u8, Event)> = odometry
-        .into_iter()
-        .map(|(t, p)| (t, 0, Event::Odometry(t, p)))
-        .collect();
-    events.extend((first..n_scans).map(|i| (session.scans[i].stamp_ns, 1, Event::Scan(i))));
-    events.sort_by_key(|(t, order, _)| (*t, *order));
-    let mut kidnap_stamp: Option<StampNs> = None;
-    if let Some(k) = &args.kidnap {
-        anyhow::ensure!(
-            k.len() == 2,
-            "--kidnap takes AT,TO (2 values), got {}",
-            k.len()
-        );
-        let (events2, at) = kidnap_events(events, &session, first, n_scans, k[0], k[1])?;
-        events = events2;
-        kidnap_stamp = Some(at);
+/// `--rate`: a positive factor of real time, or `None` for `max` (lock-step).
+fn parse_rate(rate: &str) -> anyhow::Result<Option<f64>> {
+    if rate == "max" {
+        return Ok(None);
     }
-    // Stamps as sent → scan index, and ground-truth travel along the streamed scans (the kidnap jump excluded).
-    let mut scan_index: HashMap<StampNs, usize> = HashMap::new();
-    let mut travel: HashMap<usize, f64> = HashMap::new();
-    let mut last_xy: Option<(f64, f64)> = None;
-    let mut travelled = 0.0;
-    for (t, _, ev) in &events {
-        if let Event::Scan(i) = ev {
-            scan_index.insert(*t, *i);
-            if let Some(g) = session.ground_truth_at(*i) {
+    let v: f64 = rate
+        .parse()
+        .map_err(|_| anyhow::anyhow!("--rate must be a number or `max`, got {rate:?}"))?;
+    anyhow::ensure!(v.is_finite() && v > 0.0, "--rate must be positive");
+    Ok(Some(v))
+}
+
+/// The drive as streamed: the events in time order, and what the report needs to score the answers.
+struct Drive {
+    session: Session,
+    events: Stream,
+    /// The first stamp after the kidnapping, with `--kidnap`.
+    kidnap_stamp: Option<StampNs>,
+    /// Stamp as sent → scan index.
+    scan_index: HashMap<StampNs, usize>,
+    /// Scan index → ground-truth travel along the streamed scans (the kidnap jump excluded), metres.
+    travel: HashMap<usize, f64>,
+}
+
+impl Drive {
+    /// The scans `--start-scan` .. `--max-scans` of the session with their odometry, kidnapped with `--kidnap`.
+    fn plan(args: &ReplayArgs) -> anyhow::Result<Self> {
+        let session = open_session(args)?;
+        let first = args.start_scan;
+        anyhow::ensure!(
+            first < session.len(),
+            "--start-scan {first}: the session has {} scans",
+            session.len()
+        );
+        let n_scans = args
+            .max_scans
+            .map_or(session.len(), |m| first.saturating_add(m))
+            .min(session.len());
+        anyhow::ensure!(n_scans > first, "no scans to stream");
+        let span = (
+            session.scans[first].stamp_ns,
+            session.scans[n_scans - 1].stamp_ns,
+        );
+        let odometry = odometry_stream(&session, span, !args.odometry_per_scan)?;
+        let mut events: Stream = odometry
+            .into_iter()
+            .map(|(t, p)| (t, 0, Event::Odometry(t, p)))
+            .collect();
+        events.extend((first..n_scans).map(|i| (session.scans[i].stamp_ns, 1, Event::Scan(i))));
+        events.sort_by_key(|(t, order, _)| (*t, *order));
+        let mut kidnap_stamp = None;
+        if let Some(k) = &args.kidnap {
+            let &[at, to] = k.as_slice() else {
+                anyhow::bail!("--kidnap takes AT,TO (2 values), got {}", k.len());
+            };
+            let (kidnapped, stamp) = kidnap_events(events, &session, first, n_scans, at, to)?;
+            events = kidnapped;
+            kidnap_stamp = Some(stamp);
+        }
+        let mut drive = Self {
+            session,
+            events,
+            kidnap_stamp,
+            scan_index: HashMap::new(),
+            travel: HashMap::new(),
+        };
+        drive.index_scans();
+        Ok(drive)
+    }
+
+    /// Fills the stamp → scan index and the travel along the streamed scans.
+    fn index_scans(&mut self) {
+        let mut last_xy: Option<(f64, f64)> = None;
+        let mut travelled = 0.0;
+        for (t, _, ev) in &self.events {
+            let Event::Scan(i) = ev else {
+                continue;
+            };
+            self.scan_index.insert(*t, *i);
+            if let Some(g) = self.session.ground_truth_at(*i) {
                 let xy = (g.translation.x, g.translation.y);
                 if let Some(l) = last_xy
-                    && kidnap_stamp.is_none_or(|k| *t != k)
+                    && self.kidnap_stamp.is_none_or(|k| *t != k)
                 {
                     travelled += (xy.0 - l.0).hypot(xy.1 - l.1);
                 }
                 last_xy = Some(xy);
             }
-            travel.insert(*i, travelled);
+            self.travel.insert(*i, travelled);
         }
     }
-    let scans_to_send = scan_index.len();
 
+    /// Stamp of the first event (the stream's time zero).
+    fn t0(&self) -> StampNs {
+        self.events.first().map_or(0, |e| e.0)
+    }
+
+    /// Whether an answer for `stamp` comes after the kidnapping.
+    fn kidnapped(&self, stamp: StampNs) -> bool {
+        self.kidnap_stamp.is_some_and(|k| stamp >= k)
+    }
+
+    /// Ground truth and planar error of a fix, when its stamp is one of the streamed scans.
+    fn score(&self, e: &PoseEstimate) -> Option<(usize, Pose, Pose)> {
+        let (p, &i) = (pose_of(e)?, self.scan_index.get(&e.stamp_ns)?);
+        let gt = self.session.ground_truth_at(i)?;
+        Some((i, p, *gt))
+    }
+}
+
+/// Whether an answer is a fix (coarse or fine), not an odometry-fused pose or a rejection.
+fn is_fix(e: &PoseEstimate) -> bool {
+    e.source == PoseSource::Coarse as u32 || e.source == PoseSource::Fine as u32
+}
+
+pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
+    let speed = parse_rate(&args.rate)?;
+    let drive = Drive::plan(&args)?;
     if args.dump {
-        return dump(&args.out, &session, &events);
+        return dump(&args.out, &drive.session, &drive.events);
     }
     let mut client = connect(&args.robot, args.wait_daemon_s)?;
     if args.reset {
         client.reset_global()?;
     }
     if let Some(h) = &args.hint {
-        anyhow::ensure!(
-            h.len() == 3,
-            "--hint takes x,y,yaw (3 values), got {}",
-            h.len()
-        );
-        client.set_pose_hint(&wire(&pose_from_xy_yaw(h[0], h[1], h[2])), 3.0, 0.5)?;
+        let &[x, y, yaw] = h.as_slice() else {
+            anyhow::bail!("--hint takes x,y,yaw (3 values), got {}", h.len());
+        };
+        client.set_pose_hint(&wire(&pose_from_xy_yaw(x, y, yaw)), 3.0, 0.5)?;
     }
     std::fs::create_dir_all(&args.out)?;
+    let mut summary = Summary {
+        robot: args.robot.clone(),
+        session: drive.session.name.clone(),
+        ..Default::default()
+    };
+    let t_wall = Instant::now();
+    let poses = stream(&args, &drive, speed, &mut client, &mut summary)?;
+    summary.wall_s = t_wall.elapsed().as_secs_f64();
+    summary.poses_received = poses.len();
+    write_results(&args.out.join("results.csv"), &drive, &poses, &mut summary)?;
+    summary.fine_accepted = FineFigures::of(&with_fine_result(&poses, WireFineResult::Accepted));
+    summary.fine_rejected = FineFigures::of(&with_fine_result(&poses, WireFineResult::Rejected));
+    summary.scans_dropped = client.status().ok().and_then(|st| {
+        st.robot_entries()
+            .iter()
+            .find(|r| r.robot_id == *client.robot())
+            .map(|r| r.scans_dropped)
+    });
+    let json = serde_json::to_string_pretty(&summary)?;
+    std::fs::write(args.out.join("summary.json"), &json)?;
+    if args.json {
+        println!("{json}");
+    } else {
+        print_table(&summary, &args.out);
+    }
+    Ok(())
+}
+
+/// Streams the drive (paced by `speed`, or lock-step without), collecting the daemon's answers, then waits
+/// `--settle-s` for the last ones. Counts what was sent into `summary`.
+fn stream(
+    args: &ReplayArgs,
+    drive: &Drive,
+    speed: Option<f64>,
+    client: &mut Client,
+    summary: &mut Summary,
+) -> anyhow::Result<Vec<PoseEstimate>> {
     // The daemon's scan counters for this robot before this run (lock-step counts from here).
     let base_accounted = client.robot_status().map_or(0, |r| accounted(&r));
     let mut poses: Vec<PoseEstimate> = Vec::new();
     let t_wall = Instant::now();
-    let t0 = events[0].0;
-    let mut summary = Summary {
-        robot: args.robot.clone(),
-        session: session.name.clone(),
-        ..Default::default()
-    };
-    for (stamp, _, ev) in &events {
+    let t0 = drive.t0();
+    for (stamp, _, ev) in &drive.events {
         if let Some(s) = speed {
             let due = Duration::from_secs_f64((stamp - t0) as f64 * 1e-9 / s);
             if let Some(wait) = due.checked_sub(t_wall.elapsed()) {
@@ -436,20 +517,12 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
                 summary.odometry_sent += 1;
             }
             Event::Scan(i) => {
-                let cloud = session.read_scan(*i)?;
-                let pts = &cloud.points;
-                let intensity = cloud.intensity.as_deref();
-                client.publish_scan(*stamp, pts.len(), &WirePose::IDENTITY, |k| LidarPoint {
-                    x: pts[k].x,
-                    y: pts[k].y,
-                    z: pts[k].z,
-                    intensity: intensity.map_or(0.0, |v| v[k]),
-                })?;
+                send_scan(client, &drive.session, *i, *stamp)?;
                 summary.scans_sent += 1;
                 if speed.is_none() {
                     let done = base_accounted + summary.scans_sent as u64;
                     let timeout = Duration::from_secs_f64(args.answer_timeout_s.max(0.0));
-                    if !wait_accounted(&mut client, done, timeout, &mut poses)? {
+                    if !wait_accounted(client, done, timeout, &mut poses)? {
                         summary.lockstep_timeouts += 1;
                     }
                 }
@@ -457,26 +530,9 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         }
         let fresh = client.receive_poses()?;
         if args.progress
-            && let Some(e) = fresh.iter().rev().find(|e| {
-                e.source == PoseSource::Coarse as u32 || e.source == PoseSource::Fine as u32
-            })
+            && let Some(e) = fresh.iter().rev().find(|e| is_fix(e))
         {
-            let error_m = match (pose_of(e), scan_index.get(&e.stamp_ns)) {
-                (Some(p), Some(&i)) => session
-                    .ground_truth_at(i)
-                    .map(|gt| planar_error(&p, gt).position_m),
-                _ => None,
-            };
-            println!(
-                "{}",
-                serde_json::json!({
-                    "scan": summary.scans_sent,
-                    "scans": scans_to_send,
-                    "status": status_name(e.status),
-                    "error_m": error_m,
-                    "kidnapped": kidnap_stamp.is_some_and(|k| e.stamp_ns >= k),
-                })
-            );
+            println!("{}", progress_line(drive, e, summary.scans_sent));
         }
         poses.extend(fresh);
     }
@@ -485,10 +541,58 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(20));
         poses.extend(client.receive_poses()?);
     }
-    summary.wall_s = t_wall.elapsed().as_secs_f64();
-    summary.poses_received = poses.len();
+    Ok(poses)
+}
 
-    let mut csv = std::io::BufWriter::new(std::fs::File::create(args.out.join("results.csv"))?);
+/// Publishes scan `i` of the session, written straight into the loaned sample.
+fn send_scan(
+    client: &mut Client,
+    session: &Session,
+    i: usize,
+    stamp: StampNs,
+) -> anyhow::Result<()> {
+    let cloud = session.read_scan(i)?;
+    let pts = &cloud.points;
+    let intensity = cloud.intensity.as_deref();
+    client.publish_scan(stamp, pts.len(), &WirePose::IDENTITY, |k| LidarPoint {
+        x: pts[k].x,
+        y: pts[k].y,
+        z: pts[k].z,
+        intensity: intensity.map_or(0.0, |v| v[k]),
+    })?;
+    Ok(())
+}
+
+/// The `--progress` line of a fix: scans sent, status, error against the ground truth, kidnapped.
+fn progress_line(drive: &Drive, e: &PoseEstimate, scans_sent: usize) -> serde_json::Value {
+    let error_m = drive
+        .score(e)
+        .map(|(_, p, gt)| planar_error(&p, &gt).position_m);
+    serde_json::json!({
+        "scan": scans_sent,
+        "scans": drive.scan_index.len(),
+        "status": status_name(e.status),
+        "error_m": error_m,
+        "kidnapped": drive.kidnapped(e.stamp_ns),
+    })
+}
+
+/// The fixes whose fine stage ended with `result`.
+fn with_fine_result(poses: &[PoseEstimate], result: WireFineResult) -> Vec<&PoseEstimate> {
+    poses
+        .iter()
+        .filter(|e| is_fix(e) && e.quality.fine_result == result as u32)
+        .collect()
+}
+
+/// Writes `results.csv` (one row per scored fix) and fills the error figures of `summary`.
+fn write_results(
+    path: &Path,
+    drive: &Drive,
+    poses: &[PoseEstimate],
+    summary: &mut Summary,
+) -> anyhow::Result<()> {
+    let mut csv = std::io::BufWriter::new(std::fs::File::create(path)?);
     writeln!(
         csv,
         "stamp_ns,scan_index,source,status,x,y,yaw,gt_x,gt_y,gt_yaw,error_m,error_yaw_deg,particle_spread_m,travel_m,kidnapped,fine_method,fine_result,fitness,inlier_rmse_m,inliers"
@@ -496,84 +600,86 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     let mut all_errors = Vec::new();
     let mut tracking_errors = Vec::new();
     let mut last_fix: Option<(PoseEstimate, Pose, Pose)> = None;
-    for e in &poses {
+    for e in poses {
         if e.source == PoseSource::Rejection as u32 {
             summary.rejections += 1;
             continue;
         }
-        if e.source != PoseSource::Coarse as u32 && e.source != PoseSource::Fine as u32 {
+        if !is_fix(e) {
             continue;
         }
         summary.fixes += 1;
-        let (Some(p), Some(&i)) = (pose_of(e), scan_index.get(&e.stamp_ns)) else {
+        let Some((i, p, gt)) = drive.score(e) else {
             continue;
         };
-        let Some(gt) = session.ground_truth_at(i) else {
-            continue;
-        };
-        let err = planar_error(&p, gt);
-        writeln!(
-            csv,
-            "{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3},{:.2},{},{},{},{:.4},{:.4},{}",
-            e.stamp_ns,
-            i,
-            if e.source == PoseSource::Fine as u32 {
-                "fine"
-            } else {
-                "coarse"
-            },
-            status_name(e.status),
-            p.translation.x,
-            p.translation.y,
-            yaw_of(&p),
-            gt.translation.x,
-            gt.translation.y,
-            yaw_of(gt),
-            err.position_m,
-            err.yaw_deg,
-            e.quality.particle_spread_m,
-            travel.get(&i).copied().unwrap_or(0.0),
-            u8::from(kidnap_stamp.is_some_and(|k| e.stamp_ns >= k)),
-            fine_method_name(e.quality.fine_method),
-            fine_result_name(e.quality.fine_result),
-            e.quality.fitness,
-            e.quality.inlier_rmse_m,
-            e.quality.inliers,
-        )?;
+        let err = planar_error(&p, &gt);
+        write_row(&mut csv, drive, e, i, &p, &gt)?;
         all_errors.push(err.position_m);
         if e.status == WireStatus::Tracking as u32 {
             tracking_errors.push(err.position_m);
             if summary.first_tracking_s.is_none() {
-                summary.first_tracking_s = Some((e.stamp_ns - t0) as f64 * 1e-9);
+                summary.first_tracking_s = Some((e.stamp_ns - drive.t0()) as f64 * 1e-9);
             }
         }
-        last_fix = Some((*e, p, *gt));
+        last_fix = Some((*e, p, gt));
     }
     csv.flush()?;
+    summarize_errors(summary, all_errors, tracking_errors, last_fix);
+    Ok(())
+}
+
+/// One row of `results.csv`.
+fn write_row(
+    csv: &mut impl Write,
+    drive: &Drive,
+    e: &PoseEstimate,
+    i: usize,
+    p: &Pose,
+    gt: &Pose,
+) -> std::io::Result<()> {
+    let err = planar_error(p, gt);
+    writeln!(
+        csv,
+        "{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3},{:.2},{},{},{},{:.4},{:.4},{}",
+        e.stamp_ns,
+        i,
+        if e.source == PoseSource::Fine as u32 {
+            "fine"
+        } else {
+            "coarse"
+        },
+        status_name(e.status),
+        p.translation.x,
+        p.translation.y,
+        yaw_of(p),
+        gt.translation.x,
+        gt.translation.y,
+        yaw_of(gt),
+        err.position_m,
+        err.yaw_deg,
+        e.quality.particle_spread_m,
+        drive.travel.get(&i).copied().unwrap_or(0.0),
+        u8::from(drive.kidnapped(e.stamp_ns)),
+        fine_method_name(e.quality.fine_method),
+        fine_result_name(e.quality.fine_result),
+        e.quality.fitness,
+        e.quality.inlier_rmse_m,
+        e.quality.inliers,
+    )
+}
+
+/// The error figures of the summary: over every scored fix, over the tracking ones, and of the last fix.
+fn summarize_errors(
+    summary: &mut Summary,
+    mut all_errors: Vec<f64>,
+    mut tracking_errors: Vec<f64>,
+    last_fix: Option<(PoseEstimate, Pose, Pose)>,
+) {
     summary.tracking_fixes = tracking_errors.len();
     summary.mean_error_m =
         (!all_errors.is_empty()).then(|| all_errors.iter().sum::<f64>() / all_errors.len() as f64);
     all_errors.sort_by(f64::total_cmp);
     summary.median_error_m = percentile(&all_errors, 0.5);
-    let with_result = |r: WireFineResult| -> Vec<&PoseEstimate> {
-        poses
-            .iter()
-            .filter(|e| {
-                e.source != PoseSource::Rejection as u32 && e.quality.fine_result == r as u32
-            })
-            .filter(|e| {
-                e.source == PoseSource::Coarse as u32 || e.source == PoseSource::Fine as u32
-            })
-            .collect()
-    };
-    summary.fine_accepted = FineFigures::of(&with_result(WireFineResult::Accepted));
-    summary.fine_rejected = FineFigures::of(&with_result(WireFineResult::Rejected));
-    summary.scans_dropped = client.status().ok().and_then(|st| {
-        st.robot_entries()
-            .iter()
-            .find(|r| r.robot_id == *client.robot())
-            .map(|r| r.scans_dropped)
-    });
     tracking_errors.sort_by(f64::total_cmp);
     summary.median_error_tracking_m = percentile(&tracking_errors, 0.5);
     summary.p90_error_tracking_m = percentile(&tracking_errors, 0.9);
@@ -585,14 +691,6 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     } else {
         summary.final_status = "none".into();
     }
-    let json = serde_json::to_string_pretty(&summary)?;
-    std::fs::write(args.out.join("summary.json"), &json)?;
-    if args.json {
-        println!("{json}");
-    } else {
-        print_table(&summary, &args.out);
-    }
-    Ok(())
 }
 
 /// Scans the daemon has accounted for: taken up by the worker, dropped for a newer one, or rejected.
