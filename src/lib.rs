@@ -1,7 +1,8 @@
 //! mcl-dlf: coarse-to-fine 3D LiDAR localization (MCL-DLF) as a library.
 //!
-//! Layers, bottom up (a module uses only the ones above it in this list): `geometry` → `cloud` → `dataset`,
-//! `sim` → `sparse` → `net` → `mcl`, `train` → `localizer` → `service` (the daemon; nothing imports it).
+//! Layers, bottom up (a module uses only the ones before it; docs/ARCHITECTURE.md has the same list):
+//! `geometry`, `linalg` → `cloud` → `dataset`, `sim` → `sparse` → `net` → `train` → `mcl` → `map` → `register`
+//! → `localizer` → `eval` → `service` (the daemon). Nothing in the library imports `eval` or `service`.
 pub mod cloud;
 pub mod dataset;
 pub mod eval;
