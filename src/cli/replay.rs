@@ -846,3 +846,66 @@ pub fn main_with(args: ReplayArgs) -> ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rates_are_a_positive_factor_or_max() {
+        assert_eq!(parse_rate("max").unwrap(), None);
+        assert_eq!(parse_rate("2.5").unwrap(), Some(2.5));
+        for bad in ["0", "-1", "fast", "inf", "NaN", ""] {
+            assert!(parse_rate(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_summary_scores_every_fix_and_the_tracking_ones_apart() {
+        let mut s = Summary::default();
+        let e = PoseEstimate {
+            protocol_version: mcl_dlf_proto::PROTOCOL_VERSION,
+            status: WireStatus::Tracking as u32,
+            source: PoseSource::Fine as u32,
+            error: 0,
+            robot_id: mcl_dlf_proto::RobotId::new("r").unwrap(),
+            seq: 1,
+            input_seq: 1,
+            stamp_ns: 5,
+            fix_stamp_ns: 5,
+            pose: WirePose::IDENTITY,
+            covariance: [0.0; 36],
+            quality: mcl_dlf_proto::WireQuality::default(),
+        };
+        let gt = pose_from_xy_yaw(1.0, 0.0, 0.0);
+        summarize_errors(
+            &mut s,
+            vec![3.0, 1.0, 2.0, 10.0],
+            vec![1.0, 2.0],
+            Some((e, Pose::identity(), gt)),
+        );
+        assert_eq!(s.mean_error_m, Some(4.0));
+        // The median of an even count is the upper middle value (index rounded), as the daemon's report.
+        assert_eq!(s.median_error_m, Some(3.0));
+        assert_eq!(
+            (s.tracking_fixes, s.median_error_tracking_m),
+            (2, Some(2.0))
+        );
+        assert_eq!(s.final_status, "tracking");
+        assert!((s.final_error_m.unwrap() - 1.0).abs() < 1e-12);
+        let mut none = Summary::default();
+        summarize_errors(&mut none, vec![], vec![], None);
+        assert_eq!(
+            (none.final_status.as_str(), none.median_error_m),
+            ("none", None)
+        );
+    }
+
+    #[test]
+    fn spreads_and_percentiles_of_nothing_are_none() {
+        assert!(Spread::of(vec![]).is_none());
+        let s = Spread::of(vec![4.0, 1.0, 2.0]).unwrap();
+        assert_eq!((s.min, s.median, s.max), (1.0, 2.0, 4.0));
+        assert_eq!(percentile(&[], 0.5), None);
+    }
+}
