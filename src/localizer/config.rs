@@ -85,7 +85,8 @@ pub struct LocalizerConfig {
     /// The particle filter (`[localizer.mcl]`; unknown keys there are refused as well).
     #[serde(deserialize_with = "strict_mcl")]
     pub mcl: MclParams,
-    /// The fine stage (`[localizer.fine]`); used when a [`FineStage`] is attached with [`Localizer::with_fine`].
+    /// The fine stage (`[localizer.fine]`); used when a [`FineStage`](super::FineStage) is attached with
+    /// [`Localizer::with_fine`](super::Localizer::with_fine).
     pub fine: FineConfig,
 }
 

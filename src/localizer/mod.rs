@@ -152,7 +152,7 @@ impl Fix {
     }
 }
 
-/// The per-robot pipeline: coarse update → refinement → [`Tracker::step`].
+/// The per-robot pipeline: coarse update → refinement → `Tracker::step`.
 pub struct Localizer {
     config: LocalizerConfig,
     nodes: Arc<MapNodes>,
@@ -285,7 +285,7 @@ impl Localizer {
     }
 
     /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map. The
-    /// status is `converging` while the hint is verified against place recognition (see [`tracker`]); a hint
+    /// status is `converging` while the hint is verified against place recognition (see `tracker`); a hint
     /// that fails is dropped for global localization and that update answers [`SkipReason::HintRefused`].
     pub fn set_pose_hint(&mut self, map_pose: &Pose, sigma_xy: f64, sigma_yaw: f64) {
         self.particles_around(map_pose, sigma_xy, sigma_yaw);

@@ -21,7 +21,7 @@ pub enum RunExit {
     Terminated,
     /// SIGINT.
     Interrupted,
-    /// A stop was requested through the [`ControlHandle`] for another reason.
+    /// A stop was requested through the `ControlHandle` for another reason.
     Stopped,
 }
 

@@ -1,17 +1,17 @@
 //! The localization daemon (`mcl-dlf serve`): one resident map shared by many robots, fed over iceoryx2.
 //!
 //! - [`config`]: the TOML configuration with documented defaults.
-//! - [`shared_map`]: loading the map and descriptor once ([`shared_map::load_map_and_descriptor`]).
-//! - [`wire`]: wire ↔ library conversions and the input checks (pure).
-//! - [`robot`]: one robot's localizer, inbox and worker on the compute pool.
-//! - [`registry`]: the one robot registry (the IPC thread's ports by robot, and the same robots for other threads).
-//! - [`control`]: the control protocol, a pure function of the request and a robot registry.
-//! - [`ports`]: opening and draining the iceoryx2 ports (wake-up event, control server, per-robot services).
-//! - [`state`]: the state file of saved robot poses, and what to resume from it.
-//! - [`handle`]: the control plane's handle on the IPC thread (stop, reload, heartbeat, status line).
-//! - [`daemon`]: the IPC thread, as wiring: a WaitSet on the wake-up event and the housekeeping tick.
+//! - `shared_map`: loading the map and descriptor once (`shared_map::load_map_and_descriptor`).
+//! - `wire`: wire ↔ library conversions and the input checks (pure).
+//! - `robot`: one robot's localizer, inbox and worker on the compute pool.
+//! - `registry`: the one robot registry (the IPC thread's ports by robot, and the same robots for other threads).
+//! - `control`: the control protocol, a pure function of the request and a robot registry.
+//! - `ports`: opening and draining the iceoryx2 ports (wake-up event, control server, per-robot services).
+//! - `state`: the state file of saved robot poses, and what to resume from it.
+//! - `handle`: the control plane's handle on the IPC thread (stop, reload, heartbeat, status line).
+//! - `daemon`: the IPC thread, as wiring: a WaitSet on the wake-up event and the housekeeping tick.
 //! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
-//! - [`notify`]: systemd notifications; [`metrics`]: Prometheus.
+//! - `notify`: systemd notifications; `metrics`: Prometheus.
 //!
 //! Nothing outside `service` imports it; it uses the localizer and never the other way round. It must never
 //! panic or exit on client input: every bad input is answered with an `ErrorCode`.

@@ -1,15 +1,15 @@
 //! The daemon as a process: the tokio control plane around the IPC thread. [`serve`] loads the configuration and
-//! the map (a bad map fails here, before any IPC resource or file is created), starts the [`Daemon`], and runs a
+//! the map (a bad map fails here, before any IPC resource or file is created), starts the `Daemon`, and runs a
 //! small current-thread tokio runtime on its own thread for
 //! - signals: SIGTERM / SIGINT → `STOPPING=1`, the IPC loop stops, running updates drain, each robot's last pose
 //!   is written to the state file, exit; SIGHUP → the configuration file and the map are read again off the IPC
 //!   thread and handed over (robots keep running; a failed reload keeps the old ones);
-//! - systemd notifications ([`SdNotify`]): `READY=1`, `STATUS=` every few seconds, `WATCHDOG=1` only while the
+//! - systemd notifications (`SdNotify`): `READY=1`, `STATUS=` every few seconds, `WATCHDOG=1` only while the
 //!   IPC loop's heartbeat is fresh, `RELOADING=1`, `STOPPING=1`;
-//! - the optional Prometheus endpoint ([`super::metrics`]) on a loopback address.
+//! - the optional Prometheus endpoint (`super::metrics`) on a loopback address.
 //!
 //! The IPC thread never waits on this runtime and this runtime never touches IPC ports: they meet in the
-//! [`ControlHandle`]. This module must not localize or read client input.
+//! `ControlHandle`. This module must not localize or read client input.
 
 use super::ServiceError;
 use super::config::ServiceConfig;
