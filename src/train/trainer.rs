@@ -158,15 +158,11 @@ impl ScanSet {
     /// As [`ScanSet::along`] for sessions recorded at several sites (`site_of_session[i]` = site of session
     /// `i`). Each site's ground-truth frame is its own, so positions of site `k` are shifted by
     /// `k ·` [`SITE_OFFSET_M`]: scans of different sites are never positives and always negatives of each other.
+    /// Sessions without a site entry are left out ([`train_sites`] refuses mismatched lengths first).
     pub fn along_sites(sessions: &[Session], site_of_session: &[usize], spacing: f64) -> Self {
-        assert_eq!(
-            sessions.len(),
-            site_of_session.len(),
-            "one site per session"
-        );
         let mut set = Self::default();
-        for (si, s) in sessions.iter().enumerate() {
-            let shift = site_of_session[si] as f64 * SITE_OFFSET_M;
+        for (si, (s, &site)) in sessions.iter().zip(site_of_session).enumerate() {
+            let shift = site as f64 * SITE_OFFSET_M;
             let mut last: Option<[f64; 2]> = None;
             for (i, p) in s.ground_truth.iter().enumerate() {
                 let xy = [p.translation.x, p.translation.y];
@@ -552,4 +548,63 @@ pub fn check_init_config(path: &Path, requested: MinkConfig) -> Result<MinkUNeXt
     weights::load(path, requested)
         .map(|(m, _)| m)
         .map_err(|e| TrainError::Data(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_files_sit_beside_the_output_weights() {
+        let p = RunPaths::beside(Path::new("runs/r1/model.safetensors"));
+        assert_eq!(p.weights, PathBuf::from("runs/r1/model.safetensors"));
+        assert_eq!(
+            p.checkpoint,
+            PathBuf::from("runs/r1/model.safetensors.ckpt.safetensors")
+        );
+        assert_eq!(
+            p.optimizer,
+            PathBuf::from("runs/r1/model.safetensors.opt.safetensors")
+        );
+        assert_eq!(
+            p.history,
+            PathBuf::from("runs/r1/model.safetensors.history.json")
+        );
+    }
+
+    #[test]
+    fn the_baseline_epoch_without_a_loss_survives_the_history_file() {
+        let h = vec![EpochRecord {
+            epoch: 0,
+            loss: f64::NAN,
+            recall_at_1: 0.25,
+            recall_at_1pct: 0.5,
+            lr: 0.0,
+            seconds: 1.5,
+            time: StepTimes::default(),
+        }];
+        let text = serde_json::to_string(&h).unwrap();
+        assert!(text.contains("\"loss\":null"), "{text}");
+        let back: Vec<EpochRecord> = serde_json::from_str(&text).unwrap();
+        assert!(back[0].loss.is_nan());
+        assert_eq!(back[0].recall_at_1, 0.25);
+        // A history written before the stage times existed still reads.
+        let old = r#"[{"epoch":1,"loss":0.5,"recall_at_1":0.1,"recall_at_1pct":0.2,"lr":0.001,"seconds":3.0}]"#;
+        let back: Vec<EpochRecord> = serde_json::from_str(old).unwrap();
+        assert_eq!(back[0].time, StepTimes::default());
+    }
+
+    #[test]
+    fn filtering_sessions_keeps_items_positions_and_drives_together() {
+        let set = ScanSet {
+            items: vec![(0, 0), (1, 0), (0, 5), (2, 1)],
+            xy: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]],
+            drive: vec![0, 1, 0, 2],
+        };
+        let kept = set.filter_sessions(|s| s != 1);
+        assert_eq!(kept.items, vec![(0, 0), (0, 5), (2, 1)]);
+        assert_eq!(kept.xy, vec![[0.0, 0.0], [2.0, 0.0], [3.0, 0.0]]);
+        assert_eq!(kept.drive, vec![0, 0, 2]);
+        assert!(set.filter_sessions(|_| false).is_empty());
+    }
 }
