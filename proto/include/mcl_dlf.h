@@ -13,7 +13,7 @@
 
 #include <stdint.h>
 
-#define MCL_DLF_PROTOCOL_VERSION 2u
+#define MCL_DLF_PROTOCOL_VERSION 3u
 #define MCL_DLF_ROBOT_ID_LEN 32
 #define MCL_DLF_ID_STRING_LEN 64
 #define MCL_DLF_MAX_STATUS_ROBOTS 16
@@ -39,7 +39,8 @@ enum mcl_dlf_status {
     MCL_DLF_STATUS_INITIALIZING = 1,
     MCL_DLF_STATUS_CONVERGING = 2,
     MCL_DLF_STATUS_TRACKING = 3,
-    MCL_DLF_STATUS_LOST = 4
+    MCL_DLF_STATUS_LOST = 4,
+    MCL_DLF_STATUS_UNCONFIRMED = 5
 };
 
 enum mcl_dlf_pose_source {

@@ -15,7 +15,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this protocol; carried in every header and checked by the daemon.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Capacity of a [`RobotId`] in bytes (NUL-padded; at most `ROBOT_ID_LEN - 1` significant bytes).
 pub const ROBOT_ID_LEN: usize = 32;
 /// Capacity of the map id and weights id strings in a [`ControlResponse`].
@@ -325,6 +325,10 @@ pub enum WireStatus {
     Tracking = 3,
     /// A tracked estimate diverged; global re-initialisation follows.
     Lost = 4,
+    /// Tracked, but the map does not confirm the estimate at this update (no accepted registration, no
+    /// place-recognition match near it): off the map, or a scene changed beyond recognition. The pose is
+    /// carried by odometry and the particles; `Lost` follows if this lasts.
+    Unconfirmed = 5,
 }
 
 impl WireStatus {
@@ -335,6 +339,7 @@ impl WireStatus {
             2 => Self::Converging,
             3 => Self::Tracking,
             4 => Self::Lost,
+            5 => Self::Unconfirmed,
             _ => return None,
         })
     }
@@ -346,6 +351,7 @@ impl WireStatus {
             Self::Converging => "converging",
             Self::Tracking => "tracking",
             Self::Lost => "lost",
+            Self::Unconfirmed => "unconfirmed",
         }
     }
 }

@@ -159,6 +159,24 @@ fn info(a: InfoArgs) -> Result<()> {
         .map(|d| map.nodes().iter().filter(|n| n.drive as usize == d).count())
         .collect();
     let bytes = std::fs::metadata(&a.map).map(|m| m.len()).unwrap_or(0);
+    let cal = map.descriptor_calibration();
+    let default_rate = mcl_dlf::localizer::LocalizerConfig::default().support_false_accept;
+    let threshold = cal.threshold(default_rate);
+    let quantiles = |f: &dyn Fn(f64) -> Option<f32>| -> Vec<Option<f32>> {
+        [0.05, 0.25, 0.5, 0.75, 0.95]
+            .iter()
+            .map(|&q| f(q))
+            .collect()
+    };
+    let calibration = serde_json::json!({
+        "true_pairs": cal.true_distances.len(),
+        "false_pairs": cal.false_distances.len(),
+        "true_quantiles_5_25_50_75_95": quantiles(&|q| cal.true_quantile(q)),
+        "false_quantiles_5_25_50_75_95": quantiles(&|q| cal.false_quantile(q)),
+        "support_false_accept": default_rate,
+        "support_max_distance": threshold,
+        "true_accept": threshold.and_then(|t| cal.true_accept(t)),
+    });
     if a.json {
         println!(
             "{}",
@@ -168,6 +186,7 @@ fn info(a: InfoArgs) -> Result<()> {
                 "format_version": mcl_dlf::map::FORMAT_VERSION, "spacing": meta.spacing,
                 "preprocess": meta.preprocess, "drives": meta.drives, "nodes_per_drive": per_drive,
                 "cloud_points": map.cloud_points(), "bytes": bytes,
+                "descriptor_calibration": calibration,
             })
         );
         return Ok(());
@@ -188,6 +207,29 @@ fn info(a: InfoArgs) -> Result<()> {
     );
     for (d, n) in meta.drives.iter().zip(per_drive) {
         println!("  drive {d}: {n} nodes");
+    }
+    let fmt = |v: Vec<Option<f32>>| {
+        v.iter()
+            .map(|x| x.map_or("-".into(), |x| format!("{x:.4}")))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
+    println!(
+        "descriptor calibration (distance quantiles 5 / 25 / 50 / 75 / 95 %):\n  \
+         same place, other drive ({} pairs): {}\n  look-alike ≥ 25 m away ({} pairs): {}",
+        cal.true_distances.len(),
+        fmt(quantiles(&|q| cal.true_quantile(q))),
+        cal.false_distances.len(),
+        fmt(quantiles(&|q| cal.false_quantile(q))),
+    );
+    match threshold {
+        Some(t) => println!(
+            "  support distance {t:.4} (passes {:.0} % of look-alikes, {} of revisits)",
+            100.0 * default_rate,
+            cal.true_accept(t)
+                .map_or("no".into(), |s| format!("{:.0} %", 100.0 * s)),
+        ),
+        None => println!("  support distance: none (no look-alike pairs on this map)"),
     }
     Ok(())
 }

@@ -196,6 +196,12 @@ pub struct UpdateRecord {
     pub spread_m: f64,
     /// Effective sample size after the update.
     pub n_eff: f64,
+    /// Descriptor distance of the best place-recognition match.
+    #[serde(default)]
+    pub match_distance: Option<f32>,
+    /// Place recognition supported the estimate (a match near it, within the support distance).
+    #[serde(default)]
+    pub recognised: bool,
     /// Timings.
     pub timing: RecordTiming,
     /// Every evaluated fine method's result, in the order of the run's method list (empty without a fine stage).
@@ -506,6 +512,8 @@ fn record(
             .1,
         spread_m: fix.quality.spread_m,
         n_eff: fix.quality.n_eff,
+        match_distance: fix.quality.best_match_distance,
+        recognised: fix.quality.recognition == crate::localizer::Recognition::Here,
         timing: RecordTiming {
             descriptor_ms: fix.timing.descriptor_ms,
             mcl_ms: fix.timing.mcl_ms,
@@ -551,6 +559,8 @@ pub(crate) mod tests {
             truth_to_map_m: 0.5,
             spread_m: 1.0,
             n_eff: 10.0,
+            match_distance: Some(0.1),
+            recognised: true,
             timing: RecordTiming {
                 descriptor_ms: 2.0,
                 mcl_ms: 1.0,

@@ -63,6 +63,13 @@ pub struct LocalizerConfig {
     /// of the observation model spread over similar-looking places, and on a small map some always fall near
     /// a kidnapped robot's old estimate).
     pub support_candidates: usize,
+    /// A place-recognition match supports the estimate only when its descriptor distance is at most this
+    /// (descriptor units). Unset: calibrated from the map, as the distance that `support_false_accept` of the
+    /// map's look-alike pairs (a node against its best match ≥ 25 m away) stay under, so that a scan off the
+    /// map, whose best match is a look-alike, rarely counts as recognised (`map info` prints the calibration).
+    pub support_max_distance: Option<f64>,
+    /// See `support_max_distance`: the share of the map's look-alikes that may pass, (0, 1].
+    pub support_false_accept: f64,
     /// Re-initialise globally when the robot becomes lost.
     pub reinit_when_lost: bool,
     /// Consecutive accepted fine registrations, each agreeing with the previous one moved by odometry, that
@@ -107,6 +114,18 @@ impl LocalizerConfig {
         }
     }
 
+    /// The support threshold on this node set: `support_max_distance`, else the map's calibration at
+    /// `support_false_accept`, else none (infinite).
+    pub(crate) fn support_distance(&self, nodes: &crate::mcl::MapNodes) -> f32 {
+        match self.support_max_distance {
+            Some(d) => d as f32,
+            None => nodes
+                .calibration()
+                .and_then(|c| c.threshold(self.support_false_accept))
+                .unwrap_or(f32::INFINITY),
+        }
+    }
+
     /// The limits of the odometry gate.
     pub(crate) fn odometry_limits(&self) -> OdometryLimits {
         OdometryLimits {
@@ -129,6 +148,8 @@ impl Default for LocalizerConfig {
             lost_after_unsupported: 3,
             support_radius_m: 10.0,
             support_candidates: 1,
+            support_max_distance: None,
+            support_false_accept: 0.2,
             reinit_when_lost: true,
             confirm_tracking_after: 2,
             relocalize_after: 2,
@@ -246,6 +267,16 @@ impl LocalizerConfig {
         non_negative(&k("support_radius_m"), self.support_radius_m)?;
         let n = self.support_candidates;
         check(&k("support_candidates"), n, n >= 1, "an integer >= 1")?;
+        if let Some(d) = self.support_max_distance {
+            positive(&k("support_max_distance"), d)?;
+        }
+        let a = self.support_false_accept;
+        check(
+            &k("support_false_accept"),
+            a,
+            a > 0.0 && a <= 1.0,
+            "above 0, at most 1",
+        )?;
         positive(&k("relocalize_sigma_xy"), self.relocalize_sigma_xy)?;
         positive(&k("relocalize_sigma_yaw"), self.relocalize_sigma_yaw)?;
         validate_mcl(&self.mcl, &k("mcl"))?;

@@ -17,6 +17,7 @@ pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
 pub use gate::OdometryIssue;
 pub(crate) use gate::{Admitted, OdometryGate, OdometryLimits};
+pub use tracker::Recognition;
 pub(crate) use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
 
 use crate::cloud::PointCloud;
@@ -39,6 +40,10 @@ pub enum Status {
     Tracking,
     /// A tracked estimate diverged; global re-initialisation follows.
     Lost,
+    /// Tracked, but this update found no support for the estimate (no accepted fine registration, no
+    /// place-recognition match near it within the support distance): off the map, or a changed scene.
+    /// `lost_after_unsupported` such updates in a row make the robot `Lost`.
+    Unconfirmed,
 }
 
 /// Where a fix came from.
@@ -98,6 +103,12 @@ pub struct Quality {
     pub n_eff: f64,
     /// Map node nearest to the estimate.
     pub nearest_node: usize,
+    /// Descriptor distance of the best place-recognition match (`None`: no candidates).
+    pub best_match_distance: Option<f32>,
+    /// What place recognition said about the estimate (the `support_candidates` best matches no further in
+    /// descriptor space than the support distance: one within `support_radius_m` of it, all elsewhere, or
+    /// none at all).
+    pub recognition: Recognition,
 }
 
 /// Timings of one update, milliseconds.
@@ -169,6 +180,9 @@ pub struct Localizer {
     fine: Option<Arc<FineStage>>,
     /// The previous update's coarse (x, y), cleared by (re-)initialisation.
     prev_coarse: Option<[f64; 2]>,
+    /// Descriptor distance up to which a match near the estimate supports it (the config's, else the map's
+    /// calibration; infinite without either).
+    support_distance: f32,
 }
 
 /// What the coarse stage of one update produced.
@@ -207,6 +221,7 @@ impl Localizer {
         config: LocalizerConfig,
     ) -> Self {
         let filter = ParticleFilter::new(nodes.clone(), config.mcl);
+        let support_distance = config.support_distance(&nodes);
         Self {
             config,
             nodes,
@@ -220,7 +235,13 @@ impl Localizer {
             tracker: Tracker::new(config.tracker_rules(None)),
             fine: None,
             prev_coarse: None,
+            support_distance,
         }
+    }
+
+    /// Descriptor distance up to which a place-recognition match near the estimate supports it.
+    pub fn support_distance(&self) -> f32 {
+        self.support_distance
     }
 
     /// Attaches the shared fine stage: every update is then refined with its method (see [`FineConfig`]).
@@ -315,7 +336,10 @@ impl Localizer {
     pub fn on_scan(&mut self, stamp: StampNs, scan: &PointCloud) -> Result<Fix, SkipReason> {
         let t_odom_base = self.check_due(scan)?;
         let (clean, _) = scan.without_non_finite();
-        let was_tracking = self.tracker.status() == Status::Tracking;
+        let was_tracking = matches!(
+            self.tracker.status(),
+            Status::Tracking | Status::Unconfirmed
+        );
         let mut coarse = self.coarse_update(stamp, &clean, t_odom_base)?;
         let stage = self.fine.clone();
         let mut query = stage.as_ref().map(|s| s.query(&clean));
@@ -340,6 +364,7 @@ impl Localizer {
         let step = self.tracker.step(&evidence);
         let mut fix = coarse.fix;
         fix.status = step.status;
+        fix.quality.recognition = evidence.recognition;
         match step.action {
             TrackerAction::None => {}
             TrackerAction::Reseed(p) => {
@@ -443,6 +468,8 @@ impl Localizer {
                 cluster_weight: est.cluster_weight,
                 n_eff: stats.n_eff,
                 nearest_node,
+                best_match_distance: stats.candidates.first().map(|c| c.1),
+                recognition: Recognition::Nowhere,
             },
             estimate: est,
             update_index: self.updates,
@@ -475,6 +502,29 @@ impl Localizer {
         })
     }
 
+    /// What place recognition says about the estimate at `at`: among the `support_candidates` best matches,
+    /// those within the support distance in descriptor space; one within `support_radius_m` is support.
+    fn recognition(&self, candidates: &[(usize, f32)], at: [f64; 2]) -> Recognition {
+        let k = self.config.support_candidates.max(1);
+        let mut close = candidates
+            .iter()
+            .take(k)
+            .filter(|c| c.1 <= self.support_distance)
+            .peekable();
+        if close.peek().is_none() {
+            return Recognition::Nowhere;
+        }
+        let radius = self.config.support_radius_m;
+        if close.any(|&(j, _)| {
+            let [nx, ny] = self.nodes.position(j);
+            (nx - at[0]).hypot(ny - at[1]) <= radius
+        }) {
+            Recognition::Here
+        } else {
+            Recognition::Elsewhere
+        }
+    }
+
     /// What the update says about the track (the candidate is looked for afterwards, if the tracker asks).
     fn evidence(&self, c: &Coarse) -> Evidence {
         let est = &c.fix.estimate;
@@ -486,14 +536,8 @@ impl Localizer {
             .and_then(|o| o.pose);
         // Support: the fine registration accepted, or place recognition agreeing with the estimate. Either one
         // alone fails now and then on a correct track (a changed scene, an aliased place); a kidnapped robot
-        // loses both at once.
-        let k = self.config.support_candidates;
-        let recognised_here = self.matched_near(
-            &c.candidates,
-            k,
-            [est.x, est.y],
-            self.config.support_radius_m,
-        );
+        // loses both at once, and off the map nothing is recognised at all.
+        let recognition = self.recognition(&c.candidates, [est.x, est.y]);
         // A pose hint is checked against the same global matches (the descriptor is computed once).
         let at = [c.fix.pose.translation.x, c.fix.pose.translation.y];
         let hint_agrees = c.candidates.is_empty()
@@ -506,7 +550,7 @@ impl Localizer {
         Evidence {
             converged: est.converged,
             fine_pose,
-            recognised_here,
+            recognition,
             increment: c.increment,
             candidate: None,
             hint_agrees,

@@ -6,7 +6,9 @@
 //! States and their data:
 //! - `Initializing`: no update yet, or after a reset.
 //! - `Converging`: updates run, not tracked yet.
-//! - `Tracking { unsupported }`: tracked; `unsupported` consecutive updates had no support.
+//! - `Tracking { unsupported, confirmed }`: tracked; `unsupported` consecutive updates were contradicted (no
+//!   support, and place recognition matched elsewhere), `confirmed`: the last update had support. A track
+//!   without support at its last update reports `unconfirmed`.
 //! - `Lost`: the track was dropped (re-initialised globally unless configured otherwise).
 //! - `Relocalizing { candidate, votes, .. }`: a place away from the estimate was verified by registration
 //!   `votes` times in a row, each agreeing with the previous one moved by odometry.
@@ -57,8 +59,8 @@ pub struct Evidence {
     pub converged: bool,
     /// The map pose of the accepted fine registration at the estimate.
     pub fine_pose: Option<Pose>,
-    /// The best place-recognition match lies near the estimate.
-    pub recognised_here: bool,
+    /// What place recognition says about the estimate.
+    pub recognition: Recognition,
     /// The odometry increment since the previous update (`T_prev⁻¹ · T_now`).
     pub increment: Pose,
     /// A place away from the estimate verified by an accepted registration (only looked for when
@@ -71,11 +73,11 @@ pub struct Evidence {
 impl Evidence {
     /// Evidence of a converged update supported by place recognition, with no fine stage (the tests' tables).
     #[cfg(test)]
-    pub fn coarse(converged: bool, recognised_here: bool) -> Self {
+    pub fn coarse(converged: bool, recognition: Recognition) -> Self {
         Self {
             converged,
             fine_pose: None,
-            recognised_here,
+            recognition,
             increment: Pose::identity(),
             candidate: None,
             hint_agrees: true,
@@ -83,8 +85,27 @@ impl Evidence {
     }
 
     fn supported(&self) -> bool {
-        self.fine_pose.is_some() || self.recognised_here
+        self.fine_pose.is_some() || self.recognition == Recognition::Here
     }
+
+    /// No support, and place recognition is sure of a place elsewhere (a kidnapped robot).
+    fn contradicted(&self) -> bool {
+        self.fine_pose.is_none() && self.recognition == Recognition::Elsewhere
+    }
+}
+
+/// What place recognition says about the estimate: the query's best matches within the support distance in
+/// descriptor space (calibrated from the map), and where they lie.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Recognition {
+    /// A match lies near the estimate: support.
+    Here,
+    /// Matches exist, all away from the estimate: evidence against it.
+    Elsewhere,
+    /// No match is close enough in descriptor space: the scene is not on the map (off the map, or changed
+    /// beyond recognition): evidence neither way.
+    Nowhere,
 }
 
 /// The state, with the data that belongs to it.
@@ -96,8 +117,11 @@ pub enum State {
     Converging,
     /// Tracked; consecutive updates without support so far.
     Tracking {
-        /// Consecutive unsupported updates.
+        /// Consecutive contradicted updates (no support, place recognition sure of a place elsewhere); an
+        /// unrecognised update leaves the count as it is.
         unsupported: usize,
+        /// The last update had support (an accepted fine pose, or a match near the estimate).
+        confirmed: bool,
     },
     /// The track was dropped.
     Lost,
@@ -163,6 +187,7 @@ pub struct Tracker {
 struct Base {
     status: super::Status,
     unsupported: usize,
+    confirmed: bool,
     not_converged: usize,
     fine: Option<(Pose, usize)>,
 }
@@ -190,10 +215,13 @@ impl Tracker {
         match self.state {
             State::Initializing => Status::Initializing,
             State::Converging | State::VerifyingHint { .. } => Status::Converging,
+            State::Tracking {
+                confirmed: true, ..
+            } => Status::Tracking,
             State::Tracking { .. }
             | State::Relocalizing {
                 tracked: Some(_), ..
-            } => Status::Tracking,
+            } => Status::Unconfirmed,
             State::Relocalizing { tracked: None, .. } => Status::Converging,
             State::Lost => Status::Lost,
         }
@@ -222,7 +250,7 @@ impl Tracker {
 
     fn tracked(&self) -> Option<usize> {
         match self.state {
-            State::Tracking { unsupported } => Some(unsupported),
+            State::Tracking { unsupported, .. } => Some(unsupported),
             State::Relocalizing { tracked, .. } => tracked,
             _ => None,
         }
@@ -262,12 +290,15 @@ impl Tracker {
             }
         };
         let unsupported = match (status, was_tracking) {
-            (Status::Tracking, prev) if !e.supported() => prev.unwrap_or(0) + 1,
+            (Status::Tracking, prev) if !e.supported() => {
+                prev.unwrap_or(0) + usize::from(e.contradicted())
+            }
             _ => 0,
         };
         Base {
             status,
             unsupported,
+            confirmed: e.supported(),
             not_converged,
             fine,
         }
@@ -353,8 +384,9 @@ impl Tracker {
             b.status
         };
         self.state = match status {
-            Status::Tracking => State::Tracking {
+            Status::Tracking | Status::Unconfirmed => State::Tracking {
                 unsupported: b.unsupported,
+                confirmed: b.confirmed,
             },
             Status::Lost => State::Lost,
             Status::Converging | Status::Initializing => State::Converging,
@@ -364,7 +396,10 @@ impl Tracker {
             self.forget();
             action = Action::ReinitGlobal;
         }
-        Step { status, action }
+        Step {
+            status: self.status(),
+            action,
+        }
     }
 
     /// A step while a hint is verified: the base rules run, the status stays `converging` until the hint is
@@ -459,7 +494,7 @@ mod tests {
         Evidence {
             converged,
             fine_pose: Some(at(x)),
-            recognised_here: true,
+            recognition: Recognition::Here,
             increment: step_1m(),
             candidate: None,
             hint_agrees: true,
@@ -471,7 +506,7 @@ mod tests {
         Evidence {
             converged: true,
             fine_pose: None,
-            recognised_here: false,
+            recognition: Recognition::Elsewhere,
             increment: step_1m(),
             candidate: candidate.map(at),
             hint_agrees: false,
@@ -530,8 +565,8 @@ mod tests {
             coarse,
             None,
             &[
-                row(Evidence::coarse(false, true), Converging),
-                row(Evidence::coarse(true, true), Tracking),
+                row(Evidence::coarse(false, Recognition::Here), Converging),
+                row(Evidence::coarse(true, Recognition::Here), Tracking),
             ],
         );
     }
@@ -544,15 +579,15 @@ mod tests {
             ..RULES
         };
         // Four non-converged updates keep the track; the fifth loses it and re-initialises.
-        let mut rows = vec![row(Evidence::coarse(true, true), Tracking)];
-        rows.extend((0..4).map(|_| row(Evidence::coarse(false, true), Tracking)));
+        let mut rows = vec![row(Evidence::coarse(true, Recognition::Here), Tracking)];
+        rows.extend((0..4).map(|_| row(Evidence::coarse(false, Recognition::Here), Tracking)));
         rows.push(Row {
-            e: Evidence::coarse(false, true),
+            e: Evidence::coarse(false, Recognition::Here),
             status: Lost,
             action: Action::ReinitGlobal,
         });
-        rows.push(row(Evidence::coarse(false, true), Converging));
-        rows.push(row(Evidence::coarse(true, true), Tracking));
+        rows.push(row(Evidence::coarse(false, Recognition::Here), Converging));
+        rows.push(row(Evidence::coarse(true, Recognition::Here), Tracking));
         run(coarse, None, &rows);
     }
 
@@ -567,8 +602,8 @@ mod tests {
             None,
             &[
                 row(fine_at(0.0, true), Tracking),
-                row(unsupported(None), Tracking),
-                row(unsupported(None), Tracking),
+                row(unsupported(None), Unconfirmed),
+                row(unsupported(None), Unconfirmed),
                 Row {
                     e: unsupported(None),
                     status: Lost,
@@ -583,12 +618,65 @@ mod tests {
             None,
             &[
                 row(fine_at(0.0, true), Tracking),
-                row(unsupported(None), Tracking),
-                row(unsupported(None), Tracking),
+                row(unsupported(None), Unconfirmed),
+                row(unsupported(None), Unconfirmed),
                 row(fine_at(3.0, true), Tracking),
-                row(unsupported(None), Tracking),
-                row(unsupported(None), Tracking),
+                row(unsupported(None), Unconfirmed),
+                row(unsupported(None), Unconfirmed),
             ],
+        );
+    }
+
+    #[test]
+    fn off_the_map_the_track_is_unconfirmed_but_not_lost() {
+        // Coarse only: converged particles make a track. Off the map no match is close enough in descriptor
+        // space (`Nowhere`): each such update reports `unconfirmed`, and however many come, none loses the
+        // track, which the robot keeps by odometry until the map recognises it again.
+        let coarse = TrackerRules {
+            fine_runs: false,
+            global_fine: false,
+            ..RULES
+        };
+        let here = Evidence::coarse(true, Recognition::Here);
+        let off_map = Evidence::coarse(true, Recognition::Nowhere);
+        let mut rows = vec![row(here, Tracking)];
+        rows.extend((0..10).map(|_| row(off_map, Unconfirmed)));
+        rows.push(row(here, Tracking));
+        let t = run(coarse, None, &rows);
+        assert_eq!(
+            t.state(),
+            &State::Tracking {
+                unsupported: 0,
+                confirmed: true
+            }
+        );
+        // Contradicted updates (a confident match elsewhere) count towards `lost`; unrecognised ones in between
+        // neither count nor reset the count.
+        let elsewhere = Evidence::coarse(true, Recognition::Elsewhere);
+        let t = run(
+            coarse,
+            None,
+            &[
+                row(here, Tracking),
+                row(elsewhere, Unconfirmed),
+                row(off_map, Unconfirmed),
+                row(elsewhere, Unconfirmed),
+                row(off_map, Unconfirmed),
+                Row {
+                    e: elsewhere,
+                    status: Lost,
+                    action: Action::ReinitGlobal,
+                },
+                // Re-initialised: particles converged on a place that nothing recognises are not `tracking`.
+                row(off_map, Unconfirmed),
+            ],
+        );
+        assert_eq!(
+            t.state(),
+            &State::Tracking {
+                unsupported: 0,
+                confirmed: false
+            }
         );
     }
 
@@ -601,7 +689,7 @@ mod tests {
             &[
                 row(fine_at(0.0, true), Tracking),
                 row(fine_at(1.0, true), Tracking),
-                row(unsupported(Some(50.0)), Tracking),
+                row(unsupported(Some(50.0)), Unconfirmed),
                 Row {
                     e: unsupported(Some(51.0)),
                     status: Lost,
@@ -611,7 +699,13 @@ mod tests {
                 row(fine_at(52.0, true), Tracking),
             ],
         );
-        assert_eq!(t.state(), &State::Tracking { unsupported: 0 });
+        assert_eq!(
+            t.state(),
+            &State::Tracking {
+                unsupported: 0,
+                confirmed: true
+            }
+        );
     }
 
     #[test]
@@ -629,7 +723,7 @@ mod tests {
         ));
         // A second candidate 20 m from where the first one moved to: the count starts again.
         let s = t.step(&unsupported(Some(71.0)));
-        assert_eq!((s.status, s.action), (Tracking, Action::None));
+        assert_eq!((s.status, s.action), (Unconfirmed, Action::None));
         assert!(matches!(
             t.state(),
             State::Relocalizing {
@@ -698,7 +792,13 @@ mod tests {
                 row(fine_at(3.0, true), Tracking),
             ],
         );
-        assert_eq!(t.state(), &State::Tracking { unsupported: 0 });
+        assert_eq!(
+            t.state(),
+            &State::Tracking {
+                unsupported: 0,
+                confirmed: true
+            }
+        );
         // Misses below the limit do not refuse it: verified after six checks.
         let miss = Evidence {
             hint_agrees: false,

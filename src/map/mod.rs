@@ -13,6 +13,7 @@ pub mod plot;
 
 use crate::cloud::PointCloud;
 use crate::dataset::DatasetError;
+use crate::mcl::calibration::DescriptorCalibration;
 use crate::mcl::search::DescriptorMatrix;
 use crate::mcl::{MapNodes, MclError};
 use crate::net::NetError;
@@ -409,10 +410,17 @@ impl Map {
     /// The node set of the particle filter (positions + descriptor matrix).
     pub fn nodes_for_mcl(&self) -> Result<MapNodes, MapError> {
         let xy = self.nodes.iter().map(|n| [n.x, n.y]).collect();
-        Ok(MapNodes::new(
-            xy,
-            DescriptorMatrix::new(self.descriptors.clone(), self.descriptor_dim),
-        )?)
+        let dm = DescriptorMatrix::new(self.descriptors.clone(), self.descriptor_dim);
+        Ok(MapNodes::new(xy, dm)?.with_calibration(self.descriptor_calibration()))
+    }
+
+    /// What a descriptor match means on this map: true revisits against look-alikes (see
+    /// [`crate::mcl::calibration`]), measured on the stored descriptors.
+    pub fn descriptor_calibration(&self) -> DescriptorCalibration {
+        let xy: Vec<[f64; 2]> = self.nodes.iter().map(|n| [n.x, n.y]).collect();
+        let drive: Vec<u32> = self.nodes.iter().map(|n| n.drive).collect();
+        let dm = DescriptorMatrix::new(self.descriptors.clone(), self.descriptor_dim);
+        DescriptorCalibration::measure(&xy, &drive, &dm)
     }
 
     /// Index of the node nearest to a map position (linear scan; the filter's k-d tree serves the hot path).

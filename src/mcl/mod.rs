@@ -5,6 +5,7 @@
 //! The filter sees the map only as [`MapNodes`] (positions + descriptor matrix); it never reads files, runs the
 //! network or registers scans. Equations and their reference-code quirks: docs/minkunext.md §4.5.
 
+pub mod calibration;
 pub mod estimate;
 pub mod resample;
 pub mod search;
@@ -61,6 +62,8 @@ pub struct MapNodes {
     neighbours: Vec<u32>,
     /// Every node within `reach[i]` metres of node `i` is in its neighbour list.
     reach: Vec<f64>,
+    /// What a descriptor match means on this map (measured by the map's owner; `None` until attached).
+    calibration: Option<calibration::DescriptorCalibration>,
 }
 
 /// Radius of the per-node neighbour lists the motion step snaps with, metres: a particle that moved less than
@@ -130,7 +133,19 @@ impl MapNodes {
             neighbour_offsets,
             neighbours,
             reach,
+            calibration: None,
         })
+    }
+
+    /// Attaches the map's descriptor calibration (see [`calibration`]).
+    pub fn with_calibration(mut self, c: calibration::DescriptorCalibration) -> Self {
+        self.calibration = Some(c);
+        self
+    }
+
+    /// The map's descriptor calibration, when measured.
+    pub fn calibration(&self) -> Option<&calibration::DescriptorCalibration> {
+        self.calibration.as_ref()
     }
 
     /// Nearest node to `p` for a particle previously associated with node `hint`: searched in the hint's

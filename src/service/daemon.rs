@@ -231,7 +231,7 @@ fn lower_thread_priority(delta: i32) {
 
 /// The status line: robots by status, and the map.
 fn summary_line(statuses: impl IntoIterator<Item = Status>, map_id: &str) -> String {
-    let (mut total, mut counts) = (0, [0usize; 4]);
+    let (mut total, mut counts) = (0, [0usize; 5]);
     for s in statuses {
         total += 1;
         counts[match s {
@@ -239,11 +239,13 @@ fn summary_line(statuses: impl IntoIterator<Item = Status>, map_id: &str) -> Str
             Status::Converging => 1,
             Status::Tracking => 2,
             Status::Lost => 3,
+            Status::Unconfirmed => 4,
         }] += 1;
     }
     format!(
-        "serving {total} robots ({} tracking, {} converging, {} initializing, {} lost) on {map_id}",
-        counts[2], counts[1], counts[0], counts[3],
+        "serving {total} robots ({} tracking, {} unconfirmed, {} converging, {} initializing, {} lost) on \
+         {map_id}",
+        counts[2], counts[4], counts[1], counts[0], counts[3],
     )
 }
 
@@ -517,16 +519,17 @@ mod tests {
                 Status::Tracking,
                 Status::Lost,
                 Status::Initializing,
+                Status::Unconfirmed,
             ],
             "map:x",
         );
         assert_eq!(
             line,
-            "serving 4 robots (2 tracking, 0 converging, 1 initializing, 1 lost) on map:x"
+            "serving 5 robots (2 tracking, 1 unconfirmed, 0 converging, 1 initializing, 1 lost) on map:x"
         );
         assert_eq!(
             summary_line([], "m"),
-            "serving 0 robots (0 tracking, 0 converging, 0 initializing, 0 lost) on m"
+            "serving 0 robots (0 tracking, 0 unconfirmed, 0 converging, 0 initializing, 0 lost) on m"
         );
     }
 }

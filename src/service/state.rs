@@ -40,7 +40,8 @@ pub struct SavedState {
 pub struct SavedRobot {
     /// Robot id.
     pub id: String,
-    /// Status at shutdown (`initializing`, `converging`, `tracking`, `lost`).
+    /// Status at shutdown (`initializing`, `converging`, `tracking`, `unconfirmed`, `lost`); only `tracking`
+    /// resumes from the saved pose.
     pub status: String,
     /// Last fused map pose `T_map_base`: x, y, z (m), quaternion x, y, z, w.
     pub pose: [f64; 7],

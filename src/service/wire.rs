@@ -41,6 +41,7 @@ pub fn status_to_wire(s: Status) -> WireStatus {
         Status::Converging => WireStatus::Converging,
         Status::Tracking => WireStatus::Tracking,
         Status::Lost => WireStatus::Lost,
+        Status::Unconfirmed => WireStatus::Unconfirmed,
     }
 }
 

@@ -7,7 +7,7 @@ under the names in TYPE_NAMES. Enumerations travel as uint32. This module only d
 
 import ctypes
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 ROBOT_ID_LEN = 32
 ID_STRING_LEN = 64
 MAX_STATUS_ROBOTS = 16
@@ -21,7 +21,7 @@ WAKE_ODOMETRY = 3
 ODOM_HAS_TWIST = 1
 ODOM_HAS_COVARIANCE = 2
 
-STATUS = {1: "initializing", 2: "converging", 3: "tracking", 4: "lost"}
+STATUS = {1: "initializing", 2: "converging", 3: "tracking", 4: "lost", 5: "unconfirmed"}
 SOURCE = {1: "odometry", 2: "coarse", 3: "fine", 4: "rejection"}
 FINE_METHOD = {0: "none", 1: "icp", 2: "fpfh", 3: "fpfh+icp", 4: "dlf", 5: "dlf+icp"}
 FINE_RESULT = {0: "not_run", 1: "accepted", 2: "rejected"}
