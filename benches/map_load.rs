@@ -56,6 +56,7 @@ fn main() {
             spacing: 1.0,
             preprocess: Preprocess::default(),
             drives: (0..4).map(|d| format!("d{d}")).collect(),
+            fine_calibration: None,
         },
         nodes,
         descriptor_dim: dim,

@@ -351,3 +351,209 @@ fn a_kidnapped_robot_is_reported_lost_and_found_again_within_20_m() {
         "tracking again only after {found:.1} m of travel"
     );
 }
+
+#[test]
+fn the_map_calibrates_icp_acceptance_on_its_own_drives_and_the_stage_uses_it() {
+    use mcl_dlf::localizer::calibrate::{CalibrationOptions, calibrate_map};
+    use mcl_dlf::localizer::fine::ThresholdSource;
+    use mcl_dlf::map::acceptance::Criterion;
+    let w = world();
+    let map = Arc::new(Map::open(&w.map).unwrap());
+    // The shared map has no calibration: the built-in thresholds, from the default source.
+    let plain = stage(&map, Method::Icp);
+    assert_eq!(
+        plain.acceptance(Method::Icp).fitness_source,
+        ThresholdSource::Default
+    );
+    let opts = CalibrationOptions {
+        samples: 40,
+        ..CalibrationOptions::default()
+    };
+    let cal = calibrate_map(&plain, &w.data, &[Method::Icp], &opts, &|| {}).unwrap();
+    let icp = cal.method("icp").unwrap();
+    assert_eq!(icp.criterion, Criterion::Fitness);
+    // Every sampled node of the three overlapping drives has a revisit; the tiny world is large enough for
+    // look-alikes beyond 25 m.
+    assert!(icp.true_pairs >= 20 && icp.false_pairs >= 30, "{icp:?}");
+    // From 1 m / 5° off, ICP lands right on most true pairs and the threshold keeps most of them.
+    assert!(
+        icp.right.len() as f64 >= 0.7 * icp.true_pairs as f64,
+        "{} right",
+        icp.right.len()
+    );
+    let t = icp.min_fitness.unwrap();
+    assert!(t > 0.0 && t < 1.0, "{t}");
+    assert!(icp.true_accept >= 0.5, "true accept {}", icp.true_accept);
+    // At most 1 % of the wrong registrations reach the threshold, checked on the stored scores.
+    let passing = icp.wrong.iter().filter(|s| s.fitness as f64 >= t).count();
+    assert!(
+        passing as f64 <= 0.01 * icp.wrong.len() as f64,
+        "{passing} of {}",
+        icp.wrong.len()
+    );
+    // Right registrations score above wrong ones in the median.
+    assert!(icp.quantile(true, 0.5).unwrap() > icp.quantile(false, 0.5).unwrap());
+
+    // A map carrying the calibration: the stage takes the map's threshold unless the config sets one.
+    let mut data = map.to_data();
+    data.meta.fine_calibration = Some(cal.clone());
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("calibrated.safetensors");
+    mcl_dlf::map::format::write_map(&path, &data).unwrap();
+    let calibrated = Arc::new(Map::open(&path).unwrap());
+    let s = stage(&calibrated, Method::Icp);
+    let a = s.acceptance(Method::Icp);
+    assert_eq!(a.fitness_source, ThresholdSource::Map);
+    assert_eq!(a.min_fitness, t);
+    // fpfh+icp was not calibrated: the default.
+    assert_eq!(
+        s.acceptance(Method::FpfhIcp).fitness_source,
+        ThresholdSource::Default
+    );
+    let overridden = FineStage::new(
+        calibrated,
+        None,
+        FineConfig {
+            method: FineMethod::Register(Method::Icp),
+            min_fitness: Some(0.9),
+            ..FineConfig::default()
+        },
+    )
+    .unwrap();
+    let a = overridden.acceptance(Method::Icp);
+    assert_eq!(
+        (a.min_fitness, a.fitness_source),
+        (0.9, ThresholdSource::Config)
+    );
+}
+
+/// Replays the first `n` scans of the query drive with `icp` on `map`; `(accepted share, median output error m,
+/// median error of the accepted fixes m)` over the updates after the filter first reported tracking.
+fn replay_icp(data: &std::path::Path, map: &Arc<Map>, n: usize) -> (f64, f64, f64) {
+    let (d, _) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+    let session = mcl_dlf::dataset::open(&data.join(QUERY)).unwrap();
+    let fine = FineEval {
+        stage: stage(map, Method::Icp),
+        methods: vec![Method::Icp],
+    };
+    let run = replay_session_fine(
+        &session,
+        Arc::new(map.nodes_for_mcl().unwrap()),
+        d,
+        LocalizerConfig::default(),
+        &Protocol {
+            max_scans: Some(n),
+            ..Protocol::default()
+        },
+        Some(&fine),
+        &|| {},
+    )
+    .unwrap();
+    let first = run
+        .records
+        .iter()
+        .position(|r| r.status == mcl_dlf::localizer::Status::Tracking)
+        .expect("the filter tracks");
+    let after = &run.records[first..];
+    let accepted = after.iter().filter(|r| r.fine_methods[0].accepted).count();
+    let errors = after
+        .iter()
+        .map(|r| r.fine_methods[0].output.error_m)
+        .collect();
+    let accepted_errors = after
+        .iter()
+        .filter(|r| r.fine_methods[0].accepted)
+        .map(|r| r.fine_methods[0].output.error_m)
+        .collect();
+    (
+        accepted as f64 / after.len() as f64,
+        median(errors),
+        median(accepted_errors),
+    )
+}
+
+#[test]
+fn a_sparser_sensor_calibrates_its_own_threshold_and_both_maps_localize() {
+    use mcl_dlf::localizer::calibrate::{CalibrationOptions, calibrate_map};
+    use mcl_dlf::map::builder::{BuildOptions, build_map};
+    use mcl_dlf::sim::{self, SensorKind, SimOptions, WorldPreset};
+    let tmp = tempfile::tempdir().unwrap();
+    let opts = CalibrationOptions {
+        samples: 30,
+        ..CalibrationOptions::default()
+    };
+    // The shared HDL-32E world, and the same world seen by a VLP-16 (16 rings, 3 cm noise).
+    let hdl = world();
+    let vlp_data = tmp.path().join("tiny-vlp16");
+    sim::generate(
+        WorldPreset::Tiny,
+        1,
+        &SimOptions {
+            sensor: SensorKind::VLP16,
+            scan_spacing: 2.0,
+            max_drives: Some(5),
+            ..SimOptions::default()
+        },
+        &vlp_data,
+    )
+    .unwrap();
+    let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+    let sessions: Vec<String> = common::MAPPING.iter().map(|s| s.to_string()).collect();
+    let vlp_map_data = build_map(
+        &vlp_data,
+        &sessions,
+        d.as_ref(),
+        &id,
+        &BuildOptions::default(),
+        &|| {},
+    )
+    .unwrap();
+    let mut thresholds = Vec::new();
+    for (data, map_data) in [
+        (&hdl.data, Map::open(&hdl.map).unwrap().to_data()),
+        (&vlp_data, vlp_map_data),
+    ] {
+        let path = tmp
+            .path()
+            .join(format!("map-{}.safetensors", thresholds.len()));
+        let bytes = mcl_dlf::map::format::map_bytes(&path, &map_data).unwrap();
+        let plain = stage(
+            &Arc::new(Map::from_bytes(&path, bytes).unwrap()),
+            Method::Icp,
+        );
+        let cal = calibrate_map(&plain, data, &[Method::Icp], &opts, &|| {}).unwrap();
+        let mut calibrated = map_data;
+        calibrated.meta.fine_calibration = Some(cal.clone());
+        mcl_dlf::map::format::write_map(&path, &calibrated).unwrap();
+        let map = Arc::new(Map::open(&path).unwrap());
+        let icp = cal.method("icp").unwrap();
+        let (accepted, median_error, accepted_error) = replay_icp(data, &map, 40);
+        eprintln!(
+            "sensor {}: min_fitness {:?}, right median {:?}, wrong median {:?}, accepted {accepted:.2}, \
+             output median {median_error:.3} m, accepted median {accepted_error:.3} m",
+            thresholds.len(),
+            icp.min_fitness,
+            icp.quantile(true, 0.5),
+            icp.quantile(false, 0.5)
+        );
+        // The map's threshold separates its own registrations: at most 1 % of the wrong ones pass, and most
+        // right ones do.
+        assert!(
+            icp.wrong_accepted <= 0.01 && icp.wrong.len() >= 20,
+            "{icp:?}"
+        );
+        assert!(icp.true_accept >= 0.6, "true accept {}", icp.true_accept);
+        // Each map localizes with its own threshold: at least half of the tracked updates get a fine fix, the
+        // fixes are right (HDL-32E about 2 cm; the VLP-16's 2° rings leave ICP about 0.2 m off on this world),
+        // and the output (fine or coarse) is under a metre.
+        assert!(accepted >= 0.5, "accepted {accepted}");
+        assert!(accepted_error < 0.3, "accepted median {accepted_error} m");
+        assert!(median_error < 1.0, "output median {median_error} m");
+        thresholds.push(icp.min_fitness.unwrap());
+    }
+    // Measured per map: neither is the built-in 0.5, and the two sensors' maps do not share one number.
+    for t in &thresholds {
+        assert!((t - 0.5).abs() > 0.05, "{thresholds:?}");
+    }
+    assert_ne!(thresholds[0], thresholds[1]);
+}

@@ -64,7 +64,7 @@ pub struct EvalArgs {
 /// `[localizer]` tables, the whole file checked as `serve` checks it), or a file with the localizer keys at the
 /// top level. Unknown keys and
 /// out-of-range values are errors that name the key.
-fn read_localizer_config(path: &std::path::Path) -> Result<LocalizerConfig> {
+pub(crate) fn read_localizer_config(path: &std::path::Path) -> Result<LocalizerConfig> {
     let text =
         std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let table: toml::Table =

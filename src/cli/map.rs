@@ -27,6 +27,9 @@ pub enum MapCommand {
     Info(InfoArgs),
     /// Draw the map's nodes (coloured by drive) to a PNG.
     Plot(PlotArgs),
+    /// Measure the fine stage's acceptance thresholds on the map's mapping drives and store them in the map
+    /// (what `map build` does; for maps built before map format 2).
+    Calibrate(super::calibrate::CalibrateArgs),
 }
 
 /// Arguments of `map build`.
@@ -62,6 +65,8 @@ pub struct BuildArgs {
     /// Print a JSON summary instead of a table.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub calibration: super::calibrate::CalibrationArgs,
 }
 
 /// Arguments of `map info`.
@@ -92,6 +97,7 @@ pub fn run(args: MapArgs) -> Result<()> {
     match args.command {
         MapCommand::Build(a) => build(a),
         MapCommand::Info(a) => info(a),
+        MapCommand::Calibrate(a) => super::calibrate::run(a),
         MapCommand::Plot(a) => {
             let map = Map::open(&a.map)?;
             plot_map(&map, &a.out, a.size.clamp(100, 8000))?;
@@ -119,7 +125,7 @@ fn build(a: BuildArgs) -> Result<()> {
             .context("progress template")?,
     );
     let t0 = Instant::now();
-    let data = build_map(
+    let mut data = build_map(
         &a.dataset,
         &a.sessions,
         descriptor.as_ref(),
@@ -128,6 +134,13 @@ fn build(a: BuildArgs) -> Result<()> {
         &|| bar.inc(1),
     )?;
     bar.finish_and_clear();
+    super::calibrate::calibrate_data(
+        &mut data,
+        &a.out,
+        &a.dataset,
+        a.weights.as_deref(),
+        &a.calibration,
+    )?;
     write_map(&a.out, &data)?;
     let secs = t0.elapsed().as_secs_f64();
     let points = data.cloud_points.len() / 3;
@@ -148,6 +161,9 @@ fn build(a: BuildArgs) -> Result<()> {
             data.descriptor_dim,
             a.out.display()
         );
+        if let Some(c) = &data.meta.fine_calibration {
+            print!("{}", super::calibrate::describe(c));
+        }
     }
     Ok(())
 }
@@ -187,6 +203,17 @@ fn info(a: InfoArgs) -> Result<()> {
                 "preprocess": meta.preprocess, "drives": meta.drives, "nodes_per_drive": per_drive,
                 "cloud_points": map.cloud_points(), "bytes": bytes,
                 "descriptor_calibration": calibration,
+                "fine_calibration": meta.fine_calibration.as_ref().map(|c| serde_json::json!({
+                    "correct_within_m": c.correct_within_m, "guess_offset_m": c.guess_offset_m,
+                    "guess_yaw_deg": c.guess_yaw_deg,
+                    "methods": c.methods.iter().map(|m| serde_json::json!({
+                        "method": m.method, "criterion": m.criterion, "false_accept": m.false_accept,
+                        "min_fitness": m.min_fitness, "min_inliers": m.min_inliers,
+                        "true_accept": m.true_accept, "wrong_accepted": m.wrong_accepted,
+                        "true_pairs": m.true_pairs, "false_pairs": m.false_pairs,
+                        "right": m.right.len(), "wrong": m.wrong.len(),
+                    })).collect::<Vec<_>>(),
+                })),
             })
         );
         return Ok(());
@@ -230,6 +257,12 @@ fn info(a: InfoArgs) -> Result<()> {
                 .map_or("no".into(), |s| format!("{:.0} %", 100.0 * s)),
         ),
         None => println!("  support distance: none (no look-alike pairs on this map)"),
+    }
+    match &meta.fine_calibration {
+        Some(c) => print!("{}", super::calibrate::describe(c)),
+        None => println!(
+            "fine-stage calibration: none (the localizer uses the config's thresholds; `mcl-dlf map calibrate` adds it)"
+        ),
     }
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! One module per subcommand: its clap arguments and its `run`. Library code does the work.
 
+pub mod calibrate;
 pub mod demo;
 pub mod demo_report;
 pub mod describe;

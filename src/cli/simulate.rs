@@ -20,7 +20,7 @@ pub struct SimulateArgs {
     /// Output folder (sessions), or the PNG file with --preview.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Sensor: hdl32e, hdl64e (KITTI's), os1-128 (1024 columns) or os1-128:2048.
+    /// Sensor: vlp16, hdl32e, hdl64e (KITTI's), os1-128 (1024 columns) or os1-128:2048.
     #[arg(long, default_value = "hdl32e")]
     pub sensor: String,
     /// Metres of travel between scans.

@@ -142,6 +142,78 @@ impl From<LocalLayer> for String {
     }
 }
 
+/// ICP fitness accepted when neither the config nor the map sets one. On the simulator's HDL-32E scans a true
+/// place scores 0.61–0.74 and a wrong one 30–90 m away 0.27–0.49; a sparser sensor scores lower at its true
+/// place, which is why maps calibrate their own (`map::acceptance`).
+pub const DEFAULT_MIN_FITNESS: f64 = 0.5;
+/// Fewest last-stage inliers accepted when neither the config nor the map sets more.
+pub const DEFAULT_MIN_INLIERS: usize = 20;
+
+/// Where a fine acceptance threshold came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ThresholdSource {
+    /// `[localizer.fine]` set it.
+    Config,
+    /// The map's calibration for the method.
+    Map,
+    /// Neither: the built-in default.
+    Default,
+}
+
+/// The acceptance thresholds one method runs with.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Acceptance {
+    /// Least last-stage ICP fitness (methods ending with ICP).
+    pub min_fitness: f64,
+    /// Where `min_fitness` came from.
+    pub fitness_source: ThresholdSource,
+    /// Fewest last-stage inliers.
+    pub min_inliers: usize,
+    /// Where `min_inliers` came from.
+    pub inliers_source: ThresholdSource,
+}
+
+impl Acceptance {
+    /// The thresholds of `method`: the config's where set, else the map's calibration, else the defaults.
+    pub fn resolve(
+        method: Method,
+        config: &FineConfig,
+        calibration: Option<&crate::map::acceptance::FineCalibration>,
+    ) -> Self {
+        let cal = calibration.and_then(|c| c.method(method.name()));
+        let (min_fitness, fitness_source) =
+            match (config.min_fitness, cal.and_then(|c| c.min_fitness)) {
+                (Some(f), _) => (f, ThresholdSource::Config),
+                (None, Some(f)) if method.uses_icp() => (f, ThresholdSource::Map),
+                _ => (DEFAULT_MIN_FITNESS, ThresholdSource::Default),
+            };
+        let (min_inliers, inliers_source) =
+            match (config.min_inliers, cal.and_then(|c| c.min_inliers)) {
+                (Some(n), _) => (n, ThresholdSource::Config),
+                (None, Some(n)) if !method.uses_icp() => {
+                    (n.max(DEFAULT_MIN_INLIERS), ThresholdSource::Map)
+                }
+                _ => (DEFAULT_MIN_INLIERS, ThresholdSource::Default),
+            };
+        Self {
+            min_fitness,
+            fitness_source,
+            min_inliers,
+            inliers_source,
+        }
+    }
+
+    /// The source of the threshold that decides for `method` (fitness with ICP, inliers without).
+    pub fn deciding_source(&self, method: Method) -> ThresholdSource {
+        if method.uses_icp() {
+            self.fitness_source
+        } else {
+            self.inliers_source
+        }
+    }
+}
+
 /// Fine-stage settings (`[localizer.fine]`); every field has a default.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -162,12 +234,13 @@ pub struct FineConfig {
     pub initial_guess: InitialGuess,
     /// Network layer of the deep local features (`dlf`, `dlf+icp`).
     pub layer: LocalLayer,
-    /// Fewest ICP inliers / source points accepted (methods ending with ICP). Scans registered at their true
-    /// place score 0.61–0.74 on the simulator, at a wrong place 30–90 m away 0.27–0.49: 0.3 let wrong places
-    /// confirm a track.
-    pub min_fitness: f64,
-    /// Fewest inliers of the last stage accepted.
-    pub min_inliers: usize,
+    /// Fewest ICP inliers / source points accepted (methods ending with ICP). Unset (the default): the map's
+    /// calibrated threshold for the method (`map info` prints it), else [`DEFAULT_MIN_FITNESS`] with a warning.
+    /// Setting it overrides the map.
+    pub min_fitness: Option<f64>,
+    /// Fewest inliers of the last stage accepted. Unset: the map's calibrated count for the feature methods
+    /// without ICP (`dlf`, `fpfh`), else [`DEFAULT_MIN_INLIERS`]; never below that default.
+    pub min_inliers: Option<usize>,
     /// A fine pose farther than this from the coarse one is rejected, metres.
     pub max_correction_m: f64,
     /// Refine only updates whose status is `tracking` (default: every update after initialisation).
@@ -193,8 +266,8 @@ impl Default for FineConfig {
             ransac_seed: 0,
             initial_guess: InitialGuess::Heading,
             layer: LocalLayer::default(),
-            min_fitness: 0.5,
-            min_inliers: 20,
+            min_fitness: None,
+            min_inliers: None,
             max_correction_m: 5.0,
             only_when_tracking: false,
             cache_nodes: 64,
@@ -244,11 +317,10 @@ impl FineConfig {
         if self.ransac_iterations == 0 {
             return bad("ransac_iterations", "must be at least 1".into());
         }
-        if !(0.0..=1.0).contains(&self.min_fitness) {
-            return bad(
-                "min_fitness",
-                format!("{} is not in [0, 1]", self.min_fitness),
-            );
+        if let Some(f) = self.min_fitness
+            && !(0.0..=1.0).contains(&f)
+        {
+            return bad("min_fitness", format!("{f} is not in [0, 1]"));
         }
         if self.max_correction_m.is_nan() || self.max_correction_m <= 0.0 {
             return bad(
@@ -471,6 +543,8 @@ pub struct FineStage {
     local: Option<Arc<MinkUNeXtDescriptor>>,
     config: FineConfig,
     pipeline: PipelineConfig,
+    /// The thresholds of each method, in [`Method::ALL`] order.
+    acceptance: [Acceptance; 5],
     cache: Mutex<Cache>,
     hits: AtomicU64,
     misses: AtomicU64,
@@ -484,6 +558,32 @@ impl fmt::Debug for FineStage {
             .field("network", &self.local.is_some())
             .field("config", &self.config)
             .finish()
+    }
+}
+
+fn method_index(m: Method) -> usize {
+    Method::ALL.iter().position(|&x| x == m).unwrap_or(0)
+}
+
+/// Says once, at stage creation, which thresholds the configured method runs with; a warning when the map has
+/// no calibration for it and nothing in the config replaces it.
+fn log_acceptance(map: &Map, m: Method, a: &Acceptance) {
+    match a.deciding_source(m) {
+        ThresholdSource::Default => tracing::warn!(
+            map = %map.path().display(),
+            method = m.name(),
+            min_fitness = a.min_fitness,
+            min_inliers = a.min_inliers,
+            "the map has no fine-stage calibration for this method (built before map format 2, or \
+             without it); using the built-in thresholds. `mcl-dlf map calibrate` measures them for this map"
+        ),
+        source => tracing::info!(
+            method = m.name(),
+            min_fitness = a.min_fitness,
+            min_inliers = a.min_inliers,
+            ?source,
+            "fine-stage acceptance thresholds"
+        ),
     }
 }
 
@@ -517,10 +617,16 @@ impl FineStage {
         {
             return Err(FineError::NeedsNetwork { method: m.name() });
         }
+        let calibration = map.meta().fine_calibration.as_ref();
+        let acceptance = Method::ALL.map(|m| Acceptance::resolve(m, &config, calibration));
+        if let Some(m) = config.method.method() {
+            log_acceptance(&map, m, &acceptance[method_index(m)]);
+        }
         Ok(Self {
             map,
             local,
             pipeline: config.pipeline(),
+            acceptance,
             config,
             cache: Mutex::new(Cache {
                 nodes: HashMap::new(),
@@ -545,6 +651,11 @@ impl FineStage {
     /// The settings.
     pub fn config(&self) -> &FineConfig {
         &self.config
+    }
+
+    /// The acceptance thresholds `m` runs with (config, else the map's calibration, else the defaults).
+    pub fn acceptance(&self, m: Method) -> Acceptance {
+        self.acceptance[method_index(m)]
     }
 
     /// The map.
@@ -644,18 +755,19 @@ impl FineStage {
         out.inliers = r.inliers;
         out.correspondences = r.correspondences;
         let c = &self.config;
+        let a = self.acceptance(out.method);
         let dist = (pose.translation.vector - guess.coarse.translation.vector)
             .xy()
             .norm();
-        out.rejection = if out.method.uses_icp() && r.fitness < c.min_fitness {
+        out.rejection = if out.method.uses_icp() && r.fitness < a.min_fitness {
             Some(FineRejection::LowFitness {
                 got: r.fitness,
-                need: c.min_fitness,
+                need: a.min_fitness,
             })
-        } else if r.inliers < c.min_inliers {
+        } else if r.inliers < a.min_inliers {
             Some(FineRejection::TooFewInliers {
                 got: r.inliers,
-                need: c.min_inliers,
+                need: a.min_inliers,
             })
         } else if dist > c.max_correction_m {
             Some(FineRejection::TooFarFromCoarse {
@@ -899,6 +1011,7 @@ mod tests {
                     ..Preprocess::default()
                 },
                 drives: vec!["d".into()],
+                fine_calibration: None,
             },
             nodes: vec![node],
             descriptor_dim: 2,

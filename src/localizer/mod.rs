@@ -8,6 +8,7 @@
 //! Frames follow REP-105: the localizer keeps `T_map_odom`, so every odometry pose can be turned into a fused
 //! map pose `T_map_odom · T_odom_base` between fixes.
 
+pub mod calibrate;
 pub mod config;
 pub mod fine;
 pub(crate) mod gate;

@@ -161,6 +161,7 @@ pub fn build_map(
             spacing: opts.spacing,
             preprocess: opts.preprocess,
             drives: opened.iter().map(|(s, _)| s.name.clone()).collect(),
+            fine_calibration: None,
         },
         nodes: Vec::with_capacity(jobs.len()),
         descriptor_dim: dim,

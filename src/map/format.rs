@@ -1,7 +1,9 @@
 //! The map file: one safetensors file with tensors `node_pose` (f64, N×4: x, y, z, yaw), `node_stamp` (i64, N),
 //! `node_drive` (u32, N), `descriptors` (f32, N×D), `cloud_offsets` (u64, N+1) and `cloud_points` (i16, P×3,
 //! centimetres in each node's sensor frame), and string metadata `format_version`, `weights_id`,
-//! `descriptor_kind`, `descriptor_dim`, `spacing`, `preprocess` (JSON) and `drives` (JSON list).
+//! `descriptor_kind`, `descriptor_dim`, `spacing`, `preprocess` (JSON), `drives` (JSON list) and, from version 2
+//! on, optionally `fine_calibration` (JSON, [`super::acceptance::FineCalibration`]). Version 1 files (no
+//! calibration) still load.
 //!
 //! Reading validates everything before a [`Map`] exists: version, shapes, dtypes, offsets; it never panics on a
 //! damaged file. Writing goes to a temporary file renamed into place.
@@ -12,8 +14,8 @@ use safetensors::tensor::{Dtype, SafeTensorError, TensorView};
 use std::collections::HashMap;
 use std::path::Path;
 
-/// Version of the map file layout this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the map file layout this build writes (it reads 1 up to this one).
+pub const FORMAT_VERSION: u32 = 2;
 
 fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
     v.iter().flat_map(|&x| f(x)).collect()
@@ -21,11 +23,24 @@ fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u
 
 /// Writes a map (atomically: a temporary file next to `path`, then renamed).
 pub fn write_map(path: &Path, map: &MapData) -> Result<(), MapError> {
-    let n = map.nodes.len();
+    let bytes = map_bytes(path, map)?;
     let io = |e: std::io::Error| MapError::Io {
         path: path.to_path_buf(),
         source: e,
     };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    let tmp = path.with_extension("safetensors.partial");
+    std::fs::write(&tmp, &bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)?;
+    Ok(())
+}
+
+/// The bytes of a map file (`path` names it in errors): what [`write_map`] writes, or what
+/// [`Map::from_bytes`] reads in memory.
+pub fn map_bytes(path: &Path, map: &MapData) -> Result<Vec<u8>, MapError> {
+    let n = map.nodes.len();
     let st = |e: SafeTensorError| MapError::NotAMap {
         path: path.to_path_buf(),
         reason: e.to_string(),
@@ -106,7 +121,7 @@ pub fn write_map(path: &Path, map: &MapData) -> Result<(), MapError> {
             reason: e.to_string(),
         })
     };
-    let info: HashMap<String, String> = [
+    let mut info: HashMap<String, String> = [
         ("format_version", FORMAT_VERSION.to_string()),
         ("weights_id", meta.weights_id.clone()),
         (
@@ -123,13 +138,10 @@ pub fn write_map(path: &Path, map: &MapData) -> Result<(), MapError> {
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(io)?;
+    if let Some(c) = &meta.fine_calibration {
+        info.insert("fine_calibration".into(), json(serde_json::to_string(c))?);
     }
-    let tmp = path.with_extension("safetensors.partial");
-    safetensors::serialize_to_file(views, Some(info), &tmp).map_err(st)?;
-    std::fs::rename(&tmp, path).map_err(io)?;
-    Ok(())
+    safetensors::serialize(views, Some(info)).map_err(st)
 }
 
 impl Map {
@@ -194,7 +206,10 @@ impl Map {
             reason,
         };
         let version = get("format_version")?;
-        if version.parse::<u32>().ok() != Some(FORMAT_VERSION) {
+        if !version
+            .parse::<u32>()
+            .is_ok_and(|v| (1..=FORMAT_VERSION).contains(&v))
+        {
             return Err(MapError::Version {
                 path: p(),
                 found: version.clone(),
@@ -214,12 +229,17 @@ impl Map {
             .map_err(|e| bad("preprocess", e.to_string()))?;
         let drives: Vec<String> =
             serde_json::from_str(get("drives")?).map_err(|e| bad("drives", e.to_string()))?;
+        let fine_calibration = md
+            .get("fine_calibration")
+            .map(|j| serde_json::from_str(j).map_err(|e| bad("fine_calibration", e.to_string())))
+            .transpose()?;
         let meta = MapMeta {
             weights_id: get("weights_id")?.clone(),
             descriptor_kind: kind,
             spacing,
             preprocess,
             drives,
+            fine_calibration,
         };
 
         let tensor = |name: &'static str, dtype: Dtype, shape: &[Option<usize>]| {
@@ -371,6 +391,7 @@ mod tests {
                 spacing: 1.0,
                 preprocess: Preprocess::default(),
                 drives: vec!["a".into(), "b".into()],
+                fine_calibration: None,
             },
             nodes: vec![
                 MapNode {
@@ -444,6 +465,65 @@ mod tests {
         edit(&mut md);
         let views: Vec<(String, TensorView)> = st.tensors();
         safetensors::serialize_to_file(views, Some(md), path).unwrap();
+    }
+
+    #[test]
+    fn a_format_1_map_loads_without_calibration_and_a_calibrated_one_keeps_it() {
+        use crate::map::acceptance::{Criterion, FineCalibration, MethodCalibration, PairScore};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let data = sample();
+        // An older file: version 1, no calibration key.
+        write_edited(&path, &data, |m| {
+            m.insert("format_version".into(), "1".into());
+            assert!(!m.contains_key("fine_calibration"));
+        });
+        let m = Map::open(&path).unwrap();
+        assert_eq!(m.meta().fine_calibration, None);
+        assert_eq!(m.len(), 2);
+
+        let mut calibrated = data.clone();
+        let s = |fitness| PairScore {
+            fitness,
+            rmse: 0.05,
+            inliers: 900,
+        };
+        calibrated.meta.fine_calibration = Some(FineCalibration {
+            correct_within_m: 1.0,
+            guess_offset_m: 1.0,
+            guess_yaw_deg: 5.0,
+            methods: vec![MethodCalibration::from_scores(
+                "icp",
+                Criterion::Fitness,
+                0.01,
+                (2, 1),
+                vec![s(0.7), s(0.66)],
+                vec![s(0.31)],
+            )],
+        });
+        write_map(&path, &calibrated).unwrap();
+        let m = Map::open(&path).unwrap();
+        assert_eq!(m.meta(), &calibrated.meta);
+        let icp = m
+            .meta()
+            .fine_calibration
+            .as_ref()
+            .unwrap()
+            .method("icp")
+            .unwrap();
+        assert!(icp.min_fitness.unwrap() > 0.31 && icp.min_fitness.unwrap() < 0.32);
+
+        // A damaged calibration is a metadata error naming the key.
+        write_edited(&path, &calibrated, |m| {
+            m.insert("fine_calibration".into(), "{\"methods\": 3}".into());
+        });
+        assert!(matches!(
+            Map::open(&path),
+            Err(MapError::Metadata {
+                key: "fine_calibration",
+                ..
+            })
+        ));
     }
 
     #[test]

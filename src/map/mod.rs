@@ -6,6 +6,7 @@
 //! [`descriptor`] is the single place where a descriptor (and its weights id) is constructed from CLI choices.
 //! This module does no localization: [`Map::nodes_for_mcl`] hands the filter what it needs.
 
+pub mod acceptance;
 pub mod builder;
 pub mod descriptor;
 pub mod format;
@@ -53,7 +54,7 @@ pub enum MapError {
         reason: String,
     },
     /// The format version is not the one this build reads.
-    #[error("{path}: map format version {found}, this build reads version {supported}")]
+    #[error("{path}: map format version {found}, this build reads versions 1 to {supported}")]
     Version {
         /// The file.
         path: PathBuf,
@@ -207,6 +208,10 @@ pub struct MapMeta {
     pub preprocess: Preprocess,
     /// The mapping drives, in the order `MapNode::drive` indexes them.
     pub drives: Vec<String>,
+    /// The fine stage's acceptance thresholds measured on the mapping drives (`None`: a map of format 1, or
+    /// built without calibration; the localizer then uses the config's thresholds).
+    #[serde(default)]
+    pub fine_calibration: Option<acceptance::FineCalibration>,
 }
 
 /// One map node.
@@ -410,8 +415,29 @@ impl Map {
     /// The node set of the particle filter (positions + descriptor matrix).
     pub fn nodes_for_mcl(&self) -> Result<MapNodes, MapError> {
         let xy = self.nodes.iter().map(|n| [n.x, n.y]).collect();
-        let dm = DescriptorMatrix::new(self.descriptors.clone(), self.descriptor_dim);
-        Ok(MapNodes::new(xy, dm)?.with_calibration(self.descriptor_calibration()))
+        Ok(MapNodes::new(xy, self.descriptor_matrix())?
+            .with_calibration(self.descriptor_calibration()))
+    }
+
+    /// The node descriptors as one matrix (a copy).
+    pub fn descriptor_matrix(&self) -> DescriptorMatrix {
+        DescriptorMatrix::new(self.descriptors.clone(), self.descriptor_dim)
+    }
+
+    /// The whole map as owned data (what [`format::write_map`] writes): to rewrite a map with new metadata.
+    pub fn to_data(&self) -> MapData {
+        let bytes = &self.backing[self.cloud_bytes.clone()];
+        MapData {
+            meta: self.meta.clone(),
+            nodes: self.nodes.clone(),
+            descriptor_dim: self.descriptor_dim,
+            descriptors: self.descriptors.clone(),
+            cloud_offsets: self.cloud_offsets.clone(),
+            cloud_points: bytes
+                .chunks_exact(2)
+                .map(|c| i16::from_le_bytes([c[0], c[1]]))
+                .collect(),
+        }
     }
 
     /// What a descriptor match means on this map: true revisits against look-alikes (see
@@ -419,8 +445,7 @@ impl Map {
     pub fn descriptor_calibration(&self) -> DescriptorCalibration {
         let xy: Vec<[f64; 2]> = self.nodes.iter().map(|n| [n.x, n.y]).collect();
         let drive: Vec<u32> = self.nodes.iter().map(|n| n.drive).collect();
-        let dm = DescriptorMatrix::new(self.descriptors.clone(), self.descriptor_dim);
-        DescriptorCalibration::measure(&xy, &drive, &dm)
+        DescriptorCalibration::measure(&xy, &drive, &self.descriptor_matrix())
     }
 
     /// Index of the node nearest to a map position (linear scan; the filter's k-d tree serves the hot path).

@@ -45,30 +45,15 @@ fn share_at_most(sorted: &[f32], t: f32) -> Option<f64> {
 impl DescriptorCalibration {
     /// Measures the map: `xy` and `drive` per node, `descriptors` one row per node.
     pub fn measure(xy: &[[f64; 2]], drive: &[u32], descriptors: &DescriptorMatrix) -> Self {
-        let n = xy.len().min(drive.len()).min(descriptors.rows());
-        let samples: Vec<usize> = if n <= MAX_SAMPLES {
-            (0..n).collect()
-        } else {
-            (0..MAX_SAMPLES).map(|k| k * n / MAX_SAMPLES).collect()
-        };
-        let pairs: Vec<(Option<f32>, Option<f32>)> = samples
-            .par_chunks(BLOCK)
-            .flat_map_iter(|block| {
-                let mut rows = Vec::with_capacity(block.len() * descriptors.dim());
-                for &i in block {
-                    rows.extend_from_slice(descriptors.row(i));
-                }
-                let d2 = descriptors.squared_distances(&rows);
-                let cols = descriptors.rows();
-                block
-                    .iter()
-                    .enumerate()
-                    .map(|(b, &i)| best_pair(i, &d2[b * cols..(b + 1) * cols], xy, drive))
-                    .collect::<Vec<_>>()
-            })
+        let pairs = sample_pairs(xy, drive, descriptors, MAX_SAMPLES);
+        let mut true_distances: Vec<f32> = pairs
+            .iter()
+            .filter_map(|p| p.revisit.map(|m| m.1))
             .collect();
-        let mut true_distances: Vec<f32> = pairs.iter().filter_map(|p| p.0).collect();
-        let mut false_distances: Vec<f32> = pairs.iter().filter_map(|p| p.1).collect();
+        let mut false_distances: Vec<f32> = pairs
+            .iter()
+            .filter_map(|p| p.lookalike.map(|m| m.1))
+            .collect();
         true_distances.sort_by(f32::total_cmp);
         false_distances.sort_by(f32::total_cmp);
         Self {
@@ -105,20 +90,69 @@ impl DescriptorCalibration {
     }
 }
 
-/// Node `i`'s best true-revisit and best look-alike distances, from its squared distances to every node.
-fn best_pair(i: usize, d2: &[f32], xy: &[[f64; 2]], drive: &[u32]) -> (Option<f32>, Option<f32>) {
-    let (mut t, mut f) = (f32::INFINITY, f32::INFINITY);
+/// One sampled node and its two best matches: `(node, descriptor distance)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairSample {
+    /// The sampled node.
+    pub query: usize,
+    /// The best-matching node of another drive within [`TRUE_RADIUS_M`] (a true revisit).
+    pub revisit: Option<(usize, f32)>,
+    /// The best-matching node at least [`FALSE_RADIUS_M`] away (the look-alike a misplaced scan finds).
+    pub lookalike: Option<(usize, f32)>,
+}
+
+/// Up to `max_samples` nodes, evenly spread over the node order, each with its best true revisit and its best
+/// look-alike (the pairs both the descriptor and the fine-stage calibrations measure).
+pub fn sample_pairs(
+    xy: &[[f64; 2]],
+    drive: &[u32],
+    descriptors: &DescriptorMatrix,
+    max_samples: usize,
+) -> Vec<PairSample> {
+    let n = xy.len().min(drive.len()).min(descriptors.rows());
+    let samples: Vec<usize> = if n <= max_samples {
+        (0..n).collect()
+    } else {
+        (0..max_samples).map(|k| k * n / max_samples).collect()
+    };
+    samples
+        .par_chunks(BLOCK)
+        .flat_map_iter(|block| {
+            let mut rows = Vec::with_capacity(block.len() * descriptors.dim());
+            for &i in block {
+                rows.extend_from_slice(descriptors.row(i));
+            }
+            let d2 = descriptors.squared_distances(&rows);
+            let cols = descriptors.rows();
+            block
+                .iter()
+                .enumerate()
+                .map(|(b, &i)| best_pair(i, &d2[b * cols..(b + 1) * cols], &xy[..n], &drive[..n]))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// Node `i`'s best true revisit and best look-alike, from its squared distances to every node.
+fn best_pair(i: usize, d2: &[f32], xy: &[[f64; 2]], drive: &[u32]) -> PairSample {
+    let (mut t, mut f) = ((f32::INFINITY, 0), (f32::INFINITY, 0));
     let [x, y] = xy[i];
-    for (j, &d) in d2.iter().enumerate().take(xy.len().min(drive.len())) {
+    for (j, &d) in d2.iter().enumerate().take(xy.len()) {
         let g2 = (xy[j][0] - x).powi(2) + (xy[j][1] - y).powi(2);
         if drive[j] != drive[i] && g2 <= TRUE_RADIUS_M * TRUE_RADIUS_M {
-            t = t.min(d);
-        } else if g2 >= FALSE_RADIUS_M * FALSE_RADIUS_M {
-            f = f.min(d);
+            if d < t.0 {
+                t = (d, j);
+            }
+        } else if g2 >= FALSE_RADIUS_M * FALSE_RADIUS_M && d < f.0 {
+            f = (d, j);
         }
     }
-    let finite = |v: f32| v.is_finite().then(|| v.sqrt());
-    (finite(t), finite(f))
+    let found = |(d, j): (f32, usize)| d.is_finite().then(|| (j, d.sqrt()));
+    PairSample {
+        query: i,
+        revisit: found(t),
+        lookalike: found(f),
+    }
 }
 
 #[cfg(test)]

@@ -278,6 +278,7 @@ mod tests {
                 spacing: 2.0,
                 preprocess: Preprocess::default(),
                 drives: vec!["d".into()],
+                fine_calibration: None,
             },
             nodes: vec![node(0.0), node(2.0)],
             descriptor_dim: dim,

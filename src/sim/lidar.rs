@@ -1,4 +1,4 @@
-//! LiDAR models (Velodyne HDL-32E and HDL-64E, Ouster OS1-128) and scan rendering against a [`Scene`].
+//! LiDAR models (Velodyne VLP-16, HDL-32E and HDL-64E, Ouster OS1-128) and scan rendering against a [`Scene`].
 //!
 //! A scan is one instantaneous revolution (no motion distortion, like NCLT's `velodyne_sync`) in the sensor frame
 //! (REP-103: x forward, y left, z up). Noise, dropouts and leaf returns come from a counter-based hash of
@@ -37,6 +37,12 @@ pub fn hdl64e_vertical_deg() -> [f32; 64] {
 /// Which sensor to simulate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum SensorKind {
+    /// Velodyne VLP-16 (Puck): 16 beams 2° apart over ±15°, `azimuth_steps` firings per turn (1800 ≈ 10 Hz),
+    /// 100 m, the noisiest of the four (σ 3 cm).
+    Vlp16 {
+        /// Firings per revolution.
+        azimuth_steps: u32,
+    },
     /// Velodyne HDL-32E: 32 beams, `azimuth_steps` firings per turn (2170 ≈ 10 Hz), 100 m.
     Hdl32e {
         /// Firings per revolution.
@@ -56,6 +62,10 @@ pub enum SensorKind {
 }
 
 impl SensorKind {
+    /// VLP-16 at 10 Hz (28.8k rays per turn).
+    pub const VLP16: SensorKind = SensorKind::Vlp16 {
+        azimuth_steps: 1800,
+    };
     /// HDL-32E at 10 Hz (≈ 69.4k rays per turn).
     pub const HDL32E: SensorKind = SensorKind::Hdl32e {
         azimuth_steps: 2170,
@@ -67,9 +77,10 @@ impl SensorKind {
     /// OS1-128 with 1024 columns.
     pub const OS1_128: SensorKind = SensorKind::Os1_128 { columns: 1024 };
 
-    /// Parses `hdl32e`, `hdl64e` or `os1-128` (optionally `os1-128:2048`).
+    /// Parses `vlp16`, `hdl32e`, `hdl64e` or `os1-128` (optionally `os1-128:2048`).
     pub fn parse(name: &str) -> Option<Self> {
         match name {
+            "vlp16" => Some(Self::VLP16),
             "hdl32e" => Some(Self::HDL32E),
             "hdl64e" => Some(Self::HDL64E),
             "os1-128" | "os1-128:1024" => Some(Self::OS1_128),
@@ -81,6 +92,7 @@ impl SensorKind {
     /// Short name.
     pub fn name(&self) -> String {
         match self {
+            SensorKind::Vlp16 { .. } => "vlp16".into(),
             SensorKind::Hdl32e { .. } => "hdl32e".into(),
             SensorKind::Hdl64e { .. } => "hdl64e".into(),
             SensorKind::Os1_128 { columns } => format!("os1-128:{columns}"),
@@ -111,6 +123,17 @@ impl Lidar {
     /// The model of `kind`.
     pub fn new(kind: SensorKind) -> Self {
         match kind {
+            SensorKind::Vlp16 { azimuth_steps } => Lidar {
+                kind,
+                elevations: (0..16)
+                    .map(|i| (-15.0 + 2.0 * i as f32).to_radians())
+                    .collect(),
+                columns: azimuth_steps,
+                min_range: 0.5,
+                max_range: 100.0,
+                range_sigma: 0.03,
+                dropout: 0.01,
+            },
             SensorKind::Hdl32e { azimuth_steps } => Lidar {
                 kind,
                 elevations: HDL32E_VERTICAL_DEG.iter().map(|d| d.to_radians()).collect(),
@@ -298,7 +321,13 @@ mod tests {
             SensorKind::parse("os1-128:2048"),
             Some(SensorKind::Os1_128 { columns: 2048 })
         );
-        assert_eq!(SensorKind::parse("vlp16"), None);
+        assert_eq!(SensorKind::parse("vlp32"), None);
+        let p = Lidar::new(SensorKind::parse("vlp16").unwrap());
+        assert_eq!(p.rays_per_scan(), 16 * 1800);
+        let deg: Vec<f32> = p.elevations.iter().map(|e| e.to_degrees()).collect();
+        assert!((deg[0] + 15.0).abs() < 1e-4 && (deg[15] - 15.0).abs() < 1e-4);
+        assert!(deg.windows(2).all(|w| (w[1] - w[0] - 2.0).abs() < 1e-4));
+        assert_eq!(SensorKind::VLP16.name(), "vlp16");
         let v = Lidar::new(SensorKind::HDL64E);
         assert_eq!(v.elevations.len(), 64);
         assert_eq!(v.rays_per_scan(), 64 * 2083);

@@ -117,7 +117,9 @@ impl SimOptions {
     /// Checks ranges; returns the scan trigger.
     pub fn validate(&self) -> Result<ScanTrigger, SimError> {
         match self.sensor {
-            SensorKind::Hdl32e { azimuth_steps } | SensorKind::Hdl64e { azimuth_steps }
+            SensorKind::Vlp16 { azimuth_steps }
+            | SensorKind::Hdl32e { azimuth_steps }
+            | SensorKind::Hdl64e { azimuth_steps }
                 if !(90..=20_000).contains(&azimuth_steps) =>
             {
                 return Err(SimError::InvalidOption {
