@@ -3,6 +3,7 @@
 //! Layers, bottom up (a module uses only the ones before it; docs/ARCHITECTURE.md has the same list):
 //! `geometry`, `linalg` → `cloud` → `dataset`, `sim` → `sparse` → `net` → `train` → `mcl` → `map` → `register`
 //! → `localizer` → `eval` → `service` (the daemon). Nothing in the library imports `eval` or `service`.
+//! `plot` (fonts and styles of every PNG) stands beside them all: it uses only plotters.
 pub mod cloud;
 pub mod dataset;
 pub mod eval;
@@ -12,6 +13,7 @@ pub mod localizer;
 pub mod map;
 pub mod mcl;
 pub mod net;
+pub mod plot;
 pub mod register;
 pub mod service;
 pub mod sim;

@@ -20,7 +20,8 @@ use mcl_dlf::map::format::write_map;
 use mcl_dlf::net::descriptor::DescriptorKind;
 use mcl_dlf::sim::{self, SimOptions, WorldPreset};
 use serde::{Deserialize, Serialize};
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, IsTerminal};
+use std::sync::{Arc, Mutex};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -217,6 +218,75 @@ fn world_matches(dir: &Path, p: &Plan) -> bool {
             .all(|s| dir.join(s).join("velodyne_sync").is_dir())
 }
 
+/// How often a progress line is printed when stdout is not a terminal, seconds.
+const HEARTBEAT_S: u64 = 5;
+
+/// Prints `line()` to stdout every [`HEARTBEAT_S`] seconds while it lives, when stdout is not a terminal (a log
+/// file or a pipe gets progress too; a terminal has the progress bars).
+struct Heartbeat {
+    stop: Option<std::sync::mpsc::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Heartbeat {
+    fn start(line: impl Fn() -> String + Send + 'static) -> Self {
+        if std::io::stdout().is_terminal() {
+            return Self {
+                stop: None,
+                thread: None,
+            };
+        }
+        let (tx, rx) = std::sync::mpsc::channel::<()>();
+        let t0 = Instant::now();
+        let thread = std::thread::spawn(move || {
+            while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                rx.recv_timeout(Duration::from_secs(HEARTBEAT_S))
+            {
+                println!("{} [{:.0} s]", line(), t0.elapsed().as_secs_f64());
+            }
+        });
+        Self {
+            stop: Some(tx),
+            thread: Some(thread),
+        }
+    }
+}
+
+impl Drop for Heartbeat {
+    fn drop(&mut self) {
+        drop(self.stop.take());
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Removes the `.NAME.partial-PID` and `.NAME.old-PID` folders that an interrupted simulation (`sim::generate`)
+/// left beside `world`, for every PID that is no longer running; returns what it removed.
+fn remove_stale_partials(world: &Path) -> Vec<PathBuf> {
+    let (Some(parent), Some(name)) = (world.parent(), world.file_name()) else {
+        return Vec::new();
+    };
+    let name = name.to_string_lossy();
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return Vec::new();
+    };
+    let mut removed = Vec::new();
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().into_owned();
+        let pid = [".partial-", ".old-"].iter().find_map(|tag| {
+            file.strip_prefix(&format!(".{name}{tag}"))
+                .and_then(|p| p.parse::<u32>().ok())
+        });
+        let Some(pid) = pid else { continue };
+        let running = pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists();
+        if !running && e.path().is_dir() && std::fs::remove_dir_all(e.path()).is_ok() {
+            removed.push(e.path());
+        }
+    }
+    removed
+}
+
 fn spinner(mp: &MultiProgress, msg: &str) -> ProgressBar {
     let pb = mp.add(ProgressBar::new_spinner());
     pb.set_style(
@@ -299,7 +369,14 @@ pub fn run(args: DemoArgs) -> Result<()> {
     if !args.fresh && world_matches(&world, &plan) {
         println!("[1/6] world: reusing {}", world.display());
     } else {
+        for p in remove_stale_partials(&world) {
+            println!(
+                "[1/6] world: removed {}, left by an interrupted run",
+                p.display()
+            );
+        }
         let pb = spinner(&mp, "[1/6] world: simulating drives");
+        let _beat = Heartbeat::start(|| "[1/6] world: simulating drives".to_string());
         let t = Instant::now();
         let opts = SimOptions {
             scan_spacing: plan.scan_spacing,
@@ -368,6 +445,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
                 .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
         let t = Instant::now();
+        let pb2 = pb.clone();
+        let _beat = Heartbeat::start(move || {
+            format!("[2/6] map: {}/{} nodes", pb2.position(), total)
+        });
         let data = build_map(
             &world,
             &plan.mapping,
@@ -442,6 +523,30 @@ pub fn run(args: DemoArgs) -> Result<()> {
     // 4. Robots.
     let t_robots = Instant::now();
     let mut clients = Vec::new();
+    let live: Arc<Mutex<Vec<(String, ProgressLine)>>> = Arc::new(Mutex::new(
+        plan.robots
+            .iter()
+            .map(|r| (r.id.clone(), ProgressLine::default()))
+            .collect(),
+    ));
+    let live2 = live.clone();
+    let beat = Heartbeat::start(move || {
+        let rows = live2.lock().map(|v| v.clone()).unwrap_or_default();
+        let parts: Vec<String> = rows
+            .iter()
+            .map(|(id, p)| {
+                format!(
+                    "{id} {}/{} scans {} error {}{}",
+                    p.scan,
+                    p.scans,
+                    if p.status.is_empty() { "waiting" } else { &p.status },
+                    p.error_m.map_or("-".into(), |e| format!("{e:.2} m")),
+                    if p.kidnapped { " (kidnapped)" } else { "" }
+                )
+            })
+            .collect();
+        format!("[4/6] {}", parts.join(" | "))
+    });
     let style = ProgressStyle::with_template("[4/6] {prefix:>6} {bar:30} {pos}/{len} scans {msg}")
         .unwrap_or_else(|_| ProgressStyle::default_bar());
     for r in &plan.robots {
@@ -475,6 +580,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
         pb.set_style(style.clone());
         pb.set_prefix(r.id.clone());
         let pb2 = pb.clone();
+        let live = live.clone();
+        let slot = clients.len();
         let reader = std::thread::spawn(move || {
             let mut last = ProgressLine::default();
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
@@ -487,6 +594,11 @@ pub fn run(args: DemoArgs) -> Result<()> {
                         p.error_m.map_or("-".into(), |e| format!("{e:.2} m")),
                         if p.kidnapped { " (kidnapped)" } else { "" }
                     ));
+                    if let Ok(mut v) = live.lock() {
+                        if let Some(row) = v.get_mut(slot) {
+                            row.1 = p.clone();
+                        }
+                    }
                     last = p;
                 }
             }
@@ -497,7 +609,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let mut robot_reports = Vec::new();
     for (r, mut child, reader, pb, report) in clients {
         let status = child.wait()?;
-        let _ = reader.join();
+        let last = reader.join().unwrap_or_default();
         pb.finish();
         if !status.success() {
             bail!(
@@ -506,8 +618,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
                 logs.join(format!("{}.log", r.id)).display()
             );
         }
-        robot_reports.push((r, report));
+        robot_reports.push((r, report, last.scans));
     }
+    drop(beat);
     let robots_s = t_robots.elapsed().as_secs_f64();
     let code = daemon.stop()?;
     if code != Some(0) {
@@ -525,6 +638,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "[5/6] offline eval: MCL-ICP, MCL-DLF, MCL-DLF+ICP on the same drives",
     );
     let t = Instant::now();
+    let beat = Heartbeat::start(|| "[5/6] offline eval: running".to_string());
     let mut eval = Command::new(&exe);
     eval.args(["eval", "--map"])
         .arg(&map_path)
@@ -550,6 +664,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         .stderr(Stdio::from(eval_log))
         .status()
         .context("running mcl-dlf eval")?;
+    drop(beat);
     pb.finish_and_clear();
     if !status.success() {
         bail!(
@@ -588,29 +703,73 @@ pub fn run(args: DemoArgs) -> Result<()> {
         100.0 * plan.robots[1].kidnap.map_or(0.0, |k| k.0),
         100.0 * plan.robots[1].kidnap.map_or(0.0, |k| k.1),
     );
-    let report = super::demo_report::write(
+    let mut runs = Vec::new();
+    for (r, dir, scans) in &robot_reports {
+        let session = mcl_dlf::dataset::open(&world.join(&r.session))?;
+        let truth = (0..session.len())
+            .filter_map(|i| session.ground_truth_at(i))
+            .map(|p| [p.translation.x, p.translation.y])
+            .collect();
+        runs.push(super::demo_report::RobotRun {
+            id: r.id.clone(),
+            session: r.session.clone(),
+            kidnapped: r.kidnap.is_some(),
+            dir: dir.clone(),
+            scans: *scans,
+            truth,
+        });
+    }
+    let files = super::demo_report::DemoFiles {
+        world: world.clone(),
+        map: map_path.clone(),
+        weights: weights.clone(),
+        config: config.clone(),
+        logs: logs.clone(),
+        offline: Some(offline.clone()),
+    };
+    let written = super::demo_report::write(
         out,
-        &map_path,
-        &robot_reports
-            .iter()
-            .map(|(r, dir)| super::demo_report::RobotRun {
-                id: r.id.clone(),
-                session: r.session.clone(),
-                kidnapped: r.kidnap.is_some(),
-                dir: dir.clone(),
-            })
-            .collect::<Vec<_>>(),
+        &files,
+        &runs,
         &args.fine,
-        Some(&offline),
         robots_s,
         t_start.elapsed().as_secs_f64(),
         &notes,
     )?;
-    println!("[6/6] report\n\n{report}");
+    println!("[6/6] report: {}", written.report.display());
+    for r in &written.robots {
+        println!(
+            "  {:<6} {}: {} fixes for {} scans streamed, position median {} m, tracking {:.0} %",
+            r.robot,
+            r.session,
+            r.fixes,
+            r.scans,
+            if r.position.count == 0 {
+                "-".to_string()
+            } else {
+                format!("{:.2}", r.position.median)
+            },
+            100.0 * r.tracking_share
+        );
+    }
+    if written.overall.count > 0 {
+        println!(
+            "  overall: position median {:.2} m over {} fixes",
+            written.overall.median, written.overall.count
+        );
+    }
+    if !written.failures.is_empty() {
+        bail!(
+            "demo failed after {:.0} s: {} (report: {})",
+            t_start.elapsed().as_secs_f64(),
+            written.failures.join("; "),
+            written.report.display()
+        );
+    }
     println!(
-        "demo finished in {:.0} s: {}",
+        "demo finished in {:.0} s: every robot localized; report {}",
         t_start.elapsed().as_secs_f64(),
-        out.join("report.md").display()
+        written.report.display()
     );
     Ok(())
 }

@@ -1,9 +1,14 @@
 //! The demo's report: per-robot figures from the replay clients' `results.csv` (the poses the daemon published),
-//! the offline comparison tables of `mcl-dlf eval`, `report.md`, `summary.json` and plots. Reading and
+//! the checks that fail the demo ([`failures`]), the offline comparison tables of `mcl-dlf eval`, `report.md`
+//! (one document, one H1, every plot embedded with its caption), `summary.json` and plots. Reading and
 //! formatting only.
 
 use anyhow::{Context, Result};
 use mcl_dlf::eval::stats::ErrorStats;
+use mcl_dlf::plot::{
+    PALETTE, axis_style, draw_legend, fonts, label_style, metric_chart, square_bounds, title_style,
+    titled_metric_area,
+};
 use plotters::prelude::*;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -19,6 +24,27 @@ pub struct RobotRun {
     pub kidnapped: bool,
     /// The replay client's report folder.
     pub dir: PathBuf,
+    /// Scans the replay client streamed (from its last progress line; 0 when unknown).
+    pub scans: usize,
+    /// The drive's ground truth (x, y), metres: drawn even when the robot got no fix.
+    pub truth: Vec<[f64; 2]>,
+}
+
+/// The files a demo run used and wrote, listed in the report.
+#[derive(Debug, Clone)]
+pub struct DemoFiles {
+    /// The simulated world (NCLT layout).
+    pub world: PathBuf,
+    /// The map file.
+    pub map: PathBuf,
+    /// The MinkUNeXt weights (deep local features).
+    pub weights: PathBuf,
+    /// The daemon's configuration.
+    pub config: PathBuf,
+    /// The logs folder (daemon, replay clients, eval).
+    pub logs: PathBuf,
+    /// The offline evaluation's folder, when it ran.
+    pub offline: Option<PathBuf>,
 }
 
 /// One published fix as the replay client recorded it.
@@ -95,6 +121,8 @@ pub struct RobotSummary {
     pub robot: String,
     /// Query drive.
     pub session: String,
+    /// Scans streamed by the replay client.
+    pub scans: usize,
     /// Fixes received.
     pub fixes: usize,
     /// Share of fixes refined by the fine stage.
@@ -140,6 +168,7 @@ pub fn summarize_robot(r: &RobotRun, fixes: &[FixRow]) -> RobotSummary {
     RobotSummary {
         robot: r.id.clone(),
         session: r.session.clone(),
+        scans: r.scans,
         fixes: fixes.len(),
         fine_share: fixes.iter().filter(|f| f.source == "fine").count() as f64 / n,
         position: ErrorStats::of(fixes.iter().map(|f| f.error_m)),
@@ -172,15 +201,17 @@ fn opt_m(v: Option<f64>) -> String {
 /// The per-robot table (markdown).
 pub fn robots_table(rs: &[RobotSummary], fine: &str) -> String {
     let mut t = format!(
-        "| Robot | Drive | Fixes | Fine share | MCL-{} position m (median / mean) | yaw deg | tracking | \
-         position while tracking m | first fix after | kidnap recovery |\n|---|---|---:|---:|---|---|---:|---|---|---|\n",
+        "| Robot | Drive | Scans streamed | Fixes | Fine share | MCL-{} position m (median / mean) | yaw deg | \
+         tracking | position while tracking m | first fix after | kidnap recovery |\n\
+         |---|---|---:|---:|---:|---|---|---:|---|---|---|\n",
         fine.to_uppercase()
     );
     for r in rs {
         t += &format!(
-            "| {} | {} | {} | {:.0} % | {} | {} | {:.0} % | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {:.0} % | {} | {} | {:.0} % | {} | {} | {} |\n",
             r.robot,
             r.session,
+            r.scans,
             r.fixes,
             100.0 * r.fine_share,
             fmt_stats(&r.position),
@@ -201,119 +232,291 @@ pub fn robots_table(rs: &[RobotSummary], fine: &str) -> String {
     t
 }
 
-/// Trajectories of every robot over the map's nodes (PNG).
-pub fn plot_robots(
-    out: &Path,
-    map_xy: &[[f64; 2]],
-    robots: &[(String, Vec<FixRow>)],
-) -> Result<()> {
-    let pts = map_xy
-        .iter()
-        .copied()
-        .chain(robots.iter().flat_map(|(_, f)| f.iter().map(|r| r.gt)));
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for [x, y] in pts {
-        x0 = x0.min(x);
-        x1 = x1.max(x);
-        y0 = y0.min(y);
-        y1 = y1.max(y);
+
+/// The online median position error above which the demo fails, metres (measured: 0.01 m on the demo world,
+/// 0.03 m on the tiny one).
+pub const ONLINE_MEDIAN_BOUND_M: f64 = 0.5;
+
+/// Why the demo failed, one reason per robot that did not localize: no fixes at all, never `tracking`, or a
+/// median position error over [`ONLINE_MEDIAN_BOUND_M`]. Empty when every robot localized.
+pub fn failures(rs: &[RobotSummary]) -> Vec<String> {
+    let mut out = Vec::new();
+    for r in rs {
+        if r.fixes == 0 {
+            out.push(format!(
+                "robot {} ({}) got no fixes for its {} scans: the daemon published no pose update for it \
+                 (starved or not registered; see the daemon's log)",
+                r.robot, r.session, r.scans
+            ));
+        } else if r.tracking_share == 0.0 {
+            out.push(format!(
+                "robot {} ({}) never reported tracking in {} fixes",
+                r.robot, r.session, r.fixes
+            ));
+        } else if !(r.position.median <= ONLINE_MEDIAN_BOUND_M) {
+            out.push(format!(
+                "robot {} ({}): online median position error {:.2} m is over the {ONLINE_MEDIAN_BOUND_M} m bound",
+                r.robot, r.session, r.position.median
+            ));
+        }
     }
-    if x0 > x1 {
-        return Ok(());
+    out
+}
+
+/// Colour of a robot's series.
+fn robot_colour(k: usize) -> RGBColor {
+    [PALETTE[0], PALETTE[3], PALETTE[2], PALETTE[4]][k % 4]
+}
+
+/// The legend label of a robot's fixes in the trajectory plot (a robot with no fixes says so).
+pub fn fixes_label(id: &str, fixes: usize) -> String {
+    if fixes == 0 {
+        format!("{id}: no fixes")
+    } else {
+        format!("{id}: {fixes} fixes")
     }
-    let root = BitMapBackend::new(out, (1000, 1000)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let pad = 5.0;
-    let mut chart = ChartBuilder::on(&root)
-        .margin(10)
-        .build_cartesian_2d(x0 - pad..x1 + pad, y0 - pad..y1 + pad)?;
-    chart.draw_series(
+}
+
+/// Trajectories of every robot over the map's nodes (PNG): ground truth as a line, fixes as dots, a legend entry
+/// per robot ("no fixes" for a robot that got none).
+pub fn plot_robots(out: &Path, map_xy: &[[f64; 2]], robots: &[(&RobotRun, &[FixRow])]) -> Result<()> {
+    fonts()?;
+    let truth = |r: &RobotRun, f: &[FixRow]| -> Vec<(f64, f64)> {
+        if r.truth.is_empty() {
+            f.iter().map(|x| (x.gt[0], x.gt[1])).collect()
+        } else {
+            r.truth.iter().map(|p| (p[0], p[1])).collect()
+        }
+    };
+    let b = square_bounds(
         map_xy
             .iter()
-            .map(|p| Circle::new((p[0], p[1]), 1, RGBColor(190, 190, 190).filled())),
-    )?;
-    let colours = [
-        RGBColor(31, 119, 180),
-        RGBColor(214, 39, 40),
-        RGBColor(44, 160, 44),
-    ];
-    for (k, (_, fixes)) in robots.iter().enumerate() {
-        let c = colours[k % colours.len()];
-        chart.draw_series(LineSeries::new(
-            fixes.iter().map(|f| (f.gt[0], f.gt[1])),
-            BLACK.stroke_width(1),
-        ))?;
-        chart.draw_series(
-            fixes
+            .map(|p| (p[0], p[1]))
+            .chain(robots.iter().flat_map(|(r, f)| truth(r, f))),
+        5.0,
+    );
+    let root = BitMapBackend::new(out, (1000, 1000)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (area, b) = titled_metric_area(&root, "Online: the daemon's fixes over the map", b)?;
+    let mut chart = metric_chart(&area, b)?;
+    let node = RGBColor(190, 190, 190);
+    chart
+        .draw_series(
+            map_xy
                 .iter()
-                .map(|f| Circle::new((f.xy[0], f.xy[1]), 2, c.filled())),
-        )?;
+                .map(|p| Circle::new((p[0], p[1]), 1, node.filled())),
+        )?
+        .label(format!("map nodes ({})", map_xy.len()))
+        .legend(move |(x, y)| Circle::new((x, y), 3, node.filled()));
+    for (k, (r, fixes)) in robots.iter().enumerate() {
+        let c = robot_colour(k);
+        let gt = c.mix(0.35);
+        chart
+            .draw_series(LineSeries::new(truth(r, fixes), gt.stroke_width(3)))?
+            .label(format!("{}: ground truth ({})", r.id, r.session))
+            .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], gt.stroke_width(3)));
+        chart
+            .draw_series(
+                fixes
+                    .iter()
+                    .map(|f| Circle::new((f.xy[0], f.xy[1]), 2, c.filled())),
+            )?
+            .label(fixes_label(&r.id, fixes.len()))
+            .legend(move |(x, y)| Circle::new((x, y), 4, c.filled()));
     }
+    draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     root.present()?;
     Ok(())
 }
 
-/// Position error against travelled distance for every robot (PNG).
-pub fn plot_error_over_distance(out: &Path, robots: &[(String, Vec<FixRow>)]) -> Result<()> {
+/// Status colours of the error plot's band.
+const STATUS_COLOURS: [(&str, RGBColor); 4] = [
+    ("initializing", RGBColor(160, 160, 160)),
+    ("converging", RGBColor(255, 170, 40)),
+    ("tracking", RGBColor(60, 170, 60)),
+    ("lost", RGBColor(214, 39, 40)),
+];
+
+fn status_colour(s: &str) -> RGBColor {
+    STATUS_COLOURS
+        .iter()
+        .find(|(n, _)| *n == s)
+        .map_or(RGBColor(230, 230, 230), |(_, c)| *c)
+}
+
+/// Upper end of the error axis: the decade above the largest error, at least 10 m (nothing is clipped).
+pub fn error_axis_top(errors: impl Iterator<Item = f64>) -> f64 {
+    let max = errors.filter(|e| e.is_finite()).fold(0.0f64, f64::max);
+    10f64.powf(max.max(1.0).log10().floor() + 1.0).max(10.0)
+}
+
+/// Position error against travelled distance, one panel per robot (PNG), log scale, with the published status
+/// as a colour band under each panel.
+pub fn plot_error_over_distance(out: &Path, robots: &[(&RobotRun, &[FixRow])]) -> Result<()> {
+    fonts()?;
     let max_t = robots
         .iter()
         .flat_map(|(_, f)| f.iter().map(|r| r.travel_m))
         .fold(1.0f64, f64::max);
-    let root = BitMapBackend::new(out, (1200, 500)).into_drawing_area();
+    let top = error_axis_top(robots.iter().flat_map(|(_, f)| f.iter().map(|r| r.error_m)));
+    let n = robots.len().max(1);
+    let root = BitMapBackend::new(out, (1200, 60 + 340 * n as u32)).into_drawing_area();
     root.fill(&WHITE)?;
-    // No axis labels: the bitmap backend is built without font support.
-    let mut chart = ChartBuilder::on(&root)
-        .margin(10)
-        .build_cartesian_2d(0.0..max_t, (0.01f64..100.0).log_scale())?;
-    let colours = [
-        RGBColor(31, 119, 180),
-        RGBColor(214, 39, 40),
-        RGBColor(44, 160, 44),
-    ];
-    for (k, (_, fixes)) in robots.iter().enumerate() {
-        let c = colours[k % colours.len()];
-        chart.draw_series(LineSeries::new(
-            fixes
-                .iter()
-                .map(|f| (f.travel_m, f.error_m.clamp(0.01, 100.0))),
-            c.stroke_width(1),
-        ))?;
+    let root = root.titled(
+        "Online position error over the distance driven, per robot",
+        title_style(),
+    )?;
+    for ((k, (r, fixes)), panel) in robots.iter().enumerate().zip(root.split_evenly((n, 1))) {
+        let (main, band) = panel.split_vertically(panel.dim_in_pixel().1.saturating_sub(60));
+        let c = robot_colour(k);
+        let caption = if fixes.is_empty() {
+            format!("{} ({}): no fixes", r.id, r.session)
+        } else {
+            format!("{} ({}): {} fixes", r.id, r.session, fixes.len())
+        };
+        let mut chart = ChartBuilder::on(&main)
+            .caption(caption, axis_style())
+            .margin(mcl_dlf::plot::MARGIN_PX)
+            .x_label_area_size(0)
+            .y_label_area_size(mcl_dlf::plot::Y_LABEL_AREA_PX)
+            .build_cartesian_2d(0.0..max_t, (0.01f64..top).log_scale())?;
+        chart
+            .configure_mesh()
+            .y_desc("position error (m)")
+            .axis_desc_style(axis_style())
+            .label_style(label_style())
+            .bold_line_style(RGBColor(225, 225, 225))
+            .light_line_style(RGBColor(245, 245, 245))
+            .draw()?;
+        chart
+            .draw_series(LineSeries::new(
+                fixes.iter().map(|f| (f.travel_m, f.error_m.max(0.01))),
+                c.stroke_width(2),
+            ))?
+            .label(format!("{}: error of each fix", r.id))
+            .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], c.stroke_width(2)));
+        for (name, col) in STATUS_COLOURS {
+            chart
+                .draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())?
+                .label(format!("status {name}"))
+                .legend(move |(x, y)| Rectangle::new([(x - 6, y - 5), (x + 6, y + 5)], col.filled()));
+        }
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        let mut strip = ChartBuilder::on(&band)
+            .margin_left(mcl_dlf::plot::MARGIN_PX)
+            .margin_right(mcl_dlf::plot::MARGIN_PX)
+            .x_label_area_size(35)
+            .y_label_area_size(mcl_dlf::plot::Y_LABEL_AREA_PX)
+            .build_cartesian_2d(0.0..max_t, 0.0..1.0f64)?;
+        strip
+            .configure_mesh()
+            .disable_y_mesh()
+            .disable_y_axis()
+            .disable_x_mesh()
+            .x_desc("distance driven (m)")
+            .axis_desc_style(label_style())
+            .label_style(label_style())
+            .draw()?;
+        strip.draw_series(fixes.windows(2).map(|w| {
+            Rectangle::new(
+                [(w[0].travel_m, 0.0), (w[1].travel_m, 1.0)],
+                status_colour(&w[0].status).filled(),
+            )
+        }))?;
     }
     root.present()?;
     Ok(())
 }
 
-/// Writes `report.md`, `summary.json` and the plots; returns the markdown.
+/// Shifts every markdown heading of `md` down by `levels` (`## A` → `### A` for 1) and drops its first H1 line
+/// (the embedded document's own title).
+pub fn demote_headings(md: &str, levels: usize) -> String {
+    let mut out = String::new();
+    let mut dropped = false;
+    for line in md.lines() {
+        if !dropped && line.starts_with("# ") {
+            dropped = true;
+            continue;
+        }
+        if line.starts_with('#') {
+            out.push_str(&"#".repeat(levels));
+        }
+        out.push_str(line);
+        out.push('\n');
+    }
+    out
+}
+
+fn figure(md: &mut String, n: &mut usize, path: &str, alt: &str, caption: &str) {
+    *n += 1;
+    md.push_str(&format!("\n![{alt}]({path})\n\n*Figure {n}: {caption}*\n"));
+}
+
+/// What [`write`] produced: the report's path, the per-robot summaries and why the demo failed (empty: it did
+/// not).
+pub struct Written {
+    /// `report.md`.
+    pub report: PathBuf,
+    /// Per-robot figures.
+    pub robots: Vec<RobotSummary>,
+    /// The overall online position error.
+    pub overall: ErrorStats,
+    /// [`failures`] of the robots.
+    pub failures: Vec<String>,
+}
+
+/// Writes `report.md`, `summary.json` and the plots.
 #[allow(clippy::too_many_arguments)]
 pub fn write(
     out: &Path,
-    map_path: &Path,
+    files: &DemoFiles,
     robots: &[RobotRun],
     fine: &str,
-    offline_dir: Option<&Path>,
     robots_s: f64,
     total_s: f64,
     notes: &str,
-) -> Result<String> {
-    let map = mcl_dlf::map::Map::open(map_path)?;
+) -> Result<Written> {
+    let map = mcl_dlf::map::Map::open(&files.map)?;
     let map_xy: Vec<[f64; 2]> = map.nodes().iter().map(|n| [n.x, n.y]).collect();
     let mut summaries = Vec::new();
     let mut all = Vec::new();
     for r in robots {
         let fixes = read_fixes(&r.dir.join("results.csv"))?;
         summaries.push(summarize_robot(r, &fixes));
-        all.push((r.id.clone(), fixes));
+        all.push(fixes);
     }
-    plot_robots(&out.join("trajectories.png"), &map_xy, &all)?;
-    plot_error_over_distance(&out.join("error_over_distance.png"), &all)?;
-    let overall_pos = ErrorStats::of(all.iter().flat_map(|(_, f)| f.iter().map(|r| r.error_m)));
-    let overall_yaw = ErrorStats::of(
-        all.iter()
-            .flat_map(|(_, f)| f.iter().map(|r| r.error_yaw_deg)),
-    );
+    let pairs: Vec<(&RobotRun, &[FixRow])> =
+        robots.iter().zip(all.iter().map(Vec::as_slice)).collect();
+    plot_robots(&out.join("trajectories.png"), &map_xy, &pairs)?;
+    plot_error_over_distance(&out.join("error_over_distance.png"), &pairs)?;
+    let overall_pos = ErrorStats::of(all.iter().flat_map(|f| f.iter().map(|r| r.error_m)));
+    let overall_yaw = ErrorStats::of(all.iter().flat_map(|f| f.iter().map(|r| r.error_yaw_deg)));
+    let failed = failures(&summaries);
     let mut md = String::from("# mcl-dlf demo report\n\n");
+    if failed.is_empty() {
+        md += &format!(
+            "**Result: every robot localized** (each got fixes, reported tracking, and its online median position \
+             error is within {ONLINE_MEDIAN_BOUND_M} m).\n\n"
+        );
+    } else {
+        md += "**Result: FAILED.**\n\n";
+        for f in &failed {
+            md += &format!("- {f}\n");
+        }
+        md += "\n";
+    }
     md += notes;
-    md += "\n\n## Online: the daemon over iceoryx2, one replay client per robot\n\n";
+    md += "\n\n## Files\n\n| What | Path |\n|---|---|\n";
+    let mut file_row = |what: &str, p: &Path| md += &format!("| {what} | `{}` |\n", p.display());
+    file_row("World (simulated drives, NCLT layout)", &files.world);
+    file_row("Map", &files.map);
+    file_row("Weights (deep local features)", &files.weights);
+    file_row("Daemon configuration", &files.config);
+    file_row("Logs (daemon, replay clients, eval)", &files.logs);
+    if let Some(o) = &files.offline {
+        file_row("Offline evaluation (results.csv, summary.json, tables.md, plots)", o);
+    }
+    md += "\n## Online: the daemon over iceoryx2, one replay client per robot\n\n";
     md += &robots_table(&summaries, fine);
     md += &format!(
         "\nOverall MCL-{}: position {} m, yaw {} deg (median / mean over {} fixes). Robots streamed in {:.0} s.\n",
@@ -323,13 +526,57 @@ pub fn write(
         overall_pos.count,
         robots_s
     );
-    md +=
-        "\n![trajectories](trajectories.png)\n\n![error over distance](error_over_distance.png)\n";
+    let mut n = 0;
+    figure(
+        &mut md,
+        &mut n,
+        "trajectories.png",
+        "online trajectories",
+        "the poses the daemon published for each robot (dots) over the map's nodes (grey) and the robot's \
+         ground truth (light line). A robot without fixes is listed in the legend as \"no fixes\".",
+    );
+    figure(
+        &mut md,
+        &mut n,
+        "error_over_distance.png",
+        "online error over distance",
+        "each robot's position error (log scale, metres) against the distance driven; the band under each panel \
+         is the status the daemon published (grey initializing, orange converging, green tracking, red lost).",
+    );
     let mut summary = serde_json::json!({});
-    if let Some(dir) = offline_dir {
-        let tables = std::fs::read_to_string(dir.join("tables.md")).unwrap_or_default();
+    if let Some(dir) = &files.offline {
+        let tables = std::fs::read_to_string(dir.join("tables.md"))
+            .with_context(|| format!("reading {}", dir.join("tables.md").display()))?;
         md += "\n## Offline: `mcl-dlf eval` on the same drives (no kidnapping), every fine pipeline\n\n";
-        md += &tables;
+        md += &demote_headings(&tables, 1);
+        let rel = |f: &str| {
+            let p = dir.join(f);
+            p.strip_prefix(out).unwrap_or(&p).display().to_string()
+        };
+        for (f, alt, caption) in [
+            (
+                "trajectory.png",
+                "offline trajectories",
+                "offline: MCL's estimates (dots) and the first fine method's accepted poses (crosses) per drive, \
+                 over the map's nodes and the ground truth.",
+            ),
+            (
+                "error_cdf.png",
+                "offline error CDF",
+                "offline: the share of updates whose position error is below x, for MCL and for each fine \
+                 method's output pose.",
+            ),
+            (
+                "particles.png",
+                "particles",
+                "offline: the particle filter after its first updates on the first drive (darker = heavier; \
+                 green circle ground truth, red cross estimate).",
+            ),
+        ] {
+            if dir.join(f).is_file() {
+                figure(&mut md, &mut n, &rel(f), alt, caption);
+            }
+        }
         if let Ok(text) = std::fs::read_to_string(dir.join("summary.json")) {
             summary = serde_json::from_str(&text).unwrap_or(summary);
         }
@@ -345,12 +592,61 @@ pub fn write(
             "kidnap_recovery_m".into(),
             serde_json::to_value(summaries.iter().find_map(|s| s.kidnap_recovery_m))?,
         );
+        obj.insert("failures".into(), serde_json::to_value(&failed)?);
         obj.insert("demo_seconds".into(), serde_json::json!(total_s));
     }
-    std::fs::write(out.join("report.md"), &md)?;
+    let report = out.join("report.md");
+    std::fs::write(&report, &md).with_context(|| format!("writing {}", report.display()))?;
     std::fs::write(
         out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,
     )?;
-    Ok(md)
+    Ok(Written {
+        report,
+        robots: summaries,
+        overall: overall_pos,
+        failures: failed,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary(fixes: usize, tracking: f64, median: f64) -> RobotSummary {
+        let stats = ErrorStats::of(std::iter::repeat_n(median, fixes));
+        RobotSummary {
+            robot: "bravo".into(),
+            session: "2025-06-15".into(),
+            scans: 761,
+            fixes,
+            fine_share: 0.0,
+            position: stats,
+            yaw: stats,
+            position_tracking: stats,
+            tracking_share: tracking,
+            first_fix_travel_m: None,
+            kidnap_recovery_m: None,
+            kidnap_detected: None,
+        }
+    }
+
+    #[test]
+    fn a_robot_without_fixes_tracking_or_accuracy_fails_the_demo() {
+        assert!(failures(&[summary(100, 0.9, 0.02)]).is_empty());
+        let f = failures(&[summary(0, 0.0, f64::NAN)]);
+        assert_eq!(f.len(), 1);
+        assert!(f[0].contains("bravo") && f[0].contains("no fixes") && f[0].contains("761 scans"), "{f:?}");
+        assert!(failures(&[summary(50, 0.0, 0.02)])[0].contains("never reported tracking"));
+        assert!(failures(&[summary(50, 0.5, 3.0)])[0].contains("over the 0.5 m bound"));
+        assert_eq!(fixes_label("bravo", 0), "bravo: no fixes");
+    }
+
+    #[test]
+    fn embedded_tables_lose_their_title_and_go_down_a_level() {
+        let md = demote_headings("# Title\n\ntext\n\n## On the map\n| a |\n", 1);
+        assert_eq!(md, "\ntext\n\n### On the map\n| a |\n");
+        assert_eq!(error_axis_top([0.3, 150.0].into_iter()), 1000.0);
+        assert_eq!(error_axis_top([0.3].into_iter()), 10.0);
+    }
 }

@@ -82,7 +82,7 @@ pub struct PlotArgs {
     /// Output PNG.
     #[arg(long)]
     pub out: PathBuf,
-    /// Image size in pixels (square).
+    /// Panel size in pixels: the image holds two square panels side by side (nodes by drive, node density).
     #[arg(long, default_value_t = 1000)]
     pub size: u32,
 }
@@ -94,7 +94,7 @@ pub fn run(args: MapArgs) -> Result<()> {
         MapCommand::Info(a) => info(a),
         MapCommand::Plot(a) => {
             let map = Map::open(&a.map)?;
-            plot_map(&map, &a.out, a.size.clamp(100, 8000))?;
+            plot_map(&map, &a.out, a.size.clamp(100, 4000))?;
             println!("{} nodes drawn to {}", map.len(), a.out.display());
             Ok(())
         }

@@ -257,12 +257,30 @@ fn cell(g: Option<&GroupSummary>, fine: bool) -> String {
     }
 }
 
-/// The markdown tables: per drive + Overall (coarse and fine, median / mean), then indoor/outdoor rows.
-pub fn tables_md(summary: &Summary, title: &str) -> String {
+/// The markdown tables: per drive + Overall (coarse and, named by `fine_method`, the accepted fine poses of the
+/// run's first fine method; median / mean), then the on-map and indoor/outdoor tables, each only where it differs
+/// from the first table (a sentence says so otherwise).
+pub fn tables_md(summary: &Summary, title: &str, fine_method: Option<&str>) -> String {
     let mut s = format!("# {title}\n\n");
-    s.push_str("Errors as median / mean over every update (position in m, yaw in deg).\n\n");
-    s.push_str("| Drive | Updates | Coarse position m | Coarse yaw deg | Fine position m | Fine yaw deg | < 3 m | Tracking |\n");
-    s.push_str("|---|---:|---|---|---|---|---:|---:|\n");
+    s.push_str("Errors as median / mean over every update (position in m, yaw in deg).");
+    let fine = match fine_method {
+        Some(m) => {
+            let _ = write!(
+                s,
+                " \"{0} accepted\": the fine poses of {0} where it was accepted; each method's output at every \
+                 update (fine where accepted, else coarse) is in the fine table below.",
+                paper_name(m)
+            );
+            format!("{} accepted", paper_name(m))
+        }
+        None => "Fine".to_string(),
+    };
+    s.push_str("\n\n");
+    let header = format!(
+        "| Drive | Updates | Coarse position m | Coarse yaw deg | {fine} position m | {fine} yaw deg | < 3 m | Tracking |\n\
+         |---|---:|---|---|---|---|---:|---:|\n"
+    );
+    s.push_str(&header);
     let row = |s: &mut String, name: &str, g: &GroupSummary| {
         let _ = writeln!(
             s,
@@ -278,28 +296,54 @@ pub fn tables_md(summary: &Summary, title: &str) -> String {
         row(&mut s, name, &ss.all);
     }
     row(&mut s, "**Overall**", &summary.overall.all);
-    let _ = writeln!(
-        s,
-        "\n## On the map (ground truth within {} m of a map node)\n",
-        super::stats::ON_MAP_RADIUS_M
-    );
-    s.push_str("| Drive | Updates | Coarse position m | Coarse yaw deg | Fine position m | Fine yaw deg | < 3 m | Tracking |\n");
-    s.push_str("|---|---:|---|---|---|---|---:|---:|\n");
-    for (name, ss) in &summary.sessions {
-        if let Some(g) = &ss.on_map {
-            row(&mut s, name, g);
+    let radius = super::stats::ON_MAP_RADIUS_M;
+    let on_map = summary.overall.on_map.as_ref().map_or(0, |g| g.updates);
+    if on_map == summary.overall.all.updates {
+        let _ = writeln!(
+            s,
+            "\nEvery update lies on the map (ground truth within {radius} m of a map node): the on-map figures \
+             are those of the table above."
+        );
+    } else if on_map == 0 {
+        let _ = writeln!(
+            s,
+            "\nNo update lies on the map (ground truth within {radius} m of a map node)."
+        );
+    } else {
+        let _ = writeln!(
+            s,
+            "\n## On the map (ground truth within {radius} m of a map node)\n"
+        );
+        s.push_str(&header);
+        for (name, ss) in &summary.sessions {
+            if let Some(g) = &ss.on_map {
+                row(&mut s, name, g);
+            }
         }
-    }
-    if let Some(g) = &summary.overall.on_map {
-        row(&mut s, "**Overall**", g);
+        if let Some(g) = &summary.overall.on_map {
+            row(&mut s, "**Overall**", g);
+        }
     }
     let has_segments = summary
         .sessions
         .values()
         .any(|v| v.indoor.is_some() || v.outdoor.is_some());
-    if has_segments {
+    // A drive with only indoor or only outdoor updates repeats its row of the first table.
+    let split = summary
+        .sessions
+        .values()
+        .any(|v| v.indoor.is_some() && v.outdoor.is_some());
+    if has_segments && !split {
+        s.push_str(
+            "\nEach drive is wholly indoor or wholly outdoor (segments.csv): the indoor / outdoor figures are \
+             those of the table above.\n",
+        );
+    } else if split {
         s.push_str("\n## Indoor / outdoor (from segments.csv)\n\n");
-        s.push_str("| Drive | Segment | Updates | Coarse position m | Coarse yaw deg | Fine position m | Fine yaw deg | < 3 m | Tracking |\n");
+        let _ = writeln!(
+            s,
+            "| Drive | Segment | Updates | Coarse position m | Coarse yaw deg | {fine} position m | {fine} yaw deg | < 3 m | Tracking |"
+        );
         s.push_str("|---|---|---:|---|---|---|---|---:|---:|\n");
         let mut seg = |name: &str, label: &str, g: &Option<GroupSummary>| {
             if let Some(g) = g {
@@ -359,7 +403,8 @@ pub fn write_report(
         &dir.join("summary.json"),
         &serde_json::to_string_pretty(&json).unwrap_or_default(),
     )?;
-    let mut md = tables_md(&summary, title);
+    let methods = fine_method_names(records);
+    let mut md = tables_md(&summary, title, methods.first().map(String::as_str));
     md.push_str(&fine_tables_md(&summary, records));
     write(&dir.join("tables.md"), &md)?;
     Ok(summary)
@@ -408,5 +453,23 @@ mod tests {
             md.contains("| 2025-06-15 | indoor | 1 | 1.00 / 1.00 | 10.00 / 10.00"),
             "{md}"
         );
+    }
+
+    #[test]
+    fn tables_that_repeat_the_first_one_are_replaced_by_a_sentence() {
+        let mut rs = vec![
+            record("2025-06-15", 1.0, 10.0, Some(false)),
+            record("2025-06-15", 3.0, 20.0, Some(false)),
+        ];
+        let md = tables_md(&summarize(&rs), "t", Some("dlf+icp"));
+        assert_eq!(md.matches("| **Overall** |").count(), 1, "{md}");
+        assert!(md.contains("Every update lies on the map"), "{md}");
+        assert!(md.contains("wholly indoor or wholly outdoor"), "{md}");
+        assert!(md.contains("MCL-DLF+ICP accepted position m"), "{md}");
+        assert_eq!(md.lines().filter(|l| l.starts_with("# ")).count(), 1);
+        rs[1].truth_to_map_m = 50.0;
+        let md = tables_md(&summarize(&rs), "t", None);
+        assert!(md.contains("## On the map"), "{md}");
+        assert_eq!(md.matches("| **Overall** |").count(), 2, "{md}");
     }
 }

@@ -1,91 +1,115 @@
-//! A bird's-eye PNG of a map: one dot per node, coloured by mapping drive, on a 10 m grid. No text (the build has
-//! no font backend). Drawing only; it reads nothing but the [`Map`] it is given.
+//! A bird's-eye PNG of a map in two panels: the nodes coloured by mapping drive (legend: the drives), and the node
+//! density (nodes per 10 m × 10 m cell, with a colour scale). Titles, axes in metres. Drawing only; it reads
+//! nothing but the [`Map`] it is given.
 
 use super::{Map, MapError};
+pub use crate::plot::{PALETTE, grid_lines, square_bounds};
+use crate::plot::{draw_legend, fonts, metric_chart, titled_metric_area};
 use plotters::prelude::*;
 use std::path::Path;
 
-/// Colours for drives / series, cycled.
-pub const PALETTE: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
-];
+/// Side of a density cell, metres.
+pub const DENSITY_CELL_M: f64 = 10.0;
 
-/// Planar bounds of points with a margin, squared up so that metres are equal on both axes.
-pub fn square_bounds(pts: impl Iterator<Item = (f64, f64)>, margin: f64) -> (f64, f64, f64, f64) {
-    let (mut x0, mut x1, mut y0, mut y1) = (
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-    );
-    for (x, y) in pts {
-        if x.is_finite() && y.is_finite() {
-            x0 = x0.min(x);
-            x1 = x1.max(x);
-            y0 = y0.min(y);
-            y1 = y1.max(y);
+/// Node counts per [`DENSITY_CELL_M`] cell: `(cell x0, cell y0, count)` for every non-empty cell.
+pub fn node_density(map: &Map) -> Vec<(f64, f64, usize)> {
+    let mut cells = std::collections::BTreeMap::<(i64, i64), usize>::new();
+    for n in map.nodes() {
+        if n.x.is_finite() && n.y.is_finite() {
+            let k = (
+                (n.x / DENSITY_CELL_M).floor() as i64,
+                (n.y / DENSITY_CELL_M).floor() as i64,
+            );
+            *cells.entry(k).or_default() += 1;
         }
     }
-    if !x0.is_finite() {
-        return (-1.0, 1.0, -1.0, 1.0);
-    }
-    let half = ((x1 - x0).max(y1 - y0) / 2.0 + margin).max(1.0);
-    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    (cx - half, cx + half, cy - half, cy + half)
+    cells
+        .into_iter()
+        .map(|((i, j), c)| (i as f64 * DENSITY_CELL_M, j as f64 * DENSITY_CELL_M, c))
+        .collect()
 }
 
-/// Grid lines every `step` metres inside the bounds, as line segments.
-pub fn grid_lines(b: (f64, f64, f64, f64), step: f64) -> Vec<[(f64, f64); 2]> {
-    let mut out = Vec::new();
-    let mut x = (b.0 / step).ceil() * step;
-    while x <= b.1 {
-        out.push([(x, b.2), (x, b.3)]);
-        x += step;
-    }
-    let mut y = (b.2 / step).ceil() * step;
-    while y <= b.3 {
-        out.push([(b.0, y), (b.1, y)]);
-        y += step;
-    }
-    out
+/// White → dark blue for a share in [0, 1].
+fn density_colour(v: f64) -> RGBColor {
+    let v = v.clamp(0.0, 1.0);
+    let lerp = |a: f64, b: f64| (a + (b - a) * v) as u8;
+    RGBColor(lerp(225.0, 8.0), lerp(235.0, 48.0), lerp(250.0, 107.0))
 }
 
-/// Draws the map to a PNG of `size` pixels square.
+/// Draws the map to a PNG of `size` × `size` pixels per panel (two panels side by side).
 pub fn plot_map(map: &Map, out: &Path, size: u32) -> Result<(), MapError> {
     let err = |e: String| MapError::Io {
         path: out.to_path_buf(),
         source: std::io::Error::other(e),
     };
+    fonts().map_err(|e| err(e.to_string()))?;
     let b = square_bounds(map.nodes().iter().map(|n| (n.x, n.y)), 5.0);
-    let root = BitMapBackend::new(out, (size, size)).into_drawing_area();
+    let root = BitMapBackend::new(out, (2 * size, size)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let mut chart = ChartBuilder::on(&root)
-        .margin(10)
-        .build_cartesian_2d(b.0..b.1, b.2..b.3)
-        .map_err(|e| err(e.to_string()))?;
+    let panels = root.split_evenly((1, 2));
+    let drives = &map.meta().drives;
+    let (area, b1) = titled_metric_area(
+        &panels[0],
+        &format!(
+            "Map: {} nodes from {} mapping drive{}",
+            map.nodes().len(),
+            drives.len(),
+            if drives.len() == 1 { "" } else { "s" }
+        ),
+        b,
+    )
+    .map_err(|e| err(e.to_string()))?;
+    let mut chart = metric_chart(&area, b1).map_err(|e| err(e.to_string()))?;
+    let count = drives.len().max(1 + map.nodes().iter().map(|n| n.drive as usize).max().unwrap_or(0));
+    for d in 0..count {
+        let col = PALETTE[d % PALETTE.len()];
+        let name = drives.get(d).cloned().unwrap_or_else(|| format!("drive {d}"));
+        chart
+            .draw_series(
+                map.nodes()
+                    .iter()
+                    .filter(|n| n.drive as usize == d)
+                    .map(|n| Circle::new((n.x, n.y), 2, col.filled())),
+            )
+            .map_err(|e| err(e.to_string()))?
+            .label(name)
+            .legend(move |(x, y)| Circle::new((x, y), 4, col.filled()));
+    }
+    draw_legend(&mut chart, SeriesLabelPosition::UpperRight).map_err(|e| err(e.to_string()))?;
+
+    let cells = node_density(map);
+    let max = cells.iter().map(|c| c.2).max().unwrap_or(1).max(1);
+    let (area, b2) = titled_metric_area(
+        &panels[1],
+        &format!("Node density (nodes per {DENSITY_CELL_M:.0} m × {DENSITY_CELL_M:.0} m cell)"),
+        b,
+    )
+    .map_err(|e| err(e.to_string()))?;
+    let mut chart = metric_chart(&area, b2).map_err(|e| err(e.to_string()))?;
     chart
-        .draw_series(
-            grid_lines(b, 10.0)
-                .into_iter()
-                .map(|l| PathElement::new(l.to_vec(), RGBColor(225, 225, 225))),
-        )
-        .map_err(|e| err(e.to_string()))?;
-    chart
-        .draw_series(map.nodes().iter().map(|n| {
-            Circle::new(
-                (n.x, n.y),
-                2,
-                PALETTE[n.drive as usize % PALETTE.len()].filled(),
+        .draw_series(cells.iter().map(|&(x, y, c)| {
+            Rectangle::new(
+                [(x, y), (x + DENSITY_CELL_M, y + DENSITY_CELL_M)],
+                density_colour(c as f64 / max as f64).filled(),
             )
         }))
         .map_err(|e| err(e.to_string()))?;
+    // The colour scale: four legend entries from one node to the densest cell.
+    let steps = [1, max.div_ceil(3).max(1), (2 * max).div_ceil(3).max(1), max];
+    let mut shown = Vec::new();
+    for s in steps {
+        if shown.contains(&s) {
+            continue;
+        }
+        shown.push(s);
+        let col = density_colour(s as f64 / max as f64);
+        chart
+            .draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())
+            .map_err(|e| err(e.to_string()))?
+            .label(format!("{s} node{}", if s == 1 { "" } else { "s" }))
+            .legend(move |(x, y)| Rectangle::new([(x - 6, y - 6), (x + 6, y + 6)], col.filled()));
+    }
+    draw_legend(&mut chart, SeriesLabelPosition::UpperRight).map_err(|e| err(e.to_string()))?;
     root.present().map_err(|e| err(e.to_string()))?;
     Ok(())
 }

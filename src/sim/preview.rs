@@ -1,5 +1,5 @@
 //! Pictures: a bird's-eye view of one scan (points coloured by height) and a top-down map of the world with the
-//! drives. Drawn with plotters' bitmap backend without any text (no fonts on these machines).
+//! drives (title, axes in metres, legend; the font is [`crate::plot`]'s). Drawn with plotters' bitmap backend.
 //!
 //! Pure drawing: no ray casting, no simulation state beyond what is passed in.
 
@@ -67,71 +67,110 @@ pub fn draw_scan(
     root.present().map_err(|e| encode_err(path, e))
 }
 
-/// Renders the world from above (x east → right, y north → up) with each drive's track in its own colour.
-pub fn draw_world(world: &World, tracks: &[Vec<[f64; 2]>], path: &Path) -> Result<(), SimError> {
+/// One drive's track for [`draw_world`]: its legend label and planar positions (x east, y north), metres.
+pub type Track = (String, Vec<[f64; 2]>);
+
+/// Renders the world from above (x east → right, y north → up, metres on both axes) with a title, axes, each
+/// drive's track in its own colour (a dot at its start) and a legend of the drives and the object classes.
+pub fn draw_world(world: &World, tracks: &[Track], path: &Path) -> Result<(), SimError> {
+    crate::plot::fonts().map_err(|e| encode_err(path, e))?;
     let [x0, y0, x1, y1] = world.bounds;
     let pad = 10.0;
-    let span = (x1 - x0).max(y1 - y0) + 2.0 * pad;
-    let size = 1000u32;
-    let s = size as f64 / span;
-    let px = |x: f64, y: f64| (((x - x0 + pad) * s) as i32, ((y1 + pad - y) * s) as i32);
-    let root = BitMapBackend::new(path, (size, size)).into_drawing_area();
-    root.fill(&RGBColor(222, 232, 210))
-        .map_err(|e| encode_err(path, e))?;
+    let b = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
+    let root = BitMapBackend::new(path, (1100, 1100)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| encode_err(path, e))?;
+    let (area, b) = crate::plot::titled_metric_area(
+        &root,
+        &format!("Simulated campus and its {} drives", tracks.len()),
+        b,
+    )
+    .map_err(|e| encode_err(path, e))?;
+    let mut c = crate::plot::metric_chart(&area, b).map_err(|e| encode_err(path, e))?;
+    let (pw, _) = c.plotting_area().dim_in_pixel();
+    let s = f64::from(pw) / (b.1 - b.0); // pixels per metre
+    let ground = RGBColor(222, 232, 210);
+    c.draw_series(std::iter::once(Rectangle::new(
+        [(x0, y0), (x1, y1)],
+        ground.filled(),
+    )))
+    .map_err(|e| encode_err(path, e))?;
     let path_col = RGBColor(150, 150, 150);
-    for &(a, b) in &world.edges {
-        let (pa, pb) = (world.nodes[a].xy, world.nodes[b].xy);
-        root.draw(&PathElement::new(
-            vec![px(pa[0], pa[1]), px(pb[0], pb[1])],
-            path_col.stroke_width((3.2 * s).max(1.0) as u32),
-        ))
-        .map_err(|e| encode_err(path, e))?;
-    }
+    let road_px = (3.2 * s).max(1.0) as u32;
+    c.draw_series(world.edges.iter().map(|&(a, bb)| {
+        let (pa, pb) = (world.nodes[a].xy, world.nodes[bb].xy);
+        PathElement::new(
+            vec![(pa[0], pa[1]), (pb[0], pb[1])],
+            path_col.stroke_width(road_px),
+        )
+    }))
+    .map_err(|e| encode_err(path, e))?
+    .label("paths")
+    .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], path_col.stroke_width(4)));
+    let classes = [
+        ("buildings", RGBColor(110, 110, 130)),
+        ("look-alike district", RGBColor(170, 80, 60)),
+        ("halls (driven through)", RGBColor(70, 70, 90)),
+        ("deciduous trees", RGBColor(60, 150, 60)),
+        ("evergreens", RGBColor(20, 90, 40)),
+        ("construction", RGBColor(240, 150, 0)),
+        ("small objects", RGBColor(60, 60, 60)),
+    ];
+    let colour_of = |i: usize, class: ObjectClass| -> Option<RGBColor> {
+        Some(match class {
+            ObjectClass::Building if world.district.contains(&i) => classes[1].1,
+            ObjectClass::Building => classes[0].1,
+            ObjectClass::Hall => classes[2].1,
+            ObjectClass::Crown => classes[3].1,
+            ObjectClass::Evergreen => classes[4].1,
+            ObjectClass::Construction => classes[5].1,
+            ObjectClass::SnowPile | ObjectClass::Trunk => return None,
+            _ => classes[6].1,
+        })
+    };
     for (i, p) in world.primitives.iter().enumerate() {
-        let color = match p.class {
-            ObjectClass::Building if world.district.contains(&i) => RGBColor(170, 80, 60),
-            ObjectClass::Building => RGBColor(110, 110, 130),
-            ObjectClass::Hall => RGBColor(70, 70, 90),
-            ObjectClass::Crown => RGBColor(60, 150, 60),
-            ObjectClass::Evergreen => RGBColor(20, 90, 40),
-            ObjectClass::Construction => RGBColor(240, 150, 0),
-            ObjectClass::SnowPile | ObjectClass::Trunk => continue,
-            _ => RGBColor(60, 60, 60),
+        let Some(color) = colour_of(i, p.class) else {
+            continue;
         };
         match p.solid {
             Solid::Box { center, half, yaw } => {
                 let (sn, cs) = (yaw.sin() as f64, yaw.cos() as f64);
-                let corners: Vec<(i32, i32)> = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
+                let corners: Vec<(f64, f64)> = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
                     .iter()
-                    .map(|(a, b)| {
-                        let (u, v) = (a * half[0] as f64, b * half[1] as f64);
-                        px(
+                    .map(|(a, bb)| {
+                        let (u, v) = (a * half[0] as f64, bb * half[1] as f64);
+                        (
                             center[0] as f64 + cs * u - sn * v,
                             center[1] as f64 + sn * u + cs * v,
                         )
                     })
                     .collect();
-                root.draw(&Polygon::new(corners, color.filled()))
+                c.draw_series(std::iter::once(Polygon::new(corners, color.filled())))
                     .map_err(|e| encode_err(path, e))?;
             }
             Solid::Ellipsoid { center, radii } => {
                 let r = (radii[0] as f64 * s).max(1.0) as i32;
-                root.draw(&Circle::new(
-                    px(center[0] as f64, center[1] as f64),
+                c.draw_series(std::iter::once(Circle::new(
+                    (center[0] as f64, center[1] as f64),
                     r,
                     color.filled(),
-                ))
+                )))
                 .map_err(|e| encode_err(path, e))?;
             }
             Solid::Cylinder { base, .. } => {
-                root.draw(&Circle::new(
-                    px(base[0] as f64, base[1] as f64),
+                c.draw_series(std::iter::once(Circle::new(
+                    (base[0] as f64, base[1] as f64),
                     1,
                     color.filled(),
-                ))
+                )))
                 .map_err(|e| encode_err(path, e))?;
             }
         }
+    }
+    for (label, col) in classes {
+        c.draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
+            .map_err(|e| encode_err(path, e))?
+            .label(label)
+            .legend(move |(x, y)| Rectangle::new([(x - 6, y - 6), (x + 6, y + 6)], col.filled()));
     }
     let palette = [
         RGBColor(30, 60, 220),
@@ -143,22 +182,21 @@ pub fn draw_world(world: &World, tracks: &[Vec<[f64; 2]>], path: &Path) -> Resul
         RGBColor(0, 140, 80),
         RGBColor(90, 50, 20),
     ];
-    for (k, t) in tracks.iter().enumerate() {
-        let c = palette[k % palette.len()];
-        let off = (k as i32 % 4) - 2; // small offsets so overlapping drives stay visible
-        let pts: Vec<(i32, i32)> = t
-            .iter()
-            .map(|p| {
-                let (a, b) = px(p[0], p[1]);
-                (a + off, b + off)
-            })
-            .collect();
-        root.draw(&PathElement::new(pts, c.stroke_width(2)))
-            .map_err(|e| encode_err(path, e))?;
+    for (k, (label, t)) in tracks.iter().enumerate() {
+        let col = palette[k % palette.len()];
+        // small offsets (in pixels) so that overlapping drives stay visible
+        let off = ((k as i32 % 4) - 2) as f64 / s;
+        let pts: Vec<(f64, f64)> = t.iter().map(|p| (p[0] + off, p[1] + off)).collect();
+        c.draw_series(std::iter::once(PathElement::new(pts, col.stroke_width(2))))
+            .map_err(|e| encode_err(path, e))?
+            .label(format!("drive {label}"))
+            .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], col.stroke_width(3)));
         if let Some(p) = t.first() {
-            root.draw(&Circle::new(px(p[0], p[1]), 5, c.filled()))
+            c.draw_series(std::iter::once(Circle::new((p[0], p[1]), 5, col.filled())))
                 .map_err(|e| encode_err(path, e))?;
         }
     }
+    crate::plot::draw_legend(&mut c, SeriesLabelPosition::UpperRight)
+        .map_err(|e| encode_err(path, e))?;
     root.present().map_err(|e| encode_err(path, e))
 }

@@ -302,13 +302,17 @@ fn write_all(
         reason: e.to_string(),
     })?;
     write_text(&jpath, &text)?;
-    let tracks: Vec<Vec<[f64; 2]>> = all_samples
+    let tracks: Vec<super::preview::Track> = all_samples
         .iter()
-        .map(|s| {
-            s.gt.iter()
-                .step_by(50)
-                .map(|p| [p.translation.vector.x, p.translation.vector.y])
-                .collect()
+        .zip(plan.iter())
+        .map(|(s, d)| {
+            (
+                format!("{} ({:?})", d.date, d.role).to_lowercase(),
+                s.gt.iter()
+                    .step_by(50)
+                    .map(|p| [p.translation.vector.x, p.translation.vector.y])
+                    .collect(),
+            )
         })
         .collect();
     draw_world(&world, &tracks, &dir.join("world.png"))?;
