@@ -3,9 +3,10 @@
 //! Layers, bottom up (a module uses only the ones before it; docs/ARCHITECTURE.md has the same list):
 //! `geometry`, `linalg` → `cloud` → `dataset`, `sim` → `sparse` → `net` → `train` → `mcl` → `map` → `register`
 //! → `localizer` → `eval` → `service` (the daemon). Nothing in the library imports `eval` or `service`.
-//! `plot` (fonts and styles of every PNG) stands beside them all: it uses only plotters.
+//! `plot` (fonts and styles of every PNG) and `errors` (how errors are worded) stand beside them all.
 pub mod cloud;
 pub mod dataset;
+pub mod errors;
 pub mod eval;
 pub mod geometry;
 pub mod linalg;

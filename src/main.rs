@@ -74,7 +74,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", mcl_dlf::errors::error_text(e.as_ref()));
             ExitCode::FAILURE
         }
     }

@@ -841,7 +841,7 @@ pub fn main_with(args: ReplayArgs) -> ExitCode {
     match run(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", mcl_dlf::errors::error_text(e.as_ref()));
             ExitCode::FAILURE
         }
     }

@@ -77,6 +77,12 @@ impl CloudFormat {
     /// [`CloudFormat::from_name`], then for a remaining `.bin` the file size: a multiple of 16 bytes is taken as
     /// KITTI, else a multiple of 12 as `xyz32` (pass the format explicitly when that guess is wrong).
     pub fn detect(path: &Path) -> Result<Self, CloudError> {
+        let meta = std::fs::metadata(path).map_err(|e| CloudError::io(path, e))?;
+        if meta.is_dir() {
+            return Err(CloudError::IsDirectory {
+                path: path.to_path_buf(),
+            });
+        }
         if let Some(f) = Self::from_name(path) {
             return Ok(f);
         }
@@ -86,15 +92,17 @@ impl CloudFormat {
             .unwrap_or("")
             .to_string();
         if ext.eq_ignore_ascii_case("bin") {
-            let len = std::fs::metadata(path)
-                .map_err(|e| CloudError::io(path, e))?
-                .len();
+            let len = meta.len();
             if len % 16 == 0 {
                 return Ok(CloudFormat::Kitti);
             }
             if len % 12 == 0 {
                 return Ok(CloudFormat::Xyz32);
             }
+            return Err(CloudError::BinSize {
+                path: path.to_path_buf(),
+                len,
+            });
         }
         Err(CloudError::UnknownFormat {
             path: path.to_path_buf(),
@@ -151,6 +159,11 @@ pub fn read_cloud(path: &Path, format: Option<CloudFormat>) -> Result<ReadReport
         None => CloudFormat::detect(path)?,
     };
     let meta = std::fs::metadata(path).map_err(|e| CloudError::io(path, e))?;
+    if meta.is_dir() {
+        return Err(CloudError::IsDirectory {
+            path: path.to_path_buf(),
+        });
+    }
     if meta.len() == 0 {
         return Err(CloudError::Empty {
             path: path.to_path_buf(),

@@ -21,7 +21,8 @@ fn check_size(bytes: &[u8], record: usize, what: &str, path: &Path) -> Result<()
         return Err(CloudError::malformed(
             path,
             format!(
-                "{what} size {} is not a multiple of {record} bytes (truncated?)",
+                "file of {} bytes is not a multiple of {record} ({what}): truncated, or another format \
+                 (pass --format)",
                 bytes.len()
             ),
         ));

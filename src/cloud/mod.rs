@@ -21,8 +21,8 @@ use thiserror::Error;
 /// Errors while reading or writing point-cloud files. Every variant names the file.
 #[derive(Debug, Error)]
 pub enum CloudError {
-    /// The operating system refused a read or write.
-    #[error("{path}: {source}")]
+    /// The operating system refused a read or write (not found, permission denied, ...).
+    #[error("{path}: {}", crate::errors::io_reason(.source))]
     Io {
         path: PathBuf,
         #[source]
@@ -34,6 +34,14 @@ pub enum CloudError {
     /// The format could not be chosen from the extension.
     #[error("{path}: unknown point-cloud format (extension {ext:?}); pass an explicit format")]
     UnknownFormat { path: PathBuf, ext: String },
+    /// A folder where a scan file was expected.
+    #[error("{path}: is a directory, not a scan file")]
+    IsDirectory { path: PathBuf },
+    /// A `.bin` whose size fits neither float32 layout, so its format cannot be guessed.
+    #[error(
+        "{path}: file of {len} bytes is not a multiple of 16 (kitti) or 12 (xyz32); pass --format"
+    )]
+    BinSize { path: PathBuf, len: u64 },
     /// The file has no bytes at all.
     #[error("{path}: empty file (0 bytes)")]
     Empty { path: PathBuf },

@@ -62,15 +62,42 @@ impl PropertyAccess for Vertex {
     }
 }
 
+/// The parser's error in words. Its own text may hold a debug dump (`ParseError { location: LineCol { .. } }`);
+/// then only the line it names is kept.
+fn ply_reason(e: &impl std::fmt::Display) -> String {
+    let text = e.to_string();
+    if !text.contains("ParseError") && !text.contains('{') {
+        return format!("PLY: {text}");
+    }
+    let number_after = |tag: &str| {
+        text.split(tag).nth(1).and_then(|t| {
+            t.trim_start()
+                .split(|c: char| !c.is_ascii_digit())
+                .next()
+                .and_then(|n| n.parse::<usize>().ok())
+        })
+    };
+    match number_after("Line ").or_else(|| number_after("line:")) {
+        Some(n) => format!("PLY header could not be parsed (line {n})"),
+        None => "PLY header could not be parsed".into(),
+    }
+}
+
 /// Decodes PLY bytes (`path` is only used in errors).
 pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
     if bytes.is_empty() {
         return Err(CloudError::malformed(path, "empty file, not a PLY"));
     }
+    if !(bytes.starts_with(b"ply\n") || bytes.starts_with(b"ply\r\n")) {
+        return Err(CloudError::malformed(
+            path,
+            "not a PLY file: its first line is not \"ply\"",
+        ));
+    }
     let mut src = bytes;
     let ply = Parser::<Vertex>::new()
         .read_ply(&mut src)
-        .map_err(|e| CloudError::malformed(path, format!("PLY: {e}")))?;
+        .map_err(|e| CloudError::malformed(path, ply_reason(&e)))?;
     let Some(def) = ply.header.elements.get("vertex") else {
         return Err(CloudError::malformed(path, "PLY has no 'vertex' element"));
     };
