@@ -285,8 +285,15 @@ mod tests {
         }
         let p = dir.path().join("scan.las");
         let e = read_cloud(&p, None).unwrap_err();
+        assert!(matches!(e, CloudError::Io { .. }), "{e}");
+        assert!(e.to_string().ends_with("scan.las: not found"), "{e}");
+        std::fs::write(&p, b"LASF").unwrap();
+        let e = read_cloud(&p, None).unwrap_err();
         assert!(matches!(e, CloudError::UnknownFormat { .. }));
         assert!(e.to_string().contains("scan.las"));
+        let e = read_cloud(dir.path(), None).unwrap_err();
+        assert!(matches!(e, CloudError::IsDirectory { .. }), "{e}");
+        assert!(e.to_string().ends_with("is a directory, not a scan file"), "{e}");
         assert!(write_cloud(&dir.path().join("x.bin"), &c, None).is_err());
         // Size-based guess for an unnamed .bin.
         let p = dir.path().join("points.bin");
