@@ -21,13 +21,13 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// Place-recognition recall@1 / recall@1% of MinkUNeXt weights or Scan Context on recorded drives.
     Recall(cli::train::RecallArgs),
-    /// Register two scans (icp, fpfh, fpfh+icp) and print T_target_source, fitness, RMSE, inliers and time.
+    /// Register two scans (icp, fpfh, fpfh+icp, dlf, dlf+icp) and print T_target_source, fitness, RMSE, inliers and time.
     Register(cli::register::RegisterArgs),
     /// Synthetic campus sessions in the NCLT layout (seasons, drives, odometry, LiDAR scans), or one preview scan.
     Simulate(cli::simulate::SimulateArgs),
     /// MinkUNeXt global descriptor of one scan: summary, voxels per tensor stride, timings (`--bench` for GFLOP/s).
     Describe(cli::describe::DescribeArgs),
-    /// Network weights: `init` (Kaiming, seeded) and `info`.
+    /// Network weights: `init` (Kaiming, seeded), `import` (an official .pth checkpoint) and `info`.
     Weights(cli::weights::WeightsArgs),
     /// Localization maps: build one from mapping drives, print its info, plot it.
     Map(cli::map::MapArgs),

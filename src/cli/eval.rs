@@ -36,7 +36,8 @@ pub struct EvalArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Fine registration: none, or a comma-separated list of icp, dlf, dlf+icp, fpfh, fpfh+icp, each evaluated
-    /// on the same coarse updates (settings from the config's [fine] table).
+    /// on the same coarse updates (settings: `[localizer.fine]` of the daemon's `--config` file, or `[fine]` in a
+    /// file of localizer keys).
     #[arg(long, value_delimiter = ',', default_value = "none")]
     pub fine: Vec<FineMethod>,
     /// Re-initialise the particles on all nodes every N updates (the paper: 20); 0 = continuous operation.
@@ -45,8 +46,8 @@ pub struct EvalArgs {
     /// Only the first N scans of each drive.
     #[arg(long)]
     pub max_scans: Option<usize>,
-    /// Localizer / MCL settings: the daemon's config file (its [localizer] tables), or TOML with the localizer keys
-    /// at the top level ([mcl], [fine]); missing keys keep their defaults, unknown keys are an error.
+    /// Localizer / MCL settings: the daemon's config file (its `[localizer]` tables), or TOML with the localizer keys
+    /// at the top level (`[mcl]`, `[fine]`); missing keys keep their defaults, unknown keys are an error.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Seed of the particle filter.

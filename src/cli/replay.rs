@@ -117,6 +117,7 @@ fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyho
     let mut scans = std::io::BufWriter::new(std::fs::File::create(out.join("scans.csv"))?);
     writeln!(odo, "stamp_ns,x,y,z,qx,qy,qz,qw")?;
     writeln!(scans, "index,stamp_ns,points,gt_x,gt_y,gt_yaw")?;
+    let (mut n_odo, mut n_scans) = (0usize, 0usize);
     for (stamp, _, ev) in events {
         match ev {
             Event::Odometry(t, p) => {
@@ -124,6 +125,7 @@ fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyho
                 let [x, y, z] = w.position;
                 let [qx, qy, qz, qw] = w.orientation;
                 writeln!(odo, "{t},{x},{y},{z},{qx},{qy},{qz},{qw}")?;
+                n_odo += 1;
             }
             Event::Scan(i) => {
                 let cloud = session.read_scan(*i)?;
@@ -141,11 +143,21 @@ fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyho
                         (g.translation.x, g.translation.y, yaw_of(g))
                     });
                 writeln!(scans, "{i},{stamp},{},{gx},{gy},{gyaw}", cloud.len())?;
+                n_scans += 1;
             }
         }
     }
     odo.flush()?;
     scans.flush()?;
+    println!(
+        "dumped {} {} and {} odometry message{} of {} to {} (odometry.csv, scans.csv, scans/)",
+        n_scans,
+        if n_scans == 1 { "scan" } else { "scans" },
+        n_odo,
+        if n_odo == 1 { "" } else { "s" },
+        session.name,
+        out.display()
+    );
     Ok(())
 }
 

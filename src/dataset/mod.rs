@@ -20,7 +20,7 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum DatasetError {
     /// The operating system refused a read or write.
-    #[error("{path}: {source}")]
+    #[error("{path}: {}", crate::errors::io_reason(.source))]
     Io {
         path: PathBuf,
         #[source]
@@ -305,10 +305,11 @@ pub fn open(path: &Path) -> Result<Session, DatasetError> {
 /// Recognises the layout of `path` (UMH trajectory folder, KITTI root or `sequences/NN`, NCLT root or date
 /// folder) and opens it.
 pub fn open_with(path: &Path, opts: &OpenOptions) -> Result<Session, DatasetError> {
-    if !path.is_dir() {
+    let meta = std::fs::metadata(path).map_err(|e| DatasetError::io(path, e))?;
+    if !meta.is_dir() {
         return Err(DatasetError::UnknownLayout {
             path: path.to_path_buf(),
-            reason: "not a folder".into(),
+            reason: "a file, not a folder".into(),
         });
     }
     if umh::is_trajectory(path) {

@@ -100,12 +100,7 @@ pub fn locate(path: &Path) -> Result<Option<(PathBuf, String)>, DatasetError> {
     {
         return Ok(Some((root.to_path_buf(), name.to_string())));
     }
-    let mut dates: Vec<String> = super::list_dir(path, is_date)?
-        .iter()
-        .filter_map(|p| p.file_name()?.to_str().map(String::from))
-        .filter(|d| scan_dir_candidates(path, d).iter().any(|c| c.is_dir()))
-        .collect();
-    dates.dedup();
+    let mut dates = dates(path)?;
     match dates.len() {
         0 => Ok(None),
         1 => Ok(Some((path.to_path_buf(), dates.remove(0)))),
@@ -117,6 +112,18 @@ pub fn locate(path: &Path) -> Result<Option<(PathBuf, String)>, DatasetError> {
             ),
         }),
     }
+}
+
+/// The date folders of an NCLT root that hold scans, sorted (empty for a folder that is no NCLT root).
+pub fn dates(root: &Path) -> Result<Vec<String>, DatasetError> {
+    let mut dates: Vec<String> = super::list_dir(root, is_date)?
+        .iter()
+        .filter_map(|p| p.file_name()?.to_str().map(String::from))
+        .filter(|d| scan_dir_candidates(root, d).iter().any(|c| c.is_dir()))
+        .collect();
+    dates.sort();
+    dates.dedup();
+    Ok(dates)
 }
 
 /// Opens the session `date` under `root` with default options (REP-103 conversion on, ground truth required).
