@@ -68,7 +68,10 @@ mod tests {
         #[error("x.toml: {0}")]
         struct Doubled(#[source] std::io::Error);
         let e = Doubled(std::io::Error::from_raw_os_error(2));
-        assert_eq!(error_text(&e), "x.toml: No such file or directory (os error 2)");
+        assert_eq!(
+            error_text(&e),
+            "x.toml: No such file or directory (os error 2)"
+        );
         // A bare I/O cause under a context that does not word it is kept.
         let e = Outer(Named {
             path: "b".into(),

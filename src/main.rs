@@ -50,13 +50,7 @@ fn main() -> ExitCode {
     } else {
         "info"
     };
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level)),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    cli::replay::init_logging(default_level);
     let result = match cli.command {
         Command::Inspect(args) => cli::inspect::run(args),
         Command::Train(args) => cli::train::run_train(args),

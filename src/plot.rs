@@ -52,6 +52,14 @@ pub fn title_style() -> TextStyle<'static> {
     (FAMILY, TITLE_PX).into_font().style(FontStyle::Bold).into()
 }
 
+/// Draws `title` at the top of `area`, a few pixels below its edge, and returns the area below it.
+pub fn titled<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+) -> Result<DrawingArea<DB, Shift>, DrawingAreaErrorKind<DB::ErrorType>> {
+    area.margin(6, 0, 0, 0).titled(title, title_style())
+}
+
 /// The style of axis descriptions ("x (m)").
 pub fn axis_style() -> TextStyle<'static> {
     (FAMILY, AXIS_PX).into_font().into()
@@ -154,14 +162,14 @@ pub fn plot_px(dim: (u32, u32)) -> (u32, u32) {
 /// A chart in metres on both axes: `x (m)` / `y (m)` axis descriptions, tick labels, a light grid.
 pub type MetricChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
-/// Draws `title` at the top of `area` and returns the area below it with `b` widened to equal metres per pixel
+/// Draws `title` at the top of `area` (a few pixels below its edge) and returns the area below it with `b` widened to equal metres per pixel
 /// on both axes of the chart [`metric_chart`] builds there.
 pub fn titled_metric_area<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     title: &str,
     b: (f64, f64, f64, f64),
 ) -> Result<(DrawingArea<DB, Shift>, (f64, f64, f64, f64)), DrawingAreaErrorKind<DB::ErrorType>> {
-    let below = area.titled(title, title_style())?;
+    let below = area.margin(6, 0, 0, 0).titled(title, title_style())?;
     let (w, h) = plot_px(below.dim_in_pixel());
     Ok((below, fit_aspect(b, w, h)))
 }
@@ -176,9 +184,17 @@ pub fn metric_chart<DB: DrawingBackend>(
         .x_label_area_size(X_LABEL_AREA_PX)
         .y_label_area_size(Y_LABEL_AREA_PX)
         .build_cartesian_2d(b.0..b.1, b.2..b.3)?;
+    let digits = if (b.1 - b.0).min(b.3 - b.2) >= 20.0 {
+        0
+    } else {
+        1
+    };
+    let fmt = move |v: &f64| format!("{v:.digits$}");
     c.configure_mesh()
         .x_desc("x (m)")
         .y_desc("y (m)")
+        .x_label_formatter(&fmt)
+        .y_label_formatter(&fmt)
         .axis_desc_style(axis_style())
         .label_style(label_style())
         .bold_line_style(RGBColor(225, 225, 225))
@@ -225,6 +241,9 @@ mod tests {
         assert!(close(nice_step(100.0, 10), 10.0));
         assert!(close(nice_step(33.0, 10), 5.0));
         assert!(close(nice_step(0.15, 10), 0.02));
-        assert_eq!(square_bounds(std::iter::empty(), 1.0), (-1.0, 1.0, -1.0, 1.0));
+        assert_eq!(
+            square_bounds(std::iter::empty(), 1.0),
+            (-1.0, 1.0, -1.0, 1.0)
+        );
     }
 }

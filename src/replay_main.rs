@@ -7,5 +7,7 @@ mod replay;
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
-    replay::main_with(replay::ReplayArgs::parse())
+    let args = replay::ReplayArgs::parse();
+    replay::init_logging("warn");
+    replay::main_with(args)
 }

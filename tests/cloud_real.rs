@@ -147,8 +147,9 @@ fn bad_input_gives_specific_errors_or_counted_skips() {
     let e = read_cloud(&p, None).unwrap_err();
     assert!(matches!(e, CloudError::BinSize { len: 7, .. }), "{e}");
     assert!(
-        e.to_string()
-            .ends_with("odd.bin: file of 7 bytes is not a multiple of 16 (kitti) or 12 (xyz32); pass --format"),
+        e.to_string().ends_with(
+            "odd.bin: file of 7 bytes is not a multiple of 16 (kitti) or 12 (xyz32); pass --format"
+        ),
         "{e}"
     );
     // A PCD without z, and one truncated in the middle of its payload.

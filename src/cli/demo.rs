@@ -21,9 +21,9 @@ use mcl_dlf::net::descriptor::DescriptorKind;
 use mcl_dlf::sim::{self, SimOptions, WorldPreset};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, BufReader, IsTerminal};
-use std::sync::{Arc, Mutex};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// The shipped model, embedded so that the demo runs from any folder.
@@ -446,9 +446,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
         );
         let t = Instant::now();
         let pb2 = pb.clone();
-        let _beat = Heartbeat::start(move || {
-            format!("[2/6] map: {}/{} nodes", pb2.position(), total)
-        });
+        let _beat =
+            Heartbeat::start(move || format!("[2/6] map: {}/{} nodes", pb2.position(), total));
         let data = build_map(
             &world,
             &plan.mapping,
@@ -539,7 +538,11 @@ pub fn run(args: DemoArgs) -> Result<()> {
                     "{id} {}/{} scans {} error {}{}",
                     p.scan,
                     p.scans,
-                    if p.status.is_empty() { "waiting" } else { &p.status },
+                    if p.status.is_empty() {
+                        "waiting"
+                    } else {
+                        &p.status
+                    },
                     p.error_m.map_or("-".into(), |e| format!("{e:.2} m")),
                     if p.kidnapped { " (kidnapped)" } else { "" }
                 )

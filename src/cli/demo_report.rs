@@ -6,7 +6,7 @@
 use anyhow::{Context, Result};
 use mcl_dlf::eval::stats::ErrorStats;
 use mcl_dlf::plot::{
-    PALETTE, axis_style, draw_legend, fonts, label_style, metric_chart, square_bounds, title_style,
+    PALETTE, axis_style, draw_legend, fonts, label_style, metric_chart, square_bounds,
     titled_metric_area,
 };
 use plotters::prelude::*;
@@ -232,7 +232,6 @@ pub fn robots_table(rs: &[RobotSummary], fine: &str) -> String {
     t
 }
 
-
 /// The online median position error above which the demo fails, metres (measured: 0.01 m on the demo world,
 /// 0.03 m on the tiny one).
 pub const ONLINE_MEDIAN_BOUND_M: f64 = 0.5;
@@ -279,7 +278,11 @@ pub fn fixes_label(id: &str, fixes: usize) -> String {
 
 /// Trajectories of every robot over the map's nodes (PNG): ground truth as a line, fixes as dots, a legend entry
 /// per robot ("no fixes" for a robot that got none).
-pub fn plot_robots(out: &Path, map_xy: &[[f64; 2]], robots: &[(&RobotRun, &[FixRow])]) -> Result<()> {
+pub fn plot_robots(
+    out: &Path,
+    map_xy: &[[f64; 2]],
+    robots: &[(&RobotRun, &[FixRow])],
+) -> Result<()> {
     fonts()?;
     let truth = |r: &RobotRun, f: &[FixRow]| -> Vec<(f64, f64)> {
         if r.truth.is_empty() {
@@ -314,7 +317,9 @@ pub fn plot_robots(out: &Path, map_xy: &[[f64; 2]], robots: &[(&RobotRun, &[FixR
         chart
             .draw_series(LineSeries::new(truth(r, fixes), gt.stroke_width(3)))?
             .label(format!("{}: ground truth ({})", r.id, r.session))
-            .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], gt.stroke_width(3)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x - 8, y), (x + 8, y)], gt.stroke_width(3))
+            });
         chart
             .draw_series(
                 fixes
@@ -362,9 +367,9 @@ pub fn plot_error_over_distance(out: &Path, robots: &[(&RobotRun, &[FixRow])]) -
     let n = robots.len().max(1);
     let root = BitMapBackend::new(out, (1200, 60 + 340 * n as u32)).into_drawing_area();
     root.fill(&WHITE)?;
-    let root = root.titled(
+    let root = mcl_dlf::plot::titled(
+        &root,
         "Online position error over the distance driven, per robot",
-        title_style(),
     )?;
     for ((k, (r, fixes)), panel) in robots.iter().enumerate().zip(root.split_evenly((n, 1))) {
         let (main, band) = panel.split_vertically(panel.dim_in_pixel().1.saturating_sub(60));
@@ -394,12 +399,16 @@ pub fn plot_error_over_distance(out: &Path, robots: &[(&RobotRun, &[FixRow])]) -
                 c.stroke_width(2),
             ))?
             .label(format!("{}: error of each fix", r.id))
-            .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], c.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x - 8, y), (x + 8, y)], c.stroke_width(2))
+            });
         for (name, col) in STATUS_COLOURS {
             chart
                 .draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())?
                 .label(format!("status {name}"))
-                .legend(move |(x, y)| Rectangle::new([(x - 6, y - 5), (x + 6, y + 5)], col.filled()));
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x - 6, y - 5), (x + 6, y + 5)], col.filled())
+                });
         }
         draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         let mut strip = ChartBuilder::on(&band)
@@ -514,7 +523,10 @@ pub fn write(
     file_row("Daemon configuration", &files.config);
     file_row("Logs (daemon, replay clients, eval)", &files.logs);
     if let Some(o) = &files.offline {
-        file_row("Offline evaluation (results.csv, summary.json, tables.md, plots)", o);
+        file_row(
+            "Offline evaluation (results.csv, summary.json, tables.md, plots)",
+            o,
+        );
     }
     md += "\n## Online: the daemon over iceoryx2, one replay client per robot\n\n";
     md += &robots_table(&summaries, fine);
@@ -636,7 +648,10 @@ mod tests {
         assert!(failures(&[summary(100, 0.9, 0.02)]).is_empty());
         let f = failures(&[summary(0, 0.0, f64::NAN)]);
         assert_eq!(f.len(), 1);
-        assert!(f[0].contains("bravo") && f[0].contains("no fixes") && f[0].contains("761 scans"), "{f:?}");
+        assert!(
+            f[0].contains("bravo") && f[0].contains("no fixes") && f[0].contains("761 scans"),
+            "{f:?}"
+        );
         assert!(failures(&[summary(50, 0.0, 0.02)])[0].contains("never reported tracking"));
         assert!(failures(&[summary(50, 0.5, 3.0)])[0].contains("over the 0.5 m bound"));
         assert_eq!(fixes_label("bravo", 0), "bravo: no fixes");

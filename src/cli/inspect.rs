@@ -242,7 +242,11 @@ fn inspect_session(args: &InspectArgs, path: &Path) -> Result<Option<Value>> {
             count(s.skipped_outside_ground_truth, "scan")
         );
         if let (Some((a, b)), Some(d)) = (span, duration_s) {
-            println!("  time      {} .. {} ({d:.1} s)", fmt_stamp(a), fmt_stamp(b));
+            println!(
+                "  time      {} .. {} ({d:.1} s)",
+                fmt_stamp(a),
+                fmt_stamp(b)
+            );
         }
         if !s.ground_truth.is_empty() {
             println!("  path      {path_length:.1} m along the ground truth");
@@ -260,10 +264,16 @@ mod tests {
 
     #[test]
     fn stamps_and_counts_read_as_words() {
-        assert_eq!(fmt_stamp(1_326_652_795_280_148_000), "2012-01-15 18:39:55.280 UTC");
+        assert_eq!(
+            fmt_stamp(1_326_652_795_280_148_000),
+            "2012-01-15 18:39:55.280 UTC"
+        );
         assert_eq!(fmt_stamp(0), "0.000 s");
         assert_eq!(fmt_stamp(10_500_000_000), "10.500 s");
-        assert_eq!(fmt_stamp(1_735_689_600_000_000_000), "2025-01-01 00:00:00.000 UTC");
+        assert_eq!(
+            fmt_stamp(1_735_689_600_000_000_000),
+            "2025-01-01 00:00:00.000 UTC"
+        );
         assert_eq!(count(1, "scan"), "1 scan");
         assert_eq!(count(2, "scan"), "2 scans");
     }

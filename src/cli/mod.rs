@@ -12,4 +12,3 @@ pub mod serve;
 pub mod simulate;
 pub mod train;
 pub mod weights;
-

@@ -734,18 +734,45 @@ fn wait_accounted(
 
 /// Connects and registers, retrying for up to `wait_s` seconds while the daemon is not there yet.
 fn connect(robot: &str, wait_s: f64) -> anyhow::Result<Client> {
+    let env = mcl_dlf::service::ipc_env::IpcConfig::get();
+    tracing::debug!("{env}");
     let t = Instant::now();
     loop {
         let attempt = Client::connect(robot).and_then(|mut c| c.register().map(|_| c));
         match attempt {
             Ok(c) => return Ok(c),
+            Err(mcl_dlf_client::ClientError::Ipc { .. })
+                if let Some(p) = mcl_dlf::service::ipc_env::root_problem(&env.root) =>
+            {
+                // Not the daemon's absence: iceoryx2's folder belongs to another user.
+                return Err(p.into());
+            }
             Err(e) if t.elapsed().as_secs_f64() < wait_s => {
                 tracing_like_note(&e);
                 std::thread::sleep(Duration::from_millis(250));
             }
+            Err(e @ mcl_dlf_client::ClientError::Ipc { .. }) => {
+                return Err(anyhow::Error::new(e)
+                    .context(format!("iceoryx2 (resources under {})", env.root.display())));
+            }
             Err(e) => return Err(e.into()),
         }
     }
+}
+
+/// Logs to stderr at `default` level (or `RUST_LOG`), with colour codes only when stderr is a terminal, and
+/// routes iceoryx2's log through it.
+pub fn init_logging(default: &str) {
+    use std::io::IsTerminal;
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default)),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
+    mcl_dlf::service::ipc_env::install_logger();
 }
 
 fn tracing_like_note(e: &dyn std::fmt::Display) {

@@ -293,7 +293,10 @@ mod tests {
         assert!(e.to_string().contains("scan.las"));
         let e = read_cloud(dir.path(), None).unwrap_err();
         assert!(matches!(e, CloudError::IsDirectory { .. }), "{e}");
-        assert!(e.to_string().ends_with("is a directory, not a scan file"), "{e}");
+        assert!(
+            e.to_string().ends_with("is a directory, not a scan file"),
+            "{e}"
+        );
         assert!(write_cloud(&dir.path().join("x.bin"), &c, None).is_err());
         // Size-based guess for an unnamed .bin.
         let p = dir.path().join("points.bin");

@@ -75,8 +75,9 @@ pub fn plot_trajectories(
             )))
             .map_err(|x| e(x.to_string()))?;
         if k == 0 {
-            s.label("ground truth")
-                .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], gt.stroke_width(2)));
+            s.label("ground truth").legend(move |(x, y)| {
+                PathElement::new(vec![(x - 8, y), (x + 8, y)], gt.stroke_width(2))
+            });
         }
     }
     for (k, name) in names.iter().enumerate() {
@@ -160,7 +161,9 @@ pub fn plot_error_cdf(out: &Path, records: &[UpdateRecord]) -> Result<(), EvalEr
         .build_cartesian_2d(0.0..CDF_MAX_M, 0.0..1.0f64)
         .map_err(|x| e(x.to_string()))?;
     c.configure_mesh()
-        .x_desc(format!("position error (m; errors over {CDF_MAX_M:.0} m at the right edge)"))
+        .x_desc(format!(
+            "position error (m; errors over {CDF_MAX_M:.0} m at the right edge)"
+        ))
         .y_desc("share of updates")
         .axis_desc_style(axis_style())
         .label_style(label_style())
@@ -183,10 +186,15 @@ pub fn plot_error_cdf(out: &Path, records: &[UpdateRecord]) -> Result<(), EvalEr
         } else {
             label
         };
-        c.draw_series(std::iter::once(PathElement::new(stair, col.stroke_width(3))))
-            .map_err(|x| e(x.to_string()))?
-            .label(label)
-            .legend(move |(x, y)| PathElement::new(vec![(x - 10, y), (x + 10, y)], col.stroke_width(3)));
+        c.draw_series(std::iter::once(PathElement::new(
+            stair,
+            col.stroke_width(3),
+        )))
+        .map_err(|x| e(x.to_string()))?
+        .label(label)
+        .legend(move |(x, y)| {
+            PathElement::new(vec![(x - 10, y), (x + 10, y)], col.stroke_width(3))
+        });
     }
     draw_legend(&mut c, SeriesLabelPosition::LowerRight).map_err(|x| e(x.to_string()))?;
     root.present().map_err(|x| e(x.to_string()))
@@ -202,12 +210,11 @@ pub fn plot_snapshots(out: &Path, map: &Map, snaps: &[Snapshot]) -> Result<(), E
     let b = square_bounds(map.nodes().iter().map(|n| (n.x, n.y)), 5.0);
     let root = BitMapBackend::new(out, (560 * snaps.len() as u32, 620)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(x.to_string()))?;
-    let root = root
-        .titled(
-            "Particles after the first updates (darker = heavier)",
-            title_style(),
-        )
-        .map_err(|x| e(x.to_string()))?;
+    let root = crate::plot::titled(
+        &root,
+        "Particles after the first updates (darker = heavier)",
+    )
+    .map_err(|x| e(x.to_string()))?;
     for (k, (panel, s)) in root
         .split_evenly((1, snaps.len()))
         .iter()
@@ -285,10 +292,16 @@ mod tests {
         assert!(title > 300, "{title} dark pixels in the title band");
         // The y-axis description ("share of updates") lies in the leftmost 30 columns.
         let y_desc = dark_pixels(&png, 150..450, 0..30);
-        assert!(y_desc > 100, "{y_desc} dark pixels where the y-axis description goes");
+        assert!(
+            y_desc > 100,
+            "{y_desc} dark pixels where the y-axis description goes"
+        );
         // The x-axis description lies in the bottom 25 rows.
         let x_desc = dark_pixels(&png, 575..600, 150..750);
-        assert!(x_desc > 200, "{x_desc} dark pixels where the x-axis description goes");
+        assert!(
+            x_desc > 200,
+            "{x_desc} dark pixels where the x-axis description goes"
+        );
         // An empty series still appears in the legend.
         assert_eq!(cdf_series(&rs).len(), 1);
     }

@@ -60,10 +60,20 @@ pub fn plot_map(map: &Map, out: &Path, size: u32) -> Result<(), MapError> {
     )
     .map_err(|e| err(e.to_string()))?;
     let mut chart = metric_chart(&area, b1).map_err(|e| err(e.to_string()))?;
-    let count = drives.len().max(1 + map.nodes().iter().map(|n| n.drive as usize).max().unwrap_or(0));
+    let count = drives.len().max(
+        1 + map
+            .nodes()
+            .iter()
+            .map(|n| n.drive as usize)
+            .max()
+            .unwrap_or(0),
+    );
     for d in 0..count {
         let col = PALETTE[d % PALETTE.len()];
-        let name = drives.get(d).cloned().unwrap_or_else(|| format!("drive {d}"));
+        let name = drives
+            .get(d)
+            .cloned()
+            .unwrap_or_else(|| format!("drive {d}"));
         chart
             .draw_series(
                 map.nodes()

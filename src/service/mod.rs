@@ -12,6 +12,8 @@
 //! - `daemon`: the IPC thread, as wiring: a WaitSet on the wake-up event and the housekeeping tick.
 //! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
 //! - `notify`: systemd notifications; `metrics`: Prometheus.
+//! - [`ipc_env`]: iceoryx2's log routed through tracing, the iceoryx2 config in use, and why its folder is
+//!   unusable.
 //!
 //! Nothing outside `service` imports it; it uses the localizer and never the other way round. It must never
 //! panic or exit on client input: every bad input is answered with an `ErrorCode`.
@@ -20,6 +22,7 @@ pub mod config;
 pub(crate) mod control;
 pub(crate) mod daemon;
 pub(crate) mod handle;
+pub mod ipc_env;
 pub(crate) mod metrics;
 pub(crate) mod notify;
 pub(crate) mod ports;
@@ -118,6 +121,9 @@ pub enum ServiceError {
         /// The iceoryx2 error.
         reason: String,
     },
+    /// iceoryx2's resource folder belongs to another user.
+    #[error(transparent)]
+    IpcRoot(#[from] ipc_env::RootProblem),
     /// A robot could not be added to the registry (registered already, or the registry is full).
     #[error("robot {robot}: {reason}")]
     Registry {

@@ -45,11 +45,19 @@ fn service_name(name: &str) -> Result<ServiceName, ServiceError> {
 pub(crate) fn open_node() -> Result<Node<Svc>, ServiceError> {
     let node_name =
         NodeName::new("mcl-dlf-daemon").map_err(|e| ServiceError::ipc("node name", e))?;
+    let env = super::ipc_env::IpcConfig::get();
     let node = NodeBuilder::new()
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
-        .map_err(|e| ServiceError::ipc("creating the node", e))?;
+        .map_err(|e| match super::ipc_env::root_problem(&env.root) {
+            Some(p) => ServiceError::IpcRoot(p),
+            None => ServiceError::ipc(
+                format!("creating the node (resources under {})", env.root.display()),
+                e,
+            ),
+        })?;
+    tracing::info!("{env}");
     let cleaned = node.try_cleanup_dead_nodes();
     if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
         tracing::info!(

@@ -190,7 +190,9 @@ pub fn draw_world(world: &World, tracks: &[Track], path: &Path) -> Result<(), Si
         c.draw_series(std::iter::once(PathElement::new(pts, col.stroke_width(2))))
             .map_err(|e| encode_err(path, e))?
             .label(format!("drive {label}"))
-            .legend(move |(x, y)| PathElement::new(vec![(x - 8, y), (x + 8, y)], col.stroke_width(3)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x - 8, y), (x + 8, y)], col.stroke_width(3))
+            });
         if let Some(p) = t.first() {
             c.draw_series(std::iter::once(Circle::new((p[0], p[1]), 5, col.filled())))
                 .map_err(|e| encode_err(path, e))?;
