@@ -91,7 +91,7 @@ impl Default for ServiceConfig {
         Self {
             map: MapConfig::default(),
             weights: None,
-            state_dir: PathBuf::from("/var/lib/mcl-dlf"),
+            state_dir: default_state_dir(),
             ipc: IpcConfig::default(),
             workers: 0,
             worker_nice: 5,
@@ -100,6 +100,35 @@ impl Default for ServiceConfig {
             resume: ResumeConfig::default(),
             metrics: MetricsConfig::default(),
         }
+    }
+}
+
+/// The state directory when none is configured: `$STATE_DIRECTORY` under systemd (`StateDirectory=`; its first
+/// entry), else `$XDG_STATE_HOME/mcl-dlf`, else `~/.local/state/mcl-dlf`: a folder the user owns, never one that
+/// needs root.
+pub fn default_state_dir() -> PathBuf {
+    state_dir_from(|k| std::env::var_os(k))
+}
+
+fn state_dir_from(var: impl Fn(&str) -> Option<std::ffi::OsString>) -> PathBuf {
+    let set = |k: &str| var(k).filter(|v| !v.is_empty());
+    if let Some(v) = set("STATE_DIRECTORY") {
+        let first = v
+            .to_string_lossy()
+            .split(':')
+            .next()
+            .unwrap_or("")
+            .to_string();
+        if !first.is_empty() {
+            return PathBuf::from(first);
+        }
+    }
+    if let Some(v) = set("XDG_STATE_HOME") {
+        return Path::new(&v).join("mcl-dlf");
+    }
+    match set("HOME") {
+        Some(h) => Path::new(&h).join(".local/state/mcl-dlf"),
+        None => PathBuf::from("mcl-dlf-state"),
     }
 }
 
@@ -239,8 +268,25 @@ impl ServiceConfig {
             path: path.to_path_buf(),
             source,
         };
-        let cfg: Self = toml::from_str(&text).map_err(|e| config_err(ConfigError::Parse(e)))?;
+        let mut cfg: Self = toml::from_str(&text).map_err(|e| config_err(ConfigError::Parse(e)))?;
         cfg.validate().map_err(config_err)?;
+        // Paths written in the file are relative to the file's folder (flags stay relative to the working one).
+        let base = path.parent().unwrap_or(Path::new(""));
+        let table: toml::Table = toml::from_str(&text).unwrap_or_default();
+        let rel = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        if let Some(w) = cfg.weights.as_mut() {
+            rel(w);
+        }
+        if let Some(m) = cfg.map.path.as_mut() {
+            rel(m);
+        }
+        if table.contains_key("state_dir") {
+            rel(&mut cfg.state_dir);
+        }
         Ok(cfg)
     }
 
@@ -320,7 +366,59 @@ mod tests {
     fn the_shipped_config_parses_and_equals_the_defaults_it_documents() {
         let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/mcl-dlf.toml"));
         let cfg = ServiceConfig::load(Some(path)).unwrap();
-        assert_eq!(cfg, ServiceConfig::default());
+        // Every key at its default but `weights`, which names the shipped model (relative to the file).
+        let model = Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/../models/minkunext-tiny-sim.safetensors"
+        ));
+        assert!(model.is_file(), "{}", model.display());
+        assert_eq!(
+            cfg,
+            ServiceConfig {
+                weights: Some(model.to_path_buf()),
+                ..ServiceConfig::default()
+            }
+        );
+    }
+
+    #[test]
+    fn the_state_dir_defaults_to_systemd_then_the_user() {
+        let env = |pairs: &'static [(&'static str, &'static str)]| {
+            move |k: &str| {
+                pairs
+                    .iter()
+                    .find(|(n, _)| *n == k)
+                    .map(|(_, v)| std::ffi::OsString::from(v))
+            }
+        };
+        let all = env(&[
+            ("STATE_DIRECTORY", "/var/lib/mcl-dlf:/var/lib/other"),
+            ("XDG_STATE_HOME", "/x"),
+            ("HOME", "/home/u"),
+        ]);
+        assert_eq!(state_dir_from(all), PathBuf::from("/var/lib/mcl-dlf"));
+        let xdg = env(&[("XDG_STATE_HOME", "/x"), ("HOME", "/home/u")]);
+        assert_eq!(state_dir_from(xdg), PathBuf::from("/x/mcl-dlf"));
+        let home = env(&[("STATE_DIRECTORY", ""), ("HOME", "/home/u")]);
+        assert_eq!(
+            state_dir_from(home),
+            PathBuf::from("/home/u/.local/state/mcl-dlf")
+        );
+    }
+
+    #[test]
+    fn paths_in_the_file_are_relative_to_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        std::fs::write(
+            &p,
+            "weights = \"w.safetensors\"\nstate_dir = \"st\"\n[map]\npath = \"/abs.map\"\n",
+        )
+        .unwrap();
+        let c = ServiceConfig::load(Some(&p)).unwrap();
+        assert_eq!(c.weights, Some(dir.path().join("w.safetensors")));
+        assert_eq!(c.state_dir, dir.path().join("st"));
+        assert_eq!(c.map.path, Some(PathBuf::from("/abs.map")));
     }
 
     #[test]

@@ -44,7 +44,7 @@ pub type Svc = iceoryx2::service::ipc_threadsafe::Service;
 #[derive(Debug, Error)]
 pub enum ServiceError {
     /// A file could not be read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {}", crate::errors::io_reason(.source))]
     Io {
         /// The file.
         path: PathBuf,
@@ -101,6 +101,18 @@ pub enum ServiceError {
         path: PathBuf,
         /// Why.
         reason: String,
+    },
+    /// The state directory cannot be created or written (checked at start).
+    #[error(
+        "{path}: the state directory cannot be used ({}); pass --state-dir DIR or set state_dir in the config",
+        crate::errors::io_reason(.source)
+    )]
+    StateDir {
+        /// The folder.
+        path: PathBuf,
+        /// What the operating system said.
+        #[source]
+        source: std::io::Error,
     },
     /// A state file could not be written or read.
     #[error("{path}: state file: {reason}")]

@@ -62,6 +62,25 @@ fn state_err(path: &Path, reason: impl std::fmt::Display) -> ServiceError {
     }
 }
 
+/// Makes sure the daemon can keep its state in `dir` before it serves anyone: the folder is created when missing
+/// (with its parents) and a probe file is written and removed. Returns whether the folder was created. An
+/// unusable folder is [`ServiceError::StateDir`] at start, not a lost state file at shutdown.
+pub fn prepare_state_dir(dir: &Path) -> Result<bool, ServiceError> {
+    let err = |source: std::io::Error| ServiceError::StateDir {
+        path: dir.to_path_buf(),
+        source,
+    };
+    if dir.exists() && !dir.is_dir() {
+        return Err(err(std::io::Error::from(std::io::ErrorKind::NotADirectory)));
+    }
+    let created = !dir.exists();
+    std::fs::create_dir_all(dir).map_err(err)?;
+    let probe = dir.join(format!(".write-test-{}", std::process::id()));
+    std::fs::write(&probe, b"").map_err(err)?;
+    std::fs::remove_file(&probe).map_err(err)?;
+    Ok(created)
+}
+
 /// Writes the state file atomically: readers see the old file or the new one, never a partial one.
 pub fn write_state(dir: &Path, state: &SavedState) -> Result<PathBuf, ServiceError> {
     std::fs::create_dir_all(dir).map_err(|e| state_err(dir, e))?;
@@ -356,5 +375,24 @@ mod tests {
         let s = SavedState::now("m", "w", vec![none]);
         assert_eq!((s.version, s.robots.len()), (STATE_VERSION, 1));
         assert!(s.saved_unix_ns > 0);
+    }
+
+    #[test]
+    fn an_unusable_state_dir_is_refused_at_start() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("a/b");
+        assert!(prepare_state_dir(&sub).unwrap(), "created");
+        assert!(!prepare_state_dir(&sub).unwrap(), "already there");
+        let file = dir.path().join("f");
+        std::fs::write(&file, b"x").unwrap();
+        let e = prepare_state_dir(&file).unwrap_err().to_string();
+        assert!(
+            e.contains("not a directory") && e.contains("--state-dir"),
+            "{e}"
+        );
+        let e = prepare_state_dir(&file.join("under"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot be used"), "{e}");
     }
 }

@@ -87,6 +87,12 @@ struct Plane {
 /// Runs the daemon until SIGTERM or SIGINT; returns how it ended after the state file was written.
 pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunExit, ServiceError> {
     let config = overrides.load(config_file.as_deref())?;
+    let created = super::state::prepare_state_dir(&config.state_dir)?;
+    tracing::info!(
+        "state directory {}{}",
+        config.state_dir.display(),
+        if created { " (created)" } else { "" }
+    );
     let metrics_addr = config
         .metrics
         .address()
