@@ -9,7 +9,7 @@ use std::path::Path;
 fn hits_file_with_a_corrupt_packet() {
     let scan = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/real/nclt/2012-01-15/velodyne_sync/1326652795280148.bin"
+        "/data/samples/nclt/2012-01-15/velodyne_sync/1326652795280148.bin"
     );
     let cloud = read_cloud(Path::new(scan), None).unwrap().cloud;
     // 384-hit packets, as the HDL-32E sends them.

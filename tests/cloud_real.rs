@@ -1,4 +1,4 @@
-//! Readers and writers on the real samples in `shared/data/real` (NCLT, KITTI 00, small_gicp PLY, KITTI 07 xyz
+//! Readers and writers on the real samples in `data/samples` (NCLT, KITTI 00, small_gicp PLY, KITTI 07 xyz
 //! keyframes), and bad input: each gives a specific error or a counted skip, never a panic.
 
 use mcl_dlf::cloud::nclt::{decode_velodyne_sync, encode_velodyne_sync};
@@ -6,7 +6,7 @@ use mcl_dlf::cloud::pcd::{PcdEncoding, encode_pcd};
 use mcl_dlf::cloud::{CloudError, CloudFormat, read_cloud, write_cloud};
 use std::path::{Path, PathBuf};
 
-const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real");
+const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/samples");
 
 fn real(rel: &str) -> PathBuf {
     Path::new(REAL).join(rel)

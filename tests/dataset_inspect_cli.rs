@@ -2,7 +2,7 @@
 
 use std::process::Command;
 
-const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real");
+const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/samples");
 
 fn inspect(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))

@@ -6,7 +6,7 @@ use mcl_dlf::dataset::{self, DatasetKind, OpenOptions};
 use mcl_dlf::geometry::yaw_of;
 use std::path::Path;
 
-const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real");
+const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/samples");
 
 #[test]
 fn kitti00_poses_via_calib_give_lidar_motion() {

@@ -4,7 +4,7 @@ use std::process::Command;
 
 const SCAN: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/../shared/data/real/kitti/sequences/00/velodyne/000094.bin"
+    "/data/samples/kitti/sequences/00/velodyne/000094.bin"
 );
 
 #[test]

@@ -10,7 +10,7 @@ use std::path::Path;
 
 const KITTI: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/../shared/data/real/kitti/sequences/00/velodyne"
+    "/data/samples/kitti/sequences/00/velodyne"
 );
 
 fn kitti(frame: u32) -> PointCloud {

@@ -51,7 +51,7 @@ fn pth_import_equals_safetensors_round_trip() {
     let (reloaded, info) = weights::load(&st, MinkConfig::Tiny).unwrap();
     assert_eq!(info.config, "tiny");
     let scan = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/real/kitti/sequences/00/velodyne/000094.bin");
+        .join("data/samples/kitti/sequences/00/velodyne/000094.bin");
     let cloud = read_cloud(&scan, None).unwrap().cloud;
     let a = MinkUNeXtDescriptor::new(model).describe(&cloud).unwrap();
     let b = MinkUNeXtDescriptor::new(reloaded).describe(&cloud).unwrap();

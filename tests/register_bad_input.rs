@@ -131,7 +131,7 @@ fn nan_points_and_features_are_rejected() {
 fn identical_clouds_register_to_identity_with_caller_features() {
     let path = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/real/kitti/sequences/00/velodyne/000094.bin"
+        "/data/samples/kitti/sequences/00/velodyne/000094.bin"
     );
     let c = mcl_dlf::cloud::read_cloud(std::path::Path::new(path), None)
         .expect("reads")

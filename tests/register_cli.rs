@@ -5,7 +5,7 @@ use nalgebra::Matrix4;
 use std::path::Path;
 use std::process::Command;
 
-const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real");
+const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/samples");
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))

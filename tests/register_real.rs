@@ -16,7 +16,7 @@ use mcl_dlf::register::{
 use nalgebra::{Isometry3, Matrix4, Vector3};
 use std::path::Path;
 
-const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/real");
+const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/samples");
 
 struct Pair {
     name: &'static str,

@@ -9,7 +9,7 @@ use nalgebra::{Point3, Rotation3, Vector3};
 /// Reads a KITTI velodyne `.bin` (little-endian float32 x, y, z, reflectance per point).
 fn read_kitti_bin(frame: &str) -> PointCloud {
     let path = format!(
-        "{}/../shared/data/real/kitti/sequences/00/velodyne/{frame}.bin",
+        "{}/data/samples/kitti/sequences/00/velodyne/{frame}.bin",
         env!("CARGO_MANIFEST_DIR")
     );
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
