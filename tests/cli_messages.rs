@@ -18,7 +18,11 @@ fn text(b: &[u8]) -> String {
 
 /// The failed run's stderr, checked for the things no message may hold.
 fn error_of(out: &Output) -> String {
-    assert!(!out.status.success(), "expected a failure: {}", text(&out.stdout));
+    assert!(
+        !out.status.success(),
+        "expected a failure: {}",
+        text(&out.stdout)
+    );
     let err = text(&out.stderr);
     for bad in ["panicked", "ParseError", "{ ", "\u{1b}["] {
         assert!(!err.contains(bad), "{bad:?} in {err:?}");
@@ -30,7 +34,6 @@ fn error_of(out: &Output) -> String {
 fn last_line(err: &str) -> &str {
     err.lines().last().unwrap_or("")
 }
-
 
 /// A two-scan NCLT session (the real sample scan twice, 0.5 s apart, ground truth and 100 Hz odometry along a
 /// straight line) under `root`; returns the date.
@@ -114,7 +117,8 @@ fn an_unusable_state_dir_stops_serve_at_start() {
         .unwrap();
     let err = error_of(&out);
     assert!(
-        last_line(&err).contains("the state directory cannot be used (a part of the path is not a directory)")
+        last_line(&err)
+            .contains("the state directory cannot be used (a part of the path is not a directory)")
             || last_line(&err).contains("the state directory cannot be used"),
         "{err}"
     );
@@ -205,28 +209,53 @@ fn a_root_owned_iceoryx2_folder_is_explained_to_another_user() {
         .arg("--dataset")
         .arg(&drive)
         .args(["--session", date])
-        .args(["--robot", "r1", "--wait-daemon-s", "0", "--out", "/tmp/nobody-replay-out"])
+        .args([
+            "--robot",
+            "r1",
+            "--wait-daemon-s",
+            "0",
+            "--out",
+            "/tmp/nobody-replay-out",
+        ])
         .env("HOME", "/nonexistent")
         .output()
         .unwrap();
     if text(&out.stderr).contains("permission denied") && !text(&out.stderr).contains("iceoryx2") {
-        eprintln!("skipped: nobody cannot reach the test folder here: {}", text(&out.stderr));
+        eprintln!(
+            "skipped: nobody cannot reach the test folder here: {}",
+            text(&out.stderr)
+        );
         return;
     }
     let err = error_of(&out);
     let line = last_line(&err);
     assert!(line.contains(&root.display().to_string()), "{err}");
-    assert!(line.contains("belongs to root") && line.contains("mode 0750"), "{err}");
-    assert!(line.contains("uid 65534") && line.contains("rm -rf"), "{err}");
+    assert!(
+        line.contains("belongs to root") && line.contains("mode 0750"),
+        "{err}"
+    );
+    assert!(
+        line.contains("uid 65534") && line.contains("rm -rf"),
+        "{err}"
+    );
 }
 
 #[test]
 fn help_texts_name_every_subcommand_method_and_table() {
     let out = run(&["--help"]);
     let help = text(&out.stdout);
-    let register = help.lines().find(|l| l.trim_start().starts_with("register")).unwrap();
-    assert!(register.contains("dlf") && register.contains("dlf+icp"), "{register}");
-    let weights = help.lines().find(|l| l.trim_start().starts_with("weights")).unwrap();
+    let register = help
+        .lines()
+        .find(|l| l.trim_start().starts_with("register"))
+        .unwrap();
+    assert!(
+        register.contains("dlf") && register.contains("dlf+icp"),
+        "{register}"
+    );
+    let weights = help
+        .lines()
+        .find(|l| l.trim_start().starts_with("weights"))
+        .unwrap();
     assert!(weights.contains("import"), "{weights}");
     let eval = text(&run(&["eval", "--help"]).stdout);
     assert!(eval.contains("[localizer.fine]"), "{eval}");
@@ -239,7 +268,10 @@ fn inspect_names_the_frame_dates_stamps_and_counts() {
     let out = run(&["inspect", &scan]);
     let t = text(&out.stdout);
     assert!(out.status.success(), "{}", text(&out.stderr));
-    assert!(t.contains("frame     the file's own axes: NCLT sensor frame, x forward, y right, z down"), "{t}");
+    assert!(
+        t.contains("frame     the file's own axes: NCLT sensor frame, x forward, y right, z down"),
+        "{t}"
+    );
     // A root with two dates, each holding one scan: described date by date.
     let dir = tempfile::tempdir().unwrap();
     for d in ["2012-01-15", "2012-02-04"] {
@@ -250,11 +282,17 @@ fn inspect_names_the_frame_dates_stamps_and_counts() {
     let out = run(&["inspect", dir.path().to_str().unwrap()]);
     let t = text(&out.stdout);
     assert!(out.status.success(), "{}", text(&out.stderr));
-    assert!(t.contains("NCLT root with 2 dates: 2012-01-15, 2012-02-04"), "{t}");
+    assert!(
+        t.contains("NCLT root with 2 dates: 2012-01-15, 2012-02-04"),
+        "{t}"
+    );
     assert_eq!(t.matches("nclt session").count(), 2, "{t}");
     assert!(t.contains("1 scan (") && !t.contains("1 scans"), "{t}");
     assert!(t.contains("2012-01-15 18:39:55.280 UTC"), "{t}");
-    assert!(t.contains("frame     REP-103: x forward, y left, z up"), "{t}");
+    assert!(
+        t.contains("frame     REP-103: x forward, y left, z up"),
+        "{t}"
+    );
     let out = run(&["inspect", "--json", dir.path().to_str().unwrap()]);
     let v: serde_json::Value = serde_json::from_str(text(&out.stdout).trim()).unwrap();
     assert_eq!(v["sessions"].as_array().map(Vec::len), Some(2), "{v}");
@@ -273,7 +311,10 @@ fn replay_dump_says_what_it_wrote() {
         .unwrap();
     let t = text(&out.stdout);
     assert!(out.status.success(), "{}", text(&out.stderr));
-    assert!(t.starts_with("dumped ") && t.contains("scans") && t.contains("odometry"), "{t}");
+    assert!(
+        t.starts_with("dumped ") && t.contains("scans") && t.contains("odometry"),
+        "{t}"
+    );
     assert!(t.starts_with("dumped 2 scans"), "{t}");
     assert!(dir.path().join("dump/scans.csv").is_file());
 }

@@ -800,3 +800,29 @@ fn daemon_config(p: &Plan, map: &Path, weights: &Path, state: &Path, fine: &str)
         fine
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn partial_worlds_of_dead_runs_are_removed_and_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let world = dir.path().join("world-demo");
+        // No process has a pid this high (Linux caps pids at 2^22).
+        let dead = dir.path().join(".world-demo.partial-4000000000");
+        let old = dir.path().join(".world-demo.old-4000000001");
+        let live = dir
+            .path()
+            .join(format!(".world-demo.partial-{}", std::process::id()));
+        let other = dir.path().join(".world-tiny.partial-4000000000");
+        for d in [&dead, &old, &live, &other] {
+            std::fs::create_dir_all(d.join("2025-01-15")).unwrap();
+        }
+        let mut removed = remove_stale_partials(&world);
+        removed.sort();
+        assert_eq!(removed, vec![old.clone(), dead.clone()]);
+        assert!(!dead.exists() && !old.exists());
+        assert!(live.exists() && other.exists());
+    }
+}

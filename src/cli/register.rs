@@ -123,10 +123,10 @@ pub fn run(args: RegisterArgs) -> Result<()> {
     }
     let t0 = Instant::now();
     let source = read_cloud(&args.source, args.format)
-        .with_context(|| format!("reading source {}", args.source.display()))?
+        .context("reading the source scan")?
         .cloud;
     let target = read_cloud(&args.target, args.format)
-        .with_context(|| format!("reading target {}", args.target.display()))?
+        .context("reading the target scan")?
         .cloud;
     let read_ms = t0.elapsed().as_secs_f64() * 1e3;
     let init = args
