@@ -107,7 +107,7 @@ fn an_unusable_state_dir_stops_serve_at_start() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("state");
     std::fs::write(&file, b"a file, not a folder").unwrap();
-    let t = std::time::Instant::now();
+    // `output()` returns only once serve has exited: a daemon that did not stop at start would hang here.
     let out = Command::new(BIN)
         .args(["serve", "--state-dir"])
         .arg(&file)
@@ -116,14 +116,12 @@ fn an_unusable_state_dir_stops_serve_at_start() {
         .output()
         .unwrap();
     let err = error_of(&out);
-    assert!(
-        last_line(&err)
-            .contains("the state directory cannot be used (a part of the path is not a directory)")
-            || last_line(&err).contains("the state directory cannot be used"),
-        "{err}"
-    );
-    assert!(last_line(&err).contains("--state-dir"), "{err}");
-    assert!(t.elapsed().as_secs() < 30, "refused at start");
+    let line = last_line(&err);
+    assert!(line.contains("the state directory cannot be used"), "{err}");
+    assert!(line.contains(&file.display().to_string()), "{err}");
+    assert!(line.contains("--state-dir"), "{err}");
+    // Refused before the map is read: the missing map is not what it reports.
+    assert!(!line.contains("nonexistent.map"), "{err}");
 }
 
 #[test]
