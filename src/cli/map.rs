@@ -142,9 +142,10 @@ fn build(a: BuildArgs) -> Result<()> {
         );
     } else {
         println!(
-            "{} nodes from {} drives, {}-d descriptors ({weights_id}), {points} cloud points, {secs:.1} s → {}",
+            "{} nodes from {} drive{}, {}-d descriptors ({weights_id}), {points} cloud points, {secs:.1} s → {}",
             data.nodes.len(),
             a.sessions.len(),
+            if a.sessions.len() == 1 { "" } else { "s" },
             data.descriptor_dim,
             a.out.display()
         );

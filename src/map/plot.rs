@@ -123,3 +123,97 @@ pub fn plot_map(map: &Map, out: &Path, size: u32) -> Result<(), MapError> {
     root.present().map_err(|e| err(e.to_string()))?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::format::write_map;
+    use crate::map::{MapData, MapMeta, MapNode, Preprocess};
+    use crate::net::descriptor::DescriptorKind;
+
+    fn node(x: f64, y: f64, drive: u32) -> MapNode {
+        MapNode {
+            x,
+            y,
+            z: 0.0,
+            yaw: 0.0,
+            drive,
+            stamp_ns: 0,
+        }
+    }
+
+    /// A map of 20 nodes of drive "a" in the cell [0, 10) × [0, 10) and 2 of drive "b" in [-10, 0) × [-10, 0).
+    fn two_cell_map(dir: &Path) -> Map {
+        let mut nodes: Vec<MapNode> = (0..20)
+            .map(|i| node(0.5 + 0.4 * f64::from(i), 5.0, 0))
+            .collect();
+        nodes.extend([node(-5.0, -5.0, 1), node(-4.0, -6.0, 1)]);
+        let n = nodes.len();
+        let data = MapData {
+            meta: MapMeta {
+                weights_id: "test".into(),
+                descriptor_kind: DescriptorKind::Scancontext,
+                spacing: 1.0,
+                preprocess: Preprocess::default(),
+                drives: vec!["a".into(), "b".into()],
+            },
+            nodes,
+            descriptor_dim: 1,
+            descriptors: vec![0.0; n],
+            cloud_offsets: vec![0; n + 1],
+            cloud_points: Vec::new(),
+        };
+        let path = dir.join("m.safetensors");
+        write_map(&path, &data).unwrap();
+        Map::open(&path).unwrap()
+    }
+
+    /// Pixels of `img` in `cols` × `rows` for which `f` holds.
+    fn count(
+        img: &image::RgbImage,
+        cols: std::ops::Range<u32>,
+        rows: std::ops::Range<u32>,
+        f: impl Fn([u8; 3]) -> bool,
+    ) -> usize {
+        rows.flat_map(|y| cols.clone().map(move |x| (x, y)))
+            .filter(|&(x, y)| f(img.get_pixel(x, y).0))
+            .count()
+    }
+
+    #[test]
+    fn the_density_counts_nodes_per_cell() {
+        let dir = tempfile::tempdir().unwrap();
+        let map = two_cell_map(dir.path());
+        assert_eq!(node_density(&map), vec![(-10.0, -10.0, 2), (0.0, 0.0, 20)]);
+    }
+
+    #[test]
+    fn the_map_plot_has_titles_drives_and_a_density_panel() {
+        let dir = tempfile::tempdir().unwrap();
+        let map = two_cell_map(dir.path());
+        let png = dir.path().join("map.png");
+        plot_map(&map, &png, 500).unwrap();
+        let img = image::open(&png).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (1000, 500));
+        let dark = |p: [u8; 3]| p.iter().map(|&v| u32::from(v)).sum::<u32>() < 3 * 100;
+        // Each panel's title lies in its top 40 rows: a blank band there means the text was not drawn.
+        for cols in [50..450, 550..950] {
+            let ink = count(&img, cols.clone(), 0..40, dark);
+            assert!(ink > 300, "{ink} dark pixels in the title band {cols:?}");
+        }
+        // Left panel: the nodes of both drives in their legend colours.
+        for col in [PALETTE[0], PALETTE[1]] {
+            let want = [col.0, col.1, col.2];
+            let n = count(&img, 0..500, 40..500, |p| p == want);
+            assert!(n > 20, "{n} pixels of drive colour {want:?}");
+        }
+        // Right panel: the 20-node cell (10 m × 10 m, a block of thousands of pixels) in the densest colour;
+        // the colour scale's legend swatch alone is 13 × 13 pixels.
+        let d = density_colour(1.0);
+        let densest = count(&img, 500..1000, 40..500, |p| p == [d.0, d.1, d.2]);
+        assert!(densest > 5000, "{densest} pixels in the densest colour");
+        let l = density_colour(2.0 / 20.0);
+        let light = count(&img, 500..1000, 40..500, |p| p == [l.0, l.1, l.2]);
+        assert!(light > 5000, "{light} pixels in the 2-node cell's colour");
+    }
+}
