@@ -189,7 +189,14 @@ fn preview(
     cond.variant = args.month as u64;
     let scene = world.scene(&cond);
     let cloud = Lidar::new(opts.sensor).scan(&scene, &sensor, args.seed);
-    sim::preview::draw_scan(&cloud, 50.0, 900, out)?;
+    let title = format!(
+        "One simulated {} scan from above ({} world, month {}, {} points)",
+        opts.sensor.name(),
+        preset.name(),
+        args.month,
+        cloud.len()
+    );
+    sim::preview::draw_scan(&cloud, 50.0, 1000, &title, out)?;
     println!(
         "preview of {} points ({} world, month {}) written to {}",
         cloud.len(),

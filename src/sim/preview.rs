@@ -32,38 +32,101 @@ fn ramp(v: f32) -> RGBColor {
     RGBColor((r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8)
 }
 
-/// Renders a scan (REP-103 sensor frame, z up) seen from above: `half_extent` metres each side, `size` pixels.
+/// Lowest and highest heights of the scan colour ramp, metres in the sensor frame.
+const RAMP_Z: (f32, f32) = (-1.5, 6.5);
+
+/// Renders a scan (REP-103 sensor frame, z up) seen from above, `half_extent` metres each side, on a `size` ×
+/// `size` pixel image: `title` at the top, forward (x) up, left (y) to the left, both axes in metres, points
+/// coloured by height with a legend of the colour scale and the sensor's marker.
 pub fn draw_scan(
     cloud: &PointCloud,
     half_extent: f32,
     size: u32,
+    title: &str,
     path: &Path,
 ) -> Result<(), SimError> {
+    use crate::plot::{axis_style, draw_legend, fonts, label_style, titled};
+    fonts().map_err(|e| encode_err(path, e))?;
     let root = BitMapBackend::new(path, (size, size)).into_drawing_area();
-    root.fill(&RGBColor(8, 8, 16))
+    root.fill(&WHITE).map_err(|e| encode_err(path, e))?;
+    let area = titled(&root, title).map_err(|e| encode_err(path, e))?;
+    let h = f64::from(half_extent);
+    // Chart coordinates: (−y, x), so that forward is up and left is left; the horizontal tick labels undo the sign.
+    let mut c = ChartBuilder::on(&area)
+        .margin(crate::plot::MARGIN_PX)
+        .x_label_area_size(crate::plot::X_LABEL_AREA_PX)
+        .y_label_area_size(crate::plot::Y_LABEL_AREA_PX)
+        .build_cartesian_2d(-h..h, -h..h)
         .map_err(|e| encode_err(path, e))?;
-    let scale = size as f32 / (2.0 * half_extent);
-    // draw low points first so that tall structures stay visible
-    let mut order: Vec<usize> = (0..cloud.len()).collect();
+    c.plotting_area()
+        .fill(&RGBColor(8, 8, 16))
+        .map_err(|e| encode_err(path, e))?;
+    let left = |v: &f64| format!("{:.0}", -v + 0.0);
+    let fwd = |v: &f64| format!("{v:.0}");
+    c.configure_mesh()
+        .x_desc("y (m), positive to the sensor's left")
+        .y_desc("x (m), forward")
+        .x_label_formatter(&left)
+        .y_label_formatter(&fwd)
+        .axis_desc_style(axis_style())
+        .label_style(label_style())
+        .bold_line_style(RGBColor(45, 45, 60))
+        .light_line_style(RGBColor(20, 20, 32))
+        .draw()
+        .map_err(|e| encode_err(path, e))?;
+    // Low points first, so that tall structures stay visible.
+    let mut order: Vec<usize> = (0..cloud.len())
+        .filter(|&i| {
+            let p = cloud.points[i];
+            p.x.abs() < half_extent && p.y.abs() < half_extent
+        })
+        .collect();
     order.sort_by(|&a, &b| cloud.points[a].z.total_cmp(&cloud.points[b].z));
-    for i in order {
+    let share = |z: f32| (z - RAMP_Z.0) / (RAMP_Z.1 - RAMP_Z.0);
+    c.draw_series(order.iter().map(|&i| {
         let p = cloud.points[i];
-        let px = ((half_extent - p.y) * scale) as i32; // y left → image left
-        let py = ((half_extent - p.x) * scale) as i32; // x forward → image up
-        if px < 0 || py < 0 || px >= size as i32 || py >= size as i32 {
-            continue;
-        }
-        let c = ramp((p.z + 1.5) / 8.0);
-        root.draw_pixel((px, py), &c)
-            .map_err(|e| encode_err(path, e))?;
-    }
-    // the sensor: a white arrow pointing forward (image up)
-    let c = (size / 2) as i32;
-    root.draw(&Polygon::new(
-        vec![(c, c - 9), (c - 5, c + 5), (c + 5, c + 5)],
-        WHITE.filled(),
-    ))
+        Pixel::new((-f64::from(p.y), f64::from(p.x)), ramp(share(p.z)))
+    }))
     .map_err(|e| encode_err(path, e))?;
+    // The colour scale, as legend entries from the lowest to the highest height.
+    for k in 0..5 {
+        let z = RAMP_Z.0 + (RAMP_Z.1 - RAMP_Z.0) * k as f32 / 4.0;
+        let col = ramp(share(z));
+        let label = if k == 0 {
+            format!("height z ≤ {z:.1} m")
+        } else if k == 4 {
+            format!("height z ≥ {z:.1} m")
+        } else {
+            format!("height z = {z:.1} m")
+        };
+        c.draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())
+            .map_err(|e| encode_err(path, e))?
+            .label(label)
+            .legend(move |(x, y)| Rectangle::new([(x - 6, y - 5), (x + 6, y + 5)], col.filled()));
+    }
+    // The sensor: a white arrow pointing forward (image up).
+    let (pw, _) = c.plotting_area().dim_in_pixel();
+    let m = 2.0 * h / f64::from(pw.max(1)); // metres per pixel
+    let arrow = |cx: f64, cy: f64, m: f64| {
+        vec![
+            (cx, cy + 9.0 * m),
+            (cx - 5.0 * m, cy - 5.0 * m),
+            (cx + 5.0 * m, cy - 5.0 * m),
+        ]
+    };
+    c.draw_series(std::iter::once(Polygon::new(
+        arrow(0.0, 0.0, m),
+        WHITE.filled(),
+    )))
+    .map_err(|e| encode_err(path, e))?
+    .label("the sensor, pointing forward")
+    .legend(|(x, y)| {
+        Polygon::new(
+            vec![(x, y - 6), (x - 5, y + 5), (x + 5, y + 5)],
+            RGBColor(60, 60, 60).filled(),
+        )
+    });
+    draw_legend(&mut c, SeriesLabelPosition::UpperRight).map_err(|e| encode_err(path, e))?;
     root.present().map_err(|e| encode_err(path, e))
 }
 
@@ -201,4 +264,53 @@ pub fn draw_world(world: &World, tracks: &[Track], path: &Path) -> Result<(), Si
     crate::plot::draw_legend(&mut c, SeriesLabelPosition::UpperRight)
         .map_err(|e| encode_err(path, e))?;
     root.present().map_err(|e| encode_err(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point3;
+
+    #[test]
+    fn a_scan_picture_has_its_title_axes_and_height_colours() {
+        // A wall 20 m ahead, 0 to 6 m high, and a ground ring at 10 m.
+        let mut pts = Vec::new();
+        for i in 0..400 {
+            let t = f32::from(i as u16) / 400.0;
+            pts.push(Point3::new(20.0, -10.0 + 20.0 * t, 6.0 * t));
+            let a = std::f32::consts::TAU * t;
+            pts.push(Point3::new(10.0 * a.cos(), 10.0 * a.sin(), -1.5));
+        }
+        let cloud = PointCloud::from_points(pts);
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("scan.png");
+        draw_scan(&cloud, 50.0, 800, "A test scan from above", &png).unwrap();
+        let img = image::open(&png).unwrap().to_rgb8();
+        let count = |rows: std::ops::Range<u32>,
+                     cols: std::ops::Range<u32>,
+                     f: &dyn Fn([u8; 3]) -> bool| {
+            rows.flat_map(|y| cols.clone().map(move |x| (x, y)))
+                .filter(|&(x, y)| f(img.get_pixel(x, y).0))
+                .count()
+        };
+        let dark = |p: [u8; 3]| p.iter().map(|&v| u32::from(v)).sum::<u32>() < 300;
+        // The title, centred in the top 40 rows, on white.
+        assert!(count(0..40, 200..600, &dark) > 300, "no title text");
+        // The axis descriptions: the bottom 25 rows and the leftmost 30 columns.
+        assert!(
+            count(775..800, 150..750, &dark) > 200,
+            "no x-axis description"
+        );
+        assert!(count(150..650, 0..30, &dark) > 100, "no y-axis description");
+        // Inside the plotting area, away from the legend (upper right): the dark background, the ground ring in
+        // the lowest colour and the top of the wall in warm colours.
+        let (rows, cols) = (150..650, 250..550);
+        let background = count(rows.clone(), cols.clone(), &|p| p == [8, 8, 16]);
+        assert!(background > 50_000, "{background} background pixels");
+        let low = ramp(0.0);
+        let ring = count(rows.clone(), cols.clone(), &|p| p == [low.0, low.1, low.2]);
+        assert!(ring > 200, "{ring} pixels of the ground ring");
+        let warm = count(rows, cols, &|p| p[0] > 200 && p[2] < 100);
+        assert!(warm > 30, "{warm} warm pixels of the wall's top");
+    }
 }
