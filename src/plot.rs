@@ -8,6 +8,7 @@
 use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::{FontStyle, register_font};
 use std::sync::OnceLock;
 
@@ -214,6 +215,59 @@ pub fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
         .background_style(WHITE.mix(0.9))
         .border_style(RGBColor(120, 120, 120))
         .draw()
+}
+
+/// The mark of a [`legend_row`] entry.
+#[derive(Debug, Clone, Copy)]
+pub enum Mark {
+    /// A filled square (a colour band, a density).
+    Swatch(RGBColor),
+    /// A short line (a series drawn as a line).
+    Line(RGBColor),
+    /// A filled dot.
+    Dot(RGBColor),
+    /// A ring.
+    Ring(RGBColor),
+    /// A cross.
+    Cross(RGBColor),
+}
+
+/// Height of a [`legend_row`], pixels.
+pub const LEGEND_ROW_PX: u32 = 30;
+
+/// Draws a legend as one row of entries, left to right from `x0` pixels, on `area` (a strip of
+/// [`LEGEND_ROW_PX`] taken off a figure, so that no legend covers data), and returns the area below it.
+pub fn legend_row<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    x0: i32,
+    entries: &[(Mark, String)],
+) -> Result<DrawingArea<DB, Shift>, DrawingAreaErrorKind<DB::ErrorType>> {
+    let (row, rest) = area.split_vertically(LEGEND_ROW_PX);
+    let y = LEGEND_ROW_PX as i32 / 2;
+    let style = label_style();
+    let mut x = x0;
+    for (mark, text) in entries {
+        match *mark {
+            Mark::Swatch(c) => {
+                row.draw(&Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled()))?
+            }
+            Mark::Line(c) => row.draw(&PathElement::new(
+                vec![(x, y), (x + 16, y)],
+                c.stroke_width(3),
+            ))?,
+            Mark::Dot(c) => row.draw(&Circle::new((x + 7, y), 4, c.filled()))?,
+            Mark::Ring(c) => row.draw(&Circle::new((x + 7, y), 5, c.stroke_width(2)))?,
+            Mark::Cross(c) => row.draw(&Cross::new((x + 7, y), 5, c.stroke_width(2)))?,
+        }
+        x += 22;
+        row.draw_text(text, &style.pos(Pos::new(HPos::Left, VPos::Center)), (x, y))?;
+        let w = style
+            .font
+            .box_size(text)
+            .map_or(8 * text.len() as u32, |b| b.0);
+        x += w as i32 + 24;
+    }
+    Ok(rest)
 }
 
 #[cfg(test)]

@@ -6,8 +6,8 @@
 use anyhow::{Context, Result};
 use mcl_dlf::eval::stats::ErrorStats;
 use mcl_dlf::plot::{
-    PALETTE, axis_style, draw_legend, fonts, label_style, metric_chart, square_bounds,
-    titled_metric_area,
+    LEGEND_ROW_PX, Mark, PALETTE, axis_style, draw_legend, fonts, label_style, legend_row,
+    metric_chart, square_bounds, titled_metric_area,
 };
 use plotters::prelude::*;
 use serde::Serialize;
@@ -365,12 +365,31 @@ pub fn plot_error_over_distance(out: &Path, robots: &[(&RobotRun, &[FixRow])]) -
         .fold(1.0f64, f64::max);
     let top = error_axis_top(robots.iter().flat_map(|(_, f)| f.iter().map(|r| r.error_m)));
     let n = robots.len().max(1);
-    let root = BitMapBackend::new(out, (1200, 60 + 340 * n as u32)).into_drawing_area();
+    let root =
+        BitMapBackend::new(out, (1200, 60 + LEGEND_ROW_PX + 340 * n as u32)).into_drawing_area();
     root.fill(&WHITE)?;
     let root = mcl_dlf::plot::titled(
         &root,
         "Online position error over the distance driven, per robot",
     )?;
+    // The legend as a row under the title: in a panel it would cover the errors.
+    let mut entries: Vec<(Mark, String)> = robots
+        .iter()
+        .enumerate()
+        .map(|(k, (r, _))| {
+            (
+                Mark::Line(robot_colour(k)),
+                format!("{}: error of each fix", r.id),
+            )
+        })
+        .collect();
+    entries.extend(
+        STATUS_COLOURS
+            .iter()
+            .map(|(name, col)| (Mark::Swatch(*col), format!("band: {name}"))),
+    );
+    let x0 = (mcl_dlf::plot::MARGIN_PX + mcl_dlf::plot::Y_LABEL_AREA_PX) as i32;
+    let root = legend_row(&root, x0, &entries)?;
     for ((k, (r, fixes)), panel) in robots.iter().enumerate().zip(root.split_evenly((n, 1))) {
         let (main, band) = panel.split_vertically(panel.dim_in_pixel().1.saturating_sub(60));
         let c = robot_colour(k);
@@ -393,24 +412,10 @@ pub fn plot_error_over_distance(out: &Path, robots: &[(&RobotRun, &[FixRow])]) -
             .bold_line_style(RGBColor(225, 225, 225))
             .light_line_style(RGBColor(245, 245, 245))
             .draw()?;
-        chart
-            .draw_series(LineSeries::new(
-                fixes.iter().map(|f| (f.travel_m, f.error_m.max(0.01))),
-                c.stroke_width(2),
-            ))?
-            .label(format!("{}: error of each fix", r.id))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x - 8, y), (x + 8, y)], c.stroke_width(2))
-            });
-        for (name, col) in STATUS_COLOURS {
-            chart
-                .draw_series(std::iter::empty::<Rectangle<(f64, f64)>>())?
-                .label(format!("status {name}"))
-                .legend(move |(x, y)| {
-                    Rectangle::new([(x - 6, y - 5), (x + 6, y + 5)], col.filled())
-                });
-        }
-        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        chart.draw_series(LineSeries::new(
+            fixes.iter().map(|f| (f.travel_m, f.error_m.max(0.01))),
+            c.stroke_width(2),
+        ))?;
         let mut strip = ChartBuilder::on(&band)
             .margin_left(mcl_dlf::plot::MARGIN_PX)
             .margin_right(mcl_dlf::plot::MARGIN_PX)
@@ -655,6 +660,88 @@ mod tests {
         assert!(failures(&[summary(50, 0.0, 0.02)])[0].contains("never reported tracking"));
         assert!(failures(&[summary(50, 0.5, 3.0)])[0].contains("over the 0.5 m bound"));
         assert_eq!(fixes_label("bravo", 0), "bravo: no fixes");
+    }
+
+    fn fix(travel_m: f64, status: &str, error_m: f64) -> FixRow {
+        FixRow {
+            status: status.into(),
+            source: "fine".into(),
+            xy: [travel_m, error_m],
+            gt: [travel_m, 0.0],
+            error_m,
+            error_yaw_deg: 0.1,
+            travel_m,
+            kidnapped: false,
+        }
+    }
+
+    fn run(id: &str) -> RobotRun {
+        RobotRun {
+            id: id.into(),
+            session: "2025-06-15".into(),
+            kidnapped: false,
+            dir: PathBuf::new(),
+            scans: 100,
+            truth: (0..=100).map(|i| [f64::from(i), 0.0]).collect(),
+        }
+    }
+
+    /// Pixels of `img` in the rows `rows` equal to `c`.
+    fn pixels_of(img: &image::RgbImage, rows: std::ops::Range<u32>, c: RGBColor) -> usize {
+        rows.flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0 == [c.0, c.1, c.2])
+            .count()
+    }
+
+    #[test]
+    fn the_error_plot_has_a_panel_per_robot_with_the_status_as_a_colour_band() {
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("error_over_distance.png");
+        // alpha: converging for the first 20 m, tracking to 80 m, then lost; bravo: no fixes at all.
+        let fixes: Vec<FixRow> = (0..=100)
+            .map(|i| {
+                let t = f64::from(i);
+                let status = match i {
+                    0..20 => "converging",
+                    20..80 => "tracking",
+                    _ => "lost",
+                };
+                fix(t, status, if status == "tracking" { 0.05 } else { 20.0 })
+            })
+            .collect();
+        let (a, b) = (run("alpha"), run("bravo"));
+        plot_error_over_distance(&png, &[(&a, &fixes), (&b, &[])]).unwrap();
+        let img = image::open(&png).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (1200, 60 + LEGEND_ROW_PX + 2 * 340));
+        let dark = |rows: std::ops::Range<u32>| {
+            rows.flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+                .filter(|&(x, y)| {
+                    img.get_pixel(x, y)
+                        .0
+                        .iter()
+                        .map(|&v| u32::from(v))
+                        .sum::<u32>()
+                        < 300
+                })
+                .count()
+        };
+        assert!(dark(0..40) > 300, "no title text");
+        // Under the title, a legend row with one swatch (15 × 13 pixels) per status; below it the panels split
+        // the rest evenly, each ending in a 60-pixel band whose upper part is the status strip.
+        let half = img.height() / 2 + 30;
+        let (green, orange, red) = (
+            pixels_of(&img, 0..half, status_colour("tracking")),
+            pixels_of(&img, 0..half, status_colour("converging")),
+            pixels_of(&img, 0..half, status_colour("lost")),
+        );
+        // 60 % / 20 % / 20 % of about 1100 pixels of distance, some 25 rows high.
+        assert!(green > 2 * orange.max(red), "{green} {orange} {red}");
+        assert!(orange > 1000 && red > 1000, "{orange} {red}");
+        // bravo's panel: no band.
+        for s in ["tracking", "converging", "lost"] {
+            let n = pixels_of(&img, half..img.height(), status_colour(s));
+            assert_eq!(n, 0, "pixels of {s} under a robot without fixes");
+        }
     }
 
     #[test]

@@ -208,31 +208,44 @@ pub fn plot_snapshots(out: &Path, map: &Map, snaps: &[Snapshot]) -> Result<(), E
     }
     fonts().map_err(|x| e(x.to_string()))?;
     let b = square_bounds(map.nodes().iter().map(|n| (n.x, n.y)), 5.0);
-    let root = BitMapBackend::new(out, (560 * snaps.len() as u32, 620)).into_drawing_area();
+    let root = BitMapBackend::new(
+        out,
+        (560 * snaps.len() as u32, 620 + crate::plot::LEGEND_ROW_PX),
+    )
+    .into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(x.to_string()))?;
     let root = crate::plot::titled(
         &root,
         "Particles after the first updates (darker = heavier)",
     )
     .map_err(|x| e(x.to_string()))?;
-    for (k, (panel, s)) in root
-        .split_evenly((1, snaps.len()))
-        .iter()
-        .zip(snaps)
-        .enumerate()
-    {
-        let (area, b) = titled_metric_area(panel, &format!("iteration {}", s.iteration), b)
-            .map_err(|x| e(x.to_string()))?;
+    let node = RGBColor(215, 215, 215);
+    // One legend for every panel, in a row under the title (in a panel it would cover particles).
+    use crate::plot::Mark;
+    let entries = [
+        (Mark::Dot(RGBColor(150, 150, 150)), "map nodes".to_string()),
+        (
+            Mark::Dot(RGBColor(40, 40, 255)),
+            "particles (darker = heavier)".to_string(),
+        ),
+        (Mark::Ring(GREEN), "ground truth".to_string()),
+        (Mark::Cross(RED), "estimate".to_string()),
+    ];
+    let root = crate::plot::legend_row(&root, 90, &entries).map_err(|x| e(x.to_string()))?;
+    for (panel, s) in root.split_evenly((1, snaps.len())).iter().zip(snaps) {
+        let (area, b) = titled_metric_area(
+            panel,
+            &format!("iteration {}: {} particles", s.iteration, s.particles.len()),
+            b,
+        )
+        .map_err(|x| e(x.to_string()))?;
         let mut c = metric_chart(&area, b).map_err(|x| e(x.to_string()))?;
-        let node = RGBColor(215, 215, 215);
         c.draw_series(
             map.nodes()
                 .iter()
                 .map(|n| Circle::new((n.x, n.y), 1, node.filled())),
         )
-        .map_err(|x| e(x.to_string()))?
-        .label("map nodes")
-        .legend(move |(x, y)| Circle::new((x, y), 3, node.filled()));
+        .map_err(|x| e(x.to_string()))?;
         let wmax = s
             .particles
             .iter()
@@ -242,26 +255,19 @@ pub fn plot_snapshots(out: &Path, map: &Map, snaps: &[Snapshot]) -> Result<(), E
             let shade = (200.0 * (1.0 - (w / wmax).sqrt())) as u8;
             Circle::new((x, y), 2, RGBColor(shade, shade, 255).filled())
         }))
-        .map_err(|x| e(x.to_string()))?
-        .label(format!("{} particles", s.particles.len()))
-        .legend(|(x, y)| Circle::new((x, y), 4, RGBColor(40, 40, 255).filled()));
+        .map_err(|x| e(x.to_string()))?;
         c.draw_series(std::iter::once(Circle::new(
             s.truth,
             7,
             GREEN.stroke_width(3),
         )))
-        .map_err(|x| e(x.to_string()))?
-        .label("ground truth")
-        .legend(|(x, y)| Circle::new((x, y), 5, GREEN.stroke_width(2)));
-        if let Some(est) = s.estimate {
-            c.draw_series(std::iter::once(Cross::new(est, 7, RED.stroke_width(3))))
-                .map_err(|x| e(x.to_string()))?
-                .label("estimate")
-                .legend(|(x, y)| Cross::new((x, y), 5, RED.stroke_width(2)));
-        }
-        if k == 0 {
-            draw_legend(&mut c, SeriesLabelPosition::UpperRight).map_err(|x| e(x.to_string()))?;
-        }
+        .map_err(|x| e(x.to_string()))?;
+        c.draw_series(
+            s.estimate
+                .map(|est| Cross::new(est, 7, RED.stroke_width(3)))
+                .into_iter(),
+        )
+        .map_err(|x| e(x.to_string()))?;
     }
     root.present().map_err(|x| e(x.to_string()))
 }
