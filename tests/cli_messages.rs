@@ -317,6 +317,57 @@ fn replay_dump_says_what_it_wrote() {
     assert!(dir.path().join("dump/scans.csv").is_file());
 }
 
+#[test]
+fn outputs_go_into_folders_that_do_not_exist_yet() {
+    // A fresh clone has no out/: the README's `--out out/scan.png` and `--out out/tiny.safetensors` must work.
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("out/a/scan.png");
+    let out = run(&[
+        "simulate",
+        "--preview",
+        "--world",
+        "tiny",
+        "--month",
+        "1",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+    let w = dir.path().join("out/b/tiny.safetensors");
+    let out = run(&[
+        "weights",
+        "init",
+        "--config",
+        "tiny",
+        "--seed",
+        "7",
+        "--out",
+        w.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(w.is_file());
+    // A folder that cannot be made is said so, naming it.
+    let blocker = dir.path().join("file");
+    std::fs::write(&blocker, b"x").unwrap();
+    let bad = blocker.join("scan.png");
+    let err = error_of(&run(&[
+        "simulate",
+        "--preview",
+        "--world",
+        "tiny",
+        "--out",
+        bad.to_str().unwrap(),
+    ]));
+    assert!(
+        last_line(&err).contains(&format!(
+            "{}: cannot create the folder for",
+            blocker.display()
+        )),
+        "{err}"
+    );
+}
+
 /// Every path under `dir`, itself included.
 fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
     let mut out = vec![dir.to_path_buf()];

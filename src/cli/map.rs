@@ -94,6 +94,7 @@ pub fn run(args: MapArgs) -> Result<()> {
         MapCommand::Info(a) => info(a),
         MapCommand::Plot(a) => {
             let map = Map::open(&a.map)?;
+            super::create_parent(&a.out)?;
             plot_map(&map, &a.out, a.size.clamp(100, 4000))?;
             println!("{} nodes drawn to {}", map.len(), a.out.display());
             Ok(())

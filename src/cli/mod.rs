@@ -12,3 +12,18 @@ pub mod serve;
 pub mod simulate;
 pub mod train;
 pub mod weights;
+
+/// Creates the folder an output file goes into (`out/scan.png` in a fresh clone has no `out/` yet).
+pub fn create_parent(file: &std::path::Path) -> anyhow::Result<()> {
+    if let Some(dir) = file.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: cannot create the folder for {}: {}",
+                dir.display(),
+                file.display(),
+                mcl_dlf::errors::io_reason(&e)
+            )
+        })?;
+    }
+    Ok(())
+}

@@ -196,6 +196,7 @@ fn preview(
         args.month,
         cloud.len()
     );
+    super::create_parent(out)?;
     sim::preview::draw_scan(&cloud, 50.0, 1000, &title, out)?;
     println!(
         "preview of {} points ({} world, month {}) written to {}",

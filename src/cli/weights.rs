@@ -55,6 +55,7 @@ pub fn run(args: WeightsArgs) -> Result<()> {
         WeightsAction::Init { config, seed, out } => {
             let model = MinkUNeXt::init(config, seed)?;
             let name = format!("minkunext-{config}-init-{seed}");
+            super::create_parent(&out)?;
             weights::save(&model, &out, &name, &format!("kaiming init, seed {seed}"))
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {} ({config}, seed {seed})", out.display());
@@ -81,6 +82,7 @@ pub fn run(args: WeightsArgs) -> Result<()> {
                     ""
                 }
             );
+            super::create_parent(&out)?;
             weights::save(&model, &out, &stem, &provenance)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!(
