@@ -65,11 +65,25 @@ fn quick_demo_localizes_both_robots_and_recovers_the_kidnapped_one() {
     assert!(!stdout.contains("| Robot |"), "{stdout}");
     // One document: one H1, the verdict, the files used, every plot embedded with its caption.
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert_eq!(md.lines().filter(|l| l.starts_with("# ")).count(), 1, "{md}");
+    assert_eq!(
+        md.lines().filter(|l| l.starts_with("# ")).count(),
+        1,
+        "{md}"
+    );
     assert!(md.contains("**Result: every robot localized**"), "{md}");
-    assert!(md.contains("world-tiny") && md.contains("map-scancontext.safetensors"), "{md}");
-    for png in ["trajectories.png", "error_over_distance.png", "offline/error_cdf.png"] {
-        assert!(md.contains(&format!("]({png})")), "{png} not embedded: {md}");
+    assert!(
+        md.contains("world-tiny") && md.contains("map-scancontext.safetensors"),
+        "{md}"
+    );
+    for png in [
+        "trajectories.png",
+        "error_over_distance.png",
+        "offline/error_cdf.png",
+    ] {
+        assert!(
+            md.contains(&format!("]({png})")),
+            "{png} not embedded: {md}"
+        );
     }
     assert!(md.matches("*Figure ").count() >= 4, "{md}");
     assert_eq!(summary["failures"], serde_json::json!([]), "{summary}");
