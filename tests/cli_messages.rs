@@ -69,8 +69,12 @@ fn a_missing_file_is_not_found_once() {
         let line = last_line(&err);
         assert!(line.starts_with("error: "), "{args:?}: {err}");
         assert!(line.contains("/nonexistent/"), "{args:?}: {line}");
-        let said = line.matches("not found").count() + line.matches("No such file").count();
-        assert_eq!(said, 1, "{args:?}: the cause once, in {line:?}");
+        assert_eq!(
+            line.matches("not found").count(),
+            1,
+            "{args:?}: the cause once, in {line:?}"
+        );
+        assert!(!line.contains("os error"), "{args:?}: {line}");
     }
 }
 

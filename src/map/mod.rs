@@ -27,7 +27,7 @@ pub use format::FORMAT_VERSION;
 #[derive(Debug, Error)]
 pub enum MapError {
     /// The operating system refused a read or write.
-    #[error("{path}: {source}")]
+    #[error("{}: {}", .path.display(), crate::errors::io_reason(.source))]
     Io {
         /// The file.
         path: PathBuf,
