@@ -264,8 +264,7 @@ pub fn plot_snapshots(out: &Path, map: &Map, snaps: &[Snapshot]) -> Result<(), E
         .map_err(|x| e(x.to_string()))?;
         c.draw_series(
             s.estimate
-                .map(|est| Cross::new(est, 7, RED.stroke_width(3)))
-                .into_iter(),
+                .map(|est| Cross::new(est, 7, RED.stroke_width(3))),
         )
         .map_err(|x| e(x.to_string()))?;
     }
