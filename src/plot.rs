@@ -163,6 +163,12 @@ pub fn plot_px(dim: (u32, u32)) -> (u32, u32) {
 /// Planar bounds `(x0, x1, y0, y1)`, metres.
 pub type Bounds = (f64, f64, f64, f64);
 
+/// What [`titled_metric_area`] gives: the area below the title and the widened bounds.
+pub type TitledMetricArea<DB> = Result<
+    (DrawingArea<DB, Shift>, Bounds),
+    DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>,
+>;
+
 /// A chart in metres on both axes: `x (m)` / `y (m)` axis descriptions, tick labels, a light grid.
 pub type MetricChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
@@ -172,7 +178,7 @@ pub fn titled_metric_area<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     title: &str,
     b: (f64, f64, f64, f64),
-) -> Result<(DrawingArea<DB, Shift>, Bounds), DrawingAreaErrorKind<DB::ErrorType>> {
+) -> TitledMetricArea<DB> {
     let below = area.margin(6, 0, 0, 0).titled(title, title_style())?;
     let (w, h) = plot_px(below.dim_in_pixel());
     Ok((below, fit_aspect(b, w, h)))

@@ -597,10 +597,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
                         p.error_m.map_or("-".into(), |e| format!("{e:.2} m")),
                         if p.kidnapped { " (kidnapped)" } else { "" }
                     ));
-                    if let Ok(mut v) = live.lock() {
-                        if let Some(row) = v.get_mut(slot) {
-                            row.1 = p.clone();
-                        }
+                    if let Ok(mut v) = live.lock()
+                        && let Some(row) = v.get_mut(slot)
+                    {
+                        row.1 = p.clone();
                     }
                     last = p;
                 }

@@ -252,7 +252,7 @@ pub fn failures(rs: &[RobotSummary]) -> Vec<String> {
                 "robot {} ({}) never reported tracking in {} fixes",
                 r.robot, r.session, r.fixes
             ));
-        } else if !(r.position.median <= ONLINE_MEDIAN_BOUND_M) {
+        } else if r.position.median.is_nan() || r.position.median > ONLINE_MEDIAN_BOUND_M {
             out.push(format!(
                 "robot {} ({}): online median position error {:.2} m is over the {ONLINE_MEDIAN_BOUND_M} m bound",
                 r.robot, r.session, r.position.median
