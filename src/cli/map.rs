@@ -87,7 +87,7 @@ pub struct PlotArgs {
     /// Output PNG.
     #[arg(long)]
     pub out: PathBuf,
-    /// Image size in pixels (square).
+    /// Panel size in pixels: the image holds two square panels side by side (nodes by drive, node density).
     #[arg(long, default_value_t = 1000)]
     pub size: u32,
 }
@@ -100,7 +100,8 @@ pub fn run(args: MapArgs) -> Result<()> {
         MapCommand::Calibrate(a) => super::calibrate::run(a),
         MapCommand::Plot(a) => {
             let map = Map::open(&a.map)?;
-            plot_map(&map, &a.out, a.size.clamp(100, 8000))?;
+            super::create_parent(&a.out)?;
+            plot_map(&map, &a.out, a.size.clamp(100, 4000))?;
             println!("{} nodes drawn to {}", map.len(), a.out.display());
             Ok(())
         }
@@ -155,9 +156,10 @@ fn build(a: BuildArgs) -> Result<()> {
         );
     } else {
         println!(
-            "{} nodes from {} drives, {}-d descriptors ({weights_id}), {points} cloud points, {secs:.1} s → {}",
+            "{} nodes from {} drive{}, {}-d descriptors ({weights_id}), {points} cloud points, {secs:.1} s → {}",
             data.nodes.len(),
             a.sessions.len(),
+            if a.sessions.len() == 1 { "" } else { "s" },
             data.descriptor_dim,
             a.out.display()
         );

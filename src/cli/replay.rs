@@ -117,6 +117,7 @@ fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyho
     let mut scans = std::io::BufWriter::new(std::fs::File::create(out.join("scans.csv"))?);
     writeln!(odo, "stamp_ns,x,y,z,qx,qy,qz,qw")?;
     writeln!(scans, "index,stamp_ns,points,gt_x,gt_y,gt_yaw")?;
+    let (mut n_odo, mut n_scans) = (0usize, 0usize);
     for (stamp, _, ev) in events {
         match ev {
             Event::Odometry(t, p) => {
@@ -124,6 +125,7 @@ fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyho
                 let [x, y, z] = w.position;
                 let [qx, qy, qz, qw] = w.orientation;
                 writeln!(odo, "{t},{x},{y},{z},{qx},{qy},{qz},{qw}")?;
+                n_odo += 1;
             }
             Event::Scan(i) => {
                 let cloud = session.read_scan(*i)?;
@@ -141,11 +143,21 @@ fn dump(out: &Path, session: &Session, events: &[(StampNs, u8, Event)]) -> anyho
                         (g.translation.x, g.translation.y, yaw_of(g))
                     });
                 writeln!(scans, "{i},{stamp},{},{gx},{gy},{gyaw}", cloud.len())?;
+                n_scans += 1;
             }
         }
     }
     odo.flush()?;
     scans.flush()?;
+    println!(
+        "dumped {} {} and {} odometry message{} of {} to {} (odometry.csv, scans.csv, scans/)",
+        n_scans,
+        if n_scans == 1 { "scan" } else { "scans" },
+        n_odo,
+        if n_odo == 1 { "" } else { "s" },
+        session.name,
+        out.display()
+    );
     Ok(())
 }
 
@@ -722,18 +734,45 @@ fn wait_accounted(
 
 /// Connects and registers, retrying for up to `wait_s` seconds while the daemon is not there yet.
 fn connect(robot: &str, wait_s: f64) -> anyhow::Result<Client> {
+    let env = mcl_dlf::service::ipc_env::IpcConfig::get();
+    tracing::debug!("{env}");
     let t = Instant::now();
     loop {
         let attempt = Client::connect(robot).and_then(|mut c| c.register().map(|_| c));
         match attempt {
             Ok(c) => return Ok(c),
+            Err(mcl_dlf_client::ClientError::Ipc { .. })
+                if let Some(p) = mcl_dlf::service::ipc_env::root_problem(&env.root) =>
+            {
+                // Not the daemon's absence: iceoryx2's folder belongs to another user.
+                return Err(p.into());
+            }
             Err(e) if t.elapsed().as_secs_f64() < wait_s => {
                 tracing_like_note(&e);
                 std::thread::sleep(Duration::from_millis(250));
             }
+            Err(e @ mcl_dlf_client::ClientError::Ipc { .. }) => {
+                return Err(anyhow::Error::new(e)
+                    .context(format!("iceoryx2 (resources under {})", env.root.display())));
+            }
             Err(e) => return Err(e.into()),
         }
     }
+}
+
+/// Logs to stderr at `default` level (or `RUST_LOG`), with colour codes only when stderr is a terminal, and
+/// routes iceoryx2's log through it.
+pub fn init_logging(default: &str) {
+    use std::io::IsTerminal;
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default)),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
+    mcl_dlf::service::ipc_env::install_logger();
 }
 
 fn tracing_like_note(e: &dyn std::fmt::Display) {
@@ -841,7 +880,7 @@ pub fn main_with(args: ReplayArgs) -> ExitCode {
     match run(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", mcl_dlf::errors::error_text(e.as_ref()));
             ExitCode::FAILURE
         }
     }

@@ -12,6 +12,8 @@
 //! - `daemon`: the IPC thread, as wiring: a WaitSet on the wake-up event and the housekeeping tick.
 //! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
 //! - `notify`: systemd notifications; `metrics`: Prometheus.
+//! - [`ipc_env`]: iceoryx2's log routed through tracing, the iceoryx2 config in use, and why its folder is
+//!   unusable.
 //!
 //! Nothing outside `service` imports it; it uses the localizer and never the other way round. It must never
 //! panic or exit on client input: every bad input is answered with an `ErrorCode`.
@@ -20,6 +22,7 @@ pub mod config;
 pub(crate) mod control;
 pub(crate) mod daemon;
 pub(crate) mod handle;
+pub mod ipc_env;
 pub(crate) mod metrics;
 pub(crate) mod notify;
 pub(crate) mod ports;
@@ -41,7 +44,7 @@ pub type Svc = iceoryx2::service::ipc_threadsafe::Service;
 #[derive(Debug, Error)]
 pub enum ServiceError {
     /// A file could not be read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {}", crate::errors::io_reason(.source))]
     Io {
         /// The file.
         path: PathBuf,
@@ -99,6 +102,18 @@ pub enum ServiceError {
         /// Why.
         reason: String,
     },
+    /// The state directory cannot be created or written (checked at start).
+    #[error(
+        "{path}: the state directory cannot be used ({}); pass --state-dir DIR or set state_dir in the config",
+        crate::errors::io_reason(.source)
+    )]
+    StateDir {
+        /// The folder.
+        path: PathBuf,
+        /// What the operating system said.
+        #[source]
+        source: std::io::Error,
+    },
     /// A state file could not be written or read.
     #[error("{path}: state file: {reason}")]
     State {
@@ -118,6 +133,9 @@ pub enum ServiceError {
         /// The iceoryx2 error.
         reason: String,
     },
+    /// iceoryx2's resource folder belongs to another user.
+    #[error(transparent)]
+    IpcRoot(#[from] ipc_env::RootProblem),
     /// A robot could not be added to the registry (registered already, or the registry is full).
     #[error("robot {robot}: {reason}")]
     Registry {
