@@ -18,6 +18,7 @@ use mcl_dlf::map::builder::{BuildOptions, build_map};
 use mcl_dlf::map::descriptor::build_descriptor;
 use mcl_dlf::map::format::write_map;
 use mcl_dlf::net::descriptor::DescriptorKind;
+use mcl_dlf::register::Method;
 use mcl_dlf::sim::{self, SimOptions, WorldPreset};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, BufReader, IsTerminal};
@@ -421,6 +422,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let map_ok = !args.fresh
         && mcl_dlf::map::Map::open(&map_path).is_ok_and(|m| {
             m.meta().weights_id == weights_id
+                && m.meta().fine_calibration.is_some()
                 && m.meta().drives == plan.mapping
                 && (m.meta().spacing - plan.node_spacing).abs() < 1e-9
         });
@@ -448,7 +450,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         let pb2 = pb.clone();
         let _beat =
             Heartbeat::start(move || format!("[2/6] map: {}/{} nodes", pb2.position(), total));
-        let data = build_map(
+        let mut data = build_map(
             &world,
             &plan.mapping,
             descriptor.as_ref(),
@@ -459,8 +461,23 @@ pub fn run(args: DemoArgs) -> Result<()> {
             },
             &|| pb.inc(1),
         )?;
-        write_map(&map_path, &data)?;
         pb.finish_and_clear();
+        // The fine stage's thresholds, measured on this map's own drives (what `map build` does).
+        super::calibrate::calibrate_data(
+            &mut data,
+            &map_path,
+            &world,
+            Some(weights.as_path()),
+            &super::calibrate::CalibrationArgs {
+                calibration_samples: 60,
+                calibrate: vec![Method::Icp, Method::Dlf, Method::DlfIcp],
+                false_accept: 0.01,
+                local_weights: None,
+                config: None,
+            },
+        )
+        .context("calibrating the fine stage on the map")?;
+        write_map(&map_path, &data)?;
         println!(
             "[2/6] map: {} nodes in {:.0} s → {}",
             data.nodes.len(),
