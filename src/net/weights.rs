@@ -84,7 +84,9 @@ pub fn save_oriented(
         ("provenance".to_string(), provenance.to_string()),
         ("orientation".to_string(), orientation.label()),
     ]);
-    safetensors::serialize_to_file(views, Some(meta), path).map_err(|e| bad(path, e.to_string()))
+    let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| bad(path, e.to_string()))?;
+    // One cause, named once: the file and what the OS said (safetensors' own error repeats the path).
+    std::fs::write(path, bytes).map_err(|e| bad(path, crate::errors::io_reason(&e)))
 }
 
 /// Reads the metadata and raw entries of a weights file.
