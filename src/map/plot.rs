@@ -156,6 +156,7 @@ mod tests {
                 spacing: 1.0,
                 preprocess: Preprocess::default(),
                 drives: vec!["a".into(), "b".into()],
+                fine_calibration: None,
             },
             nodes,
             descriptor_dim: 1,
