@@ -91,6 +91,9 @@ pub enum CalibrationError {
         #[source]
         source: DatasetError,
     },
+    /// The calibration's copy of the fine stage could not be built.
+    #[error("building the fine stage to calibrate")]
+    Stage(#[source] super::fine::FineError),
     /// A setting is out of range.
     #[error("invalid calibration option {name}: {reason}")]
     InvalidOption {
@@ -306,6 +309,7 @@ pub fn calibrate_map(
     tick: &(dyn Fn() + Sync),
 ) -> Result<FineCalibration, CalibrationError> {
     o.validate()?;
+    let stage = &stage.exhaustive().map_err(CalibrationError::Stage)?;
     let map = stage.map();
     let methods: Vec<Method> = methods
         .iter()

@@ -8,7 +8,7 @@
 //! per-robot state (the caller supplies the initial guess), and it never feeds the fine pose back anywhere.
 
 use crate::cloud::PointCloud;
-use crate::geometry::{Pose, pose_from_xyz_rpy, yaw_of};
+use crate::geometry::{Pose, pose_from_xyz_rpy, wrap_angle, yaw_of};
 use crate::map::Map;
 use crate::map::builder::preprocess_cloud;
 use crate::net::MinkUNeXtDescriptor;
@@ -214,6 +214,12 @@ impl Acceptance {
     }
 }
 
+/// Most ICP yaw hypotheses per update ([`FineConfig::icp_yaw_hypotheses`]).
+pub const MAX_YAW_HYPOTHESES: usize = 16;
+
+/// Yaws closer than this to an earlier start are not tried again, radians (2°).
+const SAME_YAW_RAD: f64 = 0.035;
+
 /// Fine-stage settings (`[localizer.fine]`); every field has a default.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -232,6 +238,12 @@ pub struct FineConfig {
     pub ransac_seed: u64,
     /// Initial yaw of the `icp` variant.
     pub initial_guess: InitialGuess,
+    /// Further ICP starts tried when the first one is rejected (`icp` only): the other yaw source (particles or
+    /// heading) where it differs, then the first yaw turned by ±1, ±2, … × `icp_yaw_step_deg`, this many in all.
+    /// The first start that passes acceptance wins, else the fittest. 0: the first start only.
+    pub icp_yaw_hypotheses: usize,
+    /// Step between the yaw hypotheses, degrees.
+    pub icp_yaw_step_deg: f64,
     /// Network layer of the deep local features (`dlf`, `dlf+icp`).
     pub layer: LocalLayer,
     /// Fewest ICP inliers / source points accepted (methods ending with ICP). Unset (the default): the map's
@@ -265,6 +277,8 @@ impl Default for FineConfig {
             ransac_iterations: p.ransac.max_iterations,
             ransac_seed: 0,
             initial_guess: InitialGuess::Heading,
+            icp_yaw_hypotheses: 4,
+            icp_yaw_step_deg: 20.0,
             layer: LocalLayer::default(),
             min_fitness: None,
             min_inliers: None,
@@ -330,6 +344,21 @@ impl FineConfig {
         }
         if self.cache_nodes == 0 {
             return bad("cache_nodes", "must be at least 1".into());
+        }
+        if self.icp_yaw_hypotheses > MAX_YAW_HYPOTHESES {
+            return bad(
+                "icp_yaw_hypotheses",
+                format!(
+                    "{} is more than {MAX_YAW_HYPOTHESES}",
+                    self.icp_yaw_hypotheses
+                ),
+            );
+        }
+        if !(self.icp_yaw_step_deg > 0.0 && self.icp_yaw_step_deg <= 90.0) {
+            return bad(
+                "icp_yaw_step_deg",
+                format!("{} is not in (0, 90]", self.icp_yaw_step_deg),
+            );
         }
         Ok(())
     }
@@ -457,6 +486,8 @@ pub struct FineOutcome {
     pub inliers: usize,
     /// Feature correspondences fed to RANSAC (0 for `icp`).
     pub correspondences: usize,
+    /// ICP starts tried (`icp`: 1 plus the yaw hypotheses used; 0 for the feature methods).
+    pub icp_starts: usize,
     /// Why the result was not used; `None` when accepted.
     pub rejection: Option<FineRejection>,
     /// Timings.
@@ -561,6 +592,47 @@ impl fmt::Debug for FineStage {
     }
 }
 
+/// The yaws ICP starts from, in order: the configured source (the heading where [`InitialGuess::Heading`] has
+/// one, else the particles' yaw), the other source, then the first yaw turned by +1, −1, +2, −2, … ×
+/// `icp_yaw_step_deg`, until `icp_yaw_hypotheses` further starts are listed. Yaws within 2° of an earlier one are
+/// skipped.
+pub fn icp_start_yaws(
+    config: &FineConfig,
+    particle_yaw: f64,
+    heading_yaw: Option<f64>,
+) -> Vec<f64> {
+    let first = match (config.initial_guess, heading_yaw) {
+        (InitialGuess::Heading, Some(h)) => h,
+        _ => particle_yaw,
+    };
+    let other = match (config.initial_guess, heading_yaw) {
+        (InitialGuess::Heading, _) => particle_yaw,
+        (InitialGuess::Particles, h) => h.unwrap_or(particle_yaw),
+    };
+    let step = config.icp_yaw_step_deg.to_radians();
+    let want = 1 + config.icp_yaw_hypotheses.min(MAX_YAW_HYPOTHESES);
+    let fan = (1..=MAX_YAW_HYPOTHESES).flat_map(|k| {
+        let d = step * k as f64;
+        [first + d, first - d]
+    });
+    let mut yaws: Vec<f64> = Vec::with_capacity(want);
+    for yaw in std::iter::once(first)
+        .chain(std::iter::once(other))
+        .chain(fan)
+    {
+        if yaws.len() == want {
+            break;
+        }
+        let seen = yaws
+            .iter()
+            .any(|&y| wrap_angle(y - yaw).abs() < SAME_YAW_RAD);
+        if !seen {
+            yaws.push(yaw);
+        }
+    }
+    yaws
+}
+
 fn method_index(m: Method) -> usize {
     Method::ALL.iter().position(|&x| x == m).unwrap_or(0)
 }
@@ -648,6 +720,17 @@ impl FineStage {
         Self::new(self.map.clone(), self.local.clone(), config)
     }
 
+    /// A stage on the same map and network that accepts no ICP result, so that `icp` tries every yaw start and
+    /// returns the fittest: what calibration scores (the best that any start reaches, which is what a threshold
+    /// must separate).
+    pub fn exhaustive(&self) -> Result<Self, FineError> {
+        let config = FineConfig {
+            min_fitness: Some(1.0),
+            ..self.config
+        };
+        Self::new(self.map.clone(), self.local.clone(), config)
+    }
+
     /// The settings.
     pub fn config(&self) -> &FineConfig {
         &self.config
@@ -724,10 +807,11 @@ impl FineStage {
             rmse: 0.0,
             inliers: 0,
             correspondences: 0,
+            icp_starts: 0,
             rejection: None,
             timing,
         };
-        match self.register(m, q, guess, &mut timing) {
+        match self.register(m, q, guess, &mut timing, &mut out.icp_starts) {
             Ok(r) => self.judge(&mut out, &r, guess),
             Err(e) => out.rejection = Some(e),
         }
@@ -754,12 +838,18 @@ impl FineStage {
         out.rmse = r.rmse;
         out.inliers = r.inliers;
         out.correspondences = r.correspondences;
+        out.rejection = self.rejection(out.method, r, guess);
+    }
+
+    /// Why a registration would not be accepted; `None` when it would.
+    fn rejection(&self, m: Method, r: &Registration, guess: &FineGuess) -> Option<FineRejection> {
+        let pose = self.node_pose(guess.node) * r.transform;
         let c = &self.config;
-        let a = self.acceptance(out.method);
+        let a = self.acceptance(m);
         let dist = (pose.translation.vector - guess.coarse.translation.vector)
             .xy()
             .norm();
-        out.rejection = if out.method.uses_icp() && r.fitness < a.min_fitness {
+        if m.uses_icp() && r.fitness < a.min_fitness {
             Some(FineRejection::LowFitness {
                 got: r.fitness,
                 need: a.min_fitness,
@@ -776,26 +866,66 @@ impl FineStage {
             })
         } else {
             None
-        };
+        }
     }
 
-    /// The initial `T_node_query` of the `icp` variant.
-    fn icp_guess(&self, guess: &FineGuess) -> Pose {
+    /// The initial `T_node_query`s of the `icp` variant, the configured one first
+    /// ([`icp_start_yaws`] for the order).
+    fn icp_starts(&self, guess: &FineGuess) -> Vec<Pose> {
         let c = &guess.coarse;
-        let yaw = match (self.config.initial_guess, guess.heading_yaw) {
-            (InitialGuess::Heading, Some(h)) => h,
-            _ => yaw_of(c),
-        };
         let node = self.node_pose(guess.node);
-        let map_query = pose_from_xyz_rpy(
-            c.translation.x,
-            c.translation.y,
-            node.translation.z,
-            0.0,
-            0.0,
-            yaw,
-        );
-        node.inverse() * map_query
+        icp_start_yaws(&self.config, yaw_of(c), guess.heading_yaw)
+            .into_iter()
+            .map(|yaw| {
+                let map_query = pose_from_xyz_rpy(
+                    c.translation.x,
+                    c.translation.y,
+                    node.translation.z,
+                    0.0,
+                    0.0,
+                    yaw,
+                );
+                node.inverse() * map_query
+            })
+            .collect()
+    }
+
+    /// ICP from each start in turn until one passes acceptance; else the fittest. `tried` counts the starts.
+    fn register_icp_starts(
+        &self,
+        polish: &Polish<'_>,
+        guess: &FineGuess,
+        timing: &mut FineTiming,
+        tried: &mut usize,
+    ) -> Result<Registration, FineRejection> {
+        let mut best: Option<((bool, f64), Registration)> = None;
+        let mut first_error = None;
+        for start in self.icp_starts(guess) {
+            *tried += 1;
+            let r = match register_icp(polish, &start) {
+                Ok(r) => r,
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                    continue;
+                }
+            };
+            timing.icp_ms += r.timings.icp_ms;
+            let plausible = match self.rejection(Method::Icp, &r, guess) {
+                None => return Ok(r),
+                Some(FineRejection::LowFitness { .. }) => true,
+                Some(_) => false,
+            };
+            // The fittest start, one that only lacks fitness before any that is implausible for another reason.
+            let key = (plausible, r.fitness);
+            if best.as_ref().is_none_or(|(k, _)| key > *k) {
+                best = Some((key, r));
+            }
+        }
+        match (best, first_error) {
+            (Some((_, r)), _) => Ok(r),
+            (None, Some(e)) => Err(e.into()),
+            (None, None) => Err(FineRejection::Error("no ICP start".into())),
+        }
     }
 
     fn register(
@@ -804,6 +934,7 @@ impl FineStage {
         q: &mut Query<'_>,
         guess: &FineGuess,
         timing: &mut FineTiming,
+        icp_starts: &mut usize,
     ) -> Result<Registration, FineRejection> {
         if m.needs_network() && self.local.is_none() {
             return Err(FineRejection::Error(format!(
@@ -847,9 +978,7 @@ impl FineStage {
         let (slot, target_slot) = match m {
             Method::Icp => {
                 let p = polish.ok_or_else(|| FineRejection::Error("no ICP inputs".into()))?;
-                let r = register_icp(&p, &self.icp_guess(guess))?;
-                timing.icp_ms += r.timings.icp_ms;
-                return Ok(r);
+                return self.register_icp_starts(&p, guess, timing, icp_starts);
             }
             Method::Fpfh | Method::FpfhIcp => (&mut q.fpfh, &entry.fpfh),
             Method::Dlf | Method::DlfIcp => (&mut q.dlf, &entry.dlf),
@@ -1094,6 +1223,99 @@ mod tests {
                 "{after:?}"
             );
         }
+    }
+
+    #[test]
+    fn icp_start_yaws_list_the_other_source_then_a_fan_without_repeats() {
+        let deg = f64::to_radians;
+        let cfg = FineConfig::default(); // heading first, 4 hypotheses 20° apart
+        let yaws = icp_start_yaws(&cfg, deg(10.0), Some(deg(40.0)));
+        let want = [40.0, 10.0, 60.0, 20.0, 80.0];
+        assert_eq!(yaws.len(), want.len(), "{yaws:?}");
+        for (y, w) in yaws.iter().zip(want) {
+            assert!((y.to_degrees() - w).abs() < 1e-9, "{yaws:?}");
+        }
+        // The particles' yaw equal to the heading (within 2°) is not tried twice; the fan fills in.
+        let yaws = icp_start_yaws(&cfg, deg(41.0), Some(deg(40.0)));
+        let got: Vec<f64> = yaws.iter().map(|y| y.to_degrees().round()).collect();
+        assert_eq!(got, [40.0, 60.0, 20.0, 80.0, 0.0]);
+        // Particles first; no heading: the fan around the particles' yaw. Zero hypotheses: one start.
+        let p = FineConfig {
+            initial_guess: InitialGuess::Particles,
+            icp_yaw_hypotheses: 2,
+            icp_yaw_step_deg: 30.0,
+            ..cfg
+        };
+        let got: Vec<f64> = icp_start_yaws(&p, deg(-170.0), None)
+            .iter()
+            .map(|y| wrap_angle(*y).to_degrees().round())
+            .collect();
+        assert_eq!(got, [-170.0, -140.0, 160.0]);
+        let one = FineConfig {
+            icp_yaw_hypotheses: 0,
+            ..cfg
+        };
+        assert_eq!(icp_start_yaws(&one, 0.3, Some(1.0)), [1.0]);
+    }
+
+    #[test]
+    fn icp_from_a_bad_yaw_is_rescued_by_the_yaw_hypotheses() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let node = node();
+        let map = one_node_map(dir.path(), node, &scene());
+        let t_node_query = pose_from_xyz_rpy(1.0, -0.5, 0.0, 0.0, 0.0, 5f64.to_radians());
+        let query = scene().transformed(&t_node_query.inverse());
+        let truth = node.pose() * t_node_query;
+        // The coarse yaw is 45° off; the position is 0.5 m off.
+        let coarse = pose_from_xyz_rpy(
+            truth.translation.x + 0.4,
+            truth.translation.y + 0.3,
+            0.0,
+            0.0,
+            0.0,
+            yaw_of(&truth) + 45f64.to_radians(),
+        );
+        let guess = FineGuess {
+            coarse,
+            heading_yaw: None,
+            node: 0,
+        };
+        let stage = |hypotheses: usize| {
+            let cfg = FineConfig {
+                method: FineMethod::Register(Method::Icp),
+                initial_guess: InitialGuess::Particles,
+                icp_yaw_hypotheses: hypotheses,
+                ..FineConfig::default()
+            };
+            FineStage::new(map.clone(), None, cfg).expect("stage")
+        };
+        let error = |o: &FineOutcome| {
+            let e = o.pose.expect("pose").inverse() * truth;
+            (e.translation.vector.norm(), e.rotation.angle().to_degrees())
+        };
+        // One start: ICP falls into a wrong minimum, which acceptance must not pass as a right pose.
+        // (ICP may also give up: no pose.)
+        let single = stage(0).refine(&query, &guess).expect("icp");
+        assert_eq!(single.icp_starts, 1);
+        assert!(
+            !single.accepted(),
+            "accepted from 45° off: {:?}",
+            single.pose.map(|_| error(&single))
+        );
+        if single.pose.is_some() {
+            let (m, d) = error(&single);
+            assert!(m > 0.3 || d > 3.0, "one start converged: {m} m / {d}°");
+        }
+        // The default hypotheses (±20°, ±40°): the −40° start lies 5° from the truth and wins.
+        let multi = stage(4).refine(&query, &guess).expect("icp");
+        assert!(multi.accepted(), "{:?}", multi.rejection);
+        assert!(
+            multi.icp_starts > 1 && multi.icp_starts <= 5,
+            "{}",
+            multi.icp_starts
+        );
+        let (m, d) = error(&multi);
+        assert!(m < 0.02 && d < 0.2, "{m} m / {d}°");
     }
 
     #[test]

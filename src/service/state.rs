@@ -63,6 +63,36 @@ fn state_err(path: &Path, reason: impl std::fmt::Display) -> ServiceError {
     }
 }
 
+/// Checks, before the map is read, that the daemon will be able to keep its state in `dir`, and leaves nothing
+/// behind: an existing `dir` must be a folder that takes a file; a missing one, a folder that can be created under
+/// its nearest existing ancestor (which must take a file). [`prepare_state_dir`] creates it once the map has loaded,
+/// so a start that fails on its map writes nothing.
+pub fn check_state_dir(dir: &Path) -> Result<(), ServiceError> {
+    let err = |source: std::io::Error| ServiceError::StateDir {
+        path: dir.to_path_buf(),
+        source,
+    };
+    let not_a_dir = || err(std::io::Error::from(std::io::ErrorKind::NotADirectory));
+    let mut at = Some(dir);
+    while let Some(p) = at {
+        let p = if p.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            p
+        };
+        if p.exists() {
+            if !p.is_dir() {
+                return Err(not_a_dir());
+            }
+            let probe = p.join(format!(".mcl-dlf-write-test-{}", std::process::id()));
+            std::fs::write(&probe, b"").map_err(err)?;
+            return std::fs::remove_file(&probe).map_err(err);
+        }
+        at = p.parent();
+    }
+    Ok(())
+}
+
 /// Makes sure the daemon can keep its state in `dir` before it serves anyone: the folder is created when missing
 /// (with its parents) and a probe file is written and removed. Returns whether the folder was created. An
 /// unusable folder is [`ServiceError::StateDir`] at start, not a lost state file at shutdown.
@@ -395,5 +425,29 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("cannot be used"), "{e}");
+    }
+
+    #[test]
+    fn the_state_dir_is_checked_without_creating_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("x/y");
+        check_state_dir(&missing).unwrap();
+        assert!(!dir.path().join("x").exists(), "the check created a folder");
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "a probe was left"
+        );
+        let file = dir.path().join("f");
+        std::fs::write(&file, b"x").unwrap();
+        for bad in [file.clone(), file.join("under/deeper")] {
+            let e = check_state_dir(&bad).unwrap_err().to_string();
+            assert!(
+                e.contains("cannot be used") && e.contains("not a directory"),
+                "{e}"
+            );
+        }
+        prepare_state_dir(&missing).unwrap();
+        check_state_dir(&missing).unwrap();
     }
 }

@@ -87,12 +87,7 @@ struct Plane {
 /// Runs the daemon until SIGTERM or SIGINT; returns how it ended after the state file was written.
 pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunExit, ServiceError> {
     let config = overrides.load(config_file.as_deref())?;
-    let created = super::state::prepare_state_dir(&config.state_dir)?;
-    tracing::info!(
-        "state directory {}{}",
-        config.state_dir.display(),
-        if created { " (created)" } else { "" }
-    );
+    super::state::check_state_dir(&config.state_dir)?;
     let metrics_addr = config
         .metrics
         .address()
@@ -123,6 +118,12 @@ pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunEx
         weights = map.weights_id.as_str(),
         "map loaded in {:.1} s",
         t0.elapsed().as_secs_f64()
+    );
+    let created = super::state::prepare_state_dir(&config.state_dir)?;
+    tracing::info!(
+        "state directory {}{}",
+        config.state_dir.display(),
+        if created { " (created)" } else { "" }
     );
     let mut daemon = Daemon::new(config, map)?;
     let control = daemon.control();
