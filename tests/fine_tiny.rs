@@ -475,7 +475,6 @@ fn replay_icp(data: &std::path::Path, map: &Arc<Map>, n: usize) -> (f64, f64, f6
 #[test]
 fn a_sparser_sensor_calibrates_its_own_threshold_and_both_maps_localize() {
     use mcl_dlf::localizer::calibrate::{CalibrationOptions, calibrate_map};
-    use mcl_dlf::map::builder::{BuildOptions, build_map};
     use mcl_dlf::sim::{self, SensorKind, SimOptions, WorldPreset};
     let tmp = tempfile::tempdir().unwrap();
     let opts = CalibrationOptions {
@@ -497,17 +496,7 @@ fn a_sparser_sensor_calibrates_its_own_threshold_and_both_maps_localize() {
         &vlp_data,
     )
     .unwrap();
-    let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
-    let sessions: Vec<String> = common::MAPPING.iter().map(|s| s.to_string()).collect();
-    let vlp_map_data = build_map(
-        &vlp_data,
-        &sessions,
-        d.as_ref(),
-        &id,
-        &BuildOptions::default(),
-        &|| {},
-    )
-    .unwrap();
+    let vlp_map_data = common::scancontext_map(&vlp_data);
     let mut thresholds = Vec::new();
     for (data, map_data) in [
         (&hdl.data, Map::open(&hdl.map).unwrap().to_data()),

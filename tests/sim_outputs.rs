@@ -269,7 +269,7 @@ fn cli_reports_bad_arguments() {
     ]);
     assert!(!ok && err.contains("scan-spacing"), "{err}");
     let (ok, err) = run(&[
-        "simulate", "--world", "tiny", "--sensor", "vlp16", "--out", out,
+        "simulate", "--world", "tiny", "--sensor", "vlp-32c", "--out", out,
     ]);
     assert!(!ok && err.contains("unknown sensor"), "{err}");
     let png = tmp.path().join("scan.png");

@@ -180,6 +180,30 @@ impl MethodCalibration {
     }
 }
 
+/// A calibration of `icp` alone from the given fitness values (1 m / 1 m / 5°, 1 % false accepts, two true pairs
+/// and one false pair attempted), for tests.
+#[cfg(test)]
+pub(crate) fn icp_example(right: &[f32], wrong: &[f32]) -> FineCalibration {
+    let s = |&fitness: &f32| PairScore {
+        fitness,
+        rmse: 0.05,
+        inliers: 900,
+    };
+    FineCalibration {
+        correct_within_m: 1.0,
+        guess_offset_m: 1.0,
+        guess_yaw_deg: 5.0,
+        methods: vec![MethodCalibration::from_scores(
+            "icp",
+            Criterion::Fitness,
+            0.01,
+            (2, 1),
+            right.iter().map(s).collect(),
+            wrong.iter().map(s).collect(),
+        )],
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -245,19 +269,7 @@ mod tests {
 
     #[test]
     fn the_calibration_round_trips_through_json() {
-        let c = FineCalibration {
-            correct_within_m: 1.0,
-            guess_offset_m: 1.0,
-            guess_yaw_deg: 5.0,
-            methods: vec![MethodCalibration::from_scores(
-                "icp",
-                Criterion::Fitness,
-                0.01,
-                (2, 1),
-                vec![score(0.7, 500), score(0.8, 600)],
-                vec![score(0.3, 100)],
-            )],
-        };
+        let c = icp_example(&[0.7, 0.8], &[0.3]);
         let j = serde_json::to_string(&c).unwrap();
         let back: FineCalibration = serde_json::from_str(&j).unwrap();
         assert_eq!(back, c);

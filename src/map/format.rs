@@ -469,7 +469,6 @@ mod tests {
 
     #[test]
     fn a_format_1_map_loads_without_calibration_and_a_calibrated_one_keeps_it() {
-        use crate::map::acceptance::{Criterion, FineCalibration, MethodCalibration, PairScore};
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("m.safetensors");
         let data = sample();
@@ -483,24 +482,8 @@ mod tests {
         assert_eq!(m.len(), 2);
 
         let mut calibrated = data.clone();
-        let s = |fitness| PairScore {
-            fitness,
-            rmse: 0.05,
-            inliers: 900,
-        };
-        calibrated.meta.fine_calibration = Some(FineCalibration {
-            correct_within_m: 1.0,
-            guess_offset_m: 1.0,
-            guess_yaw_deg: 5.0,
-            methods: vec![MethodCalibration::from_scores(
-                "icp",
-                Criterion::Fitness,
-                0.01,
-                (2, 1),
-                vec![s(0.7), s(0.66)],
-                vec![s(0.31)],
-            )],
-        });
+        calibrated.meta.fine_calibration =
+            Some(crate::map::acceptance::icp_example(&[0.7, 0.66], &[0.31]));
         write_map(&path, &calibrated).unwrap();
         let m = Map::open(&path).unwrap();
         assert_eq!(m.meta(), &calibrated.meta);

@@ -71,10 +71,7 @@ pub const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
 
 /// Generates the tiny world with scans `scan_spacing` metres apart and builds its Scan Context map.
 pub fn tiny_scancontext_world(binary: &str, scan_spacing: f64) -> TinyWorld {
-    use mcl_dlf::map::builder::{BuildOptions, build_map};
-    use mcl_dlf::map::descriptor::build_descriptor;
     use mcl_dlf::map::format::write_map;
-    use mcl_dlf::net::descriptor::DescriptorKind;
     use mcl_dlf::sim::{self, SimOptions, WorldPreset};
     let dir = shared_dir(binary);
     let data = dir.join("tiny");
@@ -83,20 +80,27 @@ pub fn tiny_scancontext_world(binary: &str, scan_spacing: f64) -> TinyWorld {
         ..SimOptions::default()
     };
     sim::generate(WorldPreset::Tiny, 1, &opts, &data).unwrap();
+    let map = dir.join("tiny.map.safetensors");
+    write_map(&map, &scancontext_map(&data)).unwrap();
+    TinyWorld { data, map }
+}
+
+/// The Scan Context map (default build options, no calibration) of the [`MAPPING`] drives under `data`.
+pub fn scancontext_map(data: &Path) -> mcl_dlf::map::MapData {
+    use mcl_dlf::map::builder::{BuildOptions, build_map};
+    use mcl_dlf::map::descriptor::build_descriptor;
+    use mcl_dlf::net::descriptor::DescriptorKind;
     let (d, id) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
     let sessions: Vec<String> = MAPPING.iter().map(|s| s.to_string()).collect();
-    let m = build_map(
-        &data,
+    build_map(
+        data,
         &sessions,
         d.as_ref(),
         &id,
         &BuildOptions::default(),
         &|| {},
     )
-    .unwrap();
-    let map = dir.join("tiny.map.safetensors");
-    write_map(&map, &m).unwrap();
-    TinyWorld { data, map }
+    .unwrap()
 }
 
 /// The tiny world of the service tests (seed 1, two drives, scans 1 m apart), generated once per target folder
