@@ -3,8 +3,8 @@
 
 use super::trainer::EpochRecord;
 use crate::plot::{
-    LEGEND_ROW_PX, MARGIN_PX, Mark, X_LABEL_AREA_PX, Y_LABEL_AREA_PX, axis_style, fonts,
-    label_style, legend_row, titled,
+    MARGIN_PX, Mark, X_LABEL_AREA_PX, Y_LABEL_AREA_PX, axis_style, fonts, label_style, legend_row,
+    titled,
 };
 use plotters::prelude::*;
 use std::path::Path;
@@ -94,14 +94,14 @@ pub fn recall_curve(
     Ok(())
 }
 
-/// The height of the title and legend strips above the chart, pixels (for tests).
-#[cfg(test)]
-const HEADER_PX: u32 = 40 + LEGEND_ROW_PX;
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::plot::LEGEND_ROW_PX;
     use crate::train::trainer::EpochRecord;
+
+    /// The height of the title and legend strips above the chart, pixels.
+    const HEADER_PX: u32 = 40 + LEGEND_ROW_PX;
 
     fn record(epoch: usize, loss: f64, r1: f64, r1pct: f64) -> EpochRecord {
         EpochRecord {
