@@ -93,22 +93,17 @@ pub fn check_state_dir(dir: &Path) -> Result<(), ServiceError> {
     Ok(())
 }
 
-/// Makes sure the daemon can keep its state in `dir` before it serves anyone: the folder is created when missing
-/// (with its parents) and a probe file is written and removed. Returns whether the folder was created. An
+/// Makes sure the daemon can keep its state in `dir` before it serves anyone: the folder is checked
+/// ([`check_state_dir`], which writes and removes a probe file) and created when missing (with its parents).
+/// Returns whether the folder was created. An
 /// unusable folder is [`ServiceError::StateDir`] at start, not a lost state file at shutdown.
 pub fn prepare_state_dir(dir: &Path) -> Result<bool, ServiceError> {
-    let err = |source: std::io::Error| ServiceError::StateDir {
+    check_state_dir(dir)?;
+    let created = !dir.exists();
+    std::fs::create_dir_all(dir).map_err(|source| ServiceError::StateDir {
         path: dir.to_path_buf(),
         source,
-    };
-    if dir.exists() && !dir.is_dir() {
-        return Err(err(std::io::Error::from(std::io::ErrorKind::NotADirectory)));
-    }
-    let created = !dir.exists();
-    std::fs::create_dir_all(dir).map_err(err)?;
-    let probe = dir.join(format!(".write-test-{}", std::process::id()));
-    std::fs::write(&probe, b"").map_err(err)?;
-    std::fs::remove_file(&probe).map_err(err)?;
+    })?;
     Ok(created)
 }
 
