@@ -2,11 +2,13 @@
 //! `node_drive` (u32, N), `descriptors` (f32, N×D), `cloud_offsets` (u64, N+1) and `cloud_points` (i16, P×3,
 //! centimetres in each node's sensor frame), and string metadata `format_version`, `weights_id`,
 //! `descriptor_kind`, `descriptor_dim`, `spacing`, `preprocess` (JSON), `drives` (JSON list) and, from version 2
-//! on, optionally `fine_calibration` (JSON, [`super::acceptance::FineCalibration`]). Version 1 files (no
-//! calibration) still load.
+//! on, optionally `fine_calibration` (JSON, [`super::acceptance::FineCalibration`]), and from version 3 on
+//! `checksum`: `crc32:` and eight hex digits, the CRC-32 of the file's tensor data (everything after the header).
+//! Version 1 files (no calibration) and version 2 files (no checksum, loaded with a warning) still load.
 //!
-//! Reading validates everything before a [`Map`] exists: version, shapes, dtypes, offsets; it never panics on a
-//! damaged file. Writing goes to a temporary file renamed into place.
+//! Reading validates everything before a [`Map`] exists: version, checksum, shapes, dtypes, offsets; it never
+//! panics on a damaged file. Writing goes to a temporary file, synced, renamed into place, and the folder synced:
+//! a crash leaves the old map or the new one, never a torn one.
 
 use super::{Backing, Map, MapData, MapError, MapMeta, MapNode, Preprocess};
 use crate::net::descriptor::DescriptorKind;
@@ -15,7 +17,20 @@ use std::collections::HashMap;
 use std::path::Path;
 
 /// Version of the map file layout this build writes (it reads 1 up to this one).
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
+
+/// The `checksum` value of a safetensors file's bytes: the CRC-32 of its data section (after the 8-byte header
+/// length and the header). `None` when the bytes are too short to hold the header they announce.
+fn data_checksum(bytes: &[u8]) -> Option<String> {
+    let header: [u8; 8] = bytes.get(..8)?.try_into().ok()?;
+    let start = usize::try_from(u64::from_le_bytes(header))
+        .ok()?
+        .checked_add(8)?;
+    Some(format!(
+        "crc32:{:08x}",
+        crc32fast::hash(bytes.get(start..)?)
+    ))
+}
 
 fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
     v.iter().flat_map(|&x| f(x)).collect()
@@ -32,9 +47,19 @@ pub fn write_map(path: &Path, map: &MapData) -> Result<(), MapError> {
         std::fs::create_dir_all(dir).map_err(io)?;
     }
     let tmp = path.with_extension("safetensors.partial");
-    std::fs::write(&tmp, &bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)?;
-    Ok(())
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        std::io::Write::write_all(&mut f, &bytes)?;
+        f.sync_all()?;
+        drop(f);
+        std::fs::rename(&tmp, path)?;
+        let dir = path.parent().filter(|d| !d.as_os_str().is_empty());
+        std::fs::File::open(dir.unwrap_or(Path::new(".")))?.sync_all()
+    };
+    write().map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        io(e)
+    })
 }
 
 /// The bytes of a map file (`path` names it in errors): what [`write_map`] writes, or what
@@ -106,13 +131,16 @@ pub fn map_bytes(path: &Path, map: &MapData) -> Result<Vec<u8>, MapError> {
             bytes_of(&map.cloud_points, i16::to_le_bytes),
         ),
     ];
-    let mut views = Vec::new();
-    for (name, dtype, shape, data) in &buffers {
-        views.push((
-            *name,
-            TensorView::new(*dtype, shape.clone(), data).map_err(st)?,
-        ));
-    }
+    let views = || -> Result<Vec<(&str, TensorView<'_>)>, MapError> {
+        let mut views = Vec::new();
+        for (name, dtype, shape, data) in &buffers {
+            views.push((
+                *name,
+                TensorView::new(*dtype, shape.clone(), data).map_err(st)?,
+            ));
+        }
+        Ok(views)
+    };
     let meta = &map.meta;
     let json = |v: serde_json::Result<String>| {
         v.map_err(|e| MapError::Metadata {
@@ -141,7 +169,14 @@ pub fn map_bytes(path: &Path, map: &MapData) -> Result<Vec<u8>, MapError> {
     if let Some(c) = &meta.fine_calibration {
         info.insert("fine_calibration".into(), json(serde_json::to_string(c))?);
     }
-    safetensors::serialize(views, Some(info)).map_err(st)
+    // The checksum covers the data section, which the header (and so the checksum itself) does not change.
+    let unsummed = safetensors::serialize(views()?, Some(info.clone())).map_err(st)?;
+    let sum = data_checksum(&unsummed).ok_or_else(|| MapError::NotAMap {
+        path: path.to_path_buf(),
+        reason: "serialized map shorter than its header".into(),
+    })?;
+    info.insert("checksum".into(), sum);
+    safetensors::serialize(views()?, Some(info)).map_err(st)
 }
 
 impl Map {
@@ -206,15 +241,35 @@ impl Map {
             reason,
         };
         let version = get("format_version")?;
-        if !version
+        let Some(v) = version
             .parse::<u32>()
-            .is_ok_and(|v| (1..=FORMAT_VERSION).contains(&v))
-        {
+            .ok()
+            .filter(|v| (1..=FORMAT_VERSION).contains(v))
+        else {
             return Err(MapError::Version {
                 path: p(),
                 found: version.clone(),
                 supported: FORMAT_VERSION,
             });
+        };
+        match (md.get("checksum"), v) {
+            (Some(stored), _) => {
+                let computed = data_checksum(&backing).unwrap_or_default();
+                if &computed != stored {
+                    return Err(MapError::Checksum {
+                        path: p(),
+                        stored: stored.clone(),
+                        computed,
+                    });
+                }
+            }
+            (None, 3..) => return Err(bad("checksum", "missing".into())),
+            (None, _) => tracing::warn!(
+                path = %path.display(),
+                version = v,
+                "map file without a checksum (format {v}): damage to its data cannot be detected; rebuild it \
+                 with `mcl-dlf map build`"
+            ),
         }
         let kind: DescriptorKind =
             serde_json::from_str(&format!("\"{}\"", get("descriptor_kind")?))
@@ -465,6 +520,45 @@ mod tests {
         edit(&mut md);
         let views: Vec<(String, TensorView)> = st.tensors();
         safetensors::serialize_to_file(views, Some(md), path).unwrap();
+    }
+
+    #[test]
+    fn damaged_data_fails_the_checksum_and_a_format_2_map_without_one_still_loads() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let data = sample();
+        write_map(&path, &data).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        assert!(Map::open(&path).is_ok());
+        // One bit of the last tensor byte flipped: the header still parses, the data is wrong.
+        let mut bad = good.clone();
+        *bad.last_mut().unwrap() ^= 0x01;
+        std::fs::write(&path, &bad).unwrap();
+        match Map::open(&path) {
+            Err(MapError::Checksum {
+                stored, computed, ..
+            }) => {
+                assert!(stored.starts_with("crc32:") && computed.starts_with("crc32:"));
+                assert_ne!(stored, computed);
+            }
+            other => panic!("expected a checksum error, got {other:?}"),
+        }
+        // A format-2 file has no checksum: it loads (with a warning); a format-3 file without one is refused.
+        write_edited(&path, &data, |m| {
+            m.remove("checksum");
+            m.insert("format_version".into(), "2".into());
+        });
+        assert_eq!(Map::open(&path).unwrap().len(), 2);
+        write_edited(&path, &data, |m| {
+            m.remove("checksum");
+        });
+        assert!(matches!(
+            Map::open(&path),
+            Err(MapError::Metadata {
+                key: "checksum",
+                ..
+            })
+        ));
     }
 
     #[test]

@@ -53,6 +53,16 @@ pub enum MapError {
         /// What is wrong.
         reason: String,
     },
+    /// The tensor data does not match the checksum the file was written with (a damaged or altered file).
+    #[error("{path}: map file damaged: its data's checksum is {computed}, the file says {stored}")]
+    Checksum {
+        /// The file.
+        path: PathBuf,
+        /// The checksum in the file's header.
+        stored: String,
+        /// The checksum of the data as read.
+        computed: String,
+    },
     /// The format version is not the one this build reads.
     #[error("{path}: map format version {found}, this build reads versions 1 to {supported}")]
     Version {

@@ -19,7 +19,8 @@ use super::registry::Registry;
 use super::robot::{Command, Robot, RunQueue};
 use super::shared_map::SharedMap;
 use super::state::{
-    ResumeStep, SavedRobot, SavedState, read_state, resume_plan, saved_robot, write_state,
+    ResumeStep, SavedRobot, SavedState, StateSource, load_state, resume_plan, saved_robot,
+    write_state,
 };
 use super::{ServiceError, Svc};
 use crate::geometry::pose_from_xy_yaw;
@@ -382,13 +383,29 @@ impl State {
     }
 
     /// Registers the robots of the state file and starts those that were tracking on this same map from their
-    /// saved pose. A missing, unreadable or foreign state file is logged and otherwise ignored.
+    /// saved pose. A damaged state file is moved aside and the previous one used (`state::load_state`); a
+    /// missing, unreadable or foreign one is logged and otherwise ignored: the daemon starts without it.
     fn resume(&mut self) {
         if !self.config.resume.enabled {
             return;
         }
-        let saved = match read_state(&self.config.state_dir) {
-            Ok(Some(s)) => s,
+        let saved = match load_state(&self.config.state_dir) {
+            Ok(Some((s, StateSource::Current))) => s,
+            Ok(Some((s, StateSource::Previous { refused, kept_as }))) => {
+                let kept = kept_as.map_or_else(
+                    || "left in place".into(),
+                    |p| format!("kept as {}", p.display()),
+                );
+                match refused {
+                    Some(why) => tracing::error!(
+                        "state file refused ({why}; {kept}): resuming from the previous one"
+                    ),
+                    None => tracing::warn!(
+                        "no state file, resuming from the previous one (a write was cut off)"
+                    ),
+                }
+                s
+            }
             Ok(None) => return,
             Err(e) => {
                 tracing::warn!("not resuming robots: {e}");

@@ -1,6 +1,8 @@
 //! The daemon's state file (`<state_dir>/robots.json`): each robot's last pose, written atomically at shutdown
 //! (temporary file, fsync, rename, fsync of the folder) and read at start to resume the robots. A state file
-//! belongs to one map (by id); it is ignored for another map.
+//! belongs to one map (by id); it is ignored for another map. Each write keeps the file it replaces as
+//! `robots.json.prev`; at start a damaged state file is moved aside (`robots.json.bad-<unix ns>`, kept for
+//! inspection, never overwritten) and the previous one is used instead ([`load_state`]).
 //!
 //! This module reads and writes the file, and decides, as pure functions, what goes into it
 //! ([`saved_robot`]) and what the daemon does with it at start ([`resume_plan`]); the daemon carries that out.
@@ -19,6 +21,8 @@ use std::path::{Path, PathBuf};
 pub const STATE_VERSION: u32 = 1;
 /// File name inside the state folder.
 pub const STATE_FILE: &str = "robots.json";
+/// The state file that the last write replaced, inside the state folder.
+pub const PREVIOUS_STATE_FILE: &str = "robots.json.prev";
 
 /// Everything the state file holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -119,6 +123,10 @@ pub fn write_state(dir: &Path, state: &SavedState) -> Result<PathBuf, ServiceErr
         f.write_all(b"\n")?;
         f.sync_all()?;
         drop(f);
+        // The replaced file stays as the previous one: a crash between the renames leaves it to load.
+        if path.exists() {
+            std::fs::rename(&path, dir.join(PREVIOUS_STATE_FILE))?;
+        }
         std::fs::rename(&tmp, &path)?;
         std::fs::File::open(dir)?.sync_all()
     };
@@ -132,16 +140,20 @@ pub fn write_state(dir: &Path, state: &SavedState) -> Result<PathBuf, ServiceErr
 /// Reads the state file of `dir`: `Ok(None)` when there is none, an error naming the file when it is unreadable
 /// or not a state file of this version.
 pub fn read_state(dir: &Path) -> Result<Option<SavedState>, ServiceError> {
-    let path = state_path(dir);
-    let text = match std::fs::read_to_string(&path) {
+    read_state_file(&state_path(dir))
+}
+
+/// Reads one state file (see [`read_state`]).
+fn read_state_file(path: &Path) -> Result<Option<SavedState>, ServiceError> {
+    let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(state_err(&path, e)),
+        Err(e) => return Err(state_err(path, e)),
     };
-    let state: SavedState = serde_json::from_str(&text).map_err(|e| state_err(&path, e))?;
+    let state: SavedState = serde_json::from_str(&text).map_err(|e| state_err(path, e))?;
     if state.version != STATE_VERSION {
         return Err(state_err(
-            &path,
+            path,
             format!(
                 "version {}, this build reads version {STATE_VERSION}",
                 state.version
@@ -154,11 +166,63 @@ pub fn read_state(dir: &Path) -> Result<Option<SavedState>, ServiceError> {
         .find(|r| r.pose.iter().any(|v| !v.is_finite()))
     {
         return Err(state_err(
-            &path,
+            path,
             format!("robot {:?}: non-finite pose", r.id),
         ));
     }
     Ok(Some(state))
+}
+
+/// Which file [`load_state`] resumed from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StateSource {
+    /// The state file.
+    Current,
+    /// The previous state file: the current one was missing (a crash between the renames of a write) or
+    /// refused (`refused` says why; the file was moved to `kept_as`, or stays where it was when `None`).
+    Previous {
+        /// Why the current file was not used (`None`: there was none).
+        refused: Option<String>,
+        /// Where the refused file now is.
+        kept_as: Option<PathBuf>,
+    },
+}
+
+/// The state to resume from at start: the state file, else the previous one. A damaged or unreadable state
+/// file is moved aside (so that the next write cannot turn it into the previous file) and the previous one is
+/// read instead. `Ok(None)`: neither exists. An error: the state file is refused and no previous one can be
+/// read (its error, with the previous file's, if any).
+pub fn load_state(dir: &Path) -> Result<Option<(SavedState, StateSource)>, ServiceError> {
+    let previous = || read_state_file(&dir.join(PREVIOUS_STATE_FILE));
+    let (refused, kept_as) = match read_state(dir) {
+        Ok(Some(s)) => return Ok(Some((s, StateSource::Current))),
+        Ok(None) => (None, None),
+        Err(e) => {
+            let path = state_path(dir);
+            let unix_ns = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos());
+            let aside = dir.join(format!("{STATE_FILE}.bad-{unix_ns}"));
+            let kept = std::fs::rename(&path, &aside).ok().map(|_| aside);
+            (Some(e), kept)
+        }
+    };
+    match (previous(), refused) {
+        (Ok(Some(s)), refused) => Ok(Some((
+            s,
+            StateSource::Previous {
+                refused: refused.map(|e| e.to_string()),
+                kept_as,
+            },
+        ))),
+        (Ok(None), None) => Ok(None),
+        (Ok(None), Some(e)) => Err(e),
+        (Err(p), None) => Err(p),
+        (Err(p), Some(e)) => Err(state_err(
+            &state_path(dir),
+            format!("{e}; the previous state file is refused too: {p}"),
+        )),
+    }
 }
 
 impl SavedState {
@@ -321,6 +385,70 @@ mod tests {
             .replace("2.0", "1e999");
         std::fs::write(&p, json).unwrap();
         assert!(read_state(&sub).is_err());
+    }
+
+    #[test]
+    fn a_damaged_state_file_is_kept_aside_and_the_previous_one_resumes() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        assert_eq!(load_state(d).unwrap(), None);
+        let first = sample();
+        let mut second = sample();
+        second.saved_unix_ns += 1;
+        write_state(d, &first).unwrap();
+        write_state(d, &second).unwrap();
+        assert_eq!(
+            read_state_file(&d.join(PREVIOUS_STATE_FILE)).unwrap(),
+            Some(first.clone())
+        );
+        assert_eq!(
+            load_state(d).unwrap(),
+            Some((second.clone(), StateSource::Current))
+        );
+        // Truncated mid-way (a disk that lost the tail): refused, moved aside, the previous one resumes.
+        let text = std::fs::read(state_path(d)).unwrap();
+        std::fs::write(state_path(d), &text[..text.len() / 2]).unwrap();
+        let Some((
+            s,
+            StateSource::Previous {
+                refused: Some(why),
+                kept_as: Some(kept),
+            },
+        )) = load_state(d).unwrap()
+        else {
+            panic!("expected the previous state");
+        };
+        assert_eq!(s, first);
+        assert!(why.contains(STATE_FILE), "{why}");
+        assert_eq!(
+            std::fs::read(&kept).unwrap(),
+            &text[..text.len() / 2],
+            "the damaged file is kept"
+        );
+        assert!(!state_path(d).exists());
+        // The next write cannot make the damaged file the previous one.
+        write_state(d, &second).unwrap();
+        assert_eq!(
+            read_state_file(&d.join(PREVIOUS_STATE_FILE)).unwrap(),
+            Some(first)
+        );
+        // A crash between the renames: no state file, the previous one resumes.
+        std::fs::remove_file(state_path(d)).unwrap();
+        assert!(matches!(
+            load_state(d).unwrap(),
+            Some((
+                _,
+                StateSource::Previous {
+                    refused: None,
+                    kept_as: None
+                }
+            ))
+        ));
+        // Both damaged: an error naming both, and nothing resumes.
+        std::fs::write(state_path(d), "{").unwrap();
+        std::fs::write(d.join(PREVIOUS_STATE_FILE), "[").unwrap();
+        let e = load_state(d).unwrap_err().to_string();
+        assert!(e.contains("previous state file is refused too"), "{e}");
     }
 
     #[test]
