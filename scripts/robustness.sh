@@ -8,7 +8,9 @@
 #   scripts/robustness.sh [OUT]            OUT defaults to out/robustness; the table goes to OUT/robustness.md
 #
 # Settings by environment: WORLD (tiny), SEEDS ("11 12"), SENSORS ("vlp16 hdl32e hdl64e os1-128"), SPACINGS ("1 2"),
-# MIXED ("hdl64e:vlp16 os1-128:vlp16": map sensor:query sensor, at the first seed and spacing), FINE (icp),
+# MIXED ("hdl64e:vlp16 os1-128:vlp16": map sensor:query sensor, at the first seed and spacing; the map's Scan
+# Context keeps the points on the query sensor's beams that the map sensor covers, `map build --sc-beams`),
+# FINE (icp),
 # MAX_SCANS (all), BIN (target/release/mcl-dlf, built when missing). Existing worlds and maps under OUT are reused.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,11 +34,34 @@ world() { # seed sensor spacing -> data folder (simulated once)
     echo "$d"
 }
 
-map_of() { # data folder -> map file (built and calibrated once)
-    local m="$1.map.safetensors"
+map_of() { # data folder [LOWER,UPPER,COUNT beam pattern] -> map file (built and calibrated once)
+    local m="$1.map.safetensors" crop=()
+    if [[ -n ${2:-} ]]; then
+        m="$1.beams$2.map.safetensors"
+        crop=("--sc-beams=$2")
+    fi
     [[ -f $m ]] || "$BIN" map build --dataset "$1" --sessions "$MAPPING" --descriptor scancontext \
-        --calibrate "$FINE" --out "$m" >/dev/null
+        --calibrate "$FINE" "${crop[@]}" --out "$m" >/dev/null
     echo "$m"
+}
+
+beams() { # sensor -> "lowest highest count" of its beams, degrees (src/sim/lidar.rs; evenly spaced but the HDL-64E)
+    case $1 in
+    vlp16) echo "-15 15 16" ;;
+    hdl32e) echo "-30.67 10.67 32" ;;
+    hdl64e) echo "-24.33 2 64" ;;
+    os1-128) echo "-22.5 22.5 128" ;;
+    *) echo "unknown sensor $1" >&2 && exit 2 ;;
+    esac
+}
+
+common_beams() { # map sensor, query sensor -> LOWER,UPPER,COUNT: the query sensor's beams that the map sensor covers
+    read -r ml mu _ <<<"$(beams "$1")"
+    read -r ql qu qn <<<"$(beams "$2")"
+    python3 -c "
+step = ($qu - $ql) / ($qn - 1)
+ks = [k for k in range($qn) if $ml - 0.25 <= $ql + k * step <= $mu + 0.25]
+print(f'{$ql + ks[0] * step:g},{$ql + ks[-1] * step:g},{len(ks)}')"
 }
 
 queries() { # data folder -> its drives that are not mapping drives, comma separated
@@ -70,7 +95,7 @@ spacing=$1
 for pair in $MIXED; do
     ms=${pair%%:*} qs=${pair##*:}
     echo "mixed case seed $seed, map $ms, queries $qs, ${spacing} m" >&2
-    m=$(map_of "$(world "$seed" "$ms" "$spacing")")
+    m=$(map_of "$(world "$seed" "$ms" "$spacing")" "$(common_beams "$ms" "$qs")")
     run_case "s$seed-$ms-map-$qs-queries-d$spacing" "$m" "$(world "$seed" "$qs" "$spacing")"
 done
 

@@ -9,7 +9,7 @@ use mcl_dlf::eval::report::{summary_json, write_report};
 use mcl_dlf::eval::{FineEval, Protocol, replay_session_fine};
 use mcl_dlf::localizer::{FineMethod, FineStage, LocalizerConfig};
 use mcl_dlf::map::Map;
-use mcl_dlf::map::descriptor::{build_descriptor, parse_kind};
+use mcl_dlf::map::descriptor::{build_descriptor, descriptor_for_map, parse_kind};
 use mcl_dlf::net::MinkUNeXtDescriptor;
 use mcl_dlf::net::descriptor::DescriptorKind;
 use mcl_dlf::service::config::ServiceConfig;
@@ -114,7 +114,12 @@ pub fn run(a: EvalArgs) -> Result<()> {
         DescriptorKind::Minkunext => a.weights.as_deref(),
         DescriptorKind::Scancontext => None,
     };
-    let (descriptor, weights_id) = build_descriptor(kind, global_weights)?;
+    // A map's own descriptor is rebuilt as the map names it (a Scan Context elevation range).
+    let (descriptor, weights_id) = if kind == map.meta().descriptor_kind {
+        descriptor_for_map(kind, global_weights, &map.meta().weights_id)?
+    } else {
+        build_descriptor(kind, global_weights)?
+    };
     map.check_descriptor(kind, &weights_id)?;
     let nodes = Arc::new(map.nodes_for_mcl()?);
     config.mcl.seed = a.seed;

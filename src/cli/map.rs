@@ -1,13 +1,15 @@
 //! `mcl-dlf map build|info|plot`: argument handling only; the work is in `mcl_dlf::map`.
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use mcl_dlf::map::builder::{BuildOptions, build_map};
-use mcl_dlf::map::descriptor::{build_descriptor, parse_kind};
+use mcl_dlf::map::descriptor::{build_descriptor, build_scancontext, parse_kind};
 use mcl_dlf::map::format::write_map;
 use mcl_dlf::map::plot::plot_map;
 use mcl_dlf::map::{Map, Preprocess};
+use mcl_dlf::net::descriptor::DescriptorKind;
+use mcl_dlf::net::scancontext::{BeamPattern, ScanContextConfig};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -47,6 +49,22 @@ pub struct BuildArgs {
     /// Network weights (safetensors) for minkunext.
     #[arg(long)]
     pub weights: Option<PathBuf>,
+    /// Scan Context only, for robots whose sensor has fewer beams than the mapping sensor: keep only the points
+    /// on these evenly spaced beams (`LOWER,UPPER,COUNT`, degrees above the sensor's horizontal plane), in the
+    /// map and in every query (the map stores the pattern), so that both fill the descriptor's cells alike. Give
+    /// the robots' beams that the mapping sensor also covers: `-15,1,9` for a VLP-16 (16 beams over ±15°) on an
+    /// HDL-64E map (+2° to -24.3°), `-15,15,16` on a map of a sensor covering ±15°. Default: every point.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_name = "LOWER,UPPER",
+        allow_hyphen_values = true
+    )]
+    pub sc_beams: Option<Vec<f32>>,
+    /// With --sc-beams: the height of the sensor's origin in the scans' frame, metres (the simulator's mount and
+    /// NCLT's Velodyne: 0.95 m above the body origin).
+    #[arg(long, default_value_t = 0.95)]
+    pub sc_sensor_z: f32,
     /// Output map file (.safetensors).
     #[arg(long)]
     pub out: PathBuf,
@@ -110,7 +128,31 @@ pub fn run(args: MapArgs) -> Result<()> {
 
 fn build(a: BuildArgs) -> Result<()> {
     let kind = parse_kind(&a.descriptor)?;
-    let (descriptor, weights_id) = build_descriptor(kind, a.weights.as_deref())?;
+    let (descriptor, weights_id) = match (&a.sc_beams, kind) {
+        (None, _) => build_descriptor(kind, a.weights.as_deref())?,
+        (Some(range), DescriptorKind::Scancontext) => {
+            let &[lower_deg, upper_deg, count] = range.as_slice() else {
+                bail!("invalid option --sc-beams: give LOWER,UPPER,COUNT (got {range:?})")
+            };
+            if !(count >= 2.0 && count.fract() == 0.0) {
+                bail!(
+                    "invalid option --sc-beams: COUNT must be a whole number of at least 2 (got {count})"
+                )
+            }
+            build_scancontext(ScanContextConfig {
+                beams: Some(BeamPattern {
+                    lower_deg,
+                    upper_deg,
+                    count: count as u32,
+                    origin_z: a.sc_sensor_z,
+                }),
+                ..ScanContextConfig::default()
+            })?
+        }
+        (Some(_), DescriptorKind::Minkunext) => {
+            bail!("invalid option --sc-beams: it applies to --descriptor scancontext only")
+        }
+    };
     let opts = BuildOptions {
         spacing: a.spacing,
         preprocess: Preprocess {

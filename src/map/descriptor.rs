@@ -6,7 +6,7 @@ use super::MapError;
 use crate::cloud::PointCloud;
 use crate::net::NetError;
 use crate::net::descriptor::{DescriptorKind, PlaceDescriptor};
-use crate::net::scancontext::{ScanContext, ScanContextConfig};
+use crate::net::scancontext::{BeamPattern, ScanContext, ScanContextConfig};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -25,12 +25,87 @@ pub fn parse_kind(name: &str) -> Result<DescriptorKind, MapError> {
 /// Harmonics per ring kept by [`ScanContextSpectrum`].
 pub const SPECTRUM_HARMONICS: usize = 8;
 
-/// The weights id of a Scan Context configuration (it has no weights: the id names its parameters).
+/// The weights id of a Scan Context configuration (it has no weights: the id names its parameters, and a beam
+/// pattern as `-beams{lower}to{upper}x{count}z{origin_z}`).
 pub fn scancontext_id(c: &ScanContextConfig) -> String {
-    format!(
+    let mut id = format!(
         "scancontext-fft{}-r{}-s{}-m{}-h{}",
         SPECTRUM_HARMONICS, c.rings, c.sectors, c.max_radius, c.sensor_height
-    )
+    );
+    if let Some(b) = c.beams {
+        id.push_str(&format!(
+            "-beams{}to{}x{}z{}",
+            b.lower_deg, b.upper_deg, b.count, b.origin_z
+        ));
+    }
+    id
+}
+
+/// Reads `{lower}to{upper}x{count}z{origin_z}`.
+fn parse_beams(text: &str) -> Option<BeamPattern> {
+    let (lower, rest) = text.split_once("to")?;
+    let (upper, rest) = rest.split_once('x')?;
+    let (count, origin_z) = rest.split_once('z')?;
+    Some(BeamPattern {
+        lower_deg: lower.parse().ok()?,
+        upper_deg: upper.parse().ok()?,
+        count: count.parse().ok()?,
+        origin_z: origin_z.parse().ok()?,
+    })
+}
+
+/// The Scan Context configuration that a map's descriptor id names: the defaults with the id's beam pattern.
+/// An id this build does not produce from that configuration (other bins, say) is an error that names both.
+pub fn scancontext_config_of(id: &str) -> Result<ScanContextConfig, MapError> {
+    let bad = |reason: String| MapError::Descriptor {
+        kind: "scancontext".into(),
+        reason,
+    };
+    let mut config = ScanContextConfig::default();
+    if let Some((_, beams)) = id.split_once("-beams") {
+        config.beams = Some(parse_beams(beams).ok_or_else(|| {
+            bad(format!(
+                "descriptor id `{id}`: unreadable beam pattern `{beams}`"
+            ))
+        })?);
+    }
+    let expected = scancontext_id(&config);
+    if expected != id {
+        return Err(bad(format!(
+            "descriptor id `{id}` is not one this build computes (closest: `{expected}`)"
+        )));
+    }
+    Ok(config)
+}
+
+/// A Scan Context descriptor (the yaw-invariant spectrum the filter retrieves with) of `config`, and its id.
+pub fn build_scancontext(
+    config: ScanContextConfig,
+) -> Result<(Arc<dyn PlaceDescriptor>, String), MapError> {
+    let fail = |e: NetError| MapError::Descriptor {
+        kind: "scancontext".into(),
+        reason: e.to_string(),
+    };
+    let sc = ScanContext::new(config).map_err(fail)?;
+    let spectrum = ScanContextSpectrum::new(sc, SPECTRUM_HARMONICS).map_err(fail)?;
+    Ok((Arc::new(spectrum), scancontext_id(&config)))
+}
+
+/// The descriptor that queries a map: [`build_descriptor`], except that Scan Context takes the configuration
+/// that the map's descriptor id names (its beam pattern), so that queries are binned as the map was.
+pub fn descriptor_for_map(
+    kind: DescriptorKind,
+    weights: Option<&Path>,
+    map_weights_id: &str,
+) -> Result<(Arc<dyn PlaceDescriptor>, String), MapError> {
+    match kind {
+        // An id this build cannot read gives the default descriptor: checking it against the map then names
+        // both ids (`Map::check_descriptor`).
+        DescriptorKind::Scancontext if weights.is_none() => {
+            build_scancontext(scancontext_config_of(map_weights_id).unwrap_or_default())
+        }
+        _ => build_descriptor(kind, weights),
+    }
 }
 
 /// Scan Context made yaw-invariant for Euclidean retrieval: for each ring, the magnitudes of the first
@@ -101,18 +176,7 @@ pub fn build_descriptor(
                     reason: format!("takes no weights (got --weights {})", w.display()),
                 });
             }
-            let config = ScanContextConfig::default();
-            let sc = ScanContext::new(config).map_err(|e| MapError::Descriptor {
-                kind: "scancontext".into(),
-                reason: e.to_string(),
-            })?;
-            let spectrum = ScanContextSpectrum::new(sc, SPECTRUM_HARMONICS).map_err(|e| {
-                MapError::Descriptor {
-                    kind: "scancontext".into(),
-                    reason: e.to_string(),
-                }
-            })?;
-            Ok((Arc::new(spectrum), scancontext_id(&config)))
+            build_scancontext(ScanContextConfig::default())
         }
         DescriptorKind::Minkunext => {
             let w = weights.ok_or_else(|| MapError::Descriptor {
@@ -178,5 +242,41 @@ mod tests {
         );
         assert!(build_descriptor(DescriptorKind::Minkunext, None).is_err());
         assert!(build_descriptor(DescriptorKind::Scancontext, Some(Path::new("w"))).is_err());
+    }
+
+    #[test]
+    fn a_maps_scancontext_id_names_its_beam_pattern() {
+        let plain = scancontext_id(&ScanContextConfig::default());
+        assert_eq!(
+            scancontext_config_of(&plain).unwrap(),
+            ScanContextConfig::default()
+        );
+        let cropped = ScanContextConfig {
+            beams: Some(BeamPattern {
+                lower_deg: -15.0,
+                upper_deg: 1.0,
+                count: 9,
+                origin_z: 0.95,
+            }),
+            ..Default::default()
+        };
+        let id = scancontext_id(&cropped);
+        assert_eq!(id, format!("{plain}-beams-15to1x9z0.95"));
+        assert_eq!(scancontext_config_of(&id).unwrap(), cropped);
+        let (_, queried) = descriptor_for_map(DescriptorKind::Scancontext, None, &id).unwrap();
+        assert_eq!(queried, id, "queries are binned as the map was");
+        for bad in [
+            format!("{plain}-beamsxto1x9z0.95"),
+            format!("{plain}-beams-15to1x9"),
+            "scancontext-fft8-r40-s60-m80-h2".to_string(),
+        ] {
+            assert!(
+                matches!(
+                    scancontext_config_of(&bad),
+                    Err(MapError::Descriptor { .. })
+                ),
+                "{bad}"
+            );
+        }
     }
 }

@@ -35,6 +35,47 @@ pub struct ScanContextConfig {
     /// Added to every z before binning so that cell heights are ≥ 0 (the sensor's height above the ground);
     /// heights still below 0 after the offset are clamped to 0.
     pub sensor_height: f32,
+    /// Keep only the points on these beams (see [`BeamPattern`]); unset: every point.
+    pub beams: Option<BeamPattern>,
+}
+
+/// A sensor's beams, evenly spaced in elevation: the points of a denser sensor that lie on them are what the
+/// sparser sensor would have returned. A cell is filled, or not, according to the rings that reach it, so a map
+/// from a 64-ring sensor and scans of a 16-ring one fill different cells (a 16-ring sensor leaves the ground
+/// between its rings empty); emulating the 16-ring pattern on both sides makes their descriptors comparable.
+/// Set at `map build` (`--sc-beams`), stored in the map's descriptor id, and applied to every query.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BeamPattern {
+    /// Elevation of the lowest beam, degrees above the sensor's horizontal plane.
+    pub lower_deg: f32,
+    /// Elevation of the highest beam, degrees.
+    pub upper_deg: f32,
+    /// Number of beams (≥ 2), evenly spaced from the lowest to the highest.
+    pub count: u32,
+    /// Height of the sensor's origin in the scan's frame, metres (the body frame: the simulator mounts the
+    /// sensor 0.95 m above the body origin, NCLT's Velodyne sits 0.957 m above it).
+    pub origin_z: f32,
+}
+
+/// The half-width of a beam, degrees: a point belongs to a beam within this of its elevation (at most a quarter
+/// of the beam spacing).
+pub const BEAM_HALF_WIDTH_DEG: f32 = 0.25;
+
+impl BeamPattern {
+    fn step_deg(&self) -> f32 {
+        (self.upper_deg - self.lower_deg) / (self.count.max(2) - 1) as f32
+    }
+
+    /// Whether a point (scan frame) lies on one of the beams.
+    pub fn keeps(&self, range: f32, z: f32) -> bool {
+        let step = self.step_deg();
+        let elevation = (z - self.origin_z).atan2(range).to_degrees();
+        let k = ((elevation - self.lower_deg) / step).round();
+        k >= 0.0
+            && k < self.count as f32
+            && (elevation - (self.lower_deg + k * step)).abs()
+                <= BEAM_HALF_WIDTH_DEG.min(step / 4.0)
+    }
 }
 
 impl Default for ScanContextConfig {
@@ -44,6 +85,7 @@ impl Default for ScanContextConfig {
             sectors: 60,
             max_radius: 80.0,
             sensor_height: 2.0,
+            beams: None,
         }
     }
 }
@@ -90,6 +132,21 @@ impl ScanContext {
                 config.sensor_height
             )));
         }
+        if let Some(b) = config.beams
+            && !(b.lower_deg.is_finite()
+                && b.upper_deg.is_finite()
+                && b.origin_z.is_finite()
+                && -90.0 < b.lower_deg
+                && b.lower_deg < b.upper_deg
+                && b.upper_deg < 90.0
+                && b.count >= 2)
+        {
+            return Err(NetError::InvalidConfig(format!(
+                "Scan Context beams must be at least 2, from a lower to a higher elevation within (-90, 90) \
+                 degrees, with a finite origin height (got {} beams from {} to {} degrees at z = {})",
+                b.count, b.lower_deg, b.upper_deg, b.origin_z
+            )));
+        }
         Ok(Self { config })
     }
 
@@ -118,12 +175,16 @@ impl ScanContext {
             sectors,
             max_radius,
             sensor_height,
+            beams,
         } = self.config;
         let mut cells = vec![0.0f32; rings * sectors];
         let mut used = 0usize;
         for p in &cloud.points {
             let range = p.x.hypot(p.y);
             if range >= max_radius {
+                continue;
+            }
+            if beams.is_some_and(|b| !b.keeps(range, p.z)) {
                 continue;
             }
             used += 1;
@@ -423,6 +484,55 @@ mod tests {
     }
 
     #[test]
+    fn a_beam_pattern_keeps_only_the_points_on_its_beams() {
+        // Beams at -15°, -13°, …, +15° from a sensor 1 m above the frame origin; points 10 m away.
+        let on = |deg: f32| 1.0 + 10.0 * deg.to_radians().tan();
+        let c = PointCloud::from_points(vec![
+            Point3::new(10.0, 0.0, on(1.1)),   // on the +1° beam
+            Point3::new(10.0, 0.0, on(2.0)),   // between beams
+            Point3::new(0.0, 10.0, on(-3.2)),  // on the -3° beam
+            Point3::new(0.0, 10.0, on(-15.4)), // just below the lowest beam, outside its width
+            Point3::new(0.0, -10.0, on(16.9)), // above the highest
+        ]);
+        let vlp16 = ScanContext::new(with_beams(-15.0, 15.0, 16, 1.0)).unwrap();
+        let m = vlp16.matrix(&c).unwrap();
+        let ring = (10.0f32 / 80.0 * 20.0) as usize;
+        let height = |deg: f32| on(deg) + 2.0;
+        assert!(
+            (m[ring * 60] - height(1.1)).abs() < 1e-5,
+            "+1.1° kept, +2° dropped"
+        );
+        assert!(
+            (m[ring * 60 + 15] - height(-3.2)).abs() < 1e-5,
+            "-3.2° kept"
+        );
+        assert_eq!(m[ring * 60 + 45], 0.0, "+16.9° dropped");
+        assert!(
+            (sc().matrix(&c).unwrap()[ring * 60] - height(2.0)).abs() < 1e-5,
+            "all points without a pattern"
+        );
+        // No point on a beam is the same error as nothing within reach.
+        let between = PointCloud::from_points(vec![Point3::new(10.0, 0.0, on(2.0))]);
+        assert!(matches!(
+            vlp16.matrix(&between),
+            Err(NetError::NoPointsInRange { total: 1, .. })
+        ));
+    }
+
+    /// The default configuration over evenly spaced beams.
+    fn with_beams(lower_deg: f32, upper_deg: f32, count: u32, origin_z: f32) -> ScanContextConfig {
+        ScanContextConfig {
+            beams: Some(BeamPattern {
+                lower_deg,
+                upper_deg,
+                count,
+                origin_z,
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
     fn bad_input_gives_specific_errors() {
         assert!(matches!(
             sc().describe(&PointCloud::default()),
@@ -458,6 +568,10 @@ mod tests {
                 sensor_height: f32::INFINITY,
                 ..Default::default()
             },
+            with_beams(2.0, -15.0, 16, 0.95),
+            with_beams(-90.0, 2.0, 16, 0.95),
+            with_beams(-15.0, 15.0, 1, 0.95),
+            with_beams(-15.0, 15.0, 16, f32::NAN),
         ] {
             assert!(
                 matches!(ScanContext::new(cfg), Err(NetError::InvalidConfig(_))),

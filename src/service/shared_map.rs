@@ -12,7 +12,7 @@ use super::config::ServiceConfig;
 use crate::dataset;
 use crate::localizer::FineStage;
 use crate::map::Map;
-use crate::map::descriptor::build_descriptor;
+use crate::map::descriptor::descriptor_for_map;
 use crate::mcl::MapNodes;
 use crate::mcl::search::DescriptorMatrix;
 use crate::net::MinkUNeXtDescriptor;
@@ -114,7 +114,8 @@ pub fn map_file(path: &Path, weights: Option<&Path>) -> Result<SharedMap, Servic
     let kind = map.meta().descriptor_kind;
     let (descriptor, network, weights_id): (Arc<dyn PlaceDescriptor>, _, String) = match kind {
         DescriptorKind::Scancontext => {
-            let (d, id) = build_descriptor(kind, None).map_err(ServiceError::MapFile)?;
+            let (d, id) = descriptor_for_map(kind, None, &map.meta().weights_id)
+                .map_err(ServiceError::MapFile)?;
             // Weights with a Scan Context map serve the fine stage's deep local features only.
             let network = match weights {
                 Some(w) => {
@@ -258,6 +259,7 @@ pub fn session_map(path: &Path, spacing: f64) -> Result<SharedMap, ServiceError>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::map::descriptor::build_descriptor;
     use crate::map::format::write_map;
     use crate::map::{MapData, MapMeta, MapNode, Preprocess};
 
