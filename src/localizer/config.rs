@@ -78,13 +78,28 @@ pub struct LocalizerConfig {
     /// noise cannot, so a re-localized robot reports `tracking` a few metres after its first correct fix.
     pub confirm_tracking_after: usize,
     /// While tracking without support, or not yet tracking, and the fine registration at the estimate failed,
-    /// also register the scan against the best place-recognition candidate away from the estimate (needs a
-    /// global fine method: dlf, dlf+icp, fpfh, fpfh+icp). After `relocalize_after` such registrations, accepted
+    /// also register the scan against the best place-recognition candidate away from the estimate (any fine
+    /// method; ICP starts from the candidate node's pose, with its yaw and the reverse, and the yaw hypotheses
+    /// around them). After `relocalize_after` such registrations, accepted
     /// and agreeing with each other through odometry, the particles are re-seeded at the verified place (a
     /// tracked robot reports `lost` for that fix: its old track is dropped). A kidnapped robot is found again
     /// within a few updates instead of waiting out `lost_after_unsupported` and a global search that an
     /// aliased map can send to the wrong place.
     pub relocalize_after: usize,
+    /// Re-initialise globally after this many consecutive updates in which the robot was not tracked and the
+    /// fine registration at the estimate ran and was rejected (0: never). A particle cloud that converged on a
+    /// look-alike place (after a re-initialisation off the map, say) is otherwise never left: the observation
+    /// model keeps it there, and only the fine stage sees that it is wrong. With a correct hypothesis the first
+    /// accepted registration confirms it, so a run of rejections is evidence against it.
+    pub reinit_after_rejections: usize,
+    /// Updates for which the last accepted fine fix, moved by the odometry since, stays the track's reference
+    /// (0: only the previous update's fix; ICP then always starts from the coarse estimate). While it is
+    /// remembered, a later fix that agrees with it continues its streak of confirmations (a track survives a
+    /// stretch off the map); a tracked robot's fix away from it is a jump, a relocalization vote (after
+    /// `relocalize_after` consistent ones the robot reports `lost` and is re-seeded there); and `icp` starts
+    /// there first, from the coarse estimate only when that start is rejected: off the map the particles follow
+    /// look-alike places, odometry over metres does not.
+    pub fix_memory_updates: usize,
     /// Spread of the particles re-seeded at a verified place: position (m) and yaw (rad) standard deviations.
     pub relocalize_sigma_xy: f64,
     /// See `relocalize_sigma_xy`, radians.
@@ -109,8 +124,9 @@ impl LocalizerConfig {
             confirm_tracking_after: self.confirm_tracking_after,
             relocalize_after: self.relocalize_after,
             reinit_when_lost: self.reinit_when_lost,
+            reinit_after_rejections: self.reinit_after_rejections,
             fine_runs: fine.is_some(),
-            global_fine: fine.is_some_and(|m| m.is_global()),
+            fix_memory_updates: self.fix_memory_updates,
         }
     }
 
@@ -153,6 +169,8 @@ impl Default for LocalizerConfig {
             reinit_when_lost: true,
             confirm_tracking_after: 2,
             relocalize_after: 2,
+            reinit_after_rejections: 6,
+            fix_memory_updates: 30,
             relocalize_sigma_xy: 1.0,
             relocalize_sigma_yaw: 0.15,
             mcl: MclParams::default(),

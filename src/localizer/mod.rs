@@ -348,7 +348,11 @@ impl Localizer {
             && (was_tracking || coarse.fix.estimate.converged || !stage.config().only_when_tracking)
         {
             let t = Instant::now();
-            if let Some(outcome) = q.refine(&coarse.fix.fine_guess()) {
+            let from_fix = self
+                .predicted_from_fix(stage.config(), &coarse.increment)
+                .and_then(|guess| q.refine(&guess))
+                .filter(|o| o.accepted());
+            if let Some(outcome) = from_fix.or_else(|| q.refine(&coarse.fix.fine_guess())) {
                 coarse.fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
                 apply_fine(&mut coarse.fix, outcome, &t_odom_base);
                 self.t_map_odom = coarse.fix.t_map_odom;
@@ -391,6 +395,25 @@ impl Localizer {
             }
         }
         Ok(fix)
+    }
+
+    /// The first registration start of a local method (ICP) while the tracker remembers the last accepted fine
+    /// fix: that fix moved by this update's odometry `increment`, against the node nearest to it.
+    fn predicted_from_fix(&self, config: &FineConfig, increment: &Pose) -> Option<FineGuess> {
+        // Global methods (dlf, fpfh) need no start, and a second registration would double their cost.
+        if !config.method.method().is_some_and(|m| !m.is_global()) {
+            return None;
+        }
+        let predicted = self.tracker.predicted_pose(increment)?;
+        let node = self
+            .nodes
+            .nearest_node([predicted.translation.x, predicted.translation.y])
+            .0;
+        Some(FineGuess {
+            coarse: predicted,
+            heading_yaw: None,
+            node,
+        })
     }
 
     /// The checks before an update: odometry received, enough travel, enough finite points; gives `T_odom_base`.
@@ -551,6 +574,7 @@ impl Localizer {
         Evidence {
             converged: est.converged,
             fine_pose,
+            fine_rejected: c.fix.fine.as_ref().is_some_and(|o| !o.accepted()),
             recognition,
             increment: c.increment,
             candidate: None,
@@ -573,9 +597,12 @@ impl Localizer {
             (x - est.x).powi(2) + (y - est.y).powi(2) > r2
         });
         let verified = candidate.and_then(|j| {
+            // The robot's heading at a candidate is unknown: a local method (ICP) also starts from the node's
+            // reverse yaw, for a drive the other way along the mapping drive; global methods ignore guesses.
+            let coarse = stage.node_pose(j);
             let guess = FineGuess {
-                coarse: stage.node_pose(j),
-                heading_yaw: None,
+                coarse,
+                heading_yaw: Some(wrap_angle(yaw_of(&coarse) + std::f64::consts::PI)),
                 node: j,
             };
             q.refine(&guess).filter(|o| o.accepted())
@@ -686,6 +713,42 @@ mod tests {
             .collect();
         let nodes = Arc::new(MapNodes::new(xy, DescriptorMatrix::new(desc, sc.dim())).unwrap());
         Localizer::new(nodes, sc, LocalizerConfig::default())
+    }
+
+    #[test]
+    fn icp_starts_from_the_last_fine_fix_moved_by_odometry_while_it_is_recent() {
+        let mut l = localizer();
+        let icp = FineConfig {
+            method: FineMethod::Register(crate::register::Method::Icp),
+            ..FineConfig::default()
+        };
+        let increment = pose_from_xyz_rpy(3.0, 0.5, 0.0, 0.0, 0.0, 0.2);
+        assert_eq!(l.predicted_from_fix(&icp, &increment), None, "no fix yet");
+        // The tracker accepted a fine fix at (2, 0) facing 0.1 rad.
+        let fix = pose_from_xyz_rpy(2.0, 0.0, 0.0, 0.0, 0.0, 0.1);
+        l.tracker.step(&Evidence {
+            converged: true,
+            fine_pose: Some(fix),
+            fine_rejected: false,
+            recognition: Recognition::Here,
+            increment: Pose::identity(),
+            candidate: None,
+            hint_agrees: true,
+        });
+        let guess = l.predicted_from_fix(&icp, &increment).unwrap();
+        let want = fix * increment;
+        assert!((guess.coarse.translation.vector - want.translation.vector).norm() < 1e-12);
+        assert!((yaw_of(&guess.coarse) - 0.3).abs() < 1e-12);
+        assert_eq!(guess.heading_yaw, None);
+        // Nodes lie at x = -10..10 on y = 0: the nearest to the prediction (≈ 4.9, 0.8) is x = 5.
+        assert_eq!(l.nodes.position(guess.node), [5.0, 0.0]);
+        // A global method needs no start; after a re-initialisation the coarse estimate decides.
+        assert_eq!(
+            l.predicted_from_fix(&FineConfig::default(), &increment),
+            None
+        );
+        l.reset_global();
+        assert_eq!(l.predicted_from_fix(&icp, &increment), None);
     }
 
     #[test]

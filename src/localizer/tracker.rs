@@ -5,7 +5,8 @@
 //!
 //! States and their data:
 //! - `Initializing`: no update yet, or after a reset.
-//! - `Converging`: updates run, not tracked yet.
+//! - `Converging { rejections }`: updates run, not tracked yet; `rejections` consecutive fine registrations at
+//!   the estimate were rejected (enough of them re-initialise the filter: it converged on a look-alike).
 //! - `Tracking { unsupported, confirmed }`: tracked; `unsupported` consecutive updates were contradicted (no
 //!   support, and place recognition matched elsewhere), `confirmed`: the last update had support. A track
 //!   without support at its last update reports `unconfirmed`.
@@ -46,10 +47,15 @@ pub struct TrackerRules {
     pub relocalize_after: usize,
     /// Re-initialise globally when the robot becomes lost.
     pub reinit_when_lost: bool,
+    /// Consecutive rejected fine registrations of an untracked robot after which the filter is re-initialised
+    /// globally (0: never).
+    pub reinit_after_rejections: usize,
     /// A fine method runs: entering `tracking` then also needs the registration to agree.
     pub fine_runs: bool,
-    /// The fine method is global (dlf, fpfh variants): relocalization candidates can be verified.
-    pub global_fine: bool,
+    /// Updates for which the last accepted fine fix, moved by the odometry since, stays the track's reference
+    /// (0: only the previous update's fix): a later fix that agrees with it continues its streak, a tracked
+    /// robot's fix that does not is a jump (see [`Tracker::step`]), and ICP starts there first.
+    pub fix_memory_updates: usize,
 }
 
 /// What one update produced.
@@ -59,6 +65,8 @@ pub struct Evidence {
     pub converged: bool,
     /// The map pose of the accepted fine registration at the estimate.
     pub fine_pose: Option<Pose>,
+    /// The fine registration at the estimate ran and was rejected.
+    pub fine_rejected: bool,
     /// What place recognition says about the estimate.
     pub recognition: Recognition,
     /// The odometry increment since the previous update (`T_prev⁻¹ · T_now`).
@@ -77,21 +85,64 @@ impl Evidence {
         Self {
             converged,
             fine_pose: None,
+            fine_rejected: false,
             recognition,
             increment: Pose::identity(),
             candidate: None,
             hint_agrees: true,
         }
     }
+}
 
-    fn supported(&self) -> bool {
-        self.fine_pose.is_some() || self.recognition == Recognition::Here
+/// How an update's accepted fine pose relates to the track's last fix moved by odometry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum FineRelation {
+    /// No accepted fine pose.
+    None,
+    /// A fine pose that supports the estimate (it agrees with the recalled fix, or there is none to compare).
+    Supports(Pose),
+    /// A tracked robot's fine pose away from its recalled fix: the robot was carried off (or the registration
+    /// found a look-alike), evidence against the track and a relocalization vote for the new place.
+    Jumps(Pose),
+}
+
+impl FineRelation {
+    fn support(self) -> Option<Pose> {
+        match self {
+            Self::Supports(p) => Some(p),
+            _ => None,
+        }
     }
 
-    /// No support, and place recognition is sure of a place elsewhere (a kidnapped robot).
-    fn contradicted(&self) -> bool {
-        self.fine_pose.is_none() && self.recognition == Recognition::Elsewhere
+    /// Support: a fine pose that agrees, or a place-recognition match near the estimate (a jump is neither).
+    fn supported(self, e: &Evidence) -> bool {
+        match self {
+            Self::Supports(_) => true,
+            Self::Jumps(_) => false,
+            Self::None => e.recognition == Recognition::Here,
+        }
     }
+
+    /// Contradicted: a jump, or no fine pose while place recognition is sure of a place elsewhere (a
+    /// kidnapped robot).
+    fn contradicts(self, e: &Evidence) -> bool {
+        match self {
+            Self::Supports(_) => false,
+            Self::Jumps(_) => true,
+            Self::None => e.recognition == Recognition::Elsewhere,
+        }
+    }
+}
+
+/// The last accepted fine fix of the track, moved by the odometry since.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct FixMemory {
+    /// The map pose of the robot: the fix moved by the odometry of the updates since.
+    pose: Pose,
+    /// Consecutive consistent accepted fixes that led to it.
+    streak: usize,
+    /// Updates since it was accepted.
+    age: usize,
 }
 
 /// What place recognition says about the estimate: the query's best matches within the support distance in
@@ -114,7 +165,10 @@ pub enum State {
     /// No update yet, or after a reset.
     Initializing,
     /// Updates run; not tracked yet.
-    Converging,
+    Converging {
+        /// Consecutive updates whose fine registration at the estimate ran and was rejected.
+        rejections: usize,
+    },
     /// Tracked; consecutive updates without support so far.
     Tracking {
         /// Consecutive contradicted updates (no support, place recognition sure of a place elsewhere); an
@@ -179,17 +233,21 @@ pub struct Tracker {
     state: State,
     /// Consecutive non-converged updates.
     not_converged: usize,
-    /// The last accepted fine pose and how many consecutive consistent ones led to it.
-    fine: Option<(Pose, usize)>,
+    /// The last accepted fine fix of the track, moved by odometry.
+    fine: Option<FixMemory>,
 }
 
 /// The status-defining part of a step, before relocalization and the hint check.
 struct Base {
     status: super::Status,
+    /// Consecutive rejected fine registrations while not tracked, this update included.
+    rejections: usize,
     unsupported: usize,
     confirmed: bool,
     not_converged: usize,
-    fine: Option<(Pose, usize)>,
+    fine: Option<FixMemory>,
+    /// A tracked robot's fine pose away from its recalled fix.
+    jump: Option<Pose>,
 }
 
 impl Tracker {
@@ -214,7 +272,7 @@ impl Tracker {
         use super::Status;
         match self.state {
             State::Initializing => Status::Initializing,
-            State::Converging | State::VerifyingHint { .. } => Status::Converging,
+            State::Converging { .. } | State::VerifyingHint { .. } => Status::Converging,
             State::Tracking {
                 confirmed: true, ..
             } => Status::Tracking,
@@ -256,19 +314,67 @@ impl Tracker {
         }
     }
 
+    /// The last fix moved by `increment` (this update's odometry), while it is recent enough to recall.
+    fn recalled(&self, increment: &Pose) -> Option<FixMemory> {
+        let m = self.fine?;
+        let age = m.age + 1;
+        (age <= self.rules.fix_memory_updates.max(1)).then(|| FixMemory {
+            pose: m.pose * increment,
+            age,
+            ..m
+        })
+    }
+
+    /// Where the last accepted fine fix, moved by this update's odometry `increment`, puts the robot, while it
+    /// is recent (the localizer's first ICP start).
+    pub fn predicted_pose(&self, increment: &Pose) -> Option<Pose> {
+        (self.rules.fix_memory_updates > 0)
+            .then(|| self.recalled(increment).map(|m| m.pose))
+            .flatten()
+    }
+
+    /// How this update's fine pose relates to the recalled fix.
+    fn relation(&self, e: &Evidence, recalled: Option<&FixMemory>) -> FineRelation {
+        match (e.fine_pose, recalled) {
+            (None, _) => FineRelation::None,
+            (Some(p), Some(m))
+                if self.tracked().is_some()
+                    && self.rules.relocalize_after > 0
+                    && !poses_agree(&m.pose, &p) =>
+            {
+                FineRelation::Jumps(p)
+            }
+            (Some(p), _) => FineRelation::Supports(p),
+        }
+    }
+
     /// The status rules: fine streak, convergence, support.
     fn base(&self, e: &Evidence) -> Base {
         use super::Status;
         let r = &self.rules;
-        let fine = e.fine_pose.map(|p| match self.fine {
-            Some((prev, n)) if poses_agree(&(prev * e.increment), &p) => (p, n + 1),
-            _ => (p, 1),
-        });
+        // The last accepted fix moves with the odometry through updates without one, so that a fix after a gap
+        // (off the map, a changed scene) still agrees with the track; a kidnapped robot's does not. Through a
+        // jump the old track's fix is kept: one look-alike registration does not replace it.
+        let recalled = self.recalled(&e.increment);
+        let relation = self.relation(e, recalled.as_ref());
+        let fine = match relation.support() {
+            Some(p) => Some(FixMemory {
+                pose: p,
+                streak: recalled
+                    .filter(|m| poses_agree(&m.pose, &p))
+                    .map_or(1, |m| m.streak + 1),
+                age: 0,
+            }),
+            None => recalled,
+        };
         let confirmed = r.confirm_tracking_after > 0
-            && fine.is_some_and(|(_, n)| n >= r.confirm_tracking_after);
+            && relation.support().is_some()
+            && fine.is_some_and(|m| m.streak >= r.confirm_tracking_after);
         let was_tracking = self.tracked();
         // Entering `tracking` with a fine stage also needs the registration to agree: a particle cloud can
-        // converge on a look-alike place, above all while the robot drives off the map.
+        // converge on a look-alike place, above all while the robot drives off the map. A tracked robot keeps
+        // its track on converged particles or on a registration that agrees with its previous one moved by the
+        // odometry since: off the map the particles spread out while the registration still holds the pose.
         let converged = if was_tracking.is_some() || !r.fine_runs {
             e.converged || confirmed
         } else {
@@ -290,17 +396,29 @@ impl Tracker {
             }
         };
         let unsupported = match (status, was_tracking) {
-            (Status::Tracking, prev) if !e.supported() => {
-                prev.unwrap_or(0) + usize::from(e.contradicted())
+            (Status::Tracking, prev) if !relation.supported(e) => {
+                prev.unwrap_or(0) + usize::from(relation.contradicts(e))
             }
+            _ => 0,
+        };
+        let rejections = match (status, self.state) {
+            (Status::Converging, State::Converging { rejections }) if e.fine_rejected => {
+                rejections + 1
+            }
+            (Status::Converging, _) if e.fine_rejected => 1,
             _ => 0,
         };
         Base {
             status,
+            rejections,
             unsupported,
-            confirmed: e.supported(),
+            confirmed: relation.supported(e),
             not_converged,
             fine,
+            jump: match relation {
+                FineRelation::Jumps(p) => Some(p),
+                _ => None,
+            },
         }
     }
 
@@ -309,13 +427,13 @@ impl Tracker {
     pub fn wants_candidate(&self, e: &Evidence) -> bool {
         if matches!(self.state, State::VerifyingHint { .. })
             || self.rules.relocalize_after == 0
-            || !self.rules.global_fine
+            || !self.rules.fine_runs
             || e.fine_pose.is_some()
         {
             return false;
         }
         let b = self.base(e);
-        b.status != super::Status::Tracking || !e.supported()
+        b.status != super::Status::Tracking || !b.confirmed
     }
 
     /// One update: the new state and status, and what the localizer must do.
@@ -325,10 +443,12 @@ impl Tracker {
         if let State::VerifyingHint { .. } = self.state {
             return self.step_hint(e, b);
         }
+        // A place away from the track, verified by registration: a candidate the localizer looked for, or a
+        // tracked robot's accepted fix that jumped away from its recalled one. Either is a relocalization vote.
         let candidate = if self.wants_candidate(e) {
             e.candidate
         } else {
-            None
+            b.jump
         };
         self.not_converged = b.not_converged;
         self.fine = b.fine;
@@ -345,11 +465,15 @@ impl Tracker {
                 // A tracked robot lost its track (kidnapped); one still searching has found a place to confirm.
                 let was_tracked = b.status == Status::Tracking;
                 self.forget();
-                self.fine = Some((p, 1));
+                self.fine = Some(FixMemory {
+                    pose: p,
+                    streak: 1,
+                    age: 0,
+                });
                 self.state = if was_tracked {
                     State::Lost
                 } else {
-                    State::Converging
+                    State::Converging { rejections: 0 }
                 };
                 return Step {
                     status: self.status(),
@@ -389,11 +513,21 @@ impl Tracker {
                 confirmed: b.confirmed,
             },
             Status::Lost => State::Lost,
-            Status::Converging | Status::Initializing => State::Converging,
+            Status::Converging | Status::Initializing => State::Converging {
+                rejections: b.rejections,
+            },
         };
         let mut action = Action::None;
         if status == Status::Lost && self.rules.reinit_when_lost {
             self.forget();
+            action = Action::ReinitGlobal;
+        }
+        if matches!(self.state, State::Converging { rejections } if self.rules.reinit_after_rejections > 0
+            && rejections >= self.rules.reinit_after_rejections)
+        {
+            // The cloud holds a place that the registration keeps refusing: start the search over.
+            self.forget();
+            self.state = State::Converging { rejections: 0 };
             action = Action::ReinitGlobal;
         }
         Step {
@@ -452,8 +586,9 @@ mod tests {
         confirm_tracking_after: 2,
         relocalize_after: 2,
         reinit_when_lost: true,
+        reinit_after_rejections: 0,
         fine_runs: true,
-        global_fine: true,
+        fix_memory_updates: 30,
     };
 
     /// One row of a table: the evidence and the expected status and action.
@@ -494,6 +629,7 @@ mod tests {
         Evidence {
             converged,
             fine_pose: Some(at(x)),
+            fine_rejected: false,
             recognition: Recognition::Here,
             increment: step_1m(),
             candidate: None,
@@ -506,6 +642,7 @@ mod tests {
         Evidence {
             converged: true,
             fine_pose: None,
+            fine_rejected: true,
             recognition: Recognition::Elsewhere,
             increment: step_1m(),
             candidate: candidate.map(at),
@@ -558,7 +695,6 @@ mod tests {
         // Without a fine stage the particles decide.
         let coarse = TrackerRules {
             fine_runs: false,
-            global_fine: false,
             ..RULES
         };
         run(
@@ -575,7 +711,6 @@ mod tests {
     fn tracking_survives_short_spells_and_is_lost_after_long_ones() {
         let coarse = TrackerRules {
             fine_runs: false,
-            global_fine: false,
             ..RULES
         };
         // Four non-converged updates keep the track; the fifth loses it and re-initialises.
@@ -589,6 +724,148 @@ mod tests {
         rows.push(row(Evidence::coarse(false, Recognition::Here), Converging));
         rows.push(row(Evidence::coarse(true, Recognition::Here), Tracking));
         run(coarse, None, &rows);
+    }
+
+    #[test]
+    fn an_accepted_registration_keeps_a_track_whose_particles_spread_out() {
+        // Tracked; then the particles stay wide (off the map) for longer than `lost_after_updates`: the updates
+        // without a registration count toward the limit, one accepted registration resets it.
+        let wide_fine = |x| fine_at(x, false);
+        let wide = Evidence {
+            fine_pose: None,
+            fine_rejected: true,
+            recognition: Recognition::Nowhere,
+            ..wide_fine(0.0)
+        };
+        let mut rows = vec![row(fine_at(0.0, true), Tracking)];
+        rows.extend((0..4).map(|_| row(wide, Unconfirmed)));
+        // 5 m further on, where the first fix moved by the odometry says the robot is.
+        rows.push(row(wide_fine(5.0), Tracking));
+        rows.extend((0..4).map(|_| row(wide, Unconfirmed)));
+        rows.push(Row {
+            e: wide,
+            status: Lost,
+            action: Action::ReinitGlobal,
+        });
+        run(RULES, None, &rows);
+        // A registration elsewhere (a kidnapped robot's, once its particles followed) does not reset the count.
+        let mut rows = vec![row(fine_at(0.0, true), Tracking)];
+        rows.extend((0..4).map(|_| row(wide, Unconfirmed)));
+        rows.push(Row {
+            e: wide_fine(40.0),
+            status: Lost,
+            action: Action::ReinitGlobal,
+        });
+        run(RULES, None, &rows);
+    }
+
+    #[test]
+    fn a_tracked_robot_whose_fix_jumps_away_is_relocalized_by_consistent_fixes() {
+        // Kidnapped after x = 1 to x = 50, where the particles followed at once: the registration is accepted
+        // there, away from the last fix moved by odometry. The first such fix is a vote (`unconfirmed`), the
+        // second, consistent with it, drops the old track (`lost`) and re-seeds at the new place.
+        let t = run(
+            RULES,
+            None,
+            &[
+                row(fine_at(0.0, true), Tracking),
+                row(fine_at(1.0, true), Tracking),
+                row(fine_at(50.0, true), Unconfirmed),
+                Row {
+                    e: fine_at(51.0, true),
+                    status: Lost,
+                    action: Action::Reseed(at(51.0)),
+                },
+                row(fine_at(52.0, true), Tracking),
+            ],
+        );
+        assert_eq!(
+            t.state(),
+            &State::Tracking {
+                unsupported: 0,
+                confirmed: true
+            }
+        );
+        // One look-alike registration neither replaces the track nor loses it: the next fix agrees with the
+        // old track moved by odometry.
+        let t = run(
+            RULES,
+            None,
+            &[
+                row(fine_at(0.0, true), Tracking),
+                row(fine_at(1.0, true), Tracking),
+                row(fine_at(50.0, true), Unconfirmed),
+                row(fine_at(3.0, true), Tracking),
+            ],
+        );
+        assert_eq!(
+            t.state(),
+            &State::Tracking {
+                unsupported: 0,
+                confirmed: true
+            }
+        );
+        // Without relocalization a jump starts a new streak, and the converged particles keep `tracking`.
+        let no_reloc = TrackerRules {
+            relocalize_after: 0,
+            ..RULES
+        };
+        run(
+            no_reloc,
+            None,
+            &[
+                row(fine_at(0.0, true), Tracking),
+                row(fine_at(1.0, true), Tracking),
+                row(fine_at(50.0, true), Tracking),
+            ],
+        );
+    }
+
+    #[test]
+    fn the_last_fix_is_recalled_for_fix_memory_updates() {
+        // Off the map for four updates (converged particles, no registration accepted), then a fix 40 m from
+        // where the last one moved to: a jump while the last fix is remembered, a plain fix once it is forgotten.
+        let off_map = Evidence {
+            fine_pose: None,
+            fine_rejected: true,
+            recognition: Recognition::Nowhere,
+            ..fine_at(0.0, true)
+        };
+        let mut rows = vec![row(fine_at(0.0, true), Tracking)];
+        rows.extend((0..4).map(|_| row(off_map, Unconfirmed)));
+        let mut remembered = rows.iter().map(|r| row(r.e, r.status)).collect::<Vec<_>>();
+        remembered.push(row(fine_at(45.0, true), Unconfirmed));
+        run(RULES, None, &remembered);
+        rows.push(row(fine_at(45.0, true), Tracking));
+        let short = TrackerRules {
+            fix_memory_updates: 3,
+            ..RULES
+        };
+        run(short, None, &rows);
+        // The prediction for ICP's first start: the fix moved by this update's odometry, while remembered.
+        let mut t = Tracker::new(short);
+        assert_eq!(t.predicted_pose(&step_1m()), None, "no fix yet");
+        t.step(&fine_at(0.0, true));
+        assert_eq!(t.predicted_pose(&step_1m()), Some(at(1.0)));
+        t.step(&off_map);
+        t.step(&off_map);
+        assert_eq!(t.predicted_pose(&at(2.0)), Some(at(4.0)));
+        t.step(&off_map);
+        assert_eq!(
+            t.predicted_pose(&step_1m()),
+            None,
+            "forgotten after 3 updates"
+        );
+        let mut t = Tracker::new(TrackerRules {
+            fix_memory_updates: 0,
+            ..RULES
+        });
+        t.step(&fine_at(0.0, true));
+        assert_eq!(
+            t.predicted_pose(&step_1m()),
+            None,
+            "0: ICP never starts there"
+        );
     }
 
     #[test]
@@ -634,7 +911,6 @@ mod tests {
         // track, which the robot keeps by odometry until the map recognises it again.
         let coarse = TrackerRules {
             fine_runs: false,
-            global_fine: false,
             ..RULES
         };
         let here = Evidence::coarse(true, Recognition::Here);
@@ -740,16 +1016,80 @@ mod tests {
         t.step(&unsupported(Some(10.0)));
         let s = t.step(&unsupported(Some(11.0)));
         assert_eq!((s.status, s.action), (Converging, Action::Reseed(at(11.0))));
-        // No relocalization is looked for while the track is supported, or with a local fine method.
+        // No relocalization is looked for while the track is supported, or without a fine stage.
         let mut t = Tracker::new(RULES);
         t.step(&fine_at(0.0, true));
         assert!(!t.wants_candidate(&fine_at(1.0, true)));
         assert!(t.wants_candidate(&unsupported(None)));
-        let local = Tracker::new(TrackerRules {
-            global_fine: false,
+        let coarse = Tracker::new(TrackerRules {
+            fine_runs: false,
             ..RULES
         });
-        assert!(!local.wants_candidate(&unsupported(None)));
+        assert!(!coarse.wants_candidate(&unsupported(None)));
+    }
+
+    #[test]
+    fn an_untracked_filter_that_the_registration_keeps_refusing_starts_over() {
+        let rules = TrackerRules {
+            reinit_after_rejections: 3,
+            ..RULES
+        };
+        // Converged on a look-alike: the registration at the estimate is rejected at every update.
+        let refused = Evidence {
+            fine_pose: None,
+            fine_rejected: true,
+            recognition: Recognition::Nowhere,
+            ..fine_at(0.0, true)
+        };
+        let reinit = || Row {
+            e: refused,
+            status: Converging,
+            action: Action::ReinitGlobal,
+        };
+        let t = run(
+            rules,
+            None,
+            &[
+                row(refused, Converging),
+                row(refused, Converging),
+                reinit(),
+                // The count starts again after the re-initialisation...
+                row(refused, Converging),
+                row(refused, Converging),
+            ],
+        );
+        assert_eq!(t.state(), &State::Converging { rejections: 2 });
+        // ... and after any update whose registration was not rejected (here: it did not run).
+        let quiet = Evidence {
+            fine_rejected: false,
+            ..refused
+        };
+        run(
+            rules,
+            None,
+            &[
+                row(refused, Converging),
+                row(refused, Converging),
+                row(quiet, Converging),
+                row(refused, Converging),
+                row(refused, Converging),
+                reinit(),
+            ],
+        );
+        // A tracked robot's rejections do not count (the lost rules decide there), and 0 turns the rule off.
+        let t = run(
+            rules,
+            None,
+            &[
+                row(fine_at(0.0, true), Tracking),
+                row(refused, Unconfirmed),
+                row(refused, Unconfirmed),
+                row(refused, Unconfirmed),
+            ],
+        );
+        assert!(matches!(t.state(), State::Tracking { .. }));
+        let rows: Vec<Row> = (0..8).map(|_| row(refused, Converging)).collect();
+        run(RULES, None, &rows);
     }
 
     #[test]
