@@ -19,9 +19,13 @@ use std::time::Instant;
 #[derive(Args, Debug, Clone)]
 pub struct CalibrationArgs {
     /// Map nodes whose mapping scans calibrate the fine stage's acceptance thresholds (each registered against
-    /// a true revisit and a far look-alike, per method); 0 skips the calibration.
+    /// a true revisit and its far look-alikes, per method); 0 skips the calibration.
     #[arg(long, default_value_t = 100)]
     pub calibration_samples: usize,
+    /// Look-alikes per sampled node (its best descriptor matches beyond 25 m, 10 m apart): the false pairs
+    /// that set each threshold. Several, so that a 1 % rate is resolved on a small map.
+    #[arg(long, default_value_t = 3)]
+    pub calibration_lookalikes: usize,
     /// Methods to calibrate, comma separated. Default: icp and fpfh+icp, plus dlf and dlf+icp when a network is
     /// given (--local-weights, or --weights of a minkunext map).
     #[arg(long, value_delimiter = ',')]
@@ -103,6 +107,7 @@ pub fn calibrate_data(
     )?;
     let opts = CalibrationOptions {
         samples: a.calibration_samples,
+        lookalikes: a.calibration_lookalikes,
         false_accept: a.false_accept,
         ..CalibrationOptions::default()
     };

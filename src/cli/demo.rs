@@ -470,6 +470,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             Some(weights.as_path()),
             &super::calibrate::CalibrationArgs {
                 calibration_samples: 60,
+                calibration_lookalikes: 3,
                 calibrate: vec![Method::Icp, Method::Dlf, Method::DlfIcp],
                 false_accept: 0.01,
                 local_weights: None,

@@ -6,8 +6,10 @@
 //! [`CalibrationOptions::guess_yaw_deg`] of yaw):
 //! - against the nearest node of *another* drive (a true pair): right when the fine pose lands within
 //!   [`CalibrationOptions::correct_within_m`] of the ground truth, wrong otherwise;
-//! - against the node beyond 25 m whose descriptor matches best (a false pair, the place a misplaced coarse
-//!   estimate proposes): always wrong.
+//! - against the [`CalibrationOptions::lookalikes`] nodes beyond 25 m whose descriptors match best, each 10 m
+//!   from the others (false pairs, the places a misplaced coarse estimate proposes): always wrong. More than
+//!   one per node, so that a 1 % rate can be resolved on a small map: with 70 false pairs, the rule could only
+//!   refuse every one of them, and a single outlier look-alike set the threshold.
 //!
 //! Registrations that produce no pose, or one farther from the guess than `max_correction_m`, are refused by
 //! the fine stage anyway and are not scored. The map then stores, per method, the right and wrong scores and
@@ -29,8 +31,10 @@ use std::path::{Path, PathBuf};
 /// How a map is calibrated.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CalibrationOptions {
-    /// Map nodes sampled (each gives at most one true and one false pair).
+    /// Map nodes sampled (each gives at most one true pair and `lookalikes` false ones).
     pub samples: usize,
+    /// False pairs per sampled node: its best look-alikes beyond 25 m, at least 10 m apart.
+    pub lookalikes: usize,
     /// Share of the wrong registrations a threshold may let through.
     pub false_accept: f64,
     /// A registration within this planar distance of the ground truth is right, metres.
@@ -47,6 +51,7 @@ impl Default for CalibrationOptions {
     fn default() -> Self {
         Self {
             samples: 100,
+            lookalikes: 3,
             false_accept: 0.01,
             correct_within_m: 1.0,
             guess_offset_m: 1.0,
@@ -110,6 +115,9 @@ impl CalibrationOptions {
         let bad = |name, reason: String| Err(CalibrationError::InvalidOption { name, reason });
         if self.samples == 0 {
             return bad("samples", "must be at least 1".into());
+        }
+        if self.lookalikes == 0 {
+            return bad("lookalikes", "must be at least 1".into());
         }
         if !(self.false_accept >= 0.0 && self.false_accept < 1.0) {
             return bad(
@@ -262,8 +270,8 @@ fn score(
     }
 }
 
-/// The scored registrations of one sampled node: per method, `(true pair, false pair)`.
-type NodeScores = Vec<(Option<Scored>, Option<Scored>)>;
+/// The scored registrations of one sampled node: per method, `(true pair, false pairs)`.
+type NodeScores = Vec<(Option<Scored>, Vec<Scored>)>;
 
 fn register_sample(
     stage: &FineStage,
@@ -283,16 +291,23 @@ fn register_sample(
     let true_guess = p
         .revisit
         .map(|(j, _)| offset_guess(x, y, z, yaw, j, o, &mut rng));
-    let false_guess = p.lookalike.map(|(k, _)| {
-        let n = &stage.map().nodes()[k];
-        offset_guess(n.x, n.y, n.z, yaw, k, o, &mut rng)
-    });
+    let false_guesses: Vec<FineGuess> = p
+        .lookalikes
+        .iter()
+        .map(|&(k, _)| {
+            let n = &stage.map().nodes()[k];
+            offset_guess(n.x, n.y, n.z, yaw, k, o, &mut rng)
+        })
+        .collect();
     let mut q = stage.query(&scan);
     Ok(methods
         .iter()
         .map(|&m| {
             let t = true_guess.map(|g| score(stage, &q.refine_with(m, &g), &g, Some(&truth), o));
-            let f = false_guess.map(|g| score(stage, &q.refine_with(m, &g), &g, None, o));
+            let f = false_guesses
+                .iter()
+                .map(|g| score(stage, &q.refine_with(m, g), g, None, o))
+                .collect();
             (t, f)
         })
         .collect())
@@ -319,7 +334,13 @@ pub fn calibrate_map(
     let drives = Drives::open(dataset, &map.meta().drives)?;
     let xy: Vec<[f64; 2]> = map.nodes().iter().map(|n| [n.x, n.y]).collect();
     let drive: Vec<u32> = map.nodes().iter().map(|n| n.drive).collect();
-    let pairs = sample_pairs(&xy, &drive, &map.descriptor_matrix(), o.samples);
+    let pairs = sample_pairs(
+        &xy,
+        &drive,
+        &map.descriptor_matrix(),
+        o.samples,
+        o.lookalikes,
+    );
     let per_node: Vec<NodeScores> = pairs
         .par_iter()
         .map(|p| {
@@ -335,10 +356,10 @@ pub fn calibrate_map(
             let (mut right, mut wrong) = (Vec::new(), Vec::new());
             let (mut n_true, mut n_false) = (0, 0);
             for node in &per_node {
-                let (t, f) = node[k];
+                let (t, f) = &node[k];
                 n_true += usize::from(t.is_some());
-                n_false += usize::from(f.is_some());
-                for s in [t, f].into_iter().flatten() {
+                n_false += f.len();
+                for &s in t.iter().chain(f) {
                     match s {
                         Scored::Right(v) => right.push(v),
                         Scored::Wrong(v) => wrong.push(v),

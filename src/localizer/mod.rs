@@ -401,7 +401,7 @@ impl Localizer {
     /// fix: that fix moved by this update's odometry `increment`, against the node nearest to it.
     fn predicted_from_fix(&self, config: &FineConfig, increment: &Pose) -> Option<FineGuess> {
         // Global methods (dlf, fpfh) need no start, and a second registration would double their cost.
-        if !config.method.method().is_some_and(|m| !m.is_global()) {
+        if config.method.method().is_none_or(|m| m.is_global()) {
             return None;
         }
         let predicted = self.tracker.predicted_pose(increment)?;

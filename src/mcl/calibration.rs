@@ -15,6 +15,9 @@ pub const TRUE_RADIUS_M: f64 = 2.0;
 pub const FALSE_RADIUS_M: f64 = 25.0;
 /// Nodes sampled for the calibration, at most (evenly spread over the map's node order).
 pub const MAX_SAMPLES: usize = 1500;
+/// Look-alikes of one node are at least this far from each other, metres: the next-best match elsewhere, not
+/// the same place seen by another drive or one node along.
+pub const LOOKALIKE_SEPARATION_M: f64 = 10.0;
 /// Sampled nodes per distance block (one `block × nodes` GEMM at a time).
 const BLOCK: usize = 64;
 
@@ -45,14 +48,14 @@ fn share_at_most(sorted: &[f32], t: f32) -> Option<f64> {
 impl DescriptorCalibration {
     /// Measures the map: `xy` and `drive` per node, `descriptors` one row per node.
     pub fn measure(xy: &[[f64; 2]], drive: &[u32], descriptors: &DescriptorMatrix) -> Self {
-        let pairs = sample_pairs(xy, drive, descriptors, MAX_SAMPLES);
+        let pairs = sample_pairs(xy, drive, descriptors, MAX_SAMPLES, 1);
         let mut true_distances: Vec<f32> = pairs
             .iter()
             .filter_map(|p| p.revisit.map(|m| m.1))
             .collect();
         let mut false_distances: Vec<f32> = pairs
             .iter()
-            .filter_map(|p| p.lookalike.map(|m| m.1))
+            .filter_map(|p| p.lookalikes.first().map(|m| m.1))
             .collect();
         true_distances.sort_by(f32::total_cmp);
         false_distances.sort_by(f32::total_cmp);
@@ -90,24 +93,26 @@ impl DescriptorCalibration {
     }
 }
 
-/// One sampled node and its two best matches: `(node, descriptor distance)`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One sampled node and its best matches: `(node, descriptor distance)`.
+#[derive(Debug, Clone, PartialEq)]
 pub struct PairSample {
     /// The sampled node.
     pub query: usize,
     /// The best-matching node of another drive within [`TRUE_RADIUS_M`] (a true revisit).
     pub revisit: Option<(usize, f32)>,
-    /// The best-matching node at least [`FALSE_RADIUS_M`] away (the look-alike a misplaced scan finds).
-    pub lookalike: Option<(usize, f32)>,
+    /// The best-matching nodes at least [`FALSE_RADIUS_M`] away (the look-alikes a misplaced scan finds), best
+    /// first, each at least [`LOOKALIKE_SEPARATION_M`] from the others.
+    pub lookalikes: Vec<(usize, f32)>,
 }
 
 /// Up to `max_samples` nodes, evenly spread over the node order, each with its best true revisit and its best
-/// look-alike (the pairs both the descriptor and the fine-stage calibrations measure).
+/// `lookalikes` look-alikes (the pairs both the descriptor and the fine-stage calibrations measure).
 pub fn sample_pairs(
     xy: &[[f64; 2]],
     drive: &[u32],
     descriptors: &DescriptorMatrix,
     max_samples: usize,
+    lookalikes: usize,
 ) -> Vec<PairSample> {
     let n = xy.len().min(drive.len()).min(descriptors.rows());
     let samples: Vec<usize> = if n <= max_samples {
@@ -127,31 +132,47 @@ pub fn sample_pairs(
             block
                 .iter()
                 .enumerate()
-                .map(|(b, &i)| best_pair(i, &d2[b * cols..(b + 1) * cols], &xy[..n], &drive[..n]))
+                .map(|(b, &i)| {
+                    let d = &d2[b * cols..(b + 1) * cols];
+                    best_pairs(i, d, &xy[..n], &drive[..n], lookalikes)
+                })
                 .collect::<Vec<_>>()
         })
         .collect()
 }
 
-/// Node `i`'s best true revisit and best look-alike, from its squared distances to every node.
-fn best_pair(i: usize, d2: &[f32], xy: &[[f64; 2]], drive: &[u32]) -> PairSample {
-    let (mut t, mut f) = ((f32::INFINITY, 0), (f32::INFINITY, 0));
-    let [x, y] = xy[i];
+/// Node `i`'s best true revisit and its `k` best look-alikes, from its squared distances to every node.
+fn best_pairs(i: usize, d2: &[f32], xy: &[[f64; 2]], drive: &[u32], k: usize) -> PairSample {
+    let mut t = (f32::INFINITY, 0);
+    let mut far: Vec<(f32, usize)> = Vec::new();
+    let planar2 = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2);
     for (j, &d) in d2.iter().enumerate().take(xy.len()) {
-        let g2 = (xy[j][0] - x).powi(2) + (xy[j][1] - y).powi(2);
+        let g2 = planar2(xy[j], xy[i]);
         if drive[j] != drive[i] && g2 <= TRUE_RADIUS_M * TRUE_RADIUS_M {
             if d < t.0 {
                 t = (d, j);
             }
-        } else if g2 >= FALSE_RADIUS_M * FALSE_RADIUS_M && d < f.0 {
-            f = (d, j);
+        } else if g2 >= FALSE_RADIUS_M * FALSE_RADIUS_M && d.is_finite() {
+            far.push((d, j));
         }
     }
-    let found = |(d, j): (f32, usize)| d.is_finite().then(|| (j, d.sqrt()));
+    far.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut lookalikes: Vec<(usize, f32)> = Vec::with_capacity(k);
+    for (d, j) in far {
+        if lookalikes.len() >= k {
+            break;
+        }
+        let apart = lookalikes
+            .iter()
+            .all(|&(m, _)| planar2(xy[m], xy[j]) >= LOOKALIKE_SEPARATION_M.powi(2));
+        if apart {
+            lookalikes.push((j, d.max(0.0).sqrt()));
+        }
+    }
     PairSample {
         query: i,
-        revisit: found(t),
-        lookalike: found(f),
+        revisit: t.0.is_finite().then(|| (t.1, t.0.max(0.0).sqrt())),
+        lookalikes,
     }
 }
 
@@ -213,6 +234,30 @@ mod tests {
         };
         assert_eq!(empty.threshold(0.01), None);
         assert_eq!(empty.true_accept(1.0), None);
+    }
+
+    #[test]
+    fn look_alikes_are_the_best_matches_far_away_and_apart_from_each_other() {
+        let (xy, drive, dm) = line_map();
+        let pairs = sample_pairs(&xy, &drive, &dm, 200, 3);
+        // Node 5 (x = 5, drive 0): its look-alike place is x = 65 (0.3 off, on both drives); the next ones are
+        // 10 m further along, where the half turn has moved on. Each is ≥ 25 m from x = 5 and ≥ 10 m apart.
+        let p = &pairs[5];
+        assert_eq!(p.query, 5);
+        assert_eq!(p.revisit.map(|r| xy[r.0]), Some([5.0, 0.0]));
+        assert_eq!(p.lookalikes.len(), 3);
+        assert_eq!(xy[p.lookalikes[0].0], [65.0, 0.0]);
+        assert!((p.lookalikes[0].1 - 0.3).abs() < 1e-4, "{:?}", p.lookalikes);
+        for (a, &(m, d)) in p.lookalikes.iter().enumerate() {
+            assert!((xy[m][0] - 5.0).abs() >= FALSE_RADIUS_M);
+            assert!(a == 0 || d >= p.lookalikes[a - 1].1, "best first");
+            for &(o, _) in &p.lookalikes[..a] {
+                assert!((xy[m][0] - xy[o][0]).abs() >= LOOKALIKE_SEPARATION_M);
+            }
+        }
+        // One per node is the best match beyond 25 m, as the descriptor calibration uses.
+        let one = sample_pairs(&xy, &drive, &dm, 200, 1);
+        assert_eq!(one[5].lookalikes, p.lookalikes[..1]);
     }
 
     #[test]
