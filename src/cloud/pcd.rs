@@ -8,7 +8,9 @@
 
 use super::{CloudError, PointCloud};
 use nalgebra::Point3;
-use pcd_rs::{DataKind, DynReader, DynRecord, Field, FieldDef, Schema, ValueKind, WriterInit};
+use pcd_rs::{
+    DataKind, DynReader, DynRecord, Field, FieldDef, PcdMeta, Schema, ValueKind, WriterInit,
+};
 use std::io::{BufReader, Cursor};
 use std::path::Path;
 
@@ -74,11 +76,74 @@ fn field_index(fields: &[FieldDef], names: &[&str]) -> Option<usize> {
     })
 }
 
+/// LZF (the `binary_compressed` codec) expands at most this much: a 3-byte back reference stands for 264 bytes.
+const LZF_MAX_EXPANSION: u64 = 88;
+
+/// Checks the sizes a PCD header announces against the bytes that follow it, before `pcd-rs` allocates and
+/// indexes by them (it sizes buffers from `binary_compressed`'s two length words, indexes its decompressed data by
+/// `POINTS` × record size, and sums `COUNT`s unchecked). A header that does not parse is left to the reader's own
+/// error.
+fn check_sizes(bytes: &[u8], path: &Path) -> Result<(), CloudError> {
+    let mut head = Cursor::new(bytes);
+    let Ok(meta) = PcdMeta::from_reader(&mut head) else {
+        return Ok(());
+    };
+    let data = &bytes[(head.position() as usize).min(bytes.len())..];
+    let bad = |reason: String| Err(CloudError::malformed(path, format!("PCD: {reason}")));
+    let record = meta.field_defs.fields.iter().try_fold(0u64, |sum, f| {
+        f.count
+            .checked_mul(f.kind.byte_size() as u64)
+            .and_then(|b| sum.checked_add(b))
+    });
+    let Some(record) = record else {
+        return bad("the fields' COUNT × SIZE overflows".into());
+    };
+    let len = data.len() as u64;
+    match meta.data {
+        // A text value takes at least 2 bytes ("0 ") for at most 8 in memory.
+        DataKind::Ascii if meta.num_points > 0 && record > 4 * len => bad(format!(
+            "one point of {record} bytes cannot be in {len} bytes of ASCII data"
+        )),
+        DataKind::Binary if meta.num_points > 0 && record > len => bad(format!(
+            "one point of {record} bytes cannot be in {len} bytes of binary data"
+        )),
+        DataKind::BinaryCompressed if data.len() >= 8 => {
+            let word =
+                |i: usize| u32::from_le_bytes([data[i], data[i + 1], data[i + 2], data[i + 3]]);
+            let (compressed, uncompressed) = (word(0) as u64, word(4) as u64);
+            if compressed == 0 && uncompressed == 0 {
+                return Ok(());
+            }
+            if compressed > len - 8 {
+                return bad(format!(
+                    "compressed size {compressed} exceeds the {} bytes after the header",
+                    len - 8
+                ));
+            }
+            if uncompressed > compressed * LZF_MAX_EXPANSION {
+                return bad(format!(
+                    "uncompressed size {uncompressed} is more than LZF can make of {compressed} bytes"
+                ));
+            }
+            let expected = meta.num_points.checked_mul(record);
+            if meta.num_points > 0 && expected != Some(uncompressed) {
+                return bad(format!(
+                    "uncompressed size {uncompressed} is not POINTS {} × {record} bytes",
+                    meta.num_points
+                ));
+            }
+            Ok(())
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Decodes PCD bytes (`path` is only used in errors).
 pub fn decode_pcd(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
     if bytes.is_empty() {
         return Err(CloudError::malformed(path, "empty file, not a PCD"));
     }
+    check_sizes(bytes, path)?;
     let reader = DynReader::from_reader(BufReader::new(Cursor::new(bytes)))
         .map_err(|e| CloudError::malformed(path, format!("PCD header: {e}")))?;
     let fields = reader.meta().field_defs.fields.clone();
@@ -97,7 +162,7 @@ pub fn decode_pcd(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
     let i_ring = field_index(&fields, &RING_FIELDS);
     let n = reader.meta().num_points as usize;
     let mut cloud = PointCloud {
-        points: Vec::with_capacity(n.min(1 << 24)),
+        points: Vec::with_capacity(n.min(bytes.len())),
         intensity: (i_int.is_some() || i_rgb.is_some()).then(Vec::new),
         ring: i_ring.map(|_| Vec::new()),
     };

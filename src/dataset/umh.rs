@@ -6,7 +6,7 @@
 use super::csv::{read_stamped_csv, trajectory_from_rows};
 use super::{DatasetError, DatasetKind, OpenOptions, Parts, ScanFrame, ScanRecord, Session};
 use crate::cloud::CloudFormat;
-use crate::geometry::{Trajectory, pose_from_xyz_quat};
+use crate::geometry::{GeometryError, Trajectory, pose_from_xyz_quat};
 use std::path::Path;
 
 /// True when `path` looks like a UMH trajectory folder (it has `robot0/lidar/data`).
@@ -18,7 +18,14 @@ pub fn is_trajectory(path: &Path) -> bool {
 pub fn read_pose_csv(path: &Path) -> Result<(Trajectory, usize), DatasetError> {
     let rows = read_stamped_csv(path, 7)?;
     let (traj, dup) = trajectory_from_rows(&rows, 1, path, |v| {
-        pose_from_xyz_quat([v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]])
+        let q = [v[3], v[4], v[5], v[6]];
+        // A quaternion whose norm overflows (finite parts of ~1e155 or more) would normalise to zero.
+        if !q.iter().map(|c| c * c).sum::<f64>().is_finite() {
+            return Err(GeometryError::NonFinite(format!(
+                "quaternion {q:?} is too large to normalise"
+            )));
+        }
+        pose_from_xyz_quat([v[0], v[1], v[2]], q)
     })?;
     Ok((traj, dup + rows.non_finite_dropped))
 }

@@ -80,6 +80,8 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
             "big-endian checkpoint; only little-endian storages are supported",
         ));
     }
+    check_pickle_lengths(&bytes[pkl.clone()])
+        .map_err(|e| bad(path, format!("cannot parse {pkl_name}: {e}")))?;
     // candle's unpickler indexes vectors directly in a few places, so a malformed pickle could panic there:
     // contain that as an error about this file.
     let parsed = std::panic::catch_unwind(|| {
@@ -140,6 +142,51 @@ pub fn read_pth_checkpoint(path: &Path) -> Result<PthCheckpoint, NetError> {
         stripped_prefix,
         tensors,
     })
+}
+
+/// Walks the opcodes that candle's unpickler knows and checks every length-prefixed string against the bytes
+/// left: candle allocates a `BINUNICODE` string's announced length (up to 4 GiB) before reading it. Stops at
+/// `STOP` or at an opcode candle does not know (candle then reports it).
+fn check_pickle_lengths(pkl: &[u8]) -> Result<(), String> {
+    let mut i = 0;
+    while let Some(&op) = pkl.get(i) {
+        let arg = match op {
+            b'X' => {
+                let len = pkl
+                    .get(i + 1..i + 5)
+                    .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+                    .ok_or("truncated string length")?;
+                if len > pkl.len() - (i + 5) {
+                    return Err(format!(
+                        "string of {len} bytes at byte {i} runs past the end of the pickle"
+                    ));
+                }
+                4 + len
+            }
+            0x8a => 1 + *pkl.get(i + 1).ok_or("truncated long")? as usize,
+            b'c' => {
+                // Two newline-terminated names.
+                let lines = pkl[i + 1..]
+                    .iter()
+                    .enumerate()
+                    .filter(|&(_, &b)| b == b'\n');
+                lines
+                    .map(|(k, _)| k + 1)
+                    .nth(1)
+                    .ok_or("unterminated global name")?
+            }
+            0x80 | b'q' | b'K' | b'h' => 1,
+            b'M' => 2,
+            b'r' | b'J' | b'j' => 4,
+            b'G' => 8,
+            b'.' => return Ok(()),
+            b')' | b'R' | b'(' | b't' | b'Q' | 0x85 | 0x86 | 0x87 | 0x88 | 0x89 | b'N' | b's'
+            | b'u' | b'}' | b'd' | b'b' | 0x81 | b']' | b'a' | b'e' => 0,
+            _ => return Ok(()),
+        };
+        i += 1 + arg;
+    }
+    Ok(())
 }
 
 /// A pickled dict's `(key, value)` items.
@@ -255,26 +302,24 @@ fn decode_tensor(
 /// long as the first central-directory entry, and the crate's "central directory abuts the end record" guess lands
 /// on the second entry).
 fn zip_entries(bytes: &[u8]) -> Result<HashMap<String, Range<usize>>, String> {
-    let u16_at = |o: usize| -> Result<usize, String> {
-        bytes
-            .get(o..o + 2)
-            .map(|b| u16::from_le_bytes([b[0], b[1]]) as usize)
+    // Offsets come from the file (up to u64::MAX): every range is computed with checked arithmetic.
+    let at = |o: usize, n: usize| {
+        o.checked_add(n)
+            .and_then(|end| bytes.get(o..end))
             .ok_or_else(|| format!("truncated at byte {o}"))
+    };
+    let u16_at = |o: usize| -> Result<usize, String> {
+        at(o, 2).map(|b| u16::from_le_bytes([b[0], b[1]]) as usize)
     };
     let u32_at = |o: usize| -> Result<u64, String> {
-        bytes
-            .get(o..o + 4)
-            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as u64)
-            .ok_or_else(|| format!("truncated at byte {o}"))
+        at(o, 4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as u64)
     };
     let u64_at = |o: usize| -> Result<u64, String> {
-        bytes
-            .get(o..o + 8)
-            .and_then(|b| b.try_into().ok())
+        at(o, 8)
+            .and_then(|b| b.try_into().map_err(|_| format!("truncated at byte {o}")))
             .map(u64::from_le_bytes)
-            .ok_or_else(|| format!("truncated at byte {o}"))
     };
-    let sig_at = |o: usize, sig: &[u8; 4]| bytes.get(o..o + 4) == Some(&sig[..]);
+    let sig_at = |o: usize, sig: &[u8; 4]| at(o, 4).ok() == Some(&sig[..]);
     let to_usize = |v: u64| usize::try_from(v).map_err(|_| format!("offset {v} too large"));
 
     // End of central directory: the last signature whose comment ends exactly at the end of the file.
@@ -343,7 +388,7 @@ fn zip_entries(bytes: &[u8]) -> Result<HashMap<String, Range<usize>>, String> {
             return Err(format!("entry {name:?}: bad local header at byte {local}"));
         }
         let data = local + 30 + u16_at(local + 26)? + u16_at(local + 28)?;
-        let end = data + to_usize(size)?;
+        let end = data.saturating_add(to_usize(size)?);
         if end > bytes.len() {
             return Err(format!("entry {name:?} runs past the end of the file"));
         }
