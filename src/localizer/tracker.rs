@@ -591,6 +591,12 @@ mod tests {
         fix_memory_updates: 30,
     };
 
+    /// A supported track with nothing against it.
+    const CONFIRMED: State = State::Tracking {
+        unsupported: 0,
+        confirmed: true,
+    };
+
     /// One row of a table: the evidence and the expected status and action.
     struct Row {
         e: Evidence,
@@ -779,13 +785,7 @@ mod tests {
                 row(fine_at(52.0, true), Tracking),
             ],
         );
-        assert_eq!(
-            t.state(),
-            &State::Tracking {
-                unsupported: 0,
-                confirmed: true
-            }
-        );
+        assert_eq!(t.state(), &CONFIRMED);
         // One look-alike registration neither replaces the track nor loses it: the next fix agrees with the
         // old track moved by odometry.
         let t = run(
@@ -798,13 +798,7 @@ mod tests {
                 row(fine_at(3.0, true), Tracking),
             ],
         );
-        assert_eq!(
-            t.state(),
-            &State::Tracking {
-                unsupported: 0,
-                confirmed: true
-            }
-        );
+        assert_eq!(t.state(), &CONFIRMED);
         // Without relocalization a jump starts a new streak, and the converged particles keep `tracking`.
         let no_reloc = TrackerRules {
             relocalize_after: 0,
@@ -919,13 +913,7 @@ mod tests {
         rows.extend((0..10).map(|_| row(off_map, Unconfirmed)));
         rows.push(row(here, Tracking));
         let t = run(coarse, None, &rows);
-        assert_eq!(
-            t.state(),
-            &State::Tracking {
-                unsupported: 0,
-                confirmed: true
-            }
-        );
+        assert_eq!(t.state(), &CONFIRMED);
         // Contradicted updates (a confident match elsewhere) count towards `lost`; unrecognised ones in between
         // neither count nor reset the count.
         let elsewhere = Evidence::coarse(true, Recognition::Elsewhere);
@@ -975,13 +963,7 @@ mod tests {
                 row(fine_at(52.0, true), Tracking),
             ],
         );
-        assert_eq!(
-            t.state(),
-            &State::Tracking {
-                unsupported: 0,
-                confirmed: true
-            }
-        );
+        assert_eq!(t.state(), &CONFIRMED);
     }
 
     #[test]
@@ -1132,13 +1114,7 @@ mod tests {
                 row(fine_at(3.0, true), Tracking),
             ],
         );
-        assert_eq!(
-            t.state(),
-            &State::Tracking {
-                unsupported: 0,
-                confirmed: true
-            }
-        );
+        assert_eq!(t.state(), &CONFIRMED);
         // Misses below the limit do not refuse it: verified after six checks.
         let miss = Evidence {
             hint_agrees: false,
