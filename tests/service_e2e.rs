@@ -27,7 +27,8 @@ fn start_daemon(world: &Path, work: &Path) -> (common::ChildGuard, Arc<Mutex<Vec
     let config = work.join("daemon.toml");
     std::fs::write(
         &config,
-        "workers = 2\n[ipc]\nmax_points = 100000\nhousekeeping_s = 0.5\n",
+        // A short session lease, so that the SIGKILLed client's robot can be taken over within the test.
+        "workers = 2\n[ipc]\nmax_points = 100000\nhousekeeping_s = 0.5\nsession_lease_s = 2.0\n",
     )
     .unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
@@ -108,6 +109,70 @@ fn point(i: usize) -> LidarPoint {
     }
 }
 
+/// Another client can speak neither for `c`'s robot (no token) nor, with `c`'s valid token, for r1, a replayed
+/// robot that is being localized meanwhile (the caller checks that r1 ends tracking).
+fn sessions(c: &mut Client) {
+    let refused = |r: Result<_, ClientError>| match r {
+        Err(ClientError::Refused { code, .. }) => code,
+        other => panic!("expected a refusal: {other:?}"),
+    };
+    let mut intruder = Client::connect("bad").unwrap();
+    assert_eq!(refused(intruder.register()), Some(ErrorCode::SessionHeld));
+    assert_eq!(intruder.session_token(), 0);
+    assert_eq!(
+        refused(intruder.reset_global()),
+        Some(ErrorCode::WrongSessionToken)
+    );
+    assert_eq!(
+        refused(intruder.unregister()),
+        Some(ErrorCode::WrongSessionToken)
+    );
+    // Its ports open (it is in the group), but what it publishes is refused, and the holder sees why.
+    intruder.open_ports().unwrap();
+    intruder
+        .publish_odometry(2_400_000_000, &WirePose::IDENTITY)
+        .unwrap();
+    expect_rejection(c, ErrorCode::WrongSessionToken);
+    intruder
+        .publish_scan(2_400_000_000, 100, &WirePose::IDENTITY, point)
+        .unwrap();
+    expect_rejection(c, ErrorCode::WrongSessionToken);
+
+    // With c's own token, for r1: an odometry jump and a reset, both refused.
+    let r1 = RobotId::new("r1").unwrap();
+    let mut spoof = Client::connect("r1").unwrap();
+    spoof.open_ports().unwrap();
+    let before = spoof.robot_status().unwrap();
+    let mut far = WirePose::IDENTITY;
+    far.position[0] = -500.0;
+    let header = Header::new(r1, u64::MAX / 2, i64::MAX / 2).with_token(c.session_token());
+    spoof
+        .publish_odometry_msg(&Odometry::new(header, far))
+        .unwrap();
+    let mut reset = ControlRequest::new(RequestKind::ResetGlobal, r1, 0);
+    reset.session_token = c.session_token();
+    let r = c.request_raw(reset).unwrap();
+    assert_eq!(r.error, ErrorCode::WrongSessionToken as u32);
+    let t0 = Instant::now();
+    let after = loop {
+        let st = spoof.robot_status().unwrap();
+        if st.odometry_rejected > before.odometry_rejected {
+            break st;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "{st:?}");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!(
+        after.last_error,
+        ErrorCode::WrongSessionToken as u32,
+        "{after:?}"
+    );
+    assert!(
+        (after.pose.position[0] - far.position[0]).abs() > 100.0,
+        "{after:?}"
+    );
+}
+
 fn bad_input_burst() {
     let mut c = Client::connect("bad").unwrap();
     c.register().unwrap();
@@ -147,7 +212,7 @@ fn bad_input_burst() {
     expect_rejection(&mut c, ErrorCode::TooManyPoints);
     // Protocol version mismatch.
     let mut h = ScanHeader {
-        header: Header::new(id, 1000, 1_000_000_004),
+        header: Header::new(id, 1000, 1_000_000_004).with_token(c.session_token()),
         sensor_pose: WirePose::IDENTITY,
     };
     h.header.protocol_version = PROTOCOL_VERSION + 7;
@@ -164,7 +229,10 @@ fn bad_input_burst() {
         .unwrap();
     expect_rejection(&mut c, ErrorCode::TimestampBackwards);
     // Duplicated seq.
-    let dup = Odometry::new(Header::new(id, s1, 2_000_000_000), WirePose::IDENTITY);
+    let dup = Odometry::new(
+        Header::new(id, s1, 2_000_000_000).with_token(c.session_token()),
+        WirePose::IDENTITY,
+    );
     c.publish_odometry_msg(&dup).unwrap();
     expect_rejection(&mut c, ErrorCode::DuplicateSeq);
     // Non-finite odometry pose.
@@ -193,6 +261,8 @@ fn bad_input_burst() {
     let answers = odometry_answers(&mut c, same, Duration::from_secs(1));
     assert_eq!(answers.len(), 1, "{answers:?}");
     assert_eq!(answers[0].error, ErrorCode::TimestampBackwards as u32);
+
+    sessions(&mut c);
 
     // Control: unknown robot, garbage bytes, bad kind, bad id bytes, bad hint.
     let mut ghost = Client::connect("ghost").unwrap();
@@ -336,7 +406,13 @@ fn daemon_localizes_a_replayed_drive_and_survives_bad_input() {
         );
         let err = summary["final_error_m"].as_f64().unwrap();
         assert!(err < 3.0, "{name}: final error {err} m: {summary}");
-        assert!(summary["rejections"].as_u64() == Some(0), "{summary}");
+        // r1's client saw the one odometry message spoofed on its service refused (`sessions`); no other.
+        let expected = u64::from(name == "r1");
+        assert_eq!(
+            summary["rejections"].as_u64(),
+            Some(expected),
+            "{name}: {summary}"
+        );
     }
     let log_text = log.lock().unwrap().join("\n");
     assert!(log_text.contains("pose hint rejected"), "{log_text}");

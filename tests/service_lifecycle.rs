@@ -250,6 +250,20 @@ fn sigterm_saves_poses_sighup_keeps_robots_and_a_restart_resumes_them() {
         "{m}"
     );
 
+    // While serving, the state file is checkpointed (every 5 s by default), so a crash resumes r1 too.
+    let t0 = Instant::now();
+    loop {
+        let saved = std::fs::read_to_string(state.join("robots.json")).unwrap_or_default();
+        if saved.contains("\"r1\"") && saved.contains("\"tracking\"") {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "no checkpoint: {saved:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+
     // 2. SIGHUP: same map, r1 keeps tracking.
     let mut c = Client::connect("r1").unwrap();
     d.signal("-HUP");

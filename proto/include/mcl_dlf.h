@@ -13,7 +13,7 @@
 
 #include <stdint.h>
 
-#define MCL_DLF_PROTOCOL_VERSION 3u
+#define MCL_DLF_PROTOCOL_VERSION 4u
 #define MCL_DLF_ROBOT_ID_LEN 32
 #define MCL_DLF_ID_STRING_LEN 64
 #define MCL_DLF_MAX_STATUS_ROBOTS 16
@@ -26,11 +26,11 @@
 #define MCL_DLF_WAKE_ODOMETRY 3u
 
 #define MCL_DLF_TYPE_NAME_LIDAR_POINT "mcl_dlf::LidarPoint::v1"
-#define MCL_DLF_TYPE_NAME_SCAN_HEADER "mcl_dlf::ScanHeader::v1"
-#define MCL_DLF_TYPE_NAME_ODOMETRY "mcl_dlf::Odometry::v1"
+#define MCL_DLF_TYPE_NAME_SCAN_HEADER "mcl_dlf::ScanHeader::v2"
+#define MCL_DLF_TYPE_NAME_ODOMETRY "mcl_dlf::Odometry::v2"
 #define MCL_DLF_TYPE_NAME_POSE_ESTIMATE "mcl_dlf::PoseEstimate::v2"
-#define MCL_DLF_TYPE_NAME_CONTROL_REQUEST "mcl_dlf::ControlRequest::v1"
-#define MCL_DLF_TYPE_NAME_CONTROL_RESPONSE "mcl_dlf::ControlResponse::v2"
+#define MCL_DLF_TYPE_NAME_CONTROL_REQUEST "mcl_dlf::ControlRequest::v2"
+#define MCL_DLF_TYPE_NAME_CONTROL_RESPONSE "mcl_dlf::ControlResponse::v3"
 
 #define MCL_DLF_ODOM_HAS_TWIST 1u
 #define MCL_DLF_ODOM_HAS_COVARIANCE 2u
@@ -83,7 +83,9 @@ enum mcl_dlf_error_code {
     MCL_DLF_ROBOT_MISMATCH = 14,
     MCL_DLF_MALFORMED_MESSAGE = 15,
     MCL_DLF_INVALID_ARGUMENT = 16,
-    MCL_DLF_INTERNAL = 17
+    MCL_DLF_INTERNAL = 17,
+    MCL_DLF_WRONG_SESSION_TOKEN = 18,
+    MCL_DLF_SESSION_HELD = 19
 };
 
 enum mcl_dlf_request_kind {
@@ -116,6 +118,7 @@ typedef struct Header {
     RobotId robot_id;
     uint64_t seq;
     int64_t stamp_ns;
+    uint64_t session_token; /* from the Register response; every message carries it */
 } Header;
 
 typedef struct ScanHeader {
@@ -168,6 +171,7 @@ typedef struct ControlRequest {
     WirePose pose;
     double sigma_xy;
     double sigma_yaw;
+    uint64_t session_token;
 } ControlRequest;
 
 typedef struct RobotStatus {
@@ -195,6 +199,7 @@ typedef struct ControlResponse {
     uint64_t robots_total;
     uint64_t requests_served;
     uint64_t inputs_rejected;
+    uint64_t session_token;
     uint8_t map_id[MCL_DLF_ID_STRING_LEN];
     uint8_t weights_id[MCL_DLF_ID_STRING_LEN];
     RobotStatus robots[MCL_DLF_MAX_STATUS_ROBOTS];

@@ -15,7 +15,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this protocol; carried in every header and checked by the daemon.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Capacity of a [`RobotId`] in bytes (NUL-padded; at most `ROBOT_ID_LEN - 1` significant bytes).
 pub const ROBOT_ID_LEN: usize = 32;
 /// Capacity of the map id and weights id strings in a [`ControlResponse`].
@@ -222,7 +222,7 @@ pub struct LidarPoint {
 /// The header every client message starts with.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::Header::v1")]
+#[type_name("mcl_dlf::Header::v2")]
 pub struct Header {
     /// Must equal [`PROTOCOL_VERSION`].
     pub protocol_version: u32,
@@ -234,10 +234,13 @@ pub struct Header {
     pub seq: u64,
     /// Acquisition time, nanoseconds; must not go backwards.
     pub stamp_ns: i64,
+    /// The session token that registering the robot returned ([`ControlResponse::session_token`]); a message
+    /// with another token is refused with [`ErrorCode::WrongSessionToken`].
+    pub session_token: u64,
 }
 
 impl Header {
-    /// A header of the current protocol version.
+    /// A header of the current protocol version (with no session token: set `session_token` before sending).
     pub fn new(robot_id: RobotId, seq: u64, stamp_ns: i64) -> Self {
         Self {
             protocol_version: PROTOCOL_VERSION,
@@ -245,6 +248,15 @@ impl Header {
             robot_id,
             seq,
             stamp_ns,
+            session_token: 0,
+        }
+    }
+
+    /// The same header carrying `token`.
+    pub fn with_token(self, token: u64) -> Self {
+        Self {
+            session_token: token,
+            ..self
         }
     }
 }
@@ -252,7 +264,7 @@ impl Header {
 /// The user header of a scan sample (the payload is the `[LidarPoint]` slice).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::ScanHeader::v1")]
+#[type_name("mcl_dlf::ScanHeader::v2")]
 pub struct ScanHeader {
     /// Common header; `stamp_ns` is the scan's acquisition time.
     pub header: Header,
@@ -283,7 +295,7 @@ pub const ODOM_HAS_COVARIANCE: u32 = 2;
 /// An odometry message: `T_odom_base` at `header.stamp_ns` (nav_msgs/Odometry without frame names).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::Odometry::v1")]
+#[type_name("mcl_dlf::Odometry::v2")]
 pub struct Odometry {
     /// Common header.
     pub header: Header,
@@ -423,13 +435,17 @@ pub enum ErrorCode {
     InvalidArgument = 16,
     /// The daemon failed internally (its log says why).
     Internal = 17,
+    /// A message or control request for a robot carried a session token that is not the robot's current one.
+    WrongSessionToken = 18,
+    /// Register: the robot is registered and another client's session holds it (its lease has not run out).
+    SessionHeld = 19,
 }
 
 impl ErrorCode {
     /// Decodes a wire value.
     pub fn from_u32(v: u32) -> Option<Self> {
         use ErrorCode::*;
-        const ALL: [ErrorCode; 18] = [
+        const ALL: [ErrorCode; 20] = [
             Ok,
             ProtocolVersionMismatch,
             UnknownRobot,
@@ -448,6 +464,8 @@ impl ErrorCode {
             MalformedMessage,
             InvalidArgument,
             Internal,
+            WrongSessionToken,
+            SessionHeld,
         ];
         ALL.get(v as usize).copied()
     }
@@ -474,6 +492,8 @@ impl ErrorCode {
             MalformedMessage => "malformed_message",
             InvalidArgument => "invalid_argument",
             Internal => "internal",
+            WrongSessionToken => "wrong_session_token",
+            SessionHeld => "session_held",
         }
     }
 }
@@ -640,7 +660,7 @@ impl RequestKind {
 /// A control request (request-response service [`CONTROL_SERVICE`]).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::ControlRequest::v1")]
+#[type_name("mcl_dlf::ControlRequest::v2")]
 pub struct ControlRequest {
     /// Must equal [`PROTOCOL_VERSION`].
     pub protocol_version: u32,
@@ -656,6 +676,9 @@ pub struct ControlRequest {
     pub sigma_xy: f64,
     /// SetPoseHint: yaw standard deviation, radians (> 0).
     pub sigma_yaw: f64,
+    /// The robot's session token: required by Unregister, ResetGlobal and SetPoseHint; a Register that carries
+    /// the current one resumes that session (0: none).
+    pub session_token: u64,
 }
 
 impl ControlRequest {
@@ -669,6 +692,7 @@ impl ControlRequest {
             pose: WirePose::IDENTITY,
             sigma_xy: 0.0,
             sigma_yaw: 0.0,
+            session_token: 0,
         }
     }
 }
@@ -710,7 +734,7 @@ pub struct RobotStatus {
 /// A control response: the outcome of one [`ControlRequest`], with daemon status.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mcl_dlf::ControlResponse::v2")]
+#[type_name("mcl_dlf::ControlResponse::v3")]
 pub struct ControlResponse {
     /// Equals [`PROTOCOL_VERSION`].
     pub protocol_version: u32,
@@ -728,6 +752,9 @@ pub struct ControlResponse {
     pub requests_served: u64,
     /// Inputs rejected since start, all robots.
     pub inputs_rejected: u64,
+    /// Register: the session token of the robot, for every later message and request (0 when the register was
+    /// refused, and in every other response).
+    pub session_token: u64,
     /// NUL-padded id of the loaded map.
     pub map_id: [u8; ID_STRING_LEN],
     /// NUL-padded id of the loaded weights / descriptor.
@@ -748,6 +775,7 @@ impl ControlResponse {
             robots_total: 0,
             requests_served: 0,
             inputs_rejected: 0,
+            session_token: 0,
             map_id: [0; ID_STRING_LEN],
             weights_id: [0; ID_STRING_LEN],
             robots: [RobotStatus::EMPTY; MAX_STATUS_ROBOTS],
@@ -845,7 +873,8 @@ pub fn layouts() -> Vec<TypeLayout> {
             reserved,
             robot_id,
             seq,
-            stamp_ns
+            stamp_ns,
+            session_token
         }),
         layout!(ScanHeader {
             header,
@@ -892,7 +921,8 @@ pub fn layouts() -> Vec<TypeLayout> {
             request_id,
             pose,
             sigma_xy,
-            sigma_yaw
+            sigma_yaw,
+            session_token
         }),
         layout!(RobotStatus {
             robot_id,
@@ -918,6 +948,7 @@ pub fn layouts() -> Vec<TypeLayout> {
             robots_total,
             requests_served,
             inputs_rejected,
+            session_token,
             map_id,
             weights_id,
             robots
@@ -982,10 +1013,14 @@ mod tests {
 
     #[test]
     fn enums_round_trip_and_reject_unknown_values() {
-        for v in 0..18 {
+        for v in 0..20 {
             assert_eq!(ErrorCode::from_u32(v).map(|e| e as u32), Some(v));
         }
-        assert_eq!(ErrorCode::from_u32(18), None);
+        assert_eq!(ErrorCode::from_u32(20), None);
+        assert_eq!(
+            ErrorCode::from_u32(19).map(ErrorCode::as_str),
+            Some("session_held")
+        );
         assert_eq!(WireStatus::from_u32(0), None);
         assert_eq!(WireStatus::from_u32(3), Some(WireStatus::Tracking));
         assert_eq!(RequestKind::from_u32(0xdead_beef), None);
@@ -1003,10 +1038,10 @@ mod tests {
         // Every field is 4- or 8-byte aligned by construction; check the fixed sizes the C header states.
         let by_name = |n: &str| layouts().into_iter().find(|l| l.name == n).unwrap();
         assert_eq!(by_name("LidarPoint").size, 16);
-        assert_eq!(by_name("Header").size, 56);
+        assert_eq!(by_name("Header").size, 64);
         assert_eq!(by_name("WirePose").size, 56);
-        assert_eq!(by_name("ScanHeader").size, 112);
-        assert_eq!(by_name("Odometry").size, 56 + 8 + 56 + 48 + 288);
+        assert_eq!(by_name("ScanHeader").size, 120);
+        assert_eq!(by_name("Odometry").size, 64 + 8 + 56 + 48 + 288);
         assert_eq!(by_name("WireQuality").size, 64);
         assert_eq!(by_name("PoseEstimate").size, 16 + 32 + 32 + 56 + 288 + 64);
         for l in layouts() {

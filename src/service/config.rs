@@ -47,6 +47,9 @@ pub struct ResumeConfig {
     pub sigma_yaw: f64,
     /// Seconds the drain at shutdown waits for running updates before the poses are saved.
     pub drain_timeout_s: f64,
+    /// While serving, the state file is also written every this many seconds, so that a crash (SIGKILL, power
+    /// loss) resumes from poses at most this old; 0 writes it at shutdown only.
+    pub checkpoint_s: f64,
 }
 
 impl Default for ResumeConfig {
@@ -56,6 +59,7 @@ impl Default for ResumeConfig {
             sigma_xy: 2.0,
             sigma_yaw: 0.3,
             drain_timeout_s: 5.0,
+            checkpoint_s: 5.0,
         }
     }
 }
@@ -166,6 +170,9 @@ pub struct IpcConfig {
     pub odometry_buffer: usize,
     /// Interval of the housekeeping tick (dead-client cleanup, statistics), seconds.
     pub housekeeping_s: f64,
+    /// How long a robot's session stays with a client that has gone silent, seconds: until then a register
+    /// without the session's token is refused (`session_held`), afterwards it takes the robot over.
+    pub session_lease_s: f64,
 }
 
 impl Default for IpcConfig {
@@ -176,6 +183,7 @@ impl Default for IpcConfig {
             max_clients: 64,
             odometry_buffer: 64,
             housekeeping_s: 1.0,
+            session_lease_s: 10.0,
         }
     }
 }
@@ -309,7 +317,21 @@ impl ServiceConfig {
         )?;
         let n = ipc.odometry_buffer;
         check("ipc.odometry_buffer", n, n > 0, "an integer >= 1")?;
-        positive("ipc.housekeeping_s", ipc.housekeeping_s)?;
+        // Both become a `Duration`, which holds no more than u64 seconds: bounded well below that.
+        let t = ipc.housekeeping_s;
+        check(
+            "ipc.housekeeping_s",
+            t,
+            t > 0.0 && t <= 3600.0,
+            "0 < s <= 3600",
+        )?;
+        let t = ipc.session_lease_s;
+        check(
+            "ipc.session_lease_s",
+            t,
+            t > 0.0 && t <= 86_400.0,
+            "0 < s <= 86400",
+        )?;
         positive("map.node_spacing_m", self.map.node_spacing_m)?;
         let nice = self.worker_nice;
         check("worker_nice", nice, (0..=19).contains(&nice), "0 to 19")?;
@@ -320,8 +342,15 @@ impl ServiceConfig {
         check(
             "resume.drain_timeout_s",
             t,
-            t.is_finite() && t >= 0.0,
-            "a finite number >= 0",
+            (0.0..=3600.0).contains(&t),
+            "0 to 3600",
+        )?;
+        let t = r.checkpoint_s;
+        check(
+            "resume.checkpoint_s",
+            t,
+            (0.0..=86_400.0).contains(&t),
+            "0 to 86400",
         )?;
         self.metrics
             .address()

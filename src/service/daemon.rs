@@ -17,6 +17,7 @@ use super::handle::{ControlHandle, RunExit};
 use super::ports::{self, ControlPort, Rejection, RejectionLog, RobotPorts};
 use super::registry::Registry;
 use super::robot::{Command, Robot, RunQueue};
+use super::session::{Claim, Session, new_token};
 use super::shared_map::SharedMap;
 use super::state::{
     ResumeStep, SavedRobot, SavedState, StateSource, load_state, resume_plan, saved_robot,
@@ -33,6 +34,7 @@ use mcl_dlf_proto::{
     ControlRequest, ControlResponse, ErrorCode, MAX_STATUS_ROBOTS, RobotId, pack_id_string,
 };
 use std::collections::BTreeMap;
+use std::num::NonZeroU64;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -53,6 +55,8 @@ struct State {
     /// Entries of the state file robots were resumed from, kept until they have a fix of their own (a stop
     /// before that saves the old entry again instead of losing the prior).
     resumed: BTreeMap<RobotId, SavedRobot>,
+    /// When the state file was last written while serving, and whether that write failed (logged once).
+    checkpoint: (Instant, bool),
 }
 
 /// The daemon: construct with [`Daemon::new`], then [`Daemon::run`] on the thread that should be the IPC thread.
@@ -85,6 +89,7 @@ impl Daemon {
             requests_served: 0,
             control,
             resumed: BTreeMap::new(),
+            checkpoint: (Instant::now(), false),
         };
         for r in &robots_cfg {
             state.add_configured(r)?;
@@ -121,13 +126,7 @@ impl Daemon {
 
     /// Each robot's last pose, as the state file keeps it.
     pub fn saved_state(&self) -> SavedState {
-        let s = &self.state;
-        let robots = s
-            .robots
-            .iter()
-            .map(|(id, p)| saved_robot(id, p.robot.last_state(), s.resumed.get(id)))
-            .collect();
-        SavedState::now(&s.map.map_id, &s.map.weights_id, robots)
+        self.state.saved_state()
     }
 
     /// Writes [`Daemon::saved_state`] atomically into the state folder; returns the file written.
@@ -264,8 +263,30 @@ impl control::Registry for State {
         self.robots.max_robots()
     }
 
-    fn register(&mut self, id: RobotId) -> Result<(), String> {
-        State::register(self, id).map_err(|e| e.to_string())
+    fn register(&mut self, id: RobotId) -> Result<NonZeroU64, String> {
+        let token = new_token();
+        let session = Session::held(token, Instant::now());
+        State::register(self, id, session).map_err(|e| e.to_string())?;
+        Ok(token)
+    }
+
+    fn claim(&mut self, id: &RobotId, token: u64) -> Claim {
+        let lease = Duration::from_secs_f64(self.config.ipc.session_lease_s);
+        match self.robots.get_mut(id) {
+            Some(p) => p.session.claim(token, Instant::now(), lease, new_token),
+            None => Claim::Held,
+        }
+    }
+
+    fn admits(&mut self, id: &RobotId, token: u64) -> bool {
+        let Some(p) = self.robots.get_mut(id) else {
+            return false;
+        };
+        let ok = p.session.check(token, Instant::now());
+        if !ok {
+            p.robot.note_wrong_session_token();
+        }
+        ok
     }
 
     fn unregister(&mut self, id: &RobotId) -> bool {
@@ -317,8 +338,41 @@ impl control::Registry for State {
 }
 
 impl State {
-    /// Creates a robot's services, ports and worker, and adds it to the registry.
-    fn register(&mut self, id: RobotId) -> Result<(), ServiceError> {
+    /// Each robot's last pose, as the state file keeps it.
+    fn saved_state(&self) -> SavedState {
+        let robots = self
+            .robots
+            .iter()
+            .map(|(id, p)| {
+                let token = p.session.token();
+                saved_robot(id, p.robot.last_state(), self.resumed.get(id), token)
+            })
+            .collect();
+        SavedState::now(&self.map.map_id, &self.map.weights_id, robots)
+    }
+
+    /// Writes the state file when `resume.checkpoint_s` has passed since the last write. A failed write (a full
+    /// disk) leaves the previous file as it was; it is logged once, and once more when writing works again.
+    fn checkpoint(&mut self) {
+        let every = self.config.resume.checkpoint_s;
+        let (last, failing) = self.checkpoint;
+        if every <= 0.0 || last.elapsed().as_secs_f64() < every {
+            return;
+        }
+        let result = write_state(&self.config.state_dir, &self.saved_state());
+        let fails = result.is_err();
+        match (result, failing) {
+            (Ok(_), true) => tracing::info!("state checkpoints written again"),
+            (Err(e), false) => {
+                tracing::error!("state checkpoint failed, the previous state file is kept: {e}")
+            }
+            _ => {}
+        }
+        self.checkpoint = (Instant::now(), fails);
+    }
+
+    /// Creates a robot's services, ports and worker for the holder of `session`, and adds it to the registry.
+    fn register(&mut self, id: RobotId, session: Session) -> Result<(), ServiceError> {
         if self.robots.contains(&id) || self.robots.is_full() {
             return Err(ServiceError::Registry {
                 robot: id.as_str().to_string(),
@@ -335,7 +389,8 @@ impl State {
             self.run_queue.clone(),
         ));
         let limits = self.config.localizer.odometry_limits();
-        let added = self.robots.add(id, RobotPorts::new(robot, inputs, limits));
+        let ports = RobotPorts::new(robot, session, inputs, limits);
+        let added = self.robots.add(id, ports);
         added.map_err(|e| ServiceError::Registry {
             robot: id.as_str().to_string(),
             reason: e.to_string(),
@@ -353,7 +408,8 @@ impl State {
                 reason: e.to_string(),
             },
         })?;
-        self.register(id)?;
+        // Nobody holds its session yet: the first client to register it does.
+        self.register(id, Session::Open)?;
         if let Some([x, y, yaw]) = r.initial_pose
             && let Some(ports) = self.robots.get(&id)
         {
@@ -421,12 +477,19 @@ impl State {
     /// Carries out one step of the resume plan: registers the robot if needed, and starts it from its prior.
     fn resume_robot(&mut self, step: ResumeStep) {
         let name = step.entry.id.as_str();
-        if !self.robots.contains(&step.id) {
+        // The saved token still works, until the first register claims the robot.
+        let saved = step.entry.session_token.and_then(NonZeroU64::new);
+        let session = saved.map_or(Session::Open, |token| Session::Restored { token });
+        if let Some(ports) = self.robots.get_mut(&step.id) {
+            if ports.session == Session::Open {
+                ports.session = session;
+            }
+        } else {
             if self.robots.is_full() {
                 tracing::warn!(robot = name, "state file: too many robots, not resumed");
                 return;
             }
-            if let Err(e) = self.register(step.id) {
+            if let Err(e) = self.register(step.id, session) {
                 tracing::warn!(robot = name, "state file: registering failed: {e}");
                 return;
             }
@@ -478,7 +541,7 @@ impl State {
             if let Ok(id) = RobotId::new(&r.id)
                 && !self.robots.contains(&id)
                 && !self.robots.is_full()
-                && let Err(e) = self.register(id)
+                && let Err(e) = self.register(id, Session::Open)
             {
                 tracing::warn!(
                     robot = r.id.as_str(),
@@ -509,6 +572,7 @@ impl State {
     /// client processes.
     fn housekeeping(&mut self) {
         self.refresh_summary();
+        self.checkpoint();
         for (_, ports) in self.robots.iter() {
             if ports.robot.has_pending() {
                 ports.robot.schedule(&self.pool);

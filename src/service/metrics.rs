@@ -67,7 +67,7 @@ impl Metrics {
         gauge.set(robots.len() as i64);
         reg.register("robots", "Robots being served", gauge);
         type CounterFamily = Family<RobotLabels, Counter>;
-        let counters: [CounterSpec; 6] = [
+        let counters: [CounterSpec; 7] = [
             ("scans_received", "Scans received", |r| {
                 r.counters.scans_received.load(Ordering::Relaxed)
             }),
@@ -88,6 +88,11 @@ impl Metrics {
             ("poses_published", "Pose estimates published", |r| {
                 r.counters.poses_published.load(Ordering::Relaxed)
             }),
+            (
+                "wrong_session_token",
+                "Messages and control requests refused for a wrong session token",
+                |r| r.counters.wrong_session_token.load(Ordering::Relaxed),
+            ),
         ];
         for (name, help, read) in counters {
             let fam = CounterFamily::default();

@@ -5,6 +5,7 @@
 //! - `wire`: wire ↔ library conversions and the input checks (pure).
 //! - `robot`: one robot's localizer, inbox and worker on the compute pool.
 //! - `registry`: the one robot registry (the IPC thread's ports by robot, and the same robots for other threads).
+//! - `session`: who may speak for a robot (per-robot session tokens with a lease; pure).
 //! - `control`: the control protocol, a pure function of the request and a robot registry.
 //! - `ports`: opening and draining the iceoryx2 ports (wake-up event, control server, per-robot services).
 //! - `state`: the state file of saved robot poses, and what to resume from it.
@@ -28,6 +29,7 @@ pub(crate) mod notify;
 pub(crate) mod ports;
 pub(crate) mod registry;
 pub(crate) mod robot;
+pub(crate) mod session;
 pub(crate) mod shared_map;
 pub(crate) mod state;
 pub mod supervisor;

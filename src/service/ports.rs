@@ -9,6 +9,7 @@ use super::config::IpcConfig;
 use super::control;
 use super::registry::Entry;
 use super::robot::{Robot, ScanJob};
+use super::session::Session;
 use super::wire::{OdometryVerdict, StreamCursor, check_odometry, check_scan, scan_to_cloud};
 use super::{ServiceError, Svc};
 use crate::localizer::{OdometryGate, OdometryLimits};
@@ -25,6 +26,7 @@ use mcl_dlf_proto::{
 };
 use std::collections::HashSet;
 use std::sync::Arc;
+use std::time::Instant;
 
 /// Slots of a robot's scan subscriber: a second scan can arrive while the first is being checked.
 const SCAN_BUFFER: usize = 2;
@@ -232,6 +234,8 @@ pub(crate) type Rejection = (ErrorCode, &'static str);
 pub(crate) struct RobotPorts {
     /// The robot they feed.
     pub(crate) robot: Arc<Robot>,
+    /// Who may speak for the robot: every input must carry this session's token.
+    pub(crate) session: Session,
     inputs: RobotInputs,
     scan_cursor: StreamCursor,
     /// The odometry gate of the IPC side: the localizer's rules, applied before anything is fused or published.
@@ -246,10 +250,17 @@ impl Entry for RobotPorts {
 }
 
 impl RobotPorts {
-    /// The ports of `robot`, with a fresh scan cursor and an odometry gate of `limits`.
-    pub(crate) fn new(robot: Arc<Robot>, inputs: RobotInputs, limits: OdometryLimits) -> Self {
+    /// The ports of `robot` for the holder of `session`, with a fresh scan cursor and an odometry gate of
+    /// `limits`.
+    pub(crate) fn new(
+        robot: Arc<Robot>,
+        session: Session,
+        inputs: RobotInputs,
+        limits: OdometryLimits,
+    ) -> Self {
         Self {
             robot,
+            session,
             inputs,
             scan_cursor: StreamCursor::default(),
             odom_gate: OdometryGate::new(limits),
@@ -264,12 +275,13 @@ impl RobotPorts {
     /// Hands every pending odometry message, then every pending scan, to the robot; appends what was rejected.
     /// Returns whether the robot's worker has something new to do.
     pub(crate) fn drain(&mut self, max_points: usize, rejected: &mut Vec<Rejection>) -> bool {
-        let odometry = self.drain_odometry(rejected);
-        let scans = self.drain_scans(max_points, rejected);
+        let now = Instant::now();
+        let odometry = self.drain_odometry(now, rejected);
+        let scans = self.drain_scans(now, max_points, rejected);
         odometry || scans
     }
 
-    fn drain_odometry(&mut self, rejected: &mut Vec<Rejection>) -> bool {
+    fn drain_odometry(&mut self, now: Instant, rejected: &mut Vec<Rejection>) -> bool {
         let id = *self.robot.id();
         let mut work = false;
         loop {
@@ -282,7 +294,9 @@ impl RobotPorts {
                 }
             };
             let (stamp, seq) = (msg.header.stamp_ns, msg.header.seq);
-            match check_odometry(&msg, &id, &mut self.odom_gate) {
+            let verdict = check_odometry(&msg, &id, &self.session, &mut self.odom_gate);
+            self.session.check(msg.header.session_token, now);
+            match verdict {
                 OdometryVerdict::Accept(pose) => work |= self.robot.on_odometry(stamp, seq, pose),
                 OdometryVerdict::Reject { code, rebase } => {
                     self.robot.reject(code, false, stamp, seq);
@@ -295,7 +309,12 @@ impl RobotPorts {
         }
     }
 
-    fn drain_scans(&mut self, max_points: usize, rejected: &mut Vec<Rejection>) -> bool {
+    fn drain_scans(
+        &mut self,
+        now: Instant,
+        max_points: usize,
+        rejected: &mut Vec<Rejection>,
+    ) -> bool {
         let id = *self.robot.id();
         let mut work = false;
         loop {
@@ -313,9 +332,11 @@ impl RobotPorts {
                 &header,
                 sample.payload(),
                 &id,
+                &self.session,
                 &self.scan_cursor,
                 max_points,
             );
+            self.session.check(header.header.session_token, now);
             match checked {
                 Ok(sensor) => {
                     self.scan_cursor.advance(seq, stamp_ns);

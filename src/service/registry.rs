@@ -101,6 +101,11 @@ impl<E: Entry> Registry<E> {
         self.entries.get(id)
     }
 
+    /// The entry of `id`, to change.
+    pub(crate) fn get_mut(&mut self, id: &RobotId) -> Option<&mut E> {
+        self.entries.get_mut(id)
+    }
+
     /// The ids, in order.
     pub(crate) fn ids(&self) -> Vec<RobotId> {
         self.entries.keys().copied().collect()

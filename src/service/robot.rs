@@ -155,6 +155,8 @@ pub struct Counters {
     pub odometry_rejected: AtomicU64,
     /// Pose estimates published.
     pub poses_published: AtomicU64,
+    /// Messages and control requests for the robot refused for a wrong session token.
+    pub wrong_session_token: AtomicU64,
     /// Error code of the latest rejected input.
     pub last_error: AtomicU32,
 }
@@ -387,6 +389,13 @@ impl Robot {
         }
     }
 
+    /// Counts a message or control request refused for a wrong session token.
+    pub fn note_wrong_session_token(&self) {
+        self.counters
+            .wrong_session_token
+            .fetch_add(1, Ordering::Relaxed);
+    }
+
     /// A rejected input: counted and answered with a `rejection` estimate carrying the error code.
     pub fn reject(&self, error: ErrorCode, is_scan: bool, stamp_ns: StampNs, input_seq: u64) {
         if is_scan {
@@ -399,6 +408,9 @@ impl Robot {
             self.counters
                 .odometry_rejected
                 .fetch_add(1, Ordering::Relaxed);
+        }
+        if error == ErrorCode::WrongSessionToken {
+            self.note_wrong_session_token();
         }
         self.counters
             .last_error

@@ -15,6 +15,8 @@ use mcl_dlf_proto::{RobotId, WirePose};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
+use std::num::NonZeroU64;
+use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
 /// Version of the state file layout.
@@ -53,6 +55,10 @@ pub struct SavedRobot {
     pub stamp_ns: i64,
     /// Filter updates run.
     pub updates: u64,
+    /// Token of the robot's session, so that its client's token still works after a restart (absent: nobody
+    /// held one). The file is written readable by its owner only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session_token: Option<u64>,
 }
 
 /// Path of the state file in `dir`.
@@ -118,7 +124,13 @@ pub fn write_state(dir: &Path, state: &SavedState) -> Result<PathBuf, ServiceErr
     let tmp = dir.join(format!(".{STATE_FILE}.tmp-{}", std::process::id()));
     let json = serde_json::to_vec_pretty(state).map_err(|e| state_err(&path, e))?;
     let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
+        // Owner-only: the file holds the robots' session tokens.
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(&tmp)?;
         f.write_all(&json)?;
         f.write_all(b"\n")?;
         f.sync_all()?;
@@ -265,12 +277,17 @@ pub(crate) fn saved_robot(
     id: &RobotId,
     last: LastState,
     resumed_from: Option<&SavedRobot>,
+    session_token: Option<NonZeroU64>,
 ) -> SavedRobot {
     let (pose, stamp_ns, status, updates) = last;
+    let session_token = session_token.map(NonZeroU64::get);
     if updates == 0
         && let Some(old) = resumed_from
     {
-        return old.clone();
+        return SavedRobot {
+            session_token,
+            ..old.clone()
+        };
     }
     SavedRobot {
         id: id.as_str().to_string(),
@@ -278,6 +295,7 @@ pub(crate) fn saved_robot(
         pose: pose_to_saved(&pose),
         stamp_ns,
         updates,
+        session_token,
     }
 }
 
@@ -354,6 +372,7 @@ mod tests {
                 pose: [1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0],
                 stamp_ns: 7,
                 updates: 3,
+                session_token: Some(0x1234_5678_9abc),
             }],
         }
     }
@@ -366,6 +385,17 @@ mod tests {
         let p = write_state(&sub, &sample()).unwrap();
         assert_eq!(p, sub.join(STATE_FILE));
         assert_eq!(read_state(&sub).unwrap(), Some(sample()));
+        // It holds session tokens: readable and writable by its owner only.
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&p).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o600, "{mode:o}");
+        // A file of a daemon without sessions (no token) still reads.
+        let old = serde_json::to_string(&sample())
+            .unwrap()
+            .replace(",\"session_token\":20015998343868", "");
+        assert!(!old.contains("session_token"), "{old}");
+        let read: SavedState = serde_json::from_str(&old).unwrap();
+        assert_eq!(read.robots[0].session_token, None);
         // No temporary file is left behind.
         assert_eq!(std::fs::read_dir(&sub).unwrap().count(), 1);
         std::fs::write(&p, "{ not json").unwrap();
@@ -460,6 +490,32 @@ mod tests {
         assert!(matches!(e, ServiceError::State { .. }), "{e}");
     }
 
+    #[test]
+    fn a_full_disk_while_saving_keeps_the_previous_state() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        write_state(d, &sample()).unwrap();
+        let before = std::fs::read(state_path(d)).unwrap();
+        // The temporary file of this process is /dev/full: every write to it fails with ENOSPC, as on a full
+        // disk (the open itself succeeds, as it would there).
+        let tmp = d.join(format!(".{STATE_FILE}.tmp-{}", std::process::id()));
+        std::os::unix::fs::symlink("/dev/full", &tmp).unwrap();
+        let mut newer = sample();
+        newer.saved_unix_ns += 1;
+        let e = write_state(d, &newer).unwrap_err().to_string();
+        assert!(e.contains(STATE_FILE), "{e}");
+        assert!(e.to_lowercase().contains("space"), "{e}");
+        // The state file is the previous one, byte for byte, no previous-file rotation happened, and nothing is
+        // left behind.
+        assert_eq!(std::fs::read(state_path(d)).unwrap(), before);
+        assert!(!d.join(PREVIOUS_STATE_FILE).exists());
+        assert!(!tmp.exists() && tmp.symlink_metadata().is_err());
+        assert_eq!(
+            load_state(d).unwrap(),
+            Some((sample(), StateSource::Current))
+        );
+    }
+
     fn robot(id: &str, status: &str, pose: [f64; 7]) -> SavedRobot {
         SavedRobot {
             id: id.into(),
@@ -467,6 +523,7 @@ mod tests {
             pose,
             stamp_ns: 1,
             updates: 2,
+            session_token: None,
         }
     }
 
@@ -512,19 +569,28 @@ mod tests {
         let pose = crate::geometry::pose_from_xy_yaw(5.0, 6.0, 0.5);
         let old = robot("r1", "tracking", [1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         assert_eq!(
-            saved_robot(&id, (pose, 9, Status::Converging, 0), Some(&old)),
+            saved_robot(&id, (pose, 9, Status::Converging, 0), Some(&old), None),
             old
         );
-        let fresh = saved_robot(&id, (pose, 9, Status::Tracking, 4), Some(&old));
+        // The session token is the robot's current one (a new client may have taken it over since).
+        let token = NonZeroU64::new(77);
+        let kept = saved_robot(&id, (pose, 9, Status::Converging, 0), Some(&old), token);
+        assert_eq!((kept.session_token, kept.pose), (Some(77), old.pose));
+        let fresh = saved_robot(&id, (pose, 9, Status::Tracking, 4), Some(&old), token);
         assert_eq!(
-            (fresh.status.as_str(), fresh.stamp_ns, fresh.updates),
-            ("tracking", 9, 4)
+            (
+                fresh.status.as_str(),
+                fresh.stamp_ns,
+                fresh.updates,
+                fresh.session_token
+            ),
+            ("tracking", 9, 4, Some(77))
         );
         let back = pose_from_saved(&fresh.pose).unwrap();
         assert!((back.translation.vector - pose.translation.vector).norm() < 1e-12);
         assert!(back.rotation.angle_to(&pose.rotation) < 1e-12);
         // Never resumed: its own state even before the first update.
-        let none = saved_robot(&id, (pose, 0, Status::Initializing, 0), None);
+        let none = saved_robot(&id, (pose, 0, Status::Initializing, 0), None, None);
         assert_eq!(none.status, "initializing");
         let s = SavedState::now("m", "w", vec![none]);
         assert_eq!((s.version, s.robots.len()), (STATE_VERSION, 1));

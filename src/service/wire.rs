@@ -1,6 +1,7 @@
 //! Conversions between the wire types of `mcl-dlf-proto` and the library's types, and the checks every input
 //! passes before it reaches a robot's localizer. Pure functions: no IPC, no state beyond what is passed in.
 
+use super::session::Session;
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs};
 use crate::localizer::{Fix, FixSource, OdometryGate, OdometryIssue, Status};
@@ -126,16 +127,25 @@ impl StreamCursor {
     }
 }
 
-/// Checks a header: protocol version, reserved bits, robot id bytes, that it is the robot of the service, and
-/// the stream order.
-pub fn check_header(h: &Header, robot: &RobotId, cursor: &StreamCursor) -> Result<(), ErrorCode> {
-    check_header_fields(h, robot)?;
+/// Checks a header: protocol version, reserved bits, robot id bytes, that it is the robot of the service and
+/// carries its session's token, and the stream order.
+pub(crate) fn check_header(
+    h: &Header,
+    robot: &RobotId,
+    session: &Session,
+    cursor: &StreamCursor,
+) -> Result<(), ErrorCode> {
+    check_header_fields(h, robot, session)?;
     cursor.check(h.seq, h.stamp_ns)
 }
 
-/// Checks a header's fields (not its place in the stream): protocol version, reserved bits, robot id bytes, and
-/// that it is the robot of the service.
-pub fn check_header_fields(h: &Header, robot: &RobotId) -> Result<(), ErrorCode> {
+/// Checks a header's fields (not its place in the stream): protocol version, reserved bits, robot id bytes, that
+/// it is the robot of the service, and that it carries the token of the robot's session.
+pub(crate) fn check_header_fields(
+    h: &Header,
+    robot: &RobotId,
+    session: &Session,
+) -> Result<(), ErrorCode> {
     if h.protocol_version != PROTOCOL_VERSION {
         return Err(ErrorCode::ProtocolVersionMismatch);
     }
@@ -148,18 +158,22 @@ pub fn check_header_fields(h: &Header, robot: &RobotId) -> Result<(), ErrorCode>
     if h.robot_id != *robot {
         return Err(ErrorCode::RobotMismatch);
     }
+    if !session.admits(h.session_token) {
+        return Err(ErrorCode::WrongSessionToken);
+    }
     Ok(())
 }
 
 /// Checks a scan (header, sensor pose, point count and values); on success gives the sensor pose in `base_link`.
-pub fn check_scan(
+pub(crate) fn check_scan(
     header: &ScanHeader,
     points: &[LidarPoint],
     robot: &RobotId,
+    session: &Session,
     cursor: &StreamCursor,
     max_points: usize,
 ) -> Result<Pose, ErrorCode> {
-    check_header(&header.header, robot, cursor)?;
+    check_header(&header.header, robot, session, cursor)?;
     let sensor = pose_from_wire(&header.sensor_pose).ok_or(ErrorCode::InvalidPose)?;
     if points.is_empty() {
         return Err(ErrorCode::EmptyScan);
@@ -205,13 +219,14 @@ pub fn odometry_issue_code(issue: &OdometryIssue) -> ErrorCode {
 
 /// Checks an odometry message: its header and flags, then the robot's [`OdometryGate`] (the localizer's rules:
 /// seq, strictly increasing stamp, finite values, gap, jump), which it advances.
-pub fn check_odometry(
+pub(crate) fn check_odometry(
     odom: &Odometry,
     robot: &RobotId,
+    session: &Session,
     gate: &mut OdometryGate,
 ) -> OdometryVerdict {
     let reject = |code| OdometryVerdict::Reject { code, rebase: None };
-    if let Err(code) = check_odometry_fields(odom, robot) {
+    if let Err(code) = check_odometry_fields(odom, robot, session) {
         return reject(code);
     }
     let Some(pose) = pose_from_wire(&odom.pose) else {
@@ -227,8 +242,12 @@ pub fn check_odometry(
     }
 }
 
-fn check_odometry_fields(odom: &Odometry, robot: &RobotId) -> Result<(), ErrorCode> {
-    check_header_fields(&odom.header, robot)?;
+fn check_odometry_fields(
+    odom: &Odometry,
+    robot: &RobotId,
+    session: &Session,
+) -> Result<(), ErrorCode> {
+    check_header_fields(&odom.header, robot, session)?;
     if odom.reserved != 0 || odom.flags & !(ODOM_HAS_TWIST | ODOM_HAS_COVARIANCE) != 0 {
         return Err(ErrorCode::MalformedMessage);
     }
@@ -263,8 +282,17 @@ mod tests {
     use super::*;
     use crate::geometry::pose_from_xyz_rpy;
 
+    const TOKEN: u64 = 0x5eed_cafe;
+
     fn header(seq: u64, stamp: i64) -> Header {
-        Header::new(RobotId::new("r1").unwrap(), seq, stamp)
+        Header::new(RobotId::new("r1").unwrap(), seq, stamp).with_token(TOKEN)
+    }
+
+    fn session() -> Session {
+        Session::held(
+            std::num::NonZeroU64::new(TOKEN).unwrap(),
+            std::time::Instant::now(),
+        )
     }
 
     #[test]
@@ -292,7 +320,7 @@ mod tests {
     #[test]
     fn scans_get_their_specific_error() {
         let r1 = RobotId::new("r1").unwrap();
-        let cur = StreamCursor::default();
+        let (cur, ses) = (StreamCursor::default(), session());
         let ok_pts = vec![
             LidarPoint {
                 x: 1.0,
@@ -306,41 +334,50 @@ mod tests {
             header: header(1, 10),
             sensor_pose: WirePose::IDENTITY,
         };
-        assert!(check_scan(&h, &ok_pts, &r1, &cur, 100).is_ok());
+        assert!(check_scan(&h, &ok_pts, &r1, &ses, &cur, 100).is_ok());
         assert_eq!(
-            check_scan(&h, &[], &r1, &cur, 100),
+            check_scan(&h, &[], &r1, &ses, &cur, 100),
             Err(ErrorCode::EmptyScan)
         );
         assert_eq!(
-            check_scan(&h, &ok_pts, &r1, &cur, 5),
+            check_scan(&h, &ok_pts, &r1, &ses, &cur, 5),
             Err(ErrorCode::TooManyPoints)
         );
         let mut nan = ok_pts.clone();
         nan[3].y = f32::NAN;
         assert_eq!(
-            check_scan(&h, &nan, &r1, &cur, 100),
+            check_scan(&h, &nan, &r1, &ses, &cur, 100),
             Err(ErrorCode::NonFinitePoint)
         );
         h.header.protocol_version = 99;
         assert_eq!(
-            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            check_scan(&h, &ok_pts, &r1, &ses, &cur, 100),
             Err(ErrorCode::ProtocolVersionMismatch)
         );
         h.header.protocol_version = PROTOCOL_VERSION;
         h.header.robot_id = RobotId::new("r2").unwrap();
         assert_eq!(
-            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            check_scan(&h, &ok_pts, &r1, &ses, &cur, 100),
             Err(ErrorCode::RobotMismatch)
         );
         h.header.robot_id.bytes = [0xaa; 32];
         assert_eq!(
-            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            check_scan(&h, &ok_pts, &r1, &ses, &cur, 100),
             Err(ErrorCode::InvalidRobotId)
         );
         h.header.robot_id = r1;
+        // Another client's token, no token, or a robot whose session nobody holds yet.
+        for (token, s) in [(TOKEN + 1, ses), (0, ses), (TOKEN, Session::Open)] {
+            h.header.session_token = token;
+            assert_eq!(
+                check_scan(&h, &ok_pts, &r1, &s, &cur, 100),
+                Err(ErrorCode::WrongSessionToken)
+            );
+        }
+        h.header.session_token = TOKEN;
         h.sensor_pose.orientation = [0.0; 4];
         assert_eq!(
-            check_scan(&h, &ok_pts, &r1, &cur, 100),
+            check_scan(&h, &ok_pts, &r1, &ses, &cur, 100),
             Err(ErrorCode::InvalidPose)
         );
     }
@@ -358,33 +395,39 @@ mod tests {
 
     #[test]
     fn odometry_flags_and_values_are_checked() {
-        let r1 = RobotId::new("r1").unwrap();
+        let (r1, ses) = (RobotId::new("r1").unwrap(), session());
         let mut g = gate();
         let mut o = Odometry::new(header(1, 10), WirePose::IDENTITY);
-        assert_eq!(rejected(check_odometry(&o, &r1, &mut g)), None);
+        o.header.session_token = 1;
+        assert_eq!(
+            rejected(check_odometry(&o, &r1, &ses, &mut g)),
+            Some(ErrorCode::WrongSessionToken)
+        );
+        o.header.session_token = TOKEN;
+        assert_eq!(rejected(check_odometry(&o, &r1, &ses, &mut g)), None);
         o.header = header(2, 20);
         o.flags = 8;
         assert_eq!(
-            rejected(check_odometry(&o, &r1, &mut g)),
+            rejected(check_odometry(&o, &r1, &ses, &mut g)),
             Some(ErrorCode::MalformedMessage)
         );
         o.flags = ODOM_HAS_TWIST;
         o.twist[2] = f64::NAN;
         assert_eq!(
-            rejected(check_odometry(&o, &r1, &mut g)),
+            rejected(check_odometry(&o, &r1, &ses, &mut g)),
             Some(ErrorCode::InvalidArgument)
         );
         o.flags = 0;
         o.pose.position[0] = f64::NAN;
         assert_eq!(
-            rejected(check_odometry(&o, &r1, &mut g)),
+            rejected(check_odometry(&o, &r1, &ses, &mut g)),
             Some(ErrorCode::InvalidPose)
         );
     }
 
     #[test]
     fn odometry_passes_the_localizers_gate() {
-        let r1 = RobotId::new("r1").unwrap();
+        let (r1, ses) = (RobotId::new("r1").unwrap(), session());
         let mut g = gate();
         let at = |seq, stamp, x: f64| {
             let mut p = WirePose::IDENTITY;
@@ -392,20 +435,20 @@ mod tests {
             Odometry::new(header(seq, stamp), p)
         };
         assert_eq!(
-            rejected(check_odometry(&at(1, 1_000, 0.0), &r1, &mut g)),
+            rejected(check_odometry(&at(1, 1_000, 0.0), &r1, &ses, &mut g)),
             None
         );
         // An equal stamp is refused, as the localizer refuses it; so is a repeated seq.
         assert_eq!(
-            rejected(check_odometry(&at(2, 1_000, 0.0), &r1, &mut g)),
+            rejected(check_odometry(&at(2, 1_000, 0.0), &r1, &ses, &mut g)),
             Some(ErrorCode::TimestampBackwards)
         );
         assert_eq!(
-            rejected(check_odometry(&at(1, 2_000, 0.0), &r1, &mut g)),
+            rejected(check_odometry(&at(1, 2_000, 0.0), &r1, &ses, &mut g)),
             Some(ErrorCode::DuplicateSeq)
         );
         // 100 m in 0.1 s: refused, and the new reference (handed on to the localizer).
-        let jump = check_odometry(&at(3, 100_001_000, 100.0), &r1, &mut g);
+        let jump = check_odometry(&at(3, 100_001_000, 100.0), &r1, &ses, &mut g);
         assert!(matches!(
             jump,
             OdometryVerdict::Reject {
@@ -414,12 +457,22 @@ mod tests {
             }
         ));
         assert_eq!(
-            rejected(check_odometry(&at(4, 200_001_000, 100.5), &r1, &mut g)),
+            rejected(check_odometry(
+                &at(4, 200_001_000, 100.5),
+                &r1,
+                &ses,
+                &mut g
+            )),
             None
         );
         // A gap is no error: the pose is published, the increment across it is not applied.
         assert_eq!(
-            rejected(check_odometry(&at(5, 60_000_000_000, 100.5), &r1, &mut g)),
+            rejected(check_odometry(
+                &at(5, 60_000_000_000, 100.5),
+                &r1,
+                &ses,
+                &mut g
+            )),
             None
         );
     }

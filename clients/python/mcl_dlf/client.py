@@ -52,6 +52,8 @@ class Client:
         self._control = control
         self._scan = self._odom = self._pose = None
         self._scan_seq = self._odom_seq = self._request_id = 0
+        # The session token `register` got: every later message and request carries it.
+        self.session_token = 0
         self.timeout_s = 5.0
 
     @classmethod
@@ -85,6 +87,7 @@ class Client:
         req.request_id = self._request_id
         req.pose = pose if pose is not None else _pose()
         req.sigma_xy, req.sigma_yaw = sigma_xy, sigma_yaw
+        req.session_token = self.session_token
         pending = self._control.send_copy(req)
         self._notify(proto.WAKE_CONTROL)
         t0 = time.monotonic()
@@ -105,8 +108,12 @@ class Client:
         return r
 
     def register(self):
-        """Registers the robot (an already registered one is fine) and opens its services."""
+        """Registers the robot and opens its services. Registering again with the token of this client's session
+        is fine (`robot_exists`); a robot whose session another live client holds raises `session_held`."""
         r = self._checked("register", proto.REQUEST_REGISTER, ok_also=("robot_exists",))
+        if r.session_token == 0:
+            raise DaemonError("register", "session_held")
+        self.session_token = r.session_token
         self.open_ports()
         return r
 
@@ -170,6 +177,7 @@ class Client:
         h.robot_id = self._id
         h.seq = seq
         h.stamp_ns = stamp_ns
+        h.session_token = self.session_token
         return h
 
     def publish_scan(self, stamp_ns, points, sensor_pose=None):

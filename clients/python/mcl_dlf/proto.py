@@ -7,7 +7,7 @@ under the names in TYPE_NAMES. Enumerations travel as uint32. This module only d
 
 import ctypes
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 ROBOT_ID_LEN = 32
 ID_STRING_LEN = 64
 MAX_STATUS_ROBOTS = 16
@@ -29,7 +29,7 @@ ERROR_CODES = [
     "ok", "protocol_version_mismatch", "unknown_robot", "invalid_robot_id", "unknown_request",
     "robot_exists", "too_many_robots", "empty_scan", "too_many_points", "non_finite_point",
     "invalid_pose", "timestamp_backwards", "duplicate_seq", "odometry_jump", "robot_mismatch",
-    "malformed_message", "invalid_argument", "internal",
+    "malformed_message", "invalid_argument", "internal", "wrong_session_token", "session_held",
 ]
 REQUEST_REGISTER, REQUEST_UNREGISTER, REQUEST_RESET_GLOBAL, REQUEST_SET_POSE_HINT, REQUEST_STATUS = 1, 2, 3, 4, 5
 
@@ -69,6 +69,7 @@ class Header(ctypes.Structure):
         ("robot_id", RobotId),
         ("seq", ctypes.c_uint64),
         ("stamp_ns", ctypes.c_int64),
+        ("session_token", ctypes.c_uint64),
     ]
 
 
@@ -128,6 +129,7 @@ class ControlRequest(ctypes.Structure):
         ("pose", WirePose),
         ("sigma_xy", ctypes.c_double),
         ("sigma_yaw", ctypes.c_double),
+        ("session_token", ctypes.c_uint64),
     ]
 
 
@@ -159,6 +161,7 @@ class ControlResponse(ctypes.Structure):
         ("robots_total", ctypes.c_uint64),
         ("requests_served", ctypes.c_uint64),
         ("inputs_rejected", ctypes.c_uint64),
+        ("session_token", ctypes.c_uint64),
         ("map_id", ctypes.c_uint8 * ID_STRING_LEN),
         ("weights_id", ctypes.c_uint8 * ID_STRING_LEN),
         ("robots", RobotStatus * MAX_STATUS_ROBOTS),
@@ -167,11 +170,11 @@ class ControlResponse(ctypes.Structure):
 
 TYPE_NAMES = {
     "LidarPoint": "mcl_dlf::LidarPoint::v1",
-    "ScanHeader": "mcl_dlf::ScanHeader::v1",
-    "Odometry": "mcl_dlf::Odometry::v1",
+    "ScanHeader": "mcl_dlf::ScanHeader::v2",
+    "Odometry": "mcl_dlf::Odometry::v2",
     "PoseEstimate": "mcl_dlf::PoseEstimate::v2",
-    "ControlRequest": "mcl_dlf::ControlRequest::v1",
-    "ControlResponse": "mcl_dlf::ControlResponse::v2",
+    "ControlRequest": "mcl_dlf::ControlRequest::v2",
+    "ControlResponse": "mcl_dlf::ControlResponse::v3",
 }
 
 def _attach_type_names():

@@ -100,6 +100,8 @@ pub struct Client {
     scan_seq: u64,
     odom_seq: u64,
     request_id: u64,
+    /// The session token the last successful register returned (0 before): every message and request carries it.
+    session_token: u64,
     /// How long control requests wait for their answer.
     pub timeout: Duration,
 }
@@ -139,6 +141,7 @@ impl Client {
             scan_seq: 0,
             odom_seq: 0,
             request_id: 0,
+            session_token: 0,
             timeout: Duration::from_secs(5),
         })
     }
@@ -155,10 +158,17 @@ impl Client {
             .map_err(|e| ipc_err("notifying the daemon", e))
     }
 
-    /// Sends a raw control request and waits for its answer (whatever its error code).
+    /// The session token of this client's registration (0 before [`Client::register`] succeeded).
+    pub fn session_token(&self) -> u64 {
+        self.session_token
+    }
+
+    /// Sends a control request with the next request id and this client's session token, and waits for its
+    /// answer (whatever its error code).
     pub fn request(&mut self, mut req: ControlRequest) -> Result<ControlResponse, ClientError> {
         self.request_id += 1;
         req.request_id = self.request_id;
+        req.session_token = self.session_token;
         self.request_raw(req)
     }
 
@@ -198,12 +208,22 @@ impl Client {
         }
     }
 
-    /// Registers the robot with the daemon (already registered is fine) and opens its services.
+    /// Registers the robot with the daemon and opens its services. The response's session token is kept and
+    /// stamped on every later message and request. Registering again with this client's token resumes the same
+    /// session (`RobotExists` is fine then, e.g. after a daemon restart); a robot whose session another live
+    /// client holds is refused with [`ErrorCode::SessionHeld`].
     pub fn register(&mut self) -> Result<ControlResponse, ClientError> {
         let r = self.checked(
             ControlRequest::new(RequestKind::Register, self.robot, 0),
             &[ErrorCode::RobotExists],
         )?;
+        if r.session_token == 0 {
+            return Err(ClientError::Refused {
+                kind: RequestKind::Register,
+                code: Some(ErrorCode::SessionHeld),
+            });
+        }
+        self.session_token = r.session_token;
         self.open_ports()?;
         Ok(r)
     }
@@ -338,7 +358,7 @@ impl Client {
     ) -> Result<u64, ClientError> {
         self.scan_seq += 1;
         let header = ScanHeader {
-            header: Header::new(self.robot, self.scan_seq, stamp_ns),
+            header: Header::new(self.robot, self.scan_seq, stamp_ns).with_token(self.session_token),
             sensor_pose: *sensor_pose,
         };
         self.publish_scan_with_header(header, n, fill)?;
@@ -366,7 +386,9 @@ impl Client {
     /// Publishes `T_odom_base` at `stamp_ns`; returns the message's seq.
     pub fn publish_odometry(&mut self, stamp_ns: i64, pose: &WirePose) -> Result<u64, ClientError> {
         self.odom_seq += 1;
-        let msg = Odometry::new(Header::new(self.robot, self.odom_seq, stamp_ns), *pose);
+        let header =
+            Header::new(self.robot, self.odom_seq, stamp_ns).with_token(self.session_token);
+        let msg = Odometry::new(header, *pose);
         self.publish_odometry_msg(&msg)?;
         Ok(self.odom_seq)
     }
