@@ -65,8 +65,8 @@ pub struct ReplayArgs {
     /// without telling the daemon (odometry stays continuous, time runs on), e.g. `0.35,0.65`.
     #[arg(long, value_delimiter = ',', value_name = "AT,TO")]
     kidnap: Option<Vec<f64>>,
-    /// Print one JSON line per received fix on stdout (`scan`, `scans`, `status`, `error_m`, `kidnapped`), for
-    /// a supervising process.
+    /// Print one JSON line per received fix on stdout (`scan`, `scans`, `status`, `error_m`, `kidnapped`, the
+    /// ground truth `gt` x, y and the wall clock `unix_ms`), for a supervising process.
     #[arg(long)]
     progress: bool,
     /// Stream one odometry message per scan (the session's per-scan odometry, what `mcl-dlf eval` feeds its
@@ -79,6 +79,10 @@ pub struct ReplayArgs {
     /// Keep trying to reach the daemon for this long before giving up, seconds.
     #[arg(long, default_value_t = 0.0)]
     wait_daemon_s: f64,
+    /// While streaming, register again after this many seconds without a pose estimate (the daemon restarted and
+    /// may not know the robot); the session token keeps it the same robot. 0: never.
+    #[arg(long, default_value_t = 2.0)]
+    reconnect_s: f64,
 }
 
 /// The stream: (stamp as sent, order within a stamp: odometry first, event).
@@ -258,6 +262,8 @@ struct Summary {
     scans_dropped: Option<u64>,
     /// With `--rate max`: scans the daemon had not taken up within --answer-timeout-s.
     lockstep_timeouts: usize,
+    /// Times the client registered again after --reconnect-s without a pose (a daemon restart).
+    reregistered: usize,
     /// The fine-stage figures received over IPC, for the fixes whose registration was accepted and for those
     /// where it ran and was rejected.
     fine_accepted: FineFigures,
@@ -541,6 +547,15 @@ fn stream(
             }
         }
         let fresh = client.receive_poses()?;
+        if args.reconnect_s > 0.0
+            && client.keep_registered(Duration::from_secs_f64(args.reconnect_s.min(3600.0)))?
+        {
+            summary.reregistered += 1;
+            tracing::info!(
+                "registered again after {:.1} s without a pose from the daemon",
+                args.reconnect_s
+            );
+        }
         if args.progress
             && let Some(e) = fresh.iter().rev().find(|e| is_fix(e))
         {
@@ -577,15 +592,20 @@ fn send_scan(
 
 /// The `--progress` line of a fix: scans sent, status, error against the ground truth, kidnapped.
 fn progress_line(drive: &Drive, e: &PoseEstimate, scans_sent: usize) -> serde_json::Value {
-    let error_m = drive
-        .score(e)
-        .map(|(_, p, gt)| planar_error(&p, &gt).position_m);
+    let scored = drive.score(e);
+    let error_m = scored.map(|(_, p, gt)| planar_error(&p, &gt).position_m);
+    let gt = scored.map(|(_, _, gt)| [gt.translation.x, gt.translation.y]);
+    let unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     serde_json::json!({
         "scan": scans_sent,
         "scans": drive.scan_index.len(),
         "status": status_name(e.status),
         "error_m": error_m,
         "kidnapped": drive.kidnapped(e.stamp_ns),
+        "gt": gt,
+        "unix_ms": unix_ms,
     })
 }
 

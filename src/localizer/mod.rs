@@ -262,6 +262,12 @@ impl Localizer {
         self.tracker.status()
     }
 
+    /// Whether the estimate continues a pose hint (an operator's, or a saved pose) that is still being verified:
+    /// neither confirmed nor refused yet.
+    pub fn verifying_hint(&self) -> bool {
+        self.tracker.verifying_hint()
+    }
+
     /// The particle filter (for snapshots and plots).
     pub fn filter(&self) -> &ParticleFilter {
         &self.filter

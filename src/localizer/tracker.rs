@@ -13,8 +13,9 @@
 //! - `Lost`: the track was dropped (re-initialised globally unless configured otherwise).
 //! - `Relocalizing { candidate, votes, .. }`: a place away from the estimate was verified by registration
 //!   `votes` times in a row, each agreeing with the previous one moved by odometry.
-//! - `VerifyingHint { hint, checks, misses }`: the filter started from a pose hint; place recognition is
-//!   checked at each fix until the hint is verified or refused.
+//! - `VerifyingHint { hint, checks, misses }`: the filter started from a pose hint; each fix is checked until
+//!   the hint is verified or refused. A fix agrees when place recognition has a top match near it or the fine
+//!   registration at it was accepted.
 
 use crate::geometry::{Pose, wrap_angle, yaw_of};
 
@@ -265,6 +266,11 @@ impl Tracker {
     #[cfg(test)]
     pub fn state(&self) -> &State {
         &self.state
+    }
+
+    /// Whether a pose hint is being verified (neither confirmed nor refused yet).
+    pub fn verifying_hint(&self) -> bool {
+        matches!(self.state, State::VerifyingHint { .. })
     }
 
     /// The status the current state reports.
@@ -548,7 +554,11 @@ impl Tracker {
             return self.settle(b);
         };
         let checks = checks + 1;
-        let misses = misses + usize::from(!e.hint_agrees);
+        // An accepted registration at the fix confirms the hint as well as place recognition does (and better
+        // where the scene changed or aliases: a resumed prior refused there is a robot sent into global
+        // localization for nothing); the acceptance thresholds keep its false accepts near 1 %.
+        let agrees = e.hint_agrees || e.fine_pose.is_some();
+        let misses = misses + usize::from(!agrees);
         if misses >= HINT_MISSES {
             self.reset();
             return Step {
@@ -1076,8 +1086,11 @@ mod tests {
 
     #[test]
     fn a_wrong_hint_is_refused() {
+        // Place recognition matches elsewhere and the registration at the hinted place is rejected.
         let wrong = |converged| Evidence {
             hint_agrees: false,
+            fine_pose: None,
+            fine_rejected: true,
             ..fine_at(0.0, converged)
         };
         let t = run(
@@ -1115,9 +1128,26 @@ mod tests {
             ],
         );
         assert_eq!(t.state(), &CONFIRMED);
+        // A fix whose registration is accepted agrees, even where place recognition matches elsewhere (a changed
+        // or aliased place): a resumed prior is not sent into global localization by it.
+        let aliased = Evidence {
+            hint_agrees: false,
+            ..fine_at(0.0, true)
+        };
+        let rows: Vec<Row> = (0..6)
+            .map(|i| {
+                let e = Evidence {
+                    fine_pose: Some(at(i as f64)),
+                    ..aliased
+                };
+                row(e, if i < 2 { Converging } else { Tracking })
+            })
+            .collect();
+        run(RULES, Some(at(0.0)), &rows);
         // Misses below the limit do not refuse it: verified after six checks.
         let miss = Evidence {
             hint_agrees: false,
+            fine_pose: None,
             ..fine_at(0.0, true)
         };
         let mut rows = vec![

@@ -6,6 +6,7 @@
 
 use super::Svc;
 use super::shared_map::SharedMap;
+use super::state::LastState;
 use super::wire::{
     covariance_to_wire, pose_to_wire, quality_to_wire, source_to_wire, status_to_wire,
 };
@@ -176,6 +177,8 @@ struct Published {
     updates: u64,
     /// A saved map pose to anchor `T_map_odom` on at the next odometry message (resume after a restart).
     anchor: Option<Pose>,
+    /// The last pose continues a pose hint or saved pose that is still being verified (a restart may resume it).
+    on_prior: bool,
 }
 
 /// One robot served by the daemon.
@@ -235,6 +238,7 @@ impl Robot {
                 last_stamp_ns: 0,
                 updates: 0,
                 anchor: None,
+                on_prior: false,
             }),
             counters: Counters::default(),
             update_latency,
@@ -375,9 +379,15 @@ impl Robot {
     }
 
     /// The last published pose, its input stamp, status and update count (what the state file keeps).
-    pub fn last_state(&self) -> (Pose, StampNs, Status, u64) {
+    pub fn last_state(&self) -> LastState {
         let p = lock(&self.published);
-        (p.last_pose, p.last_stamp_ns, p.status, p.updates)
+        LastState {
+            pose: p.last_pose,
+            stamp_ns: p.last_stamp_ns,
+            status: p.status,
+            updates: p.updates,
+            on_prior: p.on_prior,
+        }
     }
 
     /// IPC thread: a checked scan. Replaces a pending one (counted as dropped).
@@ -431,9 +441,9 @@ impl Robot {
     pub fn command(&self, cmd: Command) {
         {
             let mut p = lock(&self.published);
-            p.status = match cmd {
-                Command::ResetGlobal => Status::Initializing,
-                Command::Hint { .. } => Status::Converging,
+            (p.status, p.on_prior) = match cmd {
+                Command::ResetGlobal => (Status::Initializing, false),
+                Command::Hint { .. } => (Status::Converging, true),
             };
         }
         lock(&self.inbox).commands.push(cmd);
@@ -525,7 +535,8 @@ impl Robot {
             let t0 = std::time::Instant::now();
             match loc.on_scan(scan.stamp_ns, &scan.cloud) {
                 Ok(fix) => {
-                    self.publish_fix(&fix, scan.seq, loc.updates() as u64);
+                    let on_prior = loc.verifying_hint();
+                    self.publish_fix(&fix, scan.seq, loc.updates() as u64, on_prior);
                     self.update_latency.observe(t0.elapsed().as_secs_f64());
                 }
                 Err(SkipReason::HintRefused { checks, misses }) => {
@@ -556,14 +567,16 @@ impl Robot {
         let mut p = lock(&self.published);
         p.status = Status::Initializing;
         p.anchor = None;
+        p.on_prior = false;
     }
 
-    fn publish_fix(&self, fix: &Fix, scan_seq: u64, updates: u64) {
+    fn publish_fix(&self, fix: &Fix, scan_seq: u64, updates: u64, on_prior: bool) {
         let mut p = lock(&self.published);
         // A reset or hint queued while this update ran keeps its status until the worker applies it.
         let command_pending = !lock(&self.inbox).commands.is_empty();
         if !command_pending {
             p.status = fix.status;
+            p.on_prior = on_prior;
         }
         p.t_map_odom = fix.t_map_odom;
         p.anchor = None;

@@ -59,6 +59,10 @@ pub struct SavedRobot {
     /// held one). The file is written readable by its owner only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub session_token: Option<u64>,
+    /// `converging` from a pose hint or saved pose that was not refused yet: the pose continues that prior, and
+    /// a restart resumes from it as from a `tracking` one (a crash during the check does not lose the track).
+    #[serde(default)]
+    pub on_prior: bool,
 }
 
 /// Path of the state file in `dir`.
@@ -252,8 +256,20 @@ impl SavedState {
     }
 }
 
-/// What a robot reports of itself for the state file: last fused map pose, its stamp, status, updates run.
-pub(crate) type LastState = (Pose, StampNs, Status, u64);
+/// What a robot reports of itself for the state file.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct LastState {
+    /// The last fused map pose.
+    pub(crate) pose: Pose,
+    /// Its input's stamp.
+    pub(crate) stamp_ns: StampNs,
+    /// The status published with it.
+    pub(crate) status: Status,
+    /// Filter updates run since the robot's localizer started.
+    pub(crate) updates: u64,
+    /// The pose continues a pose hint or saved pose that is still being verified.
+    pub(crate) on_prior: bool,
+}
 
 /// A pose as the state file's `[x, y, z, qx, qy, qz, qw]`.
 pub(crate) fn pose_to_saved(p: &Pose) -> [f64; 7] {
@@ -279,7 +295,13 @@ pub(crate) fn saved_robot(
     resumed_from: Option<&SavedRobot>,
     session_token: Option<NonZeroU64>,
 ) -> SavedRobot {
-    let (pose, stamp_ns, status, updates) = last;
+    let LastState {
+        pose,
+        stamp_ns,
+        status,
+        updates,
+        on_prior,
+    } = last;
     let session_token = session_token.map(NonZeroU64::get);
     if updates == 0
         && let Some(old) = resumed_from
@@ -296,6 +318,7 @@ pub(crate) fn saved_robot(
         stamp_ns,
         updates,
         session_token,
+        on_prior: on_prior && status == Status::Converging,
     }
 }
 
@@ -349,6 +372,7 @@ pub(crate) fn resume_plan(saved: SavedState, map_id: &str) -> Result<Vec<ResumeS
         }
         let prior = match entry.status.as_str() {
             "tracking" => pose_from_saved(&entry.pose),
+            "converging" if entry.on_prior => pose_from_saved(&entry.pose),
             _ => None,
         };
         steps.push(ResumeStep { id, prior, entry });
@@ -373,6 +397,7 @@ mod tests {
                 stamp_ns: 7,
                 updates: 3,
                 session_token: Some(0x1234_5678_9abc),
+                on_prior: false,
             }],
         }
     }
@@ -524,6 +549,7 @@ mod tests {
             stamp_ns: 1,
             updates: 2,
             session_token: None,
+            on_prior: false,
         }
     }
 
@@ -563,20 +589,63 @@ mod tests {
         );
     }
 
+    fn last(pose: Pose, stamp_ns: StampNs, status: Status, updates: u64) -> LastState {
+        LastState {
+            pose,
+            stamp_ns,
+            status,
+            updates,
+            on_prior: false,
+        }
+    }
+
+    #[test]
+    fn a_robot_still_verifying_its_prior_resumes_from_where_it_is() {
+        let id = RobotId::new("r1").unwrap();
+        let here = crate::geometry::pose_from_xy_yaw(30.0, 4.0, 0.2);
+        let on_prior = LastState {
+            on_prior: true,
+            ..last(here, 9, Status::Converging, 3)
+        };
+        let saved = saved_robot(&id, on_prior, None, None);
+        assert!(saved.on_prior, "{saved:?}");
+        // Converging in global localization (no prior) resumes nothing; neither does a flag on another status.
+        let global = saved_robot(&id, last(here, 9, Status::Converging, 3), None, None);
+        let lost = saved_robot(
+            &id,
+            LastState {
+                status: Status::Lost,
+                ..on_prior
+            },
+            None,
+            None,
+        );
+        assert!(!global.on_prior && !lost.on_prior);
+        let mut s = sample();
+        s.robots = vec![saved, global, lost];
+        for (r, name) in s.robots.iter_mut().zip(["p", "g", "l"]) {
+            r.id = name.into();
+        }
+        let plan = resume_plan(s, "map:m:0123").unwrap();
+        let prior = plan[0].prior.expect("resumed from the pose on its prior");
+        assert!((prior.translation.x - 30.0).abs() < 1e-9);
+        assert_eq!((plan[1].prior, plan[2].prior), (None, None));
+    }
+
     #[test]
     fn a_robot_without_an_update_since_resuming_keeps_its_saved_entry() {
         let id = RobotId::new("r1").unwrap();
         let pose = crate::geometry::pose_from_xy_yaw(5.0, 6.0, 0.5);
         let old = robot("r1", "tracking", [1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         assert_eq!(
-            saved_robot(&id, (pose, 9, Status::Converging, 0), Some(&old), None),
+            saved_robot(&id, last(pose, 9, Status::Converging, 0), Some(&old), None),
             old
         );
         // The session token is the robot's current one (a new client may have taken it over since).
         let token = NonZeroU64::new(77);
-        let kept = saved_robot(&id, (pose, 9, Status::Converging, 0), Some(&old), token);
+        let kept = saved_robot(&id, last(pose, 9, Status::Converging, 0), Some(&old), token);
         assert_eq!((kept.session_token, kept.pose), (Some(77), old.pose));
-        let fresh = saved_robot(&id, (pose, 9, Status::Tracking, 4), Some(&old), token);
+        let fresh = saved_robot(&id, last(pose, 9, Status::Tracking, 4), Some(&old), token);
         assert_eq!(
             (
                 fresh.status.as_str(),
@@ -590,7 +659,7 @@ mod tests {
         assert!((back.translation.vector - pose.translation.vector).norm() < 1e-12);
         assert!(back.rotation.angle_to(&pose.rotation) < 1e-12);
         // Never resumed: its own state even before the first update.
-        let none = saved_robot(&id, (pose, 0, Status::Initializing, 0), None, None);
+        let none = saved_robot(&id, last(pose, 0, Status::Initializing, 0), None, None);
         assert_eq!(none.status, "initializing");
         let s = SavedState::now("m", "w", vec![none]);
         assert_eq!((s.version, s.robots.len()), (STATE_VERSION, 1));

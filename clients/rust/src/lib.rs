@@ -5,7 +5,7 @@
 //! use mcl_dlf_proto::{LidarPoint, WirePose};
 //! # fn main() -> Result<(), mcl_dlf_client::ClientError> {
 //! let mut client = Client::connect("r1")?;
-//! client.register()?; // creates the robot's services in the daemon (fine if it exists)
+//! client.register()?; // creates the robot's services in the daemon and keeps its session token
 //! client.publish_odometry(1_000_000_000, &WirePose::IDENTITY)?;
 //! // Points are written straight into the loaned shared-memory sample:
 //! client.publish_scan(1_000_000_000, 2, &WirePose::IDENTITY, |i| LidarPoint {
@@ -102,6 +102,9 @@ pub struct Client {
     request_id: u64,
     /// The session token the last successful register returned (0 before): every message and request carries it.
     session_token: u64,
+    /// When a pose estimate last arrived, and when [`Client::keep_registered`] last registered (or connected).
+    last_pose_at: Instant,
+    last_register_at: Instant,
     /// How long control requests wait for their answer.
     pub timeout: Duration,
 }
@@ -142,6 +145,8 @@ impl Client {
             odom_seq: 0,
             request_id: 0,
             session_token: 0,
+            last_pose_at: Instant::now(),
+            last_register_at: Instant::now(),
             timeout: Duration::from_secs(5),
         })
     }
@@ -226,6 +231,32 @@ impl Client {
         self.session_token = r.session_token;
         self.open_ports()?;
         Ok(r)
+    }
+
+    /// For a client that streams: when no pose estimate has arrived for `silence` (every accepted odometry
+    /// message gets one), registers again, at most once per `silence`, and returns whether it did. This is how a
+    /// client comes back by itself after the daemon restarted: with this client's token the robot's session
+    /// goes on (`RobotExists`), and a daemon that lost the robot (it registered after the last state checkpoint)
+    /// registers it afresh. A daemon still down (no answer within `silence`, at most [`Client::timeout`]) is not
+    /// an error: it is tried again later. Another live client holding the robot is
+    /// ([`ErrorCode::SessionHeld`]).
+    pub fn keep_registered(&mut self, silence: Duration) -> Result<bool, ClientError> {
+        let now = Instant::now();
+        if now.duration_since(self.last_pose_at) < silence
+            || now.duration_since(self.last_register_at) < silence
+        {
+            return Ok(false);
+        }
+        self.last_register_at = now;
+        let timeout = self.timeout;
+        self.timeout = silence.min(timeout);
+        let result = self.register();
+        self.timeout = timeout;
+        match result {
+            Ok(_) => Ok(true),
+            Err(ClientError::Timeout(_) | ClientError::Ipc { .. }) => Ok(false),
+            Err(e) => Err(e),
+        }
     }
 
     /// Unregisters the robot; its services close.
@@ -410,10 +441,14 @@ impl Client {
         loop {
             match ports.pose.receive() {
                 Ok(Some(s)) => out.push(*s.payload()),
-                Ok(None) => return Ok(out),
+                Ok(None) => break,
                 Err(e) => return Err(ipc_err("receiving poses", e)),
             }
         }
+        if !out.is_empty() {
+            self.last_pose_at = Instant::now();
+        }
+        Ok(out)
     }
 }
 

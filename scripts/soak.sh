@@ -1,0 +1,171 @@
+#!/usr/bin/env bash
+# Soak run: ROBOTS robots replayed in a loop in real time (each drive starts again, with a reset to global
+# localization, when it ends) for MINUTES minutes against one daemon. Every SAMPLE_S seconds it samples the
+# daemon's resident memory, its iceoryx2 shared memory, its open file descriptors, and from its metrics endpoint the
+# update latency p50 / p99 and the fixes per scan of that interval. It holds when resident memory and p99 latency
+# grow less than 5 % from the second sample to the last.
+#
+#   cargo build --release && scripts/soak.sh                # 8 robots, 20 minutes, the tiny world
+#
+# Environment: ROBOTS=8 MINUTES=20 SAMPLE_S=60 WORK=DIR PORT=9478 BIN=target/release/mcl-dlf
+# REPLAY=target/release/mcl-dlf-replay. Writes WORK/soak.csv, WORK/soak.md (the table) and WORK/soak.svg (the
+# plot); the exit status is 0 when it holds.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-target/release/mcl-dlf}
+REPLAY=${REPLAY:-target/release/mcl-dlf-replay}
+ROBOTS=${ROBOTS:-8}
+MINUTES=${MINUTES:-20}
+SAMPLE_S=${SAMPLE_S:-60}
+PORT=${PORT:-9478}
+WORK=${WORK:-$(mktemp -d)}
+mkdir -p "$WORK"
+[ -x "$BIN" ] && [ -x "$REPLAY" ] || { echo "build first: cargo build --release" >&2; exit 2; }
+
+if [ ! -f "$WORK/world/.complete" ]; then
+  "$BIN" simulate --world tiny --seed 1 --drives 2 --scan-spacing 1 --force --out "$WORK/world" >/dev/null
+  touch "$WORK/world/.complete"
+fi
+[ -f "$WORK/map.safetensors" ] ||
+  "$BIN" map build --dataset "$WORK/world" --sessions 2025-01-15 --descriptor scancontext \
+    --out "$WORK/map.safetensors" >/dev/null 2>&1
+cat >"$WORK/daemon.toml" <<TOML
+[ipc]
+max_robots = $((ROBOTS + 1))
+session_lease_s = 2.0
+[metrics]
+listen = "127.0.0.1:$PORT"
+TOML
+rm -rf "$WORK/state" "$WORK/run"
+mkdir -p "$WORK/run"
+"$BIN" serve --config "$WORK/daemon.toml" --map "$WORK/map.safetensors" --state-dir "$WORK/state" \
+  2>"$WORK/run/daemon.log" &
+daemon=$!
+for _ in $(seq 600); do grep -q "serving robots" "$WORK/run/daemon.log" && break; sleep 0.1; done
+end=$(($(date +%s) + MINUTES * 60))
+
+# One robot's loop: the drive again and again, each pass a new client process from a reset to global
+# localization; it takes the robot over once the last pass's session lease (2 s here) has run out.
+robot_loop() {
+  local i=$1 pass=0
+  while [ "$(date +%s)" -lt "$end" ]; do
+    "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "soak$i" --rate 1 \
+      --start-scan $(((i * 7) % 40)) --reset --wait-daemon-s 30 --json --settle-s 1 \
+      --out "$WORK/run/soak$i-$pass" >"$WORK/run/soak$i-$pass.json" 2>>"$WORK/run/soak$i.err" || true
+    pass=$((pass + 1))
+  done
+}
+pids=()
+for i in $(seq 1 "$ROBOTS"); do robot_loop "$i" & pids+=($!); done
+
+echo "minute,rss_mib,shm_mib,fds,p50_ms,p99_ms,fixes_per_scan,updates,scans" >"$WORK/soak.csv"
+: >"$WORK/run/metrics.prev"
+t0=$(date +%s)
+while [ "$(date +%s)" -lt "$end" ]; do
+  sleep "$SAMPLE_S"
+  curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run/metrics.now" || true
+  rss=$(awk '/VmRSS/ {print $2}' "/proc/$daemon/status")
+  fds=$(find "/proc/$daemon/fd" -mindepth 1 -maxdepth 1 | wc -l)
+  shm=$(find /dev/shm -maxdepth 1 -name 'iox2_*' -printf '%s\n' 2>/dev/null | awk '{s += $1} END {print s + 0}')
+  python3 - "$WORK/run/metrics.prev" "$WORK/run/metrics.now" "$(( ($(date +%s) - t0) / 60 ))" "$rss" "$shm" \
+    "$fds" >>"$WORK/soak.csv" <<'PY'
+import re, sys
+prev_path, now_path, minute, rss_kib, shm_b, fds = sys.argv[1:7]
+
+def read(path):
+    """Sums of every robot's update-latency buckets, updates and scans received."""
+    buckets, updates, scans = {}, 0.0, 0.0
+    for line in open(path):
+        m = re.match(r'mcl_dlf_update_latency_seconds_bucket\{le="([^"]+)",robot="[^"]+"\} (\S+)', line) or \
+            re.match(r'mcl_dlf_update_latency_seconds_bucket\{robot="[^"]+",le="([^"]+)"\} (\S+)', line)
+        if m:
+            le = float("inf") if m.group(1) == "+Inf" else float(m.group(1))
+            buckets[le] = buckets.get(le, 0.0) + float(m.group(2))
+        elif line.startswith("mcl_dlf_update_latency_seconds_count"):
+            updates += float(line.split()[-1])
+        elif line.startswith("mcl_dlf_scans_received_total"):
+            scans += float(line.split()[-1])
+    return buckets, updates, scans
+
+b1, u1, s1 = read(now_path)
+b0, u0, s0 = read(prev_path) if open(prev_path).read() else ({}, 0.0, 0.0)
+# Robots come and go (a pass ends, the next registers again): a counter that fell restarted from 0.
+delta = {le: max(v - b0.get(le, 0.0), 0.0) for le, v in b1.items()}
+du, ds = max(u1 - u0, 0.0), max(s1 - s0, 0.0)
+
+def quantile(q):
+    total = delta.get(float("inf"), 0.0)
+    if total <= 0:
+        return float("nan")
+    prev_le, prev_c = 0.0, 0.0
+    for le in sorted(delta):
+        c = delta[le]
+        if c >= q * total:
+            if le == float("inf"):
+                return prev_le * 1000
+            frac = (q * total - prev_c) / max(c - prev_c, 1e-12)
+            return (prev_le + frac * (le - prev_le)) * 1000
+        prev_le, prev_c = le, c
+    return float("nan")
+
+fps = du / ds if ds > 0 else float("nan")
+print(f"{minute},{int(rss_kib) / 1024:.1f},{int(shm_b) / 2**20:.1f},{fds},{quantile(0.5):.0f},{quantile(0.99):.0f},"
+      f"{fps:.2f},{du:.0f},{ds:.0f}")
+PY
+  cp "$WORK/run/metrics.now" "$WORK/run/metrics.prev"
+done
+for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
+kill -TERM "$daemon" 2>/dev/null || true
+wait "$daemon" 2>/dev/null || true
+
+python3 - "$WORK" <<'PY'
+import csv, math, os, sys
+work = sys.argv[1]
+rows = list(csv.DictReader(open(os.path.join(work, "soak.csv"))))
+cols = ["rss_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "fixes_per_scan"]
+vals = {c: [float(r[c]) for r in rows] for c in cols}
+minutes = [float(r["minute"]) for r in rows]
+growth = lambda c: (vals[c][-1] / vals[c][1] - 1.0) if len(rows) > 2 and vals[c][1] > 0 else float("nan")
+g_rss, g_p99 = growth("rss_mib"), growth("p99_ms")
+holds = len(rows) > 2 and g_rss < 0.05 and g_p99 < 0.05
+out = ["| minute | resident MiB | iceoryx2 shm MiB | fds | update p50 ms | update p99 ms | fixes/scan |",
+       "|---:|---:|---:|---:|---:|---:|---:|"]
+out += [f"| {r['minute']} | {r['rss_mib']} | {r['shm_mib']} | {r['fds']} | {r['p50_ms']} | {r['p99_ms']} | "
+        f"{r['fixes_per_scan']} |" for r in rows]
+out.append("")
+out.append(f"From the second sample to the last: resident memory {g_rss:+.1%}, p99 latency {g_p99:+.1%}: "
+           f"{'holds' if holds else 'does NOT hold'} (bound: < +5 % each).")
+open(os.path.join(work, "soak.md"), "w").write("\n".join(out) + "\n")
+print("\n".join(out))
+
+# The plot: one panel per figure over the minutes, as plain SVG (no plotting package needed).
+W, H, PAD = 900, 150, 50
+panels = [("resident memory, MiB", ["rss_mib"]), ("iceoryx2 shared memory, MiB", ["shm_mib"]),
+          ("open file descriptors", ["fds"]), ("update latency p50 / p99, ms", ["p50_ms", "p99_ms"]),
+          ("fixes per scan", ["fixes_per_scan"])]
+colors = ["#1f77b4", "#d62728"]
+svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H * len(panels) + 30}" '
+       f'font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/>',
+       f'<text x="{W / 2}" y="18" text-anchor="middle" font-size="14">Soak run: {os.path.basename(work)} '
+       f'({len(rows)} samples)</text>']
+x_max = max(minutes) if minutes else 1
+for k, (title, series) in enumerate(panels):
+    top = 30 + k * H
+    ys = [v for c in series for v in vals[c] if math.isfinite(v)] or [0.0]
+    lo, hi = 0.0, max(ys) * 1.1 or 1.0
+    sx = lambda m: PAD + (W - 2 * PAD) * (m / x_max if x_max else 0)
+    sy = lambda v: top + H - 25 - (H - 45) * (v - lo) / (hi - lo)
+    svg.append(f'<text x="{PAD}" y="{top + 12}">{title}</text>')
+    svg.append(f'<line x1="{PAD}" y1="{sy(lo)}" x2="{W - PAD}" y2="{sy(lo)}" stroke="#888"/>')
+    svg.append(f'<line x1="{PAD}" y1="{sy(lo)}" x2="{PAD}" y2="{sy(hi)}" stroke="#888"/>')
+    svg.append(f'<text x="{PAD - 5}" y="{sy(hi) + 4}" text-anchor="end">{hi:.3g}</text>')
+    svg.append(f'<text x="{PAD - 5}" y="{sy(lo) + 4}" text-anchor="end">0</text>')
+    svg.append(f'<text x="{W - PAD}" y="{sy(lo) + 15}" text-anchor="end">minute {x_max:.0f}</text>')
+    for j, c in enumerate(series):
+        pts = " ".join(f"{sx(m):.1f},{sy(v):.1f}" for m, v in zip(minutes, vals[c]) if math.isfinite(v))
+        svg.append(f'<polyline fill="none" stroke="{colors[j]}" stroke-width="2" points="{pts}"/>')
+        svg.append(f'<text x="{W - PAD - 80 * (len(series) - j)}" y="{top + 12}" fill="{colors[j]}">{c}</text>')
+svg.append("</svg>")
+open(os.path.join(work, "soak.svg"), "w").write("\n".join(svg) + "\n")
+sys.exit(0 if holds else 1)
+PY
