@@ -41,8 +41,11 @@ if [ ! -f "$WORK/world/.complete" ]; then
     --out "$WORK/world" >/dev/null
   touch "$WORK/world/.complete"
 fi
+# The map is calibrated for the fine stage the daemon runs (its acceptance thresholds).
+calibrate=(--calibrate icp)
+[ -n "$WEIGHTS" ] && calibrate=(--local-weights "$WEIGHTS" --calibrate dlf+icp)
 [ -f "$WORK/map.safetensors" ] ||
-  "$BIN" map build --dataset "$WORK/world" --sessions 2025-01-15 --descriptor scancontext \
+  "$BIN" map build --dataset "$WORK/world" --sessions 2025-01-15 --descriptor scancontext "${calibrate[@]}" \
     --out "$WORK/map.safetensors" >/dev/null 2>&1
 cat >"$WORK/daemon.toml" <<TOML
 [ipc]

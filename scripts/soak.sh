@@ -58,19 +58,22 @@ robot_loop() {
 pids=()
 for i in $(seq 1 "$ROBOTS"); do robot_loop "$i" & pids+=($!); done
 
-echo "minute,rss_mib,shm_mib,fds,p50_ms,p99_ms,fixes_per_scan,updates,scans" >"$WORK/soak.csv"
+echo "minute,rss_mib,anon_mib,shm_mib,fds,p50_ms,p99_ms,fixes_per_scan,updates,scans" >"$WORK/soak.csv"
 : >"$WORK/run/metrics.prev"
 t0=$(date +%s)
 while [ "$(date +%s)" -lt "$end" ]; do
   sleep "$SAMPLE_S"
   curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run/metrics.now" || true
   rss=$(awk '/VmRSS/ {print $2}' "/proc/$daemon/status")
+  # Anonymous memory (heap, stacks): resident memory without the memory-mapped map file's pages, which grow as
+  # the robots first visit each part of the map.
+  anon=$(awk '/RssAnon/ {print $2}' "/proc/$daemon/status")
   fds=$(find "/proc/$daemon/fd" -mindepth 1 -maxdepth 1 | wc -l)
   shm=$(find /dev/shm -maxdepth 1 -name 'iox2_*' -printf '%s\n' 2>/dev/null | awk '{s += $1} END {print s + 0}')
   python3 - "$WORK/run/metrics.prev" "$WORK/run/metrics.now" "$(( ($(date +%s) - t0) / 60 ))" "$rss" "$shm" \
-    "$fds" >>"$WORK/soak.csv" <<'PY'
+    "$fds" "$anon" >>"$WORK/soak.csv" <<'PY'
 import re, sys
-prev_path, now_path, minute, rss_kib, shm_b, fds = sys.argv[1:7]
+prev_path, now_path, minute, rss_kib, shm_b, fds, anon_kib = sys.argv[1:8]
 
 def read(path):
     """Sums of every robot's update-latency buckets, updates and scans received."""
@@ -109,7 +112,7 @@ def quantile(q):
     return float("nan")
 
 fps = du / ds if ds > 0 else float("nan")
-print(f"{minute},{int(rss_kib) / 1024:.1f},{int(shm_b) / 2**20:.1f},{fds},{quantile(0.5):.0f},{quantile(0.99):.0f},"
+print(f"{minute},{int(rss_kib) / 1024:.1f},{int(anon_kib) / 1024:.1f},{int(shm_b) / 2**20:.1f},{fds},{quantile(0.5):.0f},{quantile(0.99):.0f},"
       f"{fps:.2f},{du:.0f},{ds:.0f}")
 PY
   cp "$WORK/run/metrics.now" "$WORK/run/metrics.prev"
@@ -122,25 +125,27 @@ python3 - "$WORK" <<'PY'
 import csv, math, os, sys
 work = sys.argv[1]
 rows = list(csv.DictReader(open(os.path.join(work, "soak.csv"))))
-cols = ["rss_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "fixes_per_scan"]
+cols = [c for c in ["rss_mib", "anon_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "fixes_per_scan"]
+        if rows and c in rows[0]]
 vals = {c: [float(r[c]) for r in rows] for c in cols}
 minutes = [float(r["minute"]) for r in rows]
 growth = lambda c: (vals[c][-1] / vals[c][1] - 1.0) if len(rows) > 2 and vals[c][1] > 0 else float("nan")
 g_rss, g_p99 = growth("rss_mib"), growth("p99_ms")
+g_anon = growth("anon_mib") if "anon_mib" in vals else float("nan")
 holds = len(rows) > 2 and g_rss < 0.05 and g_p99 < 0.05
-out = ["| minute | resident MiB | iceoryx2 shm MiB | fds | update p50 ms | update p99 ms | fixes/scan |",
-       "|---:|---:|---:|---:|---:|---:|---:|"]
-out += [f"| {r['minute']} | {r['rss_mib']} | {r['shm_mib']} | {r['fds']} | {r['p50_ms']} | {r['p99_ms']} | "
-        f"{r['fixes_per_scan']} |" for r in rows]
+out = ["| minute | " + " | ".join(cols) + " |", "|" + "---:|" * (len(cols) + 1)]
+out += ["| " + " | ".join([r["minute"]] + [r[c] for c in cols]) + " |" for r in rows]
 out.append("")
-out.append(f"From the second sample to the last: resident memory {g_rss:+.1%}, p99 latency {g_p99:+.1%}: "
+out.append(f"From the second sample to the last: resident memory {g_rss:+.1%} (anonymous {g_anon:+.1%}), "
+           f"p99 latency {g_p99:+.1%}: "
            f"{'holds' if holds else 'does NOT hold'} (bound: < +5 % each).")
 open(os.path.join(work, "soak.md"), "w").write("\n".join(out) + "\n")
 print("\n".join(out))
 
 # The plot: one panel per figure over the minutes, as plain SVG (no plotting package needed).
 W, H, PAD = 900, 150, 50
-panels = [("resident memory, MiB", ["rss_mib"]), ("iceoryx2 shared memory, MiB", ["shm_mib"]),
+panels = [("resident memory (and its anonymous part), MiB", [c for c in ["rss_mib", "anon_mib"] if c in vals]),
+          ("iceoryx2 shared memory, MiB", ["shm_mib"]),
           ("open file descriptors", ["fds"]), ("update latency p50 / p99, ms", ["p50_ms", "p99_ms"]),
           ("fixes per scan", ["fixes_per_scan"])]
 colors = ["#1f77b4", "#d62728"]

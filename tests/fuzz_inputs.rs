@@ -1170,8 +1170,10 @@ fn map_seed_data(calibrated: bool) -> MapData {
     }
 }
 
-/// Recomputes the data checksum of a (mutated) map and writes it over the header's `crc32:` value, where the
-/// header still holds one: the mutation then reaches the checks behind the checksum.
+/// Recomputes the checksums of a (mutated) map and writes them over the header's values, where the header still
+/// holds them: the data checksum (`checksum`) and, when the header still parses, the metadata checksum
+/// (`checksum_meta`, the CRC-32 of the other metadata keys and values in key order, NUL-terminated; recomputed
+/// here independently of the reader). The mutation then reaches the checks behind the checksums.
 fn restamp_checksum(bytes: &mut [u8]) {
     let Some(n) = bytes
         .get(..8)
@@ -1185,12 +1187,36 @@ fn restamp_checksum(bytes: &mut [u8]) {
     if start > bytes.len() {
         return;
     }
-    let sum = format!("{:08x}", crc32fast::hash(&bytes[start..]));
-    let header = &bytes[8..start];
-    if let Some(at) = header.windows(6).position(|w| w == b"crc32:") {
-        let at = 8 + at + 6;
-        if at + 8 <= start {
-            bytes[at..at + 8].copy_from_slice(sum.as_bytes());
+    let data_sum = format!("{:08x}", crc32fast::hash(&bytes[start..]));
+    let meta_sum = serde_json::from_slice::<serde_json::Value>(&bytes[8..start])
+        .ok()
+        .and_then(|h| {
+            let md = h.get("__metadata__")?.as_object()?.clone();
+            let mut keys: Vec<&String> = md
+                .keys()
+                .filter(|k| !matches!(k.as_str(), "checksum" | "checksum_meta"))
+                .collect();
+            keys.sort();
+            let mut c = crc32fast::Hasher::new();
+            for k in keys {
+                c.update(k.as_bytes());
+                c.update(b"\0");
+                c.update(md[k].as_str()?.as_bytes());
+                c.update(b"\0");
+            }
+            Some(format!("{:08x}", c.finalize()))
+        });
+    for (key, sum) in [
+        (&b"\"checksum\":\"crc32:"[..], Some(data_sum)),
+        (&b"\"checksum_meta\":\"crc32:"[..], meta_sum),
+    ] {
+        let Some(sum) = sum else { continue };
+        let header = &bytes[8..start];
+        if let Some(at) = header.windows(key.len()).position(|w| w == key) {
+            let at = 8 + at + key.len();
+            if at + 8 <= start {
+                bytes[at..at + 8].copy_from_slice(sum.as_bytes());
+            }
         }
     }
 }

@@ -372,12 +372,23 @@ fn daemon_localizes_a_replayed_drive_and_survives_bad_input() {
 
     bad_input_burst();
 
-    // The killed client's robot can be served again by a new client.
+    // The killed client's robot can be served again by a new client, whose streams start afresh: its first
+    // odometry message (seq 1, an early stamp) is accepted and fused, not refused as a repeat of the dead
+    // client's stream.
     let mut c = Client::connect("victim").unwrap();
     c.register().unwrap();
     c.publish_odometry(1, &WirePose::IDENTITY).unwrap();
     let t0 = Instant::now();
-    while c.receive_poses().unwrap().is_empty() {
+    loop {
+        let poses = c.receive_poses().unwrap();
+        if let Some(p) = poses.iter().find(|p| p.input_seq == 1) {
+            assert_eq!(
+                (p.source, p.error),
+                (PoseSource::Odometry as u32, ErrorCode::Ok as u32),
+                "{p:?}"
+            );
+            break;
+        }
         assert!(
             t0.elapsed() < Duration::from_secs(10),
             "no pose for the re-opened robot"

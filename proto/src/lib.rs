@@ -417,9 +417,11 @@ pub enum ErrorCode {
     EmptyScan = 7,
     /// A scan with more points than the daemon's `max_points`.
     TooManyPoints = 8,
-    /// A scan holding a NaN or infinite coordinate.
+    /// A scan holding a NaN or infinite coordinate (or one beyond 100 km, which the sensor transform would turn
+    /// infinite).
     NonFinitePoint = 9,
-    /// A pose (odometry, sensor pose or hint) with non-finite values or a degenerate quaternion.
+    /// A pose (odometry, sensor pose or hint) with non-finite values or a degenerate quaternion (or a sensor
+    /// mounted more than 100 m from `base_link`).
     InvalidPose = 10,
     /// The stamp is before the previous message's stamp on the same service.
     TimestampBackwards = 11,

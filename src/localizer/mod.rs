@@ -304,6 +304,13 @@ impl Localizer {
         self.prev_coarse = None;
     }
 
+    /// The odometry comes from a new stream (a new client process for the robot, whose odometry frame and
+    /// stamps start afresh): its next message is the reference, as the first one was. Travel accumulated so far
+    /// stays; the filter keeps its estimate.
+    pub fn restart_odometry(&mut self) {
+        self.gate = OdometryGate::new(self.config.odometry_limits());
+    }
+
     fn particles_around(&mut self, p: &Pose, sigma_xy: f64, sigma_yaw: f64) {
         let (x, y, yaw) = planar(p);
         let count = (self.nodes.len() * self.config.mcl.particles_per_node.max(1)).clamp(500, 5000);

@@ -3,8 +3,11 @@
 //! centimetres in each node's sensor frame), and string metadata `format_version`, `weights_id`,
 //! `descriptor_kind`, `descriptor_dim`, `spacing`, `preprocess` (JSON), `drives` (JSON list) and, from version 2
 //! on, optionally `fine_calibration` (JSON, [`super::acceptance::FineCalibration`]), and from version 3 on
-//! `checksum`: `crc32:` and eight hex digits, the CRC-32 of the file's tensor data (everything after the header).
-//! Version 1 files (no calibration) and version 2 files (no checksum, loaded with a warning) still load.
+//! `checksum`: `crc32:` and eight hex digits, the CRC-32 of the file's tensor data (everything after the header),
+//! and `checksum_meta`, the CRC-32 of the other metadata (every key and value but the two checksums, in key
+//! order), so a damaged threshold or node spacing in the header is refused too (files written before it existed
+//! have no `checksum_meta` and are checked on their data only). Version 1 files (no calibration) and version 2
+//! files (no checksum, loaded with a warning) still load.
 //!
 //! Reading validates everything before a [`Map`] exists: version, checksum, shapes, dtypes, offsets; it never
 //! panics on a damaged file. Writing goes to a temporary file, synced, renamed into place, and the folder synced:
@@ -30,6 +33,23 @@ fn data_checksum(bytes: &[u8]) -> Option<String> {
         "crc32:{:08x}",
         crc32fast::hash(bytes.get(start..)?)
     ))
+}
+
+/// The `checksum_meta` value of a map's metadata: the CRC-32 of every key and value but the checksums, in key
+/// order, each key and value followed by a NUL byte.
+fn meta_checksum(md: &HashMap<String, String>) -> String {
+    let mut keys: Vec<&String> = md
+        .keys()
+        .filter(|k| !matches!(k.as_str(), "checksum" | "checksum_meta"))
+        .collect();
+    keys.sort();
+    let mut h = crc32fast::Hasher::new();
+    for k in keys {
+        for part in [k.as_bytes(), b"\0", md[k].as_bytes(), b"\0"] {
+            h.update(part);
+        }
+    }
+    format!("crc32:{:08x}", h.finalize())
 }
 
 fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
@@ -176,6 +196,8 @@ pub fn map_bytes(path: &Path, map: &MapData) -> Result<Vec<u8>, MapError> {
         reason: "serialized map shorter than its header".into(),
     })?;
     info.insert("checksum".into(), sum);
+    let meta_sum = meta_checksum(&info);
+    info.insert("checksum_meta".into(), meta_sum);
     safetensors::serialize(views()?, Some(info)).map_err(st)
 }
 
@@ -258,9 +280,21 @@ impl Map {
                 if &computed != stored {
                     return Err(MapError::Checksum {
                         path: p(),
+                        part: "data",
                         stored: stored.clone(),
                         computed,
                     });
+                }
+                if let Some(stored) = md.get("checksum_meta") {
+                    let computed = meta_checksum(md);
+                    if &computed != stored {
+                        return Err(MapError::Checksum {
+                            path: p(),
+                            part: "metadata",
+                            stored: stored.clone(),
+                            computed,
+                        });
+                    }
                 }
             }
             (None, 3..) => return Err(bad("checksum", "missing".into())),
@@ -510,8 +544,20 @@ mod tests {
         ));
     }
 
-    /// Writes `data` with its metadata edited by `edit`.
+    /// Writes `data` with its metadata edited by `edit` (and its metadata checksum made to match, as a writer of
+    /// such a file would).
     fn write_edited(path: &Path, data: &MapData, edit: impl Fn(&mut HashMap<String, String>)) {
+        write_raw_edited(path, data, |m| {
+            edit(m);
+            if m.contains_key("checksum_meta") {
+                let sum = meta_checksum(m);
+                m.insert("checksum_meta".into(), sum);
+            }
+        });
+    }
+
+    /// Writes `data` with its metadata edited by `edit`, checksums left as they were.
+    fn write_raw_edited(path: &Path, data: &MapData, edit: impl Fn(&mut HashMap<String, String>)) {
         write_map(path, data).unwrap();
         let bytes = std::fs::read(path).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -520,6 +566,34 @@ mod tests {
         edit(&mut md);
         let views: Vec<(String, TensorView)> = st.tensors();
         safetensors::serialize_to_file(views, Some(md), path).unwrap();
+    }
+
+    #[test]
+    fn damaged_metadata_fails_its_checksum_and_a_map_written_before_it_still_loads() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let data = sample();
+        // A digit of the node spacing changed: still a valid number, so only the checksum can tell.
+        write_raw_edited(&path, &data, |m| {
+            let spacing = m["spacing"].replace('1', "3");
+            assert_ne!(spacing, m["spacing"]);
+            m.insert("spacing".into(), spacing);
+        });
+        match Map::open(&path) {
+            Err(
+                e @ MapError::Checksum {
+                    part: "metadata", ..
+                },
+            ) => {
+                assert!(e.to_string().contains("metadata's checksum"), "{e}")
+            }
+            other => panic!("expected a metadata checksum error, got {other:?}"),
+        }
+        // Written before `checksum_meta` existed: checked on its data only.
+        write_raw_edited(&path, &data, |m| {
+            m.remove("checksum_meta");
+        });
+        assert_eq!(Map::open(&path).unwrap().len(), 2);
     }
 
     #[test]

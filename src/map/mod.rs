@@ -53,11 +53,16 @@ pub enum MapError {
         /// What is wrong.
         reason: String,
     },
-    /// The tensor data does not match the checksum the file was written with (a damaged or altered file).
-    #[error("{path}: map file damaged: its data's checksum is {computed}, the file says {stored}")]
+    /// The tensor data (or the header's metadata) does not match the checksum the file was written with (a
+    /// damaged or altered file).
+    #[error(
+        "{path}: map file damaged: its {part}'s checksum is {computed}, the file says {stored}"
+    )]
     Checksum {
         /// The file.
         path: PathBuf,
+        /// What the checksum covers: `data` or `metadata`.
+        part: &'static str,
         /// The checksum in the file's header.
         stored: String,
         /// The checksum of the data as read.

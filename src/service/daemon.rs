@@ -272,10 +272,18 @@ impl control::Registry for State {
 
     fn claim(&mut self, id: &RobotId, token: u64) -> Claim {
         let lease = Duration::from_secs_f64(self.config.ipc.session_lease_s);
-        match self.robots.get_mut(id) {
-            Some(p) => p.session.claim(token, Instant::now(), lease, new_token),
-            None => Claim::Held,
+        let limits = self.config.localizer.odometry_limits();
+        let Some(p) = self.robots.get_mut(id) else {
+            return Claim::Held;
+        };
+        let claim = p.session.claim(token, Instant::now(), lease, new_token);
+        if let Claim::Granted(_) = claim {
+            // A new client: its seq and stamps start afresh, on both sides of the robot's odometry gate.
+            p.restart_streams(limits);
+            p.robot.command(Command::NewOdometryStream);
+            p.robot.schedule(&self.pool);
         }
+        claim
     }
 
     fn admits(&mut self, id: &RobotId, token: u64) -> bool {

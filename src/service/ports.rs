@@ -272,6 +272,12 @@ impl RobotPorts {
         self.odom_gate = OdometryGate::new(limits);
     }
 
+    /// A new client holds the robot: its scans and odometry are new streams, whose seq and stamps start afresh.
+    pub(crate) fn restart_streams(&mut self, limits: OdometryLimits) {
+        self.scan_cursor = StreamCursor::default();
+        self.reset_gate(limits);
+    }
+
     /// Hands every pending odometry message, then every pending scan, to the robot; appends what was rejected.
     /// Returns whether the robot's worker has something new to do.
     pub(crate) fn drain(&mut self, max_points: usize, rejected: &mut Vec<Rejection>) -> bool {

@@ -30,6 +30,9 @@ pub const ODOMETRY_BATCH: usize = 32;
 pub enum Command {
     /// Back to global localization.
     ResetGlobal,
+    /// A new client took the robot over: its odometry is a new stream (its first message is the new reference;
+    /// the filter keeps its estimate).
+    NewOdometryStream,
     /// Start from a pose hint in the map.
     Hint {
         /// `T_map_base`.
@@ -444,6 +447,7 @@ impl Robot {
             (p.status, p.on_prior) = match cmd {
                 Command::ResetGlobal => (Status::Initializing, false),
                 Command::Hint { .. } => (Status::Converging, true),
+                Command::NewOdometryStream => (p.status, p.on_prior),
             };
         }
         lock(&self.inbox).commands.push(cmd);
@@ -513,6 +517,7 @@ impl Robot {
         for cmd in commands {
             match cmd {
                 Command::ResetGlobal => loc.reset_global(),
+                Command::NewOdometryStream => loc.restart_odometry(),
                 Command::Hint {
                     pose,
                     sigma_xy,

@@ -164,6 +164,12 @@ pub(crate) fn check_header_fields(
     Ok(())
 }
 
+/// The largest coordinate a scan point may have, metres: far beyond any LiDAR's range, and small enough that the
+/// sensor transform and every later sum stay finite in f32 (a point near f32::MAX would become infinite).
+pub(crate) const MAX_POINT_COORD_M: f32 = 1.0e5;
+/// The farthest a sensor may be mounted from `base_link`, metres.
+pub(crate) const MAX_SENSOR_OFFSET_M: f64 = 100.0;
+
 /// Checks a scan (header, sensor pose, point count and values); on success gives the sensor pose in `base_link`.
 pub(crate) fn check_scan(
     header: &ScanHeader,
@@ -174,16 +180,19 @@ pub(crate) fn check_scan(
     max_points: usize,
 ) -> Result<Pose, ErrorCode> {
     check_header(&header.header, robot, session, cursor)?;
-    let sensor = pose_from_wire(&header.sensor_pose).ok_or(ErrorCode::InvalidPose)?;
+    let sensor = pose_from_wire(&header.sensor_pose)
+        .filter(|p| p.translation.vector.norm() <= MAX_SENSOR_OFFSET_M)
+        .ok_or(ErrorCode::InvalidPose)?;
     if points.is_empty() {
         return Err(ErrorCode::EmptyScan);
     }
     if points.len() > max_points {
         return Err(ErrorCode::TooManyPoints);
     }
+    let sane = |v: f32| v.is_finite() && v.abs() <= MAX_POINT_COORD_M;
     let finite = points
         .iter()
-        .all(|p| p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.intensity.is_finite());
+        .all(|p| sane(p.x) && sane(p.y) && sane(p.z) && p.intensity.is_finite());
     if !finite {
         return Err(ErrorCode::NonFinitePoint);
     }
@@ -375,6 +384,21 @@ mod tests {
             );
         }
         h.header.session_token = TOKEN;
+        // Finite, but so large that the sensor transform would overflow f32: refused as not finite.
+        let mut huge = ok_pts.clone();
+        huge[1].x = f32::MAX / 2.0;
+        assert_eq!(
+            check_scan(&h, &huge, &r1, &ses, &cur, 100),
+            Err(ErrorCode::NonFinitePoint)
+        );
+        huge[1].x = MAX_POINT_COORD_M;
+        assert!(check_scan(&h, &huge, &r1, &ses, &cur, 100).is_ok());
+        h.sensor_pose.position[2] = 1e300;
+        assert_eq!(
+            check_scan(&h, &ok_pts, &r1, &ses, &cur, 100),
+            Err(ErrorCode::InvalidPose)
+        );
+        h.sensor_pose.position[2] = 0.0;
         h.sensor_pose.orientation = [0.0; 4];
         assert_eq!(
             check_scan(&h, &ok_pts, &r1, &ses, &cur, 100),
