@@ -126,3 +126,31 @@ fn python_ctypes_mirror_matches_rust_layouts() {
     }
     assert!(text.contains(&format!("version {}", mcl_dlf_proto::PROTOCOL_VERSION)));
 }
+
+/// Every error code has its value in the C header and its name at that index of the Python mirror's list.
+#[test]
+fn error_codes_match_in_c_and_python() {
+    let include = Path::new(ROOT).join("proto/include/mcl_dlf.h");
+    let header = std::fs::read_to_string(include).unwrap();
+    let python =
+        std::fs::read_to_string(Path::new(ROOT).join("clients/python/mcl_dlf/proto.py")).unwrap();
+    let list = python
+        .split("ERROR_CODES = [")
+        .nth(1)
+        .and_then(|rest| rest.split(']').next())
+        .expect("ERROR_CODES in proto.py");
+    let names: Vec<&str> = list
+        .split(',')
+        .map(|n| n.trim().trim_matches('"'))
+        .filter(|n| !n.is_empty())
+        .collect();
+    let mut v = 0;
+    while let Some(code) = mcl_dlf_proto::ErrorCode::from_u32(v) {
+        let name = code.as_str();
+        let c_name = format!("MCL_DLF_{} = {v}", name.to_uppercase());
+        assert!(header.contains(&c_name), "{c_name} in mcl_dlf.h");
+        assert_eq!(names.get(v as usize), Some(&name), "ERROR_CODES[{v}]");
+        v += 1;
+    }
+    assert_eq!(names.len(), v as usize, "proto.py lists no unknown codes");
+}

@@ -85,7 +85,9 @@ enum mcl_dlf_error_code {
     MCL_DLF_INVALID_ARGUMENT = 16,
     MCL_DLF_INTERNAL = 17,
     MCL_DLF_WRONG_SESSION_TOKEN = 18,
-    MCL_DLF_SESSION_HELD = 19
+    MCL_DLF_SESSION_HELD = 19,
+    MCL_DLF_SCAN_DROPPED = 20,
+    MCL_DLF_MEMORY_LIMIT = 21
 };
 
 enum mcl_dlf_request_kind {

@@ -441,13 +441,19 @@ pub enum ErrorCode {
     WrongSessionToken = 18,
     /// Register: the robot is registered and another client's session holds it (its lease has not run out).
     SessionHeld = 19,
+    /// A scan was dropped unprocessed: the robot's scan queue (`ipc.scan_queue_depth`) was full when a newer scan
+    /// arrived, so the oldest waiting scan gave way (the answer carries the dropped scan's seq and stamp).
+    ScanDropped = 20,
+    /// The daemon's memory bound is reached: a scan that would push the queued scans past `ipc.max_queued_mib`,
+    /// or a register while the resident memory is over `ipc.max_resident_mib`.
+    MemoryLimit = 21,
 }
 
 impl ErrorCode {
     /// Decodes a wire value.
     pub fn from_u32(v: u32) -> Option<Self> {
         use ErrorCode::*;
-        const ALL: [ErrorCode; 20] = [
+        const ALL: [ErrorCode; 22] = [
             Ok,
             ProtocolVersionMismatch,
             UnknownRobot,
@@ -468,6 +474,8 @@ impl ErrorCode {
             Internal,
             WrongSessionToken,
             SessionHeld,
+            ScanDropped,
+            MemoryLimit,
         ];
         ALL.get(v as usize).copied()
     }
@@ -496,6 +504,8 @@ impl ErrorCode {
             Internal => "internal",
             WrongSessionToken => "wrong_session_token",
             SessionHeld => "session_held",
+            ScanDropped => "scan_dropped",
+            MemoryLimit => "memory_limit",
         }
     }
 }
@@ -1015,10 +1025,14 @@ mod tests {
 
     #[test]
     fn enums_round_trip_and_reject_unknown_values() {
-        for v in 0..20 {
+        for v in 0..22 {
             assert_eq!(ErrorCode::from_u32(v).map(|e| e as u32), Some(v));
         }
-        assert_eq!(ErrorCode::from_u32(20), None);
+        assert_eq!(ErrorCode::from_u32(22), None);
+        assert_eq!(
+            ErrorCode::from_u32(21).map(ErrorCode::as_str),
+            Some("memory_limit")
+        );
         assert_eq!(
             ErrorCode::from_u32(19).map(ErrorCode::as_str),
             Some("session_held")

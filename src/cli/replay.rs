@@ -11,7 +11,8 @@ use mcl_dlf::geometry::{
 };
 use mcl_dlf_client::Client;
 use mcl_dlf_proto::{
-    LidarPoint, PoseEstimate, PoseSource, WireFineMethod, WireFineResult, WirePose, WireStatus,
+    ErrorCode, LidarPoint, PoseEstimate, PoseSource, WireFineMethod, WireFineResult, WirePose,
+    WireStatus,
 };
 use std::collections::HashMap;
 use std::io::Write;
@@ -247,7 +248,10 @@ struct Summary {
     odometry_sent: usize,
     poses_received: usize,
     fixes: usize,
+    /// Rejection estimates for this robot's inputs (bad input, wrong token, memory bound), not drop notices.
     rejections: usize,
+    /// `scan_dropped` answers: scans the daemon's full queue pushed out unprocessed.
+    drop_notices: usize,
     final_status: String,
     first_tracking_s: Option<f64>,
     final_error_m: Option<f64>,
@@ -258,7 +262,8 @@ struct Summary {
     median_error_tracking_m: Option<f64>,
     p90_error_tracking_m: Option<f64>,
     tracking_fixes: usize,
-    /// Scans the daemon replaced by a newer one before its worker took them (its own counter, asked at the end).
+    /// Scans the daemon pushed out of its full queue before its worker took them (its own counter, asked at the
+    /// end).
     scans_dropped: Option<u64>,
     /// With `--rate max`: scans the daemon had not taken up within --answer-timeout-s.
     lockstep_timeouts: usize,
@@ -634,7 +639,11 @@ fn write_results(
     let mut last_fix: Option<(PoseEstimate, Pose, Pose)> = None;
     for e in poses {
         if e.source == PoseSource::Rejection as u32 {
-            summary.rejections += 1;
+            if e.error == ErrorCode::ScanDropped as u32 {
+                summary.drop_notices += 1;
+            } else {
+                summary.rejections += 1;
+            }
             continue;
         }
         if !is_fix(e) {
@@ -864,8 +873,8 @@ fn print_table(s: &Summary, out: &Path) {
         s.scans_sent, s.odometry_sent
     );
     println!(
-        "  received     {} poses, {} fixes, {} rejections",
-        s.poses_received, s.fixes, s.rejections
+        "  received     {} poses, {} fixes, {} rejections, {} drop notices",
+        s.poses_received, s.fixes, s.rejections, s.drop_notices
     );
     println!(
         "  final        {} (error {} m, {} deg)",

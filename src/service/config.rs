@@ -168,6 +168,16 @@ pub struct IpcConfig {
     pub max_clients: usize,
     /// Slots of each robot's odometry subscriber queue (odometry beyond it between wake-ups is lost, oldest first).
     pub odometry_buffer: usize,
+    /// Checked scans that wait for a robot's worker. A scan arriving at a full queue pushes the oldest waiting one
+    /// out, which is answered with `scan_dropped`: 1 keeps only the newest scan (the lowest latency).
+    pub scan_queue_depth: usize,
+    /// Memory of all robots' waiting scans together, MiB. A scan that would pass it is refused with
+    /// `memory_limit` (it bounds what `max_robots` × `scan_queue_depth` × `max_points` may add up to).
+    pub max_queued_mib: usize,
+    /// Resident memory of the daemon, MiB, above which a register of a new robot is refused with
+    /// `memory_limit` (measured every housekeeping tick; the robots already served keep being served).
+    /// 0: no bound.
+    pub max_resident_mib: usize,
     /// Interval of the housekeeping tick (dead-client cleanup, statistics), seconds.
     pub housekeeping_s: f64,
     /// How long a robot's session stays with a client that has gone silent, seconds: until then a register
@@ -182,6 +192,9 @@ impl Default for IpcConfig {
             max_robots: 16,
             max_clients: 64,
             odometry_buffer: 64,
+            scan_queue_depth: 1,
+            max_queued_mib: 512,
+            max_resident_mib: 0,
             housekeeping_s: 1.0,
             session_lease_s: 10.0,
         }
@@ -317,6 +330,22 @@ impl ServiceConfig {
         )?;
         let n = ipc.odometry_buffer;
         check("ipc.odometry_buffer", n, n > 0, "an integer >= 1")?;
+        let n = ipc.scan_queue_depth;
+        check("ipc.scan_queue_depth", n, (1..=64).contains(&n), "1 to 64")?;
+        let n = ipc.max_queued_mib;
+        check(
+            "ipc.max_queued_mib",
+            n,
+            (1..=1 << 20).contains(&n),
+            "1 to 1048576",
+        )?;
+        let n = ipc.max_resident_mib;
+        check(
+            "ipc.max_resident_mib",
+            n,
+            n <= 1 << 30,
+            "0 (no bound) to 1073741824",
+        )?;
         // Both become a `Duration`, which holds no more than u64 seconds: bounded well below that.
         let t = ipc.housekeeping_s;
         check(
@@ -511,6 +540,16 @@ mod tests {
         }
         for (text, key, range) in [
             ("[ipc]\nmax_robots = 0\n", "ipc.max_robots", "1 to 1024"),
+            (
+                "[ipc]\nscan_queue_depth = 0\n",
+                "ipc.scan_queue_depth",
+                "1 to 64",
+            ),
+            (
+                "[ipc]\nmax_queued_mib = 0\n",
+                "ipc.max_queued_mib",
+                "1 to 1048576",
+            ),
             ("worker_nice = 40\n", "worker_nice", "0 to 19"),
             (
                 "[localizer]\nmax_speed = 0.0\n",

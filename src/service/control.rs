@@ -22,6 +22,10 @@ pub trait Registry {
     fn count(&self) -> usize;
     /// Most robots served at once.
     fn max_robots(&self) -> usize;
+    /// Whether the daemon's memory is over its bound (a register of a new robot is then refused).
+    fn memory_exhausted(&self) -> bool {
+        false
+    }
     /// Registers `id` (not registered yet, below the limit) with a new session: its token, or why it failed.
     fn register(&mut self, id: RobotId) -> Result<NonZeroU64, String>;
     /// A register of the registered `id` that presents `token`: who holds the robot's session afterwards.
@@ -134,6 +138,9 @@ fn register(reg: &mut impl Registry, id: RobotId, token: u64) -> (ErrorCode, Opt
     if reg.count() >= reg.max_robots() {
         return (ErrorCode::TooManyRobots, None);
     }
+    if reg.memory_exhausted() {
+        return (ErrorCode::MemoryLimit, None);
+    }
     match reg.register(id) {
         Ok(t) => (ErrorCode::Ok, Some(t)),
         Err(e) => {
@@ -175,6 +182,7 @@ mod tests {
         robots: BTreeMap<RobotId, (Session, Vec<Command>)>,
         errors: Vec<ErrorCode>,
         fail_register: bool,
+        memory_exhausted: bool,
         lease: Duration,
         next_token: u64,
     }
@@ -185,6 +193,7 @@ mod tests {
                 robots: BTreeMap::new(),
                 errors: Vec::new(),
                 fail_register: false,
+                memory_exhausted: false,
                 lease: Duration::from_secs(60),
                 next_token: 100,
             }
@@ -211,6 +220,9 @@ mod tests {
         }
         fn max_robots(&self) -> usize {
             2
+        }
+        fn memory_exhausted(&self) -> bool {
+            self.memory_exhausted
         }
         fn register(&mut self, id: RobotId) -> Result<NonZeroU64, String> {
             if self.fail_register {
@@ -287,7 +299,7 @@ mod tests {
             (code(&r), r.session_token),
             (Some(ErrorCode::SessionHeld), 0)
         );
-        handle(&mut f, &req(RequestKind::Register, "b"));
+        let b_token = handle(&mut f, &req(RequestKind::Register, "b")).session_token;
         let r = handle(&mut f, &req(RequestKind::Register, "c"));
         assert_eq!(
             (code(&r), r.robot_count, r.session_token),
@@ -300,6 +312,17 @@ mod tests {
         assert_eq!((code(&r), r.robot_count), (Some(ErrorCode::Ok), 0));
         let r = handle(&mut f, &with(RequestKind::Unregister, "a", 101));
         assert_eq!(code(&r), Some(ErrorCode::UnknownRobot));
+        // Over the memory bound: a new robot is refused, the registered one is still served.
+        f.memory_exhausted = true;
+        let r = handle(&mut f, &req(RequestKind::Register, "d"));
+        assert_eq!(
+            (code(&r), r.session_token),
+            (Some(ErrorCode::MemoryLimit), 0)
+        );
+        assert!(!f.contains(&RobotId::new("d").unwrap()));
+        let r = handle(&mut f, &with(RequestKind::ResetGlobal, "b", b_token));
+        assert_eq!(code(&r), Some(ErrorCode::Ok));
+        f.memory_exhausted = false;
         f.fail_register = true;
         let r = handle(&mut f, &req(RequestKind::Register, "d"));
         assert_eq!(code(&r), Some(ErrorCode::Internal));
@@ -310,6 +333,7 @@ mod tests {
                 ErrorCode::TooManyRobots,
                 ErrorCode::WrongSessionToken,
                 ErrorCode::UnknownRobot,
+                ErrorCode::MemoryLimit,
                 ErrorCode::Internal
             ]
         );

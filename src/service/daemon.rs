@@ -14,7 +14,8 @@
 use super::config::{ConfigError, RobotConfig, ServiceConfig};
 use super::control;
 use super::handle::{ControlHandle, RunExit};
-use super::ports::{self, ControlPort, Rejection, RejectionLog, RobotPorts};
+use super::limits::{ResidentMemory, ScanBudget};
+use super::ports::{self, ControlPort, Rejection, RejectionLog, RobotPorts, ScanLimits};
 use super::registry::Registry;
 use super::robot::{Command, Robot, RunQueue};
 use super::session::{Claim, Session, new_token};
@@ -57,6 +58,10 @@ struct State {
     resumed: BTreeMap<RobotId, SavedRobot>,
     /// When the state file was last written while serving, and whether that write failed (logged once).
     checkpoint: (Instant, bool),
+    /// The memory that waiting scans share (`ipc.max_queued_mib`).
+    scan_budget: Arc<ScanBudget>,
+    /// The resident-memory bound (`ipc.max_resident_mib`) and the last measurement against it.
+    resident: ResidentMemory,
 }
 
 /// The daemon: construct with [`Daemon::new`], then [`Daemon::run`] on the thread that should be the IPC thread.
@@ -78,6 +83,10 @@ impl Daemon {
         let robots = Registry::new(config.ipc.max_robots);
         let control = Arc::new(ControlHandle::new(wake.waker, robots.view()));
         let robots_cfg = config.robots.clone();
+        let scan_budget = control.metrics().scan_budget();
+        scan_budget.set_limit_mib(config.ipc.max_queued_mib);
+        let mut resident = ResidentMemory::new(config.ipc.max_resident_mib);
+        resident.measure();
         let mut state = State {
             config,
             map,
@@ -90,6 +99,8 @@ impl Daemon {
             control,
             resumed: BTreeMap::new(),
             checkpoint: (Instant::now(), false),
+            scan_budget,
+            resident,
         };
         for r in &robots_cfg {
             state.add_configured(r)?;
@@ -263,6 +274,10 @@ impl control::Registry for State {
         self.robots.max_robots()
     }
 
+    fn memory_exhausted(&self) -> bool {
+        self.resident.over()
+    }
+
     fn register(&mut self, id: RobotId) -> Result<NonZeroU64, String> {
         let token = new_token();
         let session = Session::held(token, Instant::now());
@@ -434,10 +449,14 @@ impl State {
     /// Handles everything pending, without blocking: control requests first, then every robot's inputs.
     fn drain(&mut self, port: &ControlPort) {
         port.drain(self);
-        let max_points = self.config.ipc.max_points;
+        let limits = ScanLimits {
+            max_points: self.config.ipc.max_points,
+            queue_depth: self.config.ipc.scan_queue_depth,
+            budget: &self.scan_budget,
+        };
         let mut rejected: Vec<Rejection> = Vec::new();
         for (id, ports) in self.robots.iter_mut() {
-            if ports.drain(max_points, &mut rejected) {
+            if ports.drain(limits, &mut rejected) {
                 ports.robot.schedule(&self.pool);
             }
             for (code, what) in rejected.drain(..) {
@@ -545,6 +564,10 @@ impl State {
         self.map = reload.map;
         self.config = reload.config;
         self.robots.set_max_robots(self.config.ipc.max_robots);
+        self.scan_budget
+            .set_limit_mib(self.config.ipc.max_queued_mib);
+        self.resident = ResidentMemory::new(self.config.ipc.max_resident_mib);
+        self.resident.measure();
         for r in self.config.robots.clone() {
             if let Ok(id) = RobotId::new(&r.id)
                 && !self.robots.contains(&id)
@@ -580,6 +603,7 @@ impl State {
     /// client processes.
     fn housekeeping(&mut self) {
         self.refresh_summary();
+        self.resident.measure();
         self.checkpoint();
         for (_, ports) in self.robots.iter() {
             if ports.robot.has_pending() {

@@ -4,6 +4,7 @@
 //!
 //! This module formats and serves metrics; it must not change any robot's state.
 
+use super::limits::{ScanBudget, resident_bytes};
 use super::robot::Robot;
 use prometheus_client::encoding::text::encode;
 use prometheus_client::metrics::counter::Counter;
@@ -30,12 +31,15 @@ fn update_histogram() -> Histogram {
 #[derive(Debug, Clone)]
 pub struct Metrics {
     update_latency: HistogramFamily,
+    /// The memory that waiting scans share: the daemon reserves from it and sets its bound.
+    scan_budget: Arc<ScanBudget>,
 }
 
 impl Default for Metrics {
     fn default() -> Self {
         Self {
             update_latency: Family::new_with_constructor(update_histogram),
+            scan_budget: ScanBudget::new(usize::MAX),
         }
     }
 }
@@ -48,6 +52,11 @@ impl Metrics {
     /// The update-latency histogram of one robot (a shared handle: observations land in the family).
     pub fn update_latency(&self, robot: &str) -> Histogram {
         self.update_latency.get_or_create_owned(&labels(robot))
+    }
+
+    /// The scan memory budget the daemon's robots share (its bound is set from `ipc.max_queued_mib`).
+    pub(crate) fn scan_budget(&self) -> Arc<ScanBudget> {
+        self.scan_budget.clone()
     }
 
     /// Drops a robot's series (on unregister).
@@ -66,6 +75,22 @@ impl Metrics {
         let gauge = Gauge::<i64>::default();
         gauge.set(robots.len() as i64);
         reg.register("robots", "Robots being served", gauge);
+        let queued = Gauge::<i64>::default();
+        queued.set(i64::try_from(self.scan_budget.used()).unwrap_or(i64::MAX));
+        reg.register(
+            "queued_scan_bytes",
+            "Memory held by scans waiting for a worker (bounded by ipc.max_queued_mib)",
+            queued,
+        );
+        if let Some(bytes) = resident_bytes() {
+            let resident = Gauge::<i64>::default();
+            resident.set(i64::try_from(bytes).unwrap_or(i64::MAX));
+            reg.register(
+                "resident_bytes",
+                "Resident memory of the daemon (ipc.max_resident_mib bounds new registers)",
+                resident,
+            );
+        }
         type CounterFamily = Family<RobotLabels, Counter>;
         let counters: [CounterSpec; 7] = [
             ("scans_received", "Scans received", |r| {
@@ -73,7 +98,7 @@ impl Metrics {
             }),
             (
                 "scans_dropped",
-                "Scans replaced by a newer one before the worker took them",
+                "Scans pushed out of a full queue by a newer one (answered with scan_dropped)",
                 |r| r.counters.scans_dropped.load(Ordering::Relaxed),
             ),
             ("scans_rejected", "Scans rejected as bad input", |r| {
@@ -148,6 +173,8 @@ mod tests {
         h.observe(0.003);
         h.observe(0.2);
         let text = m.render(&[]).unwrap();
+        assert!(text.contains("mcl_dlf_queued_scan_bytes 0"), "{text}");
+        assert!(text.contains("mcl_dlf_resident_bytes "), "{text}");
         assert!(
             text.contains("mcl_dlf_update_latency_seconds_count{robot=\"r1\"} 2"),
             "{text}"

@@ -24,6 +24,7 @@ pub(crate) mod control;
 pub(crate) mod daemon;
 pub(crate) mod handle;
 pub mod ipc_env;
+pub(crate) mod limits;
 pub(crate) mod metrics;
 pub(crate) mod notify;
 pub(crate) mod ports;

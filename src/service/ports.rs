@@ -7,6 +7,7 @@
 
 use super::config::IpcConfig;
 use super::control;
+use super::limits::{ScanBudget, queued_bytes};
 use super::registry::Entry;
 use super::robot::{Robot, ScanJob};
 use super::session::Session;
@@ -230,6 +231,17 @@ pub(crate) fn open_robot(
 /// A rejected input, for the log: its code and what it was.
 pub(crate) type Rejection = (ErrorCode, &'static str);
 
+/// The bounds the IPC thread applies to every robot's scans (`[ipc]`).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ScanLimits<'a> {
+    /// Most points of one scan (`too_many_points` beyond).
+    pub(crate) max_points: usize,
+    /// Most scans waiting for one robot's worker (the oldest is dropped, `scan_dropped`).
+    pub(crate) queue_depth: usize,
+    /// The memory all waiting scans share (`memory_limit` when a scan does not fit).
+    pub(crate) budget: &'a Arc<ScanBudget>,
+}
+
 /// One robot's ports, owned by the IPC thread: the registry's entry.
 pub(crate) struct RobotPorts {
     /// The robot they feed.
@@ -280,10 +292,10 @@ impl RobotPorts {
 
     /// Hands every pending odometry message, then every pending scan, to the robot; appends what was rejected.
     /// Returns whether the robot's worker has something new to do.
-    pub(crate) fn drain(&mut self, max_points: usize, rejected: &mut Vec<Rejection>) -> bool {
+    pub(crate) fn drain(&mut self, limits: ScanLimits<'_>, rejected: &mut Vec<Rejection>) -> bool {
         let now = Instant::now();
         let odometry = self.drain_odometry(now, rejected);
-        let scans = self.drain_scans(now, max_points, rejected);
+        let scans = self.drain_scans(now, limits, rejected);
         odometry || scans
     }
 
@@ -318,7 +330,7 @@ impl RobotPorts {
     fn drain_scans(
         &mut self,
         now: Instant,
-        max_points: usize,
+        limits: ScanLimits<'_>,
         rejected: &mut Vec<Rejection>,
     ) -> bool {
         let id = *self.robot.id();
@@ -340,19 +352,23 @@ impl RobotPorts {
                 &id,
                 &self.session,
                 &self.scan_cursor,
-                max_points,
+                limits.max_points,
             );
             self.session.check(header.header.session_token, now);
-            match checked {
-                Ok(sensor) => {
+            let memory = checked.and_then(|sensor| {
+                // Accounted before the points are copied, so that the bound holds for the copy too.
+                let bytes = queued_bytes(sample.payload().len());
+                let memory = limits.budget.try_reserve(bytes);
+                memory.map(|m| (sensor, m)).ok_or(ErrorCode::MemoryLimit)
+            });
+            match memory {
+                Ok((sensor, memory)) => {
                     self.scan_cursor.advance(seq, stamp_ns);
                     let cloud = scan_to_cloud(sample.payload(), &sensor);
                     drop(sample);
-                    self.robot.on_scan(ScanJob {
-                        cloud,
-                        stamp_ns,
-                        seq,
-                    });
+                    let job = ScanJob::new(cloud, stamp_ns, seq, memory);
+                    let dropped = self.robot.on_scan(job, limits.queue_depth);
+                    rejected.extend((0..dropped).map(|_| (ErrorCode::ScanDropped, "scan")));
                     work = true;
                 }
                 Err(code) => {

@@ -1,10 +1,11 @@
-//! One robot inside the daemon: its localizer, the inbox the IPC thread fills (latest-wins scan slot, odometry
+//! One robot inside the daemon: its localizer, the inbox the IPC thread fills (a bounded scan queue, odometry
 //! queue, control commands), the worker that drains it on the compute pool, and the pose publisher both write to.
 //!
 //! The IPC thread only takes short locks here (inbox, published state); the localizer lock is held by the worker
 //! alone, so a slow update never stalls odometry handling or other robots. This module must not read IPC ports.
 
 use super::Svc;
+use super::limits::{Reservation, ScanQueue};
 use super::shared_map::SharedMap;
 use super::state::LastState;
 use super::wire::{
@@ -44,15 +45,25 @@ pub enum Command {
     },
 }
 
-/// A checked scan waiting for the worker.
-#[derive(Debug, Clone)]
+/// A checked scan waiting for the worker, holding its share of the daemon's scan memory until it is dropped.
+#[derive(Debug)]
 pub struct ScanJob {
-    /// Points in `base_link`.
-    pub cloud: PointCloud,
-    /// Acquisition stamp.
-    pub stamp_ns: StampNs,
-    /// The header's seq.
-    pub seq: u64,
+    cloud: PointCloud,
+    stamp_ns: StampNs,
+    seq: u64,
+    _memory: Reservation,
+}
+
+impl ScanJob {
+    /// A scan of `cloud` (points in `base_link`) with its header's stamp and seq, holding `memory`.
+    pub(crate) fn new(cloud: PointCloud, stamp_ns: StampNs, seq: u64, memory: Reservation) -> Self {
+        Self {
+            cloud,
+            stamp_ns,
+            seq,
+            _memory: memory,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -137,7 +148,7 @@ impl Rounds for Robot {
 struct Inbox {
     /// A localizer on a reloaded map, swapped in by the worker before anything else.
     replacement: Option<Localizer>,
-    scan: Option<ScanJob>,
+    scans: ScanQueue<ScanJob>,
     odometry: VecDeque<OdomJob>,
     commands: Vec<Command>,
 }
@@ -147,7 +158,7 @@ struct Inbox {
 pub struct Counters {
     /// Scans received.
     pub scans_received: AtomicU64,
-    /// Scans replaced by a newer one before the worker took them.
+    /// Scans pushed out of a full queue by a newer one before the worker took them.
     pub scans_dropped: AtomicU64,
     /// Scans rejected as bad input.
     pub scans_rejected: AtomicU64,
@@ -339,7 +350,7 @@ impl Robot {
     /// True when odometry, a scan or a command waits for the worker.
     pub fn has_pending(&self) -> bool {
         let inbox = lock(&self.inbox);
-        inbox.scan.is_some()
+        !inbox.scans.is_empty()
             || !inbox.odometry.is_empty()
             || !inbox.commands.is_empty()
             || inbox.replacement.is_some()
@@ -393,13 +404,25 @@ impl Robot {
         }
     }
 
-    /// IPC thread: a checked scan. Replaces a pending one (counted as dropped).
-    pub fn on_scan(&self, job: ScanJob) {
+    /// IPC thread: a checked scan, queued behind at most `depth - 1` others. Every scan it pushes out of the full
+    /// queue is counted as dropped and answered with a `scan_dropped` rejection; returns how many.
+    pub fn on_scan(&self, job: ScanJob, depth: usize) -> usize {
         self.counters.scans_received.fetch_add(1, Ordering::Relaxed);
-        let mut inbox = lock(&self.inbox);
-        if inbox.scan.replace(job).is_some() {
+        let dropped = lock(&self.inbox).scans.push(job, depth);
+        for old in &dropped {
             self.counters.scans_dropped.fetch_add(1, Ordering::Relaxed);
+            let mut p = lock(&self.published);
+            let pose = p.last_pose;
+            self.publish(
+                &mut p,
+                PoseSource::Rejection,
+                ErrorCode::ScanDropped,
+                old.stamp_ns,
+                old.seq,
+                pose,
+            );
         }
+        dropped.len()
     }
 
     /// Counts a message or control request refused for a wrong session token.
@@ -465,7 +488,7 @@ impl Robot {
     fn take_round(&self) -> Option<Round> {
         let mut inbox = lock(&self.inbox);
         let replacement = inbox.replacement.take();
-        let scan = inbox.scan.take();
+        let scan = inbox.scans.pop();
         let cut = match &scan {
             // Odometry up to the scan's stamp goes in before the scan; later odometry waits for the next.
             Some(s) => inbox.odometry.partition_point(|o| o.stamp_ns <= s.stamp_ns),

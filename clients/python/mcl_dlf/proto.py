@@ -30,6 +30,7 @@ ERROR_CODES = [
     "robot_exists", "too_many_robots", "empty_scan", "too_many_points", "non_finite_point",
     "invalid_pose", "timestamp_backwards", "duplicate_seq", "odometry_jump", "robot_mismatch",
     "malformed_message", "invalid_argument", "internal", "wrong_session_token", "session_held",
+    "scan_dropped", "memory_limit",
 ]
 REQUEST_REGISTER, REQUEST_UNREGISTER, REQUEST_RESET_GLOBAL, REQUEST_SET_POSE_HINT, REQUEST_STATUS = 1, 2, 3, 4, 5
 
