@@ -31,6 +31,7 @@ use mcl_dlf::net::descriptor::DescriptorKind;
 use mcl_dlf::net::minkunext::MinkUNeXt;
 use mcl_dlf::net::{pth, weights};
 use mcl_dlf::service::config::ServiceConfig;
+use mcl_dlf::service::fuzzing;
 use mcl_dlf_proto::{
     ControlRequest, ControlResponse, ErrorCode, Header, LidarPoint, MAX_STATUS_ROBOTS, Odometry,
     PROTOCOL_VERSION, RequestKind, RobotId, ScanHeader, Topic, WirePose, WireStatus,
@@ -1711,6 +1712,330 @@ fn wire_target() -> Target {
     }
 }
 
+// The state file, as a restart reads it (`service::fuzzing::state_file`: `read_state`, then `resume_plan`).
+
+const STATE_MAP: &str = "map:map:2dfc049de4927d0c";
+
+fn run_state(_tag: &str, path: &Path, _bytes: &[u8]) -> Outcome {
+    let dir = path.parent().expect("scratch folder");
+    match fuzzing::state_file(dir, STATE_MAP) {
+        Ok(plan) => {
+            let mut priors = 0;
+            for (id, prior) in &plan {
+                if RobotId::new(id.as_str()).ok() != Some(*id) {
+                    return Outcome::Broken(format!("robot id {id:?} does not round-trip"));
+                }
+                if let Some(p) = prior {
+                    let q = p.rotation.quaternion();
+                    let finite = p
+                        .translation
+                        .vector
+                        .iter()
+                        .chain(q.coords.iter())
+                        .all(|v| v.is_finite());
+                    if !finite || (q.norm() - 1.0).abs() > 1e-6 {
+                        return Outcome::Broken(format!("prior {p:?} is not a finite rigid pose"));
+                    }
+                    priors += 1;
+                }
+            }
+            Outcome::Accepted(format!(
+                "{} robots, {} priors",
+                bucket(plan.len()),
+                bucket(priors)
+            ))
+        }
+        Err(e) => rejection(path, e),
+    }
+}
+
+fn state_entry(
+    id: &str,
+    status: &str,
+    pose: [f64; 7],
+    token: Option<u64>,
+    on_prior: bool,
+) -> String {
+    let pose: Vec<String> = pose.iter().map(|v| format!("{v:?}")).collect();
+    let token = token.map_or(String::new(), |t| {
+        format!(",\n      \"session_token\": {t}")
+    });
+    format!(
+        "    {{\n      \"id\": \"{id}\",\n      \"status\": \"{status}\",\n      \"pose\": [{}],\n      \
+         \"stamp_ns\": 1738681296144152000,\n      \"updates\": 23{token},\n      \"on_prior\": {on_prior}\n    }}",
+        pose.join(", ")
+    )
+}
+
+fn state_json(map: &str, entries: &[String]) -> Vec<u8> {
+    format!(
+        "{{\n  \"version\": 1,\n  \"map_id\": \"{map}\",\n  \"weights_id\": \"scancontext-fft8-r20-s60-m80-h2\",\n  \
+         \"saved_unix_ns\": 1797868870047438963,\n  \"robots\": [\n{}\n  ]\n}}\n",
+        entries.join(",\n")
+    )
+    .into_bytes()
+}
+
+fn state_target() -> Target {
+    // Poses and tokens as a chaos run's daemon wrote them (`scripts/chaos.sh`, the demo world).
+    let tracked = [
+        -46.95050418934407,
+        46.95569589197806,
+        0.0,
+        0.0,
+        0.0,
+        -0.6048843309772006,
+        0.7963133467035853,
+    ];
+    let prior = [
+        93.13206217086713,
+        8.059948308338857,
+        0.0,
+        0.0,
+        0.0,
+        -0.9510784395222728,
+        0.30894951347409255,
+    ];
+    let three = state_json(
+        STATE_MAP,
+        &[
+            state_entry("c1", "tracking", tracked, Some(12354672668692672258), false),
+            state_entry(
+                "c2",
+                "unconfirmed",
+                tracked,
+                Some(6315927720112530773),
+                false,
+            ),
+            state_entry("c3", "converging", prior, Some(8103453640040572910), true),
+        ],
+    );
+    let open = state_json(
+        STATE_MAP,
+        &[state_entry("robot_7", "initializing", prior, None, false)],
+    );
+    let mut other_map = seed(
+        "a state file of another map (refused as it is)",
+        "state",
+        state_json(
+            "map:map:0000000000000000",
+            &[state_entry("c1", "tracking", tracked, None, false)],
+        ),
+    );
+    other_map.expect_ok = false;
+    Target {
+        name: "state",
+        file: "robots.json",
+        seeds: vec![
+            seed(
+                "three robots: tracking, unconfirmed, converging on a prior",
+                "state",
+                three,
+            ),
+            seed("one configured robot that no client held", "state", open),
+            other_map,
+        ],
+        run: run_state,
+    }
+}
+
+// Wire messages as the daemon checks them (`service::fuzzing`: `wire::check_scan`, `check_odometry` with the
+// localizer's gate, `control::handle`).
+
+fn daemon_wire(tag: &str, bytes: &[u8]) -> Result<String, Outcome> {
+    let id = RobotId::new("r1").expect("id");
+    let rejected = |code: ErrorCode| Outcome::Rejected(code.as_str().to_string());
+    let short = |what: &str| {
+        Outcome::Rejected(format!(
+            "{what}: {} bytes is shorter than the message",
+            bytes.len()
+        ))
+    };
+    match tag {
+        "scan" => {
+            let header: ScanHeader = decode(bytes).ok_or_else(|| short("scan header"))?;
+            let rest = &bytes[std::mem::size_of::<ScanHeader>()..];
+            let points: Vec<LidarPoint> = rest
+                .chunks_exact(std::mem::size_of::<LidarPoint>())
+                .filter_map(decode::<LidarPoint>)
+                .collect();
+            let cloud = fuzzing::daemon_scan(&header, &points, &id, 1000).map_err(rejected)?;
+            if !cloud.points.iter().all(|p| p.iter().all(|v| v.is_finite())) {
+                return Err(Outcome::Broken(
+                    "a non-finite point reached the worker".into(),
+                ));
+            }
+            if cloud.len() != points.len() || !cloud.is_consistent() {
+                return Err(Outcome::Broken("the cloud does not match the scan".into()));
+            }
+            Ok(format!("scan of {} points", bucket(cloud.len())))
+        }
+        "odom" => {
+            let msgs: Vec<Odometry> = bytes
+                .chunks_exact(std::mem::size_of::<Odometry>())
+                .filter_map(decode::<Odometry>)
+                .collect();
+            if msgs.is_empty() {
+                return Err(short("odometry"));
+            }
+            let verdicts = fuzzing::daemon_odometry(&msgs, &id);
+            let mut codes = BTreeSet::new();
+            for v in &verdicts {
+                match v {
+                    Ok(p) => {
+                        let q = p.rotation.quaternion();
+                        let finite = p
+                            .translation
+                            .vector
+                            .iter()
+                            .chain(q.coords.iter())
+                            .all(|v| v.is_finite());
+                        if !finite || (q.norm() - 1.0).abs() > 1e-6 {
+                            return Err(Outcome::Broken(format!(
+                                "accepted odometry {p:?} is not rigid"
+                            )));
+                        }
+                    }
+                    Err(code) => {
+                        codes.insert(code.as_str());
+                    }
+                }
+            }
+            let accepted = verdicts.iter().filter(|v| v.is_ok()).count();
+            if accepted == 0 {
+                return Err(Outcome::Rejected(format!("{codes:?}")));
+            }
+            Ok(format!(
+                "{} of {} accepted, refused {codes:?}",
+                bucket(accepted),
+                bucket(msgs.len())
+            ))
+        }
+        "requests" => {
+            let reqs: Vec<ControlRequest> = bytes
+                .chunks_exact(std::mem::size_of::<ControlRequest>())
+                .filter_map(decode::<ControlRequest>)
+                .collect();
+            if reqs.is_empty() {
+                return Err(short("control request"));
+            }
+            let answers = fuzzing::daemon_requests(&reqs);
+            let mut codes = BTreeSet::new();
+            for (req, a) in reqs.iter().zip(&answers) {
+                let code = ErrorCode::from_u32(a.error).ok_or_else(|| {
+                    Outcome::Broken(format!("unknown error code {} answered", a.error))
+                })?;
+                if a.protocol_version != PROTOCOL_VERSION || a.request_id != req.request_id {
+                    return Err(Outcome::Broken(format!("answer {a:?} to {req:?}")));
+                }
+                let token_ok = matches!(code, ErrorCode::Ok | ErrorCode::RobotExists)
+                    && req.kind == RequestKind::Register as u32;
+                if a.session_token != 0 && !token_ok {
+                    return Err(Outcome::Broken(format!(
+                        "a token answered {}",
+                        code.as_str()
+                    )));
+                }
+                codes.insert(code.as_str());
+            }
+            if !codes.contains("ok") && !codes.contains("robot_exists") {
+                return Err(Outcome::Rejected(format!("{codes:?}")));
+            }
+            Ok(format!(
+                "{} requests, answers {codes:?}",
+                bucket(reqs.len())
+            ))
+        }
+        other => Err(Outcome::Broken(format!("unknown tag {other}"))),
+    }
+}
+
+fn run_daemon_wire(tag: &str, _path: &Path, bytes: &[u8]) -> Outcome {
+    match daemon_wire(tag, bytes) {
+        Ok(class) => Outcome::Accepted(class),
+        Err(o) => o,
+    }
+}
+
+fn daemon_wire_target() -> Target {
+    let id = RobotId::new("r1").expect("id");
+    let token = fuzzing::TOKEN.get();
+    let poses = kitti_poses(6);
+    let cloud = every(
+        &mcl_dlf::cloud::nclt::nclt_to_rep103_points(&real_nclt_cloud()),
+        97,
+        200,
+    );
+    let mut scan = encode::<ScanHeader>(|h| {
+        h.header = Header::new(id, 17, 1_326_652_795_280_148_000).with_token(token);
+        h.sensor_pose = WirePose::IDENTITY;
+    });
+    for (i, p) in cloud.points.iter().enumerate() {
+        scan.extend(encode::<LidarPoint>(|l| {
+            (l.x, l.y, l.z) = (p.x, p.y, p.z);
+            l.intensity = cloud.intensity.as_ref().map_or(0.0, |v| v[i]);
+        }));
+    }
+    // Six odometry messages 0.1 s apart along the real KITTI 00 poses.
+    let mut odom = Vec::new();
+    for (k, p) in poses.iter().enumerate() {
+        odom.extend(encode::<Odometry>(|o| {
+            o.header = Header::new(
+                id,
+                4 + k as u64,
+                1_326_652_795_300_000_000 + k as i64 * 100_000_000,
+            )
+            .with_token(token);
+            o.flags = mcl_dlf_proto::ODOM_HAS_TWIST;
+            o.pose = wire_pose(p);
+            o.twist = [0.5, 0.0, 0.0, 0.0, 0.0, 0.01];
+        }));
+    }
+    // A client's session: register, status, a hint with the token it got, reset, unregister.
+    let request = |kind: RequestKind, with_token: bool| {
+        encode::<ControlRequest>(|r| {
+            r.protocol_version = PROTOCOL_VERSION;
+            r.kind = kind as u32;
+            r.robot_id = id;
+            r.request_id = 99;
+            r.session_token = if with_token { token } else { 0 };
+            r.pose = wire_pose(&poses[2]);
+            r.sigma_xy = 2.0;
+            r.sigma_yaw = 0.3;
+        })
+    };
+    let session: Vec<u8> = [
+        request(RequestKind::Register, false),
+        request(RequestKind::Status, false),
+        request(RequestKind::SetPoseHint, true),
+        request(RequestKind::ResetGlobal, true),
+        request(RequestKind::Unregister, true),
+    ]
+    .concat();
+    Target {
+        name: "daemon-wire",
+        file: "message.bin",
+        seeds: vec![
+            seed(
+                "ScanHeader + 200 LidarPoints of the real NCLT scan, with the session's token",
+                "scan",
+                scan,
+            ),
+            seed(
+                "six Odometry messages along the real KITTI 00 poses",
+                "odom",
+                odom,
+            ),
+            seed(
+                "register, status, hint, reset, unregister",
+                "requests",
+                session,
+            ),
+        ],
+        run: run_daemon_wire,
+    }
+}
+
 fn target(name: &str) -> Target {
     match name {
         "nclt-sync" => nclt_sync_target(),
@@ -1728,11 +2053,13 @@ fn target(name: &str) -> Target {
         "pth" => pth_target(),
         "config" => config_target(),
         "wire" => wire_target(),
+        "state" => state_target(),
+        "daemon-wire" => daemon_wire_target(),
         other => panic!("no fuzz target {other:?}"),
     }
 }
 
-const TARGETS: [&str; 15] = [
+const TARGETS: [&str; 17] = [
     "nclt-sync",
     "nclt-hits",
     "kitti-bin",
@@ -1748,6 +2075,8 @@ const TARGETS: [&str; 15] = [
     "pth",
     "config",
     "wire",
+    "state",
+    "daemon-wire",
 ];
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -2077,6 +2406,8 @@ smoke_tests! {
     smoke_pth => "pth",
     smoke_config => "config",
     smoke_wire => "wire",
+    smoke_state => "state",
+    smoke_daemon_wire => "daemon-wire",
 }
 
 #[test]

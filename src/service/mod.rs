@@ -22,6 +22,8 @@
 pub mod config;
 pub(crate) mod control;
 pub(crate) mod daemon;
+#[doc(hidden)]
+pub mod fuzzing;
 pub(crate) mod handle;
 pub mod ipc_env;
 pub(crate) mod limits;
