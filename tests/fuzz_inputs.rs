@@ -2459,8 +2459,8 @@ fn map_data_damage_is_always_a_checksum_error() {
     }
 }
 
-/// The long run: `FUZZ_SECONDS` (default 600) per target with run seed `FUZZ_SEED` (default 1); prints one row
-/// per target.
+/// The long run: `FUZZ_SECONDS` (default 600) per target, or until `FUZZ_MAX_EXECS` executions, with run seed
+/// `FUZZ_SEED` (default 1); prints one row per target.
 #[test]
 #[ignore = "long: FUZZ_SECONDS per target"]
 fn long_fuzz_every_target() {
@@ -2473,7 +2473,14 @@ fn long_fuzz_every_target() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
-    println!("FUZZ_SEED={run_seed}, FUZZ_SECONDS={seconds} per target\n");
+    // The issue's bar is 10 minutes or 1 M executions: `FUZZ_MAX_EXECS=1000000` ends a fast target there.
+    let max_execs: usize = std::env::var("FUZZ_MAX_EXECS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(usize::MAX);
+    println!(
+        "FUZZ_SEED={run_seed}, FUZZ_SECONDS={seconds} per target, FUZZ_MAX_EXECS={max_execs}\n"
+    );
     let only: Option<Vec<String>> = std::env::var("FUZZ_TARGETS")
         .ok()
         .map(|s| s.split(',').map(|t| t.trim().to_string()).collect());
@@ -2487,7 +2494,7 @@ fn long_fuzz_every_target() {
             continue;
         }
         let t = target(name);
-        let stats = fuzz(&t, run_seed, usize::MAX, 1, Duration::from_secs(seconds));
+        let stats = fuzz(&t, run_seed, max_execs, 1, Duration::from_secs(seconds));
         let secs = stats.elapsed.as_secs_f64();
         println!(
             "| {name} | {} | {secs:.0} | {:.0} | {} | {} | {} ({:.0} %) | {:.0} KiB | {:.0} ms | {} | {} |",
@@ -2591,6 +2598,30 @@ fn regression_pcd_compressed_more_points_than_data() {
 fn regression_umh_quaternion_too_large_to_normalise() {
     let class = rejected_cleanly("dataset-csv", "umh", b"0,4,8,9,1e308,9,0,6");
     assert!(class.contains("too large to normalise"), "{class}");
+}
+
+/// A binary PLY that announces 4,294,967,295 records of an element without properties: each record is 0 bytes, so
+/// the parser never reached the end of the file and spun (a hang of the long run: a mutated copy of the binary NCLT
+/// seed whose duplicated `element vertex` line lost its properties). Both forms: a second `vertex` element, and an
+/// extra element.
+#[test]
+fn regression_ply_empty_records_without_end() {
+    let mut body = Vec::new();
+    for v in [1.0f32, 2.0, 3.0] {
+        body.extend(v.to_le_bytes());
+    }
+    for extra in ["element vertex 4294967295\n", "element extra 4294967295\n"] {
+        let mut bytes = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+             property float z\n{extra}end_header\n"
+        )
+        .into_bytes();
+        bytes.extend(&body);
+        let t0 = Instant::now();
+        let class = rejected_cleanly("ply", "ply", &bytes);
+        assert!(class.contains("no properties"), "{class}");
+        assert!(t0.elapsed() < Duration::from_secs(1));
+    }
 }
 
 fn nested_pth() -> Vec<u8> {

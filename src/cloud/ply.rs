@@ -7,9 +7,9 @@
 
 use super::{CloudError, PointCloud};
 use nalgebra::Point3;
-use ply_rs_bw::parser::Parser;
+use ply_rs_bw::parser::{Parser, Reader};
 use ply_rs_bw::ply::{
-    Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyAccess,
+    Addable, DefaultElement, ElementDef, Encoding, Header, Ply, Property, PropertyAccess,
     PropertyAccessResult, PropertyDef, PropertyType, ScalarType,
 };
 use ply_rs_bw::writer::Writer;
@@ -83,6 +83,63 @@ fn ply_reason(e: &impl std::fmt::Display) -> String {
     }
 }
 
+fn scalar_bytes(t: &ScalarType) -> usize {
+    match t {
+        ScalarType::Char | ScalarType::UChar => 1,
+        ScalarType::Short | ScalarType::UShort => 2,
+        ScalarType::Int | ScalarType::UInt | ScalarType::Float => 4,
+        ScalarType::Double => 8,
+    }
+}
+
+/// Checks the header's record counts against the `body` after it, before the parser loops over them: every
+/// element with records has a property, and the records fit in the body (binary: at least their scalars' and
+/// list lengths' bytes each; ASCII: a line each). A count of 4 billion empty records would otherwise spin the
+/// parser for minutes (found by the fuzzer, `tests/fuzz_inputs.rs`).
+fn check_counts(header: &Header, body: &[u8]) -> Result<(), String> {
+    let ascii = matches!(header.encoding, Encoding::Ascii);
+    let capacity = if ascii {
+        body.iter().filter(|&&b| b == b'\n').count() + 1
+    } else {
+        body.len()
+    };
+    let mut needed: usize = 0;
+    for def in header.elements.values() {
+        if def.count == 0 {
+            continue;
+        }
+        if def.properties.is_empty() {
+            return Err(format!(
+                "PLY element '{}' announces {} records but has no properties",
+                def.name, def.count
+            ));
+        }
+        let record = if ascii {
+            1
+        } else {
+            def.properties
+                .values()
+                .map(|p| match &p.data_type {
+                    PropertyType::Scalar(t) | PropertyType::List(t, _) => scalar_bytes(t),
+                })
+                .sum()
+        };
+        needed = def
+            .count
+            .checked_mul(record)
+            .and_then(|n| n.checked_add(needed))
+            .filter(|&n| n <= capacity)
+            .ok_or_else(|| {
+                let what = if ascii { "lines" } else { "bytes" };
+                format!(
+                    "PLY element '{}' announces {} records, more than the {capacity} {what} after the header hold",
+                    def.name, def.count
+                )
+            })?;
+    }
+    Ok(())
+}
+
 /// Decodes PLY bytes (`path` is only used in errors).
 pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
     if bytes.is_empty() {
@@ -94,11 +151,16 @@ pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
             "not a PLY file: its first line is not \"ply\"",
         ));
     }
-    let mut src = bytes;
-    let ply = Parser::<Vertex>::new()
-        .read_ply(&mut src)
+    let parser = Parser::<Vertex>::new();
+    let mut reader = Reader::new(bytes);
+    let header = parser
+        .read_header(&mut reader)
         .map_err(|e| CloudError::malformed(path, ply_reason(&e)))?;
-    let Some(def) = ply.header.elements.get("vertex") else {
+    check_counts(&header, reader.get_ref()).map_err(|e| CloudError::malformed(path, e))?;
+    let payload = parser
+        .read_payload(&mut reader, &header)
+        .map_err(|e| CloudError::malformed(path, ply_reason(&e)))?;
+    let Some(def) = header.elements.get("vertex") else {
         return Err(CloudError::malformed(path, "PLY has no 'vertex' element"));
     };
     for axis in ["x", "y", "z"] {
@@ -116,7 +178,7 @@ pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<PointCloud, CloudError> {
     };
     let (has_i, has_r) = (find(&PLY_INTENSITY), find(&PLY_RING));
     let empty = Vec::new();
-    let verts = ply.payload.get("vertex").unwrap_or(&empty);
+    let verts = payload.get("vertex").unwrap_or(&empty);
     Ok(PointCloud {
         points: verts
             .iter()
@@ -227,6 +289,24 @@ mod tests {
         for (a, b) in back.points.iter().zip(&c.points) {
             assert!((a - b).norm() < 1e-4);
         }
+    }
+
+    #[test]
+    fn counts_beyond_the_body_are_refused_before_parsing() {
+        let p = Path::new("c.ply");
+        let head = "ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\n\
+                    property float y\nproperty float z\nend_header\n";
+        let mut bytes = head.as_bytes().to_vec();
+        bytes.extend([0u8; 24]);
+        let e = decode_ply(&bytes, p).unwrap_err().to_string();
+        assert!(e.contains("1000 records") && e.contains("24 bytes"), "{e}");
+        let ascii = "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n\
+                     property float z\nend_header\n1 2 3\n";
+        let e = decode_ply(ascii.as_bytes(), p).unwrap_err().to_string();
+        assert!(e.contains("5 records") && e.contains("lines"), "{e}");
+        let fits = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+                    property float z\nend_header\n1 2 3\n";
+        assert_eq!(decode_ply(fits.as_bytes(), p).unwrap().len(), 1);
     }
 
     #[test]

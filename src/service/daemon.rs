@@ -530,7 +530,8 @@ impl State {
             return;
         };
         let (sx, syaw) = (self.config.resume.sigma_xy, self.config.resume.sigma_yaw);
-        ports.robot.resume(pose, sx, syaw);
+        let stamp = step.entry.stamp_ns;
+        ports.robot.resume(pose, stamp, step.t_map_odom, sx, syaw);
         ports.robot.schedule(&self.pool);
         let (x, y) = (pose.translation.x, pose.translation.y);
         tracing::info!(

@@ -378,18 +378,39 @@ impl Robot {
         inbox.replacement = Some(fresh);
     }
 
-    /// IPC thread, at start: the robot was at `pose` (map frame) when the daemon last stopped. The filter
-    /// starts around it (status `converging` until an update confirms it) and the next odometry message anchors
-    /// the fused pose there, so clients get a usable pose before the first fix.
-    pub fn resume(&self, pose: Pose, sigma_xy: f64, sigma_yaw: f64) {
+    /// IPC thread, at start: the robot was at `pose` (map frame, odometry stamp `stamp_ns`) when the daemon last
+    /// saved it. The filter starts around it (status `converging` until an update confirms it).
+    ///
+    /// With the saved `T_map_odom`, the robot's odometry at the save (`T_odom_base = T_map_odom⁻¹ · pose`) goes to
+    /// the localizer as its odometry reference, and the fused pose continues with that `T_map_odom`: when the
+    /// same client streams on (its saved session token), the travel between the save and its first message after
+    /// the restart moves the filter instead of being lost. A new client's odometry is a new stream (a takeover
+    /// restarts the reference, [`Command::NewOdometryStream`]). Without it, the next odometry message anchors the
+    /// fused pose at `pose`.
+    pub fn resume(
+        &self,
+        pose: Pose,
+        stamp_ns: StampNs,
+        t_map_odom: Option<Pose>,
+        sigma_xy: f64,
+        sigma_yaw: f64,
+    ) {
         self.command(Command::Hint {
             pose,
             sigma_xy,
             sigma_yaw,
         });
         let mut p = lock(&self.published);
-        p.anchor = Some(pose);
         p.last_pose = pose;
+        match t_map_odom {
+            Some(t) => {
+                p.t_map_odom = t;
+                p.anchor = None;
+                drop(p);
+                self.rebase_odometry(stamp_ns, 0, t.inverse() * pose);
+            }
+            None => p.anchor = Some(pose),
+        }
     }
 
     /// The last published pose, its input stamp, status and update count (what the state file keeps).
@@ -401,6 +422,7 @@ impl Robot {
             status: p.status,
             updates: p.updates,
             on_prior: p.on_prior,
+            t_map_odom: p.t_map_odom,
         }
     }
 
@@ -472,6 +494,10 @@ impl Robot {
                 Command::Hint { .. } => (Status::Converging, true),
                 Command::NewOdometryStream => (p.status, p.on_prior),
             };
+            if cmd == Command::NewOdometryStream {
+                // Another odometry frame: the fused pose continues from where the robot was last published.
+                p.anchor = Some(p.last_pose);
+            }
         }
         lock(&self.inbox).commands.push(cmd);
     }

@@ -63,6 +63,10 @@ pub struct SavedRobot {
     /// a restart resumes from it as from a `tracking` one (a crash during the check does not lose the track).
     #[serde(default)]
     pub on_prior: bool,
+    /// `T_map_odom` when the pose was saved, `[x, y, z, qx, qy, qz, qw]`: with the same client's odometry after a
+    /// restart, the robot's motion since the save is applied instead of lost (absent in older files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t_map_odom: Option<[f64; 7]>,
 }
 
 /// Path of the state file in `dir`.
@@ -269,6 +273,8 @@ pub(crate) struct LastState {
     pub(crate) updates: u64,
     /// The pose continues a pose hint or saved pose that is still being verified.
     pub(crate) on_prior: bool,
+    /// `T_map_odom` of the fused pose.
+    pub(crate) t_map_odom: Pose,
 }
 
 /// A pose as the state file's `[x, y, z, qx, qy, qz, qw]`.
@@ -301,6 +307,7 @@ pub(crate) fn saved_robot(
         status,
         updates,
         on_prior,
+        t_map_odom,
     } = last;
     let session_token = session_token.map(NonZeroU64::get);
     if updates == 0
@@ -319,6 +326,7 @@ pub(crate) fn saved_robot(
         updates,
         session_token,
         on_prior: on_prior && status == Status::Converging,
+        t_map_odom: Some(pose_to_saved(&t_map_odom)),
     }
 }
 
@@ -331,6 +339,8 @@ pub(crate) struct ResumeStep {
     pub(crate) prior: Option<Pose>,
     /// The entry it comes from (kept until the robot has a fix of its own).
     pub(crate) entry: SavedRobot,
+    /// `T_map_odom` at the save, when the entry has a valid one and a prior.
+    pub(crate) t_map_odom: Option<Pose>,
 }
 
 /// Why a state file is not used at all.
@@ -375,7 +385,15 @@ pub(crate) fn resume_plan(saved: SavedState, map_id: &str) -> Result<Vec<ResumeS
             "converging" if entry.on_prior => pose_from_saved(&entry.pose),
             _ => None,
         };
-        steps.push(ResumeStep { id, prior, entry });
+        let t_map_odom = prior
+            .and(entry.t_map_odom.as_ref())
+            .and_then(pose_from_saved);
+        steps.push(ResumeStep {
+            id,
+            prior,
+            entry,
+            t_map_odom,
+        });
     }
     Ok(steps)
 }
@@ -398,6 +416,7 @@ mod tests {
                 updates: 3,
                 session_token: Some(0x1234_5678_9abc),
                 on_prior: false,
+                t_map_odom: Some([0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
             }],
         }
     }
@@ -550,6 +569,7 @@ mod tests {
             updates: 2,
             session_token: None,
             on_prior: false,
+            t_map_odom: None,
         }
     }
 
@@ -596,6 +616,7 @@ mod tests {
             status,
             updates,
             on_prior: false,
+            t_map_odom: Pose::identity(),
         }
     }
 
@@ -630,6 +651,31 @@ mod tests {
         let prior = plan[0].prior.expect("resumed from the pose on its prior");
         assert!((prior.translation.x - 30.0).abs() < 1e-9);
         assert_eq!((plan[1].prior, plan[2].prior), (None, None));
+    }
+
+    #[test]
+    fn the_odometry_frame_is_saved_and_resumed_with_the_prior_only() {
+        let id = RobotId::new("r1").unwrap();
+        let here = crate::geometry::pose_from_xy_yaw(30.0, 4.0, 0.2);
+        let frame = crate::geometry::pose_from_xy_yaw(-2.0, 1.0, 0.5);
+        let tracking = LastState {
+            t_map_odom: frame,
+            ..last(here, 9, Status::Tracking, 3)
+        };
+        let saved = saved_robot(&id, tracking, None, None);
+        let back = pose_from_saved(saved.t_map_odom.as_ref().unwrap()).unwrap();
+        assert!((back.translation.vector - frame.translation.vector).norm() < 1e-12);
+        let global = saved_robot(&id, last(here, 9, Status::Converging, 3), None, None);
+        let mut s = sample();
+        s.robots = vec![saved, global];
+        s.robots[1].id = "g".into();
+        let plan = resume_plan(s.clone(), "map:m:0123").unwrap();
+        let t = plan[0].t_map_odom.expect("the frame with the prior");
+        assert!((t.rotation.angle() - 0.5).abs() < 1e-9);
+        assert_eq!(plan[1].t_map_odom, None);
+        // An older file without the field resumes as before (anchor at the first odometry message).
+        s.robots[0].t_map_odom = None;
+        assert_eq!(resume_plan(s, "map:m:0123").unwrap()[0].t_map_odom, None);
     }
 
     #[test]
