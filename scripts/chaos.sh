@@ -10,7 +10,7 @@
 #
 #   cargo build --release && scripts/chaos.sh              # 20 kills, 3 robots, the demo world (seed 1)
 #
-# Environment: KILLS=20 ROBOTS=3 RATE=2 MIN_S=12 MAX_S=22 HANG_S=30 WORLD=demo SPACING=2 SEED=1 WORK=DIR
+# Environment: DOCKED=1 KILLS=20 ROBOTS=3 RATE=2 MIN_S=12 MAX_S=22 HANG_S=30 WORLD=demo SPACING=2 SEED=1 WORK=DIR
 # WEIGHTS=models/minkunext-tiny-sim.safetensors BIN=target/release/mcl-dlf REPLAY=target/release/mcl-dlf-replay. Writes WORK/chaos.md (the table) and
 # WORK/chaos.json; the exit status is 0 when every restart holds: a valid state file, the daemon serving again,
 # every robot tracking within 20 m of driving, no hung client.
@@ -80,7 +80,7 @@ start_daemon() {
 
 replay() { # robot, start scan
   "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "$1" --rate "$RATE" --start-scan "$2" \
-    --progress --reconnect-s 2 --wait-daemon-s 30 --json --settle-s 2 --out "$WORK/run/$1-$2" \
+    --progress --reconnect-s 2 --wait-daemon-s 30 --json --settle-s 2 "${hint_args[@]}" --out "$WORK/run/$1-$2" \
     >"$WORK/run/$1-$2.progress" 2>"$WORK/run/$1-$2.err" &
   echo "{\"event\":\"client\",\"robot\":\"$1\",\"start_scan\":$2,\"pid\":$!,\"unix_ms\":$(now_ms)}" >>"$EVENTS"
   clients+=($!)
@@ -93,7 +93,13 @@ if ! grep -q "serving robots" "$WORK/run/daemon-0.log"; then
   exit 2
 fi
 clients=()
+# Robots start from a known pose (a dock: the ground truth of their first scan) unless DOCKED=0, so that a kill
+# finds them tracking; global localization from nothing is another matter (docs/RESULTS.md).
+hint_args=()
+[ "${DOCKED:-1}" = 1 ] && hint_args=(--hint-ground-truth)
 for i in $(seq 1 "$ROBOTS"); do replay "c$i" $(((i - 1) * 12)); done
+# The client that takes a robot over mid-drive gets no dock pose: the daemon's estimate carries on.
+hint_args=()
 victim_pid=${clients[$((ROBOTS - 1))]}
 
 pause() { sleep "$(python3 -c "import random; print(random.uniform($1, $2))")"; }

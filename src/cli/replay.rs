@@ -46,6 +46,10 @@ pub struct ReplayArgs {
     /// Initial-pose hint x,y,yaw (m, m, rad) sent before streaming.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     hint: Option<Vec<f64>>,
+    /// Send the ground-truth pose of the first streamed scan as the initial-pose hint (a robot that starts from a
+    /// known dock; the crash-recovery runs use it so that every robot is tracking when the daemon is killed).
+    #[arg(long, conflicts_with = "hint")]
+    hint_ground_truth: bool,
     /// Reset the robot to global localization before streaming (a kidnapped start).
     #[arg(long)]
     reset: bool,
@@ -483,6 +487,18 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             anyhow::bail!("--hint takes x,y,yaw (3 values), got {}", h.len());
         };
         client.set_pose_hint(&wire(&pose_from_xy_yaw(x, y, yaw)), 3.0, 0.5)?;
+    }
+    if args.hint_ground_truth {
+        let gt = drive
+            .session
+            .ground_truth_at(args.start_scan)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--hint-ground-truth: scan {} has no ground truth",
+                    args.start_scan
+                )
+            })?;
+        client.set_pose_hint(&wire(gt), 1.0, 0.1)?;
     }
     std::fs::create_dir_all(&args.out)?;
     let mut summary = Summary {
