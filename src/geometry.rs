@@ -119,10 +119,15 @@ pub fn pose_from_xyz_quat(t: [f64; 3], q_xyzw: [f64; 4]) -> Result<Pose, Geometr
     if t.iter().chain(q_xyzw.iter()).any(|v| !v.is_finite()) {
         return Err(GeometryError::NonFinite(format!("{t:?} {q_xyzw:?}")));
     }
-    let q = nalgebra::Quaternion::new(q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]);
-    if q.norm() < 1e-9 {
+    // Scaled by its largest component first, so that a finite quaternion too large to square (a component of
+    // 1e308) still normalises instead of overflowing its norm to infinity.
+    let scale = q_xyzw.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    // The norm lies between the largest component and twice it.
+    if scale < 1e-9 {
         return Err(GeometryError::NonFinite("zero quaternion".into()));
     }
+    let [x, y, z, w] = q_xyzw.map(|v| v / scale);
+    let q = nalgebra::Quaternion::new(w, x, y, z);
     Ok(Isometry3::from_parts(
         Translation3::new(t[0], t[1], t[2]),
         UnitQuaternion::from_quaternion(q),
@@ -326,6 +331,11 @@ mod tests {
         let back = pose_from_xyz_quat([1.0, 2.0, 3.0], q).unwrap();
         assert!((yaw_of(&back) - FRAC_PI_2).abs() < 1e-12);
         assert!(pose_from_xyz_quat([0.0; 3], [0.0; 4]).is_err());
+        // Too large to square, yet finite: normalised, not a zero "unit" quaternion.
+        let big = pose_from_xyz_quat([0.0; 3], [0.0, 0.0, 1e308, 1e308]).unwrap();
+        assert!((big.rotation.angle() - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        assert!((big.rotation.quaternion().norm() - 1.0).abs() < 1e-12);
+        assert!(pose_from_xyz_quat([0.0; 3], [0.0, 0.0, 0.0, 1e-10]).is_err());
     }
 
     #[test]
