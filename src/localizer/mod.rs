@@ -413,8 +413,10 @@ impl Localizer {
     /// The first registration start of a local method (ICP) while the tracker remembers the last accepted fine
     /// fix: that fix moved by this update's odometry `increment`, against the node nearest to it.
     fn predicted_from_fix(&self, config: &FineConfig, increment: &Pose) -> Option<FineGuess> {
-        // Global methods (dlf, fpfh) need no start, and a second registration would double their cost.
-        if config.method.method().is_none_or(|m| m.is_global()) {
+        // Global methods (dlf, fpfh) need no start, and a second registration would double their cost; while a
+        // hint is verified they register against the node at the hint's prediction first (the particles may have
+        // drifted to a look-alike), and against the estimate's only when that fails.
+        if config.method.method().is_none_or(|m| m.is_global()) && !self.tracker.verifying_hint() {
             return None;
         }
         let predicted = self.tracker.predicted_pose(increment)?;

@@ -297,7 +297,10 @@ impl Tracker {
         self.forget();
     }
 
-    /// The filter was started from `hint`: verify it against place recognition.
+    /// The filter was started from `hint`: verify it against place recognition. The hint is remembered as a fix
+    /// of no streak, moved by the odometry like an accepted one: the first registration starts from it instead of
+    /// from the particles (which place recognition may pull to a look-alike while the hint is checked), and a
+    /// fix that agrees with it counts as the first of a streak, not the second.
     pub fn verify_hint(&mut self, hint: Pose) {
         self.state = State::VerifyingHint {
             hint,
@@ -305,6 +308,11 @@ impl Tracker {
             misses: 0,
         };
         self.forget();
+        self.fine = Some(FixMemory {
+            pose: hint,
+            streak: 0,
+            age: 0,
+        });
     }
 
     fn forget(&mut self) {
@@ -672,6 +680,21 @@ mod tests {
             status,
             action: Action::None,
         }
+    }
+
+    #[test]
+    fn a_hint_is_the_first_registration_start_but_no_streak() {
+        let mut t = Tracker::new(RULES);
+        t.verify_hint(at(10.0));
+        // The next update's start: the hint moved by the odometry, as an accepted fix would be.
+        let p = t.predicted_pose(&step_1m()).expect("a start from the hint");
+        assert!((p.translation.x - 11.0).abs() < 1e-12);
+        // A fix that agrees with it is the first of a streak: not yet `tracking` (confirm_tracking_after 2) on a
+        // cloud that has not converged.
+        let s = t.step(&fine_at(11.0, false));
+        assert_eq!(s.status, Converging);
+        let p = t.predicted_pose(&step_1m()).unwrap();
+        assert!((p.translation.x - 12.0).abs() < 1e-12);
     }
 
     #[test]
