@@ -586,6 +586,7 @@ impl Localizer {
                 at,
                 tracker::HINT_RADIUS_M,
             );
+        let off_map = self.nodes.nearest_node(at).1 > tracker::OFF_MAP_M;
         Evidence {
             converged: est.converged,
             fine_pose,
@@ -594,6 +595,7 @@ impl Localizer {
             increment: c.increment,
             candidate: None,
             hint_agrees,
+            off_map,
         }
     }
 
@@ -749,6 +751,7 @@ mod tests {
             increment: Pose::identity(),
             candidate: None,
             hint_agrees: true,
+            off_map: false,
         });
         let guess = l.predicted_from_fix(&icp, &increment).unwrap();
         let want = fix * increment;

@@ -27,6 +27,12 @@ pub const HINT_MISSES: usize = 4;
 pub const HINT_TOP_K: usize = 5;
 /// A checked fix agrees with place recognition when a top match lies within this distance, metres.
 pub const HINT_RADIUS_M: f64 = 10.0;
+/// A fix farther than this from every map node is off the map, metres: neither registration nor place recognition
+/// can check a hint there.
+pub const OFF_MAP_M: f64 = 5.0;
+/// Off-map fixes a hint may drive through unchecked (it stays `converging`); beyond them they count as misses, so
+/// that a wrong hint off the map is still refused.
+pub const HINT_OFF_MAP_UPDATES: usize = 50;
 
 /// Two map poses of the robot agree: within 1.5 m and 0.2 rad (odometry drift over an update plus the fine
 /// stage's error, with margin; a wrong place is metres or a large turn away).
@@ -77,6 +83,8 @@ pub struct Evidence {
     pub candidate: Option<Pose>,
     /// Place recognition has a top match near the fix (consulted while verifying a hint).
     pub hint_agrees: bool,
+    /// The fix is farther than [`OFF_MAP_M`] from every map node.
+    pub off_map: bool,
 }
 
 impl Evidence {
@@ -91,6 +99,7 @@ impl Evidence {
             increment: Pose::identity(),
             candidate: None,
             hint_agrees: true,
+            off_map: false,
         }
     }
 }
@@ -197,6 +206,8 @@ pub enum State {
         checks: usize,
         /// Checked fixes without a nearby place-recognition match.
         misses: usize,
+        /// Fixes off the map, left unchecked.
+        off_map: usize,
     },
 }
 
@@ -306,6 +317,7 @@ impl Tracker {
             hint,
             checks: 0,
             misses: 0,
+            off_map: 0,
         };
         self.forget();
         self.fine = Some(FixMemory {
@@ -557,10 +569,27 @@ impl Tracker {
             hint,
             checks,
             misses,
+            off_map,
         } = self.state
         else {
             return self.settle(b);
         };
+        // Off the map nothing can check the hint: drive on it (dead reckoning, still `converging`) until the map
+        // is reached, for a bounded stretch.
+        if e.off_map && e.fine_pose.is_none() && off_map < HINT_OFF_MAP_UPDATES {
+            self.not_converged = b.not_converged;
+            self.fine = b.fine;
+            self.state = State::VerifyingHint {
+                hint,
+                checks,
+                misses,
+                off_map: off_map + 1,
+            };
+            return Step {
+                status: super::Status::Converging,
+                action: Action::None,
+            };
+        }
         let checks = checks + 1;
         // An accepted registration at the fix confirms the hint as well as place recognition does (and better
         // where the scene changed or aliases: a resumed prior refused there is a robot sent into global
@@ -584,6 +613,7 @@ impl Tracker {
             hint,
             checks,
             misses,
+            off_map,
         };
         Step {
             status: super::Status::Converging,
@@ -658,6 +688,7 @@ mod tests {
             increment: step_1m(),
             candidate: None,
             hint_agrees: true,
+            off_map: false,
         }
     }
 
@@ -671,6 +702,7 @@ mod tests {
             increment: step_1m(),
             candidate: candidate.map(at),
             hint_agrees: false,
+            off_map: false,
         }
     }
 
@@ -680,6 +712,47 @@ mod tests {
             status,
             action: Action::None,
         }
+    }
+
+    #[test]
+    fn a_hint_off_the_map_is_carried_unchecked_for_a_bounded_stretch() {
+        let off = Evidence {
+            fine_pose: None,
+            hint_agrees: false,
+            off_map: true,
+            ..unsupported(None)
+        };
+        // Through 50 off-map updates the hint stands (converging); back on the map, fixes that agree verify it.
+        let mut t = Tracker::new(RULES);
+        t.verify_hint(at(0.0));
+        for _ in 0..HINT_OFF_MAP_UPDATES {
+            assert_eq!(t.step(&off).status, Converging);
+        }
+        assert!(t.verifying_hint());
+        for _ in 0..3 {
+            t.step(&fine_at(0.0, true));
+        }
+        assert!(!t.verifying_hint(), "{:?}", t.state());
+        // A wrong hint that stays off the map is refused once the stretch is used up.
+        let mut t = Tracker::new(RULES);
+        t.verify_hint(at(0.0));
+        let refused = (0..HINT_OFF_MAP_UPDATES + HINT_MISSES)
+            .map(|_| t.step(&off).action)
+            .filter(|a| matches!(a, Action::RefuseHint { .. }))
+            .count();
+        assert_eq!(refused, 1);
+        // On the map, the same evidence refuses it after HINT_MISSES fixes, as before.
+        let on = Evidence {
+            off_map: false,
+            ..off
+        };
+        let mut t = Tracker::new(RULES);
+        t.verify_hint(at(0.0));
+        let actions: Vec<Action> = (0..HINT_MISSES).map(|_| t.step(&on).action).collect();
+        assert!(
+            matches!(actions[HINT_MISSES - 1], Action::RefuseHint { .. }),
+            "{actions:?}"
+        );
     }
 
     #[test]
