@@ -129,7 +129,8 @@ impl OdometryGate {
             });
         }
         self.last = Some((seq.or(prev_seq), stamp, *pose));
-        let dt_s = (stamp - prev_stamp) as f64 * 1e-9;
+        // In i128: stamps in order may still be more than i64::MAX ns apart (found by the daemon-wire fuzz run).
+        let dt_s = (i128::from(stamp) - i128::from(prev_stamp)) as f64 * 1e-9;
         if dt_s > self.limits.max_gap_s {
             return Err(OdometryIssue::Gap { dt_s });
         }
@@ -213,6 +214,16 @@ mod tests {
         let gap = g.admit(Some(9), 10_000_000_000, &turn).unwrap_err();
         assert!(matches!(gap, OdometryIssue::Gap { .. }) && gap.pose_usable());
         assert_eq!(g.last(), Some((10_000_000_000, turn)));
+    }
+
+    #[test]
+    fn stamps_more_than_i64_max_apart_are_a_gap_not_an_overflow() {
+        let mut g = OdometryGate::new(LIMITS);
+        assert_eq!(g.admit(None, i64::MIN + 1, &x(0.0)), Ok(Admitted::First));
+        assert!(matches!(
+            g.admit(None, i64::MAX, &x(0.0)),
+            Err(OdometryIssue::Gap { dt_s }) if dt_s > 1e10
+        ));
     }
 
     #[test]
