@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
 # Soak run: ROBOTS robots replayed in a loop in real time (each drive starts again, with a reset to global
-# localization, when it ends) for MINUTES minutes against one daemon. Every SAMPLE_S seconds it samples the
-# daemon's resident memory, its iceoryx2 shared memory, its open file descriptors, and from its metrics endpoint the
-# update latency p50 / p99 and the fixes per scan of that interval. It holds when resident memory and p99 latency
-# grow less than 5 % from the second sample to the last.
+# localization, when it ends) for MINUTES minutes against one daemon, after a WARMUP_S warm-up that is not sampled
+# (every robot's first pass, the map's pages first read). Every SAMPLE_S seconds it samples the daemon's resident
+# memory (and its anonymous part), its iceoryx2 shared memory, its open file descriptors, and from its metrics
+# endpoint the fixes per scan and the update latency p50 / p99 of that interval and of the trailing WINDOW
+# samples (a p99 of one minute is the 3rd-slowest of ~300 updates: too few to compare). It holds when the
+# anonymous resident memory and the trailing p99 grow less than 5 % from the second sample to the last.
 #
 #   cargo build --release && scripts/soak.sh                # 8 robots, 20 minutes, the tiny world
 #
-# Environment: ROBOTS=8 MINUTES=20 SAMPLE_S=60 WORK=DIR PORT=9478 BIN=target/release/mcl-dlf
-# REPLAY=target/release/mcl-dlf-replay. Writes WORK/soak.csv, WORK/soak.md (the table) and WORK/soak.svg (the
-# plot); the exit status is 0 when it holds.
+# Environment: ROBOTS=8 MINUTES=20 SAMPLE_S=60 WARMUP_S=120 WINDOW=5 WORK=DIR PORT=9478
+# BIN=target/release/mcl-dlf REPLAY=target/release/mcl-dlf-replay. Writes WORK/soak.csv, WORK/soak.md (the table)
+# and WORK/soak.svg (the plot); the exit status is 0 when it holds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/release/mcl-dlf}
@@ -17,6 +19,8 @@ REPLAY=${REPLAY:-target/release/mcl-dlf-replay}
 ROBOTS=${ROBOTS:-8}
 MINUTES=${MINUTES:-20}
 SAMPLE_S=${SAMPLE_S:-60}
+WARMUP_S=${WARMUP_S:-120}
+WINDOW=${WINDOW:-5}
 PORT=${PORT:-9478}
 WORK=${WORK:-$(mktemp -d)}
 mkdir -p "$WORK"
@@ -42,7 +46,7 @@ mkdir -p "$WORK/run"
   2>"$WORK/run/daemon.log" &
 daemon=$!
 for _ in $(seq 600); do grep -q "serving robots" "$WORK/run/daemon.log" && break; sleep 0.1; done
-end=$(($(date +%s) + MINUTES * 60))
+end=$(($(date +%s) + WARMUP_S + MINUTES * 60))
 
 # One robot's loop: the drive again and again, each pass a new client process from a reset to global
 # localization; it takes the robot over once the last pass's session lease (2 s here) has run out.
@@ -58,51 +62,74 @@ robot_loop() {
 pids=()
 for i in $(seq 1 "$ROBOTS"); do robot_loop "$i" & pids+=($!); done
 
-echo "minute,rss_mib,anon_mib,shm_mib,fds,p50_ms,p99_ms,fixes_per_scan,updates,scans" >"$WORK/soak.csv"
-: >"$WORK/run/metrics.prev"
+echo "minute,rss_mib,anon_mib,shm_mib,fds,p50_ms,p99_ms,p50_window_ms,p99_window_ms,fixes_per_scan,updates,scans" \
+  >"$WORK/soak.csv"
+sleep "$WARMUP_S"
+# Metrics snapshots: metrics.0 at the end of the warm-up, metrics.K at sample K.
+curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run/metrics.0" || true
 t0=$(date +%s)
+k=0
 while [ "$(date +%s)" -lt "$end" ]; do
   sleep "$SAMPLE_S"
-  curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run/metrics.now" || true
+  k=$((k + 1))
+  curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run/metrics.$k" || true
   rss=$(awk '/VmRSS/ {print $2}' "/proc/$daemon/status")
-  # Anonymous memory (heap, stacks): resident memory without the memory-mapped map file's pages, which grow as
-  # the robots first visit each part of the map.
+  # Anonymous memory (heap, stacks): resident memory without the memory-mapped map file's pages, which are
+  # bounded by the file's size and come and go with the page cache.
   anon=$(awk '/RssAnon/ {print $2}' "/proc/$daemon/status")
   fds=$(find "/proc/$daemon/fd" -mindepth 1 -maxdepth 1 | wc -l)
   shm=$(find /dev/shm -maxdepth 1 -name 'iox2_*' -printf '%s\n' 2>/dev/null | awk '{s += $1} END {print s + 0}')
-  python3 - "$WORK/run/metrics.prev" "$WORK/run/metrics.now" "$(( ($(date +%s) - t0) / 60 ))" "$rss" "$shm" \
-    "$fds" "$anon" >>"$WORK/soak.csv" <<'PY'
-import re, sys
-prev_path, now_path, minute, rss_kib, shm_b, fds, anon_kib = sys.argv[1:8]
+  python3 - "$WORK/run" "$k" "$WINDOW" "$(awk -v s=$(($(date +%s) - t0)) 'BEGIN { printf "%.1f", s / 60 }')" "$rss" "$shm" "$fds" "$anon" \
+    >>"$WORK/soak.csv" <<'PY'
+import json, os, re, sys
+run, k, window, minute, rss_kib, shm_b, fds, anon_kib = sys.argv[1:9]
+k, window = int(k), int(window)
 
 def read(path):
-    """Sums of every robot's update-latency buckets, updates and scans received."""
-    buckets, updates, scans = {}, 0.0, 0.0
+    """Per robot: its update-latency buckets, its update count, its scans received."""
+    buckets, updates, scans = {}, {}, {}
     for line in open(path):
-        m = re.match(r'mcl_dlf_update_latency_seconds_bucket\{le="([^"]+)",robot="[^"]+"\} (\S+)', line) or \
-            re.match(r'mcl_dlf_update_latency_seconds_bucket\{robot="[^"]+",le="([^"]+)"\} (\S+)', line)
-        if m:
-            le = float("inf") if m.group(1) == "+Inf" else float(m.group(1))
-            buckets[le] = buckets.get(le, 0.0) + float(m.group(2))
+        m = re.match(r'mcl_dlf_update_latency_seconds_bucket\{le="([^"]+)",robot="([^"]+)"\} (\S+)', line)
+        n = re.match(r'mcl_dlf_update_latency_seconds_bucket\{robot="([^"]+)",le="([^"]+)"\} (\S+)', line)
+        if m or n:
+            le, robot, v = (m.group(1), m.group(2), m.group(3)) if m else (n.group(2), n.group(1), n.group(3))
+            buckets.setdefault(robot, {})["inf" if le == "+Inf" else le] = float(v)
         elif line.startswith("mcl_dlf_update_latency_seconds_count"):
-            updates += float(line.split()[-1])
+            updates[line.split()[0]] = float(line.split()[-1])
         elif line.startswith("mcl_dlf_scans_received_total"):
-            scans += float(line.split()[-1])
+            scans[line.split()[0]] = float(line.split()[-1])
     return buckets, updates, scans
 
-b1, u1, s1 = read(now_path)
-b0, u0, s0 = read(prev_path) if open(prev_path).read() else ({}, 0.0, 0.0)
-# Robots come and go (a pass ends, the next registers again): a counter that fell restarted from 0.
-delta = {le: max(v - b0.get(le, 0.0), 0.0) for le, v in b1.items()}
-du, ds = max(u1 - u0, 0.0), max(s1 - s0, 0.0)
+def delta(now, then):
+    # A robot that registered again within the interval restarted its counters from 0 (its count fell): its
+    # counts now are all new. Its updates before the re-registration in this interval are not counted.
+    return {key: (v - then[key] if v >= then.get(key, 0.0) else v) if key in then else v
+            for key, v in now.items()}
 
-def quantile(q):
-    total = delta.get(float("inf"), 0.0)
+b1, u1, s1 = read(os.path.join(run, f"metrics.{k}"))
+b0, u0, s0 = read(os.path.join(run, f"metrics.{k - 1}"))
+this = {}
+for robot, bs in b1.items():
+    then = b0.get(robot, {})
+    restarted = bs.get("inf", 0.0) < then.get("inf", 0.0)
+    for le, v in bs.items():
+        this[le] = this.get(le, 0.0) + (v if restarted else v - then.get(le, 0.0))
+json.dump(this, open(os.path.join(run, f"interval.{k}.json"), "w"))
+# The trailing window: this interval and the WINDOW - 1 before it.
+win = {}
+for j in range(max(1, k - window + 1), k + 1):
+    for le, v in json.load(open(os.path.join(run, f"interval.{j}.json"))).items():
+        win[le] = win.get(le, 0.0) + v
+du, ds = sum(delta(u1, u0).values()), sum(delta(s1, s0).values())
+
+def quantile(counts, q):
+    buckets = {float("inf") if le == "inf" else float(le): c for le, c in counts.items()}
+    total = buckets.get(float("inf"), 0.0)
     if total <= 0:
         return float("nan")
     prev_le, prev_c = 0.0, 0.0
-    for le in sorted(delta):
-        c = delta[le]
+    for le in sorted(buckets):
+        c = buckets[le]
         if c >= q * total:
             if le == float("inf"):
                 return prev_le * 1000
@@ -111,11 +138,12 @@ def quantile(q):
         prev_le, prev_c = le, c
     return float("nan")
 
+minute_b, window_b = this, win
 fps = du / ds if ds > 0 else float("nan")
-print(f"{minute},{int(rss_kib) / 1024:.1f},{int(anon_kib) / 1024:.1f},{int(shm_b) / 2**20:.1f},{fds},{quantile(0.5):.0f},{quantile(0.99):.0f},"
-      f"{fps:.2f},{du:.0f},{ds:.0f}")
+print(f"{minute},{int(rss_kib) / 1024:.1f},{int(anon_kib) / 1024:.1f},{int(shm_b) / 2**20:.1f},{fds},"
+      f"{quantile(minute_b, 0.5):.1f},{quantile(minute_b, 0.99):.1f},"
+      f"{quantile(window_b, 0.5):.1f},{quantile(window_b, 0.99):.1f},{fps:.2f},{du:.0f},{ds:.0f}")
 PY
-  cp "$WORK/run/metrics.now" "$WORK/run/metrics.prev"
 done
 for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
 kill -TERM "$daemon" 2>/dev/null || true
@@ -125,19 +153,18 @@ python3 - "$WORK" <<'PY'
 import csv, math, os, sys
 work = sys.argv[1]
 rows = list(csv.DictReader(open(os.path.join(work, "soak.csv"))))
-cols = [c for c in ["rss_mib", "anon_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "fixes_per_scan"]
-        if rows and c in rows[0]]
+cols = [c for c in ["rss_mib", "anon_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "p50_window_ms",
+                    "p99_window_ms", "fixes_per_scan"] if rows and c in rows[0]]
 vals = {c: [float(r[c]) for r in rows] for c in cols}
 minutes = [float(r["minute"]) for r in rows]
 growth = lambda c: (vals[c][-1] / vals[c][1] - 1.0) if len(rows) > 2 and vals[c][1] > 0 else float("nan")
-g_rss, g_p99 = growth("rss_mib"), growth("p99_ms")
-g_anon = growth("anon_mib") if "anon_mib" in vals else float("nan")
-holds = len(rows) > 2 and g_rss < 0.05 and g_p99 < 0.05
+g_rss, g_anon, g_p99 = growth("rss_mib"), growth("anon_mib"), growth("p99_window_ms")
+holds = len(rows) > 2 and g_anon < 0.05 and g_p99 < 0.05
 out = ["| minute | " + " | ".join(cols) + " |", "|" + "---:|" * (len(cols) + 1)]
 out += ["| " + " | ".join([r["minute"]] + [r[c] for c in cols]) + " |" for r in rows]
 out.append("")
-out.append(f"From the second sample to the last: resident memory {g_rss:+.1%} (anonymous {g_anon:+.1%}), "
-           f"p99 latency {g_p99:+.1%}: "
+out.append(f"From the second sample to the last: anonymous resident memory {g_anon:+.1%} (all resident memory "
+           f"{g_rss:+.1%}), p99 latency over the trailing samples {g_p99:+.1%}: "
            f"{'holds' if holds else 'does NOT hold'} (bound: < +5 % each).")
 open(os.path.join(work, "soak.md"), "w").write("\n".join(out) + "\n")
 print("\n".join(out))
@@ -146,7 +173,9 @@ print("\n".join(out))
 W, H, PAD = 900, 150, 50
 panels = [("resident memory (and its anonymous part), MiB", [c for c in ["rss_mib", "anon_mib"] if c in vals]),
           ("iceoryx2 shared memory, MiB", ["shm_mib"]),
-          ("open file descriptors", ["fds"]), ("update latency p50 / p99, ms", ["p50_ms", "p99_ms"]),
+          ("open file descriptors", ["fds"]),
+          ("update latency p50 / p99 over the trailing samples, ms", ["p50_window_ms", "p99_window_ms"]),
+          ("update latency p50 / p99 of each interval, ms", ["p50_ms", "p99_ms"]),
           ("fixes per scan", ["fixes_per_scan"])]
 colors = ["#1f77b4", "#d62728"]
 svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H * len(panels) + 30}" '

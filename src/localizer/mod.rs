@@ -480,20 +480,23 @@ impl Localizer {
         let increment = self.pending;
         self.pending = Pose::identity();
         self.travelled = 0.0;
-        let stats = self
-            .filter
-            .update(&descriptor)
-            .map_err(|e| SkipReason::Filter(e.to_string()))?;
+        let held = self.held_prediction(&increment);
+        let stats = match held {
+            Some(_) => self.filter.hold(&descriptor),
+            None => self.filter.update(&descriptor),
+        }
+        .map_err(|e| SkipReason::Filter(e.to_string()))?;
         let est = self.filter.estimate();
         let mcl_ms = t1.elapsed().as_secs_f64() * 1e3;
         self.updates += 1;
-        let pose = pose_from_xy_yaw(est.x, est.y, est.yaw);
+        let pose = held.unwrap_or_else(|| pose_from_xy_yaw(est.x, est.y, est.yaw));
+        let at = [pose.translation.x, pose.translation.y];
         self.t_map_odom = pose * t_odom_base.inverse();
-        let nearest_node = self.nodes.nearest_node([est.x, est.y]).0;
+        let nearest_node = self.nodes.nearest_node(at).0;
         let heading = self
             .prev_coarse
-            .and_then(|from| heading_yaw(from, [est.x, est.y], &increment));
-        self.prev_coarse = Some([est.x, est.y]);
+            .and_then(|from| heading_yaw(from, at, &increment));
+        self.prev_coarse = Some(at);
         let fix = Fix {
             stamp_ns: stamp,
             pose,
@@ -524,6 +527,19 @@ impl Localizer {
             fix,
             candidates: stats.candidates,
             increment,
+        })
+    }
+
+    /// The pose hint under verification moved by the odometry (`increment` included), when it lies off the map
+    /// (farther than [`tracker::OFF_MAP_M`] from every node): there the map observes nothing, and an observation
+    /// step would only move the particles toward the nearest look-alike places on the map (a particle near a
+    /// node outweighs one off the map). The filter then only predicts, and the fix is this dead-reckoned pose.
+    fn held_prediction(&self, increment: &Pose) -> Option<Pose> {
+        self.tracker.hint_prediction(increment).filter(|p| {
+            self.nodes
+                .nearest_node([p.translation.x, p.translation.y])
+                .1
+                > tracker::OFF_MAP_M
         })
     }
 
@@ -767,6 +783,44 @@ mod tests {
         );
         l.reset_global();
         assert_eq!(l.predicted_from_fix(&icp, &increment), None);
+    }
+
+    #[test]
+    fn a_hint_off_the_map_is_dead_reckoned_and_the_particles_are_not_pulled_to_the_map() {
+        let mut l = localizer();
+        // Nodes lie on y = 0; the robot starts 5.5 m beside them (off the map, beyond OFF_MAP_M) and drives
+        // along them. A particle within max_node_distance (3 m) of a node outweighs one off the map 1000 to 1,
+        // so observation steps would pull the cloud (σ 1.5 m) onto the nodes.
+        let hint = pose_from_xyz_rpy(-8.0, 5.5, 0.0, 0.0, 0.0, 0.0);
+        l.on_odometry(0, &Pose::identity());
+        l.set_pose_hint(&hint, 1.5, 0.05);
+        for step in 0..=10 {
+            let stamp = step as i64 * 200_000_000;
+            let odom = pose_from_xyz_rpy(step as f64, 0.0, 0.0, 0.0, 0.0, 0.0);
+            if step > 0 {
+                assert_eq!(l.on_odometry(stamp, &odom), OdometryEvent::Applied);
+            }
+            let fix = l
+                .on_scan(stamp, &scan_at([-8.0 + step as f64, 5.5]))
+                .unwrap();
+            let want = hint * odom;
+            let err = (fix.pose.translation.vector - want.translation.vector).norm();
+            assert!(
+                err < 1e-9,
+                "update {step}: the fix is {err} m from the hint's dead reckoning"
+            );
+            assert_eq!(fix.status, Status::Converging);
+            assert_eq!(fix.source, FixSource::Coarse);
+            let fused = l.fused_pose(&odom);
+            assert!((fused.translation.vector - want.translation.vector).norm() < 1e-9);
+        }
+        // The particles were only moved by the odometry: their mean stays off the map with the robot.
+        let mean_y = l.filter().particles().iter().map(|p| p.y).sum::<f64>()
+            / l.filter().particles().len() as f64;
+        assert!(
+            mean_y > 4.5,
+            "particles pulled toward the nodes: mean y {mean_y}"
+        );
     }
 
     #[test]

@@ -359,6 +359,18 @@ impl Tracker {
             .flatten()
     }
 
+    /// While a hint is verified and may still drive off the map unchecked (fewer than [`HINT_OFF_MAP_UPDATES`]
+    /// off-map fixes so far): the hint moved by the odometry since, this update's `increment` included. Off the
+    /// map this is the robot's pose (dead reckoning from the hint); the particles are not observed there.
+    pub fn hint_prediction(&self, increment: &Pose) -> Option<Pose> {
+        match self.state {
+            State::VerifyingHint { off_map, .. } if off_map < HINT_OFF_MAP_UPDATES => {
+                self.recalled(increment).map(|m| m.pose)
+            }
+            _ => None,
+        }
+    }
+
     /// How this update's fine pose relates to the recalled fix.
     fn relation(&self, e: &Evidence, recalled: Option<&FixMemory>) -> FineRelation {
         match (e.fine_pose, recalled) {
@@ -578,7 +590,12 @@ impl Tracker {
         // is reached, for a bounded stretch.
         if e.off_map && e.fine_pose.is_none() && off_map < HINT_OFF_MAP_UPDATES {
             self.not_converged = b.not_converged;
-            self.fine = b.fine;
+            // The hint moves with the odometry and does not age: off the map it is the only estimate.
+            let age = self.fine.map(|m| m.age);
+            self.fine = b.fine.map(|m| FixMemory {
+                age: age.unwrap_or(m.age),
+                ..m
+            });
             self.state = State::VerifyingHint {
                 hint,
                 checks,
@@ -753,6 +770,39 @@ mod tests {
             matches!(actions[HINT_MISSES - 1], Action::RefuseHint { .. }),
             "{actions:?}"
         );
+    }
+
+    #[test]
+    fn off_the_map_the_hint_is_dead_reckoned_through_the_whole_stretch() {
+        let off = Evidence {
+            fine_pose: None,
+            hint_agrees: false,
+            off_map: true,
+            ..unsupported(None)
+        };
+        // 50 off-map updates of 1 m each, more than the fix memory's 30: the hint, moved by all of them, stays
+        // the prediction (it does not age off the map), and the first fix back on the map can start from it.
+        let mut t = Tracker::new(RULES);
+        t.verify_hint(at(0.0));
+        for k in 0..HINT_OFF_MAP_UPDATES {
+            let p = t.hint_prediction(&step_1m()).expect("a dead-reckoned hint");
+            assert!(
+                (p.translation.x - (k + 1) as f64).abs() < 1e-9,
+                "update {k}"
+            );
+            t.step(&off);
+        }
+        assert!(t.verifying_hint());
+        // The stretch is used up: no more dead reckoning, though the hint is still checked (and starts ICP).
+        assert_eq!(t.hint_prediction(&step_1m()), None);
+        let p = t
+            .predicted_pose(&step_1m())
+            .expect("still the registration start");
+        assert!((p.translation.x - 51.0).abs() < 1e-9);
+        // Outside hint verification there is no held prediction.
+        let mut t = Tracker::new(RULES);
+        t.step(&fine_at(0.0, true));
+        assert_eq!(t.hint_prediction(&step_1m()), None);
     }
 
     #[test]

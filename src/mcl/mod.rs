@@ -650,8 +650,8 @@ impl ParticleFilter {
         w
     }
 
-    /// Observation step with the query's global descriptor, then resampling when N_eff is low.
-    pub fn update(&mut self, query: &[f32]) -> Result<UpdateStats, MclError> {
+    /// The query's B best descriptor matches, nearest first, after checking its length and values.
+    fn candidates(&self, query: &[f32]) -> Result<Vec<(usize, f32)>, MclError> {
         let dm = self.nodes.descriptors();
         // One vector, or several (an oriented descriptor's turned copies: the nearest counts).
         if query.is_empty() || !query.len().is_multiple_of(dm.dim()) {
@@ -663,7 +663,25 @@ impl ParticleFilter {
         if !query.iter().all(|v| v.is_finite()) {
             return Err(MclError::NonFinite("query descriptor"));
         }
-        let cand = dm.nearest(query, self.params.b_closest.max(1));
+        Ok(dm.nearest(query, self.params.b_closest.max(1)))
+    }
+
+    /// The query's matches without an observation step: the weights stay as they are and nothing is resampled
+    /// (the localizer holds the particles where the map cannot observe them, see `Localizer::held_prediction`).
+    pub fn hold(&self, query: &[f32]) -> Result<UpdateStats, MclError> {
+        let candidates = self.candidates(query)?;
+        Ok(UpdateStats {
+            candidates,
+            distinct_nodes: 0,
+            n_eff: self.n_eff(),
+            resampled: false,
+        })
+    }
+
+    /// Observation step with the query's global descriptor, then resampling when N_eff is low.
+    pub fn update(&mut self, query: &[f32]) -> Result<UpdateStats, MclError> {
+        let cand = self.candidates(query)?;
+        let dm = self.nodes.descriptors();
         // One likelihood per distinct node, not per particle (marks, not a sort: O(particles + nodes)).
         let mut marked = std::mem::take(&mut self.scratch.marked);
         marked.clear();

@@ -23,8 +23,9 @@ type HistogramFamily = Family<RobotLabels, Histogram, fn() -> Histogram>;
 type CounterSpec = (&'static str, &'static str, fn(&Robot) -> u64);
 
 fn update_histogram() -> Histogram {
-    // 1 ms … ~16 s.
-    Histogram::new(exponential_buckets(0.001, 2.0, 15))
+    // 1 ms … ~33 s, four buckets per doubling (each 19 % wide): a quantile read from it (interpolated in its
+    // bucket) resolves changes of a few percent, which the soak run's growth bound needs.
+    Histogram::new(exponential_buckets(0.001, 2f64.powf(0.25), 61))
 }
 
 /// The live metrics the robots write into.
