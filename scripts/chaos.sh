@@ -6,11 +6,13 @@
 # their saved pose, how far each robot that was tracking at the kill (within 3 m of the ground truth) drove until it
 # was tracking again (within 3 m), and whether any client hung (no fix for HANG_S seconds while the daemon served).
 # A robot not tracking at the kill (still in global localization) is shown as such: crash recovery cannot owe it a
-# track it did not have. The pipeline is the shipped one (Scan Context coarse, DLF + ICP fine with WEIGHTS).
+# track it did not have. The pipeline is the shipped one (Scan Context coarse, DLF + ICP fine with WEIGHTS), on the
+# demo's map and query drive: the map from the three winter drives (MAP_SESSIONS), the robots replaying QUERY (June,
+# 88 % of it within 5 m of a mapping drive; a single mapping drive covers only a quarter of any other drive).
 #
 #   cargo build --release && scripts/chaos.sh              # 20 kills, 3 robots, the demo world (seed 1)
 #
-# Environment: DOCKED=1 KILLS=20 ROBOTS=3 RATE=2 MIN_S=12 MAX_S=22 HANG_S=30 WORLD=demo SPACING=2 SEED=1 WORK=DIR
+# Environment: DOCKED=1 MAP_SESSIONS=2025-01-15,2025-02-04,2025-02-19 QUERY=2025-06-15 KILLS=20 ROBOTS=3 RATE=2 MIN_S=12 MAX_S=22 HANG_S=30 WORLD=demo SPACING=2 SEED=1 WORK=DIR
 # WEIGHTS=models/minkunext-tiny-sim.safetensors BIN=target/release/mcl-dlf REPLAY=target/release/mcl-dlf-replay. Writes WORK/chaos.md (the table) and
 # WORK/chaos.json; the exit status is 0 when every restart holds: a valid state file, the daemon serving again,
 # every robot tracking within 20 m of driving, no hung client.
@@ -18,6 +20,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/release/mcl-dlf}
 REPLAY=${REPLAY:-target/release/mcl-dlf-replay}
+MAP_SESSIONS=${MAP_SESSIONS:-2025-01-15,2025-02-04,2025-02-19}
+QUERY=${QUERY:-2025-06-15}
 KILLS=${KILLS:-20}
 ROBOTS=${ROBOTS:-3}
 RATE=${RATE:-2}
@@ -37,7 +41,7 @@ mkdir -p "$WORK"
 now_ms() { date +%s%3N; }
 
 if [ ! -f "$WORK/world/.complete" ]; then
-  "$BIN" simulate --world "$WORLD" --seed "$SEED" --drives 2 --scan-spacing "$SPACING" --force \
+  "$BIN" simulate --world "$WORLD" --seed "$SEED" --drives 5 --scan-spacing "$SPACING" --force \
     --out "$WORK/world" >/dev/null
   touch "$WORK/world/.complete"
 fi
@@ -45,7 +49,7 @@ fi
 calibrate=(--calibrate icp)
 [ -n "$WEIGHTS" ] && calibrate=(--local-weights "$WEIGHTS" --calibrate dlf+icp)
 [ -f "$WORK/map.safetensors" ] ||
-  "$BIN" map build --dataset "$WORK/world" --sessions 2025-01-15 --descriptor scancontext "${calibrate[@]}" \
+  "$BIN" map build --dataset "$WORK/world" --sessions "$MAP_SESSIONS" --descriptor scancontext "${calibrate[@]}" \
     --out "$WORK/map.safetensors" >/dev/null 2>&1
 cat >"$WORK/daemon.toml" <<TOML
 [ipc]
@@ -79,7 +83,7 @@ start_daemon() {
 }
 
 replay() { # robot, start scan
-  "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "$1" --rate "$RATE" --start-scan "$2" \
+  "$REPLAY" --dataset "$WORK/world" --session "$QUERY" --robot "$1" --rate "$RATE" --start-scan "$2" \
     --progress --reconnect-s 2 --wait-daemon-s 30 --json --settle-s 2 "${hint_args[@]}" --out "$WORK/run/$1-$2" \
     >"$WORK/run/$1-$2.progress" 2>"$WORK/run/$1-$2.err" &
   echo "{\"event\":\"client\",\"robot\":\"$1\",\"start_scan\":$2,\"pid\":$!,\"unix_ms\":$(now_ms)}" >>"$EVENTS"

@@ -5,7 +5,9 @@
 # memory (and its anonymous part), its iceoryx2 shared memory, its open file descriptors, and from its metrics
 # endpoint the fixes per scan and the update latency p50 / p99 of that interval and of the trailing WINDOW
 # samples (a p99 of one minute is the 3rd-slowest of ~300 updates: too few to compare). It holds when the
-# anonymous resident memory and the trailing p99 grow less than 5 % from the second sample to the last.
+# anonymous resident memory and the trailing p99 grow less than 5 % from the second sample to the last. To tell a
+# daemon whose work grows from a busy machine it also records the daemon's CPU time per update, the machine's stolen
+# time and the fine stage's cache misses.
 #
 #   cargo build --release && scripts/soak.sh                # 8 robots, 20 minutes, the tiny world
 #
@@ -62,11 +64,18 @@ robot_loop() {
 pids=()
 for i in $(seq 1 "$ROBOTS"); do robot_loop "$i" & pids+=($!); done
 
-echo "minute,rss_mib,anon_mib,shm_mib,fds,p50_ms,p99_ms,p50_window_ms,p99_window_ms,fixes_per_scan,updates,scans" \
+echo "minute,rss_mib,anon_mib,shm_mib,fds,p50_ms,p99_ms,p50_window_ms,p99_window_ms,fixes_per_scan,updates,scans,cpu_ms_per_update,steal_pct,cache_miss_pct" \
   >"$WORK/soak.csv"
 sleep "$WARMUP_S"
 # Metrics snapshots: metrics.0 at the end of the warm-up, metrics.K at sample K.
 curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run/metrics.0" || true
+# The daemon's CPU time (user + system ticks) and the machine's stolen time (a virtual machine's host running
+# others): per-update CPU that grows is the daemon's work growing; latency that grows while they stay flat is
+# waiting (the machine, other processes).
+cpu_ticks() { awk '{print $14 + $15}' "/proc/$daemon/stat"; }
+steal_ticks() { awk '/^cpu / {print $9, $2 + $3 + $4 + $5 + $6 + $7 + $8 + $9}' /proc/stat; }
+cpu_prev=$(cpu_ticks)
+steal_prev=$(steal_ticks)
 t0=$(date +%s)
 k=0
 while [ "$(date +%s)" -lt "$end" ]; do
@@ -79,10 +88,16 @@ while [ "$(date +%s)" -lt "$end" ]; do
   anon=$(awk '/RssAnon/ {print $2}' "/proc/$daemon/status")
   fds=$(find "/proc/$daemon/fd" -mindepth 1 -maxdepth 1 | wc -l)
   shm=$(find /dev/shm -maxdepth 1 -name 'iox2_*' -printf '%s\n' 2>/dev/null | awk '{s += $1} END {print s + 0}')
-  python3 - "$WORK/run" "$k" "$WINDOW" "$(awk -v s=$(($(date +%s) - t0)) 'BEGIN { printf "%.1f", s / 60 }')" "$rss" "$shm" "$fds" "$anon" \
+  cpu_now=$(cpu_ticks)
+  steal_now=$(steal_ticks)
+  cpu_ms=$(((cpu_now - cpu_prev) * 1000 / $(getconf CLK_TCK)))
+  steal=$(echo "$steal_prev $steal_now" | awk '{d = $4 - $2; printf "%.1f", d > 0 ? 100 * ($3 - $1) / d : 0}')
+  cpu_prev=$cpu_now
+  steal_prev=$steal_now
+  python3 - "$WORK/run" "$k" "$WINDOW" "$(awk -v s=$(($(date +%s) - t0)) 'BEGIN { printf "%.1f", s / 60 }')" "$rss" "$shm" "$fds" "$anon" "$cpu_ms" "$steal" \
     >>"$WORK/soak.csv" <<'PY'
 import json, os, re, sys
-run, k, window, minute, rss_kib, shm_b, fds, anon_kib = sys.argv[1:9]
+run, k, window, minute, rss_kib, shm_b, fds, anon_kib, cpu_ms, steal = sys.argv[1:11]
 k, window = int(k), int(window)
 
 def read(path):
@@ -122,6 +137,19 @@ for j in range(max(1, k - window + 1), k + 1):
         win[le] = win.get(le, 0.0) + v
 du, ds = sum(delta(u1, u0).values()), sum(delta(s1, s0).values())
 
+def cache(path):
+    """The fine stage's cache hits and misses so far (0, 0 without a fine stage)."""
+    hm = {"hits": 0.0, "misses": 0.0}
+    for line in open(path):
+        for key in hm:
+            if line.startswith(f"mcl_dlf_fine_cache_{key}_total "):
+                hm[key] = float(line.split()[-1])
+    return hm
+
+c1, c0 = cache(os.path.join(run, f"metrics.{k}")), cache(os.path.join(run, f"metrics.{k - 1}"))
+lookups = (c1["hits"] - c0["hits"]) + (c1["misses"] - c0["misses"])
+miss_pct = 100 * (c1["misses"] - c0["misses"]) / lookups if lookups > 0 else float("nan")
+
 def quantile(counts, q):
     buckets = {float("inf") if le == "inf" else float(le): c for le, c in counts.items()}
     total = buckets.get(float("inf"), 0.0)
@@ -142,7 +170,8 @@ minute_b, window_b = this, win
 fps = du / ds if ds > 0 else float("nan")
 print(f"{minute},{int(rss_kib) / 1024:.1f},{int(anon_kib) / 1024:.1f},{int(shm_b) / 2**20:.1f},{fds},"
       f"{quantile(minute_b, 0.5):.1f},{quantile(minute_b, 0.99):.1f},"
-      f"{quantile(window_b, 0.5):.1f},{quantile(window_b, 0.99):.1f},{fps:.2f},{du:.0f},{ds:.0f}")
+      f"{quantile(window_b, 0.5):.1f},{quantile(window_b, 0.99):.1f},{fps:.2f},{du:.0f},{ds:.0f},"
+      f"{float(cpu_ms) / du if du > 0 else float('nan'):.1f},{steal},{miss_pct:.1f}")
 PY
 done
 for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
@@ -154,7 +183,8 @@ import csv, math, os, sys
 work = sys.argv[1]
 rows = list(csv.DictReader(open(os.path.join(work, "soak.csv"))))
 cols = [c for c in ["rss_mib", "anon_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "p50_window_ms",
-                    "p99_window_ms", "fixes_per_scan"] if rows and c in rows[0]]
+                    "p99_window_ms", "fixes_per_scan", "cpu_ms_per_update", "steal_pct",
+                    "cache_miss_pct"] if rows and c in rows[0]]
 vals = {c: [float(r[c]) for r in rows] for c in cols}
 minutes = [float(r["minute"]) for r in rows]
 growth = lambda c: (vals[c][-1] / vals[c][1] - 1.0) if len(rows) > 2 and vals[c][1] > 0 else float("nan")
@@ -176,7 +206,9 @@ panels = [("resident memory (and its anonymous part), MiB", [c for c in ["rss_mi
           ("open file descriptors", ["fds"]),
           ("update latency p50 / p99 over the trailing samples, ms", ["p50_window_ms", "p99_window_ms"]),
           ("update latency p50 / p99 of each interval, ms", ["p50_ms", "p99_ms"]),
-          ("fixes per scan", ["fixes_per_scan"])]
+          ("fixes per scan", ["fixes_per_scan"]),
+          ("daemon CPU ms per update, machine steal %", [c for c in ["cpu_ms_per_update", "steal_pct"] if c in vals]),
+          ("fine-stage cache misses, % of lookups", [c for c in ["cache_miss_pct"] if c in vals])]
 colors = ["#1f77b4", "#d62728"]
 svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H * len(panels) + 30}" '
        f'font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/>',

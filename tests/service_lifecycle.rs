@@ -1,7 +1,7 @@
 //! The daemon's process lifecycle with real processes on the tiny world, served from a map file: systemd
 //! notifications (READY, WATCHDOG, RELOADING, STOPPING) on a test socket, SIGHUP reload keeping the robot,
 //! the metrics endpoint, SIGTERM → exit 0 with the state file written, and a restart that resumes the robot from
-//! its saved pose (`converging` at once, then `tracking` on the rest of the drive). Also: a corrupt map file at
+//! its saved pose (its track goes on: `unconfirmed` at once, then `tracking` on the rest of the drive). Also: a corrupt map file at
 //! start exits non-zero with a clear message and writes nothing, and the shipped systemd unit passes
 //! `systemd-analyze verify`.
 //!
@@ -288,11 +288,18 @@ fn sigterm_saves_poses_sighup_keeps_robots_and_a_restart_resumes_them() {
     );
     drop(d);
 
-    // 4. Restart: r1 is back before any client speaks, converging from the saved pose, and confirms it.
+    // 4. Restart within seconds: r1 is back before any client speaks, its track going on from the saved pose
+    // (`unconfirmed` until an update supports it), and confirms it.
     let d = Daemon::start(&args, &env);
     d.wait_log("resumed from the saved pose", Duration::from_secs(5));
+    assert!(
+        d.text()
+            .contains("tracking, unconfirmed until an update supports it"),
+        "{}",
+        d.text()
+    );
     let r1 = r1_status(&mut Client::connect("r1").unwrap());
-    assert_eq!(r1.status, WireStatus::Converging as u32, "{r1:?}");
+    assert_eq!(r1.status, WireStatus::Unconfirmed as u32, "{r1:?}");
     assert!((r1.pose.position[0] - x).abs() < 1e-6 && (r1.pose.position[1] - y).abs() < 1e-6);
     let (s2, first) = replay(&world, &work.path().join("run2"), 60, 30);
     assert_ne!(first, "initializing", "{s2}");

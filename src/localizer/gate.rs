@@ -87,12 +87,26 @@ pub struct OdometryGate {
     limits: OdometryLimits,
     /// `(seq, stamp, pose)` of the reference message.
     last: Option<(Option<u64>, StampNs, Pose)>,
+    /// A longer gap allowed once, for the increment after the next reference (see [`Self::bridge_next_gap`]).
+    bridge_gap_s: Option<f64>,
 }
 
 impl OdometryGate {
     /// A gate with no reference yet.
     pub fn new(limits: OdometryLimits) -> Self {
-        Self { limits, last: None }
+        Self {
+            limits,
+            last: None,
+            bridge_gap_s: None,
+        }
+    }
+
+    /// Lets the first increment from the reference span up to `max_gap_s` (at least the usual limit): the
+    /// reference is the odometry of a saved pose, and the same stream resumes after the daemon's restart. The
+    /// odometry frame is continuous across such a gap, so the increment is the robot's travel meanwhile; the
+    /// speed and turn-rate checks still apply to it.
+    pub fn bridge_next_gap(&mut self, max_gap_s: f64) {
+        self.bridge_gap_s = Some(max_gap_s);
     }
 
     /// The reference message's stamp and pose.
@@ -129,9 +143,13 @@ impl OdometryGate {
             });
         }
         self.last = Some((seq.or(prev_seq), stamp, *pose));
+        let max_gap_s = self
+            .bridge_gap_s
+            .take()
+            .map_or(self.limits.max_gap_s, |g| g.max(self.limits.max_gap_s));
         // In i128: stamps in order may still be more than i64::MAX ns apart (found by the daemon-wire fuzz run).
         let dt_s = (i128::from(stamp) - i128::from(prev_stamp)) as f64 * 1e-9;
-        if dt_s > self.limits.max_gap_s {
+        if dt_s > max_gap_s {
             return Err(OdometryIssue::Gap { dt_s });
         }
         let increment = prev.inverse() * pose;
@@ -160,6 +178,39 @@ mod tests {
 
     fn x(v: f64) -> Pose {
         pose_from_xyz_rpy(v, 0.0, 0.0, 0.0, 0.0, 0.0)
+    }
+
+    #[test]
+    fn a_bridged_gap_is_allowed_once_with_the_speed_check() {
+        // The reference is a saved pose's odometry; the stream resumes 8 s later, 6 m on: one increment.
+        let mut g = OdometryGate::new(LIMITS);
+        g.bridge_next_gap(30.0);
+        assert_eq!(g.admit(None, 0, &x(0.0)), Ok(Admitted::First));
+        match g.admit(Some(40), 8_000_000_000, &x(6.0)) {
+            Ok(Admitted::Increment { distance_m, .. }) => assert!((distance_m - 6.0).abs() < 1e-12),
+            other => panic!("{other:?}"),
+        }
+        // Only once: the next 8 s gap is a gap again.
+        assert!(matches!(
+            g.admit(Some(41), 16_000_000_000, &x(7.0)),
+            Err(OdometryIssue::Gap { .. })
+        ));
+        // Beyond the bridge (a gap), and too fast across it (a jump), as before.
+        for (bridge_s, stamp, to, want_gap) in [
+            (5.0, 6_000_000_000, 1.0, true),
+            (30.0, 3_000_000_000, 100.0, false),
+        ] {
+            let mut g = OdometryGate::new(LIMITS);
+            g.bridge_next_gap(bridge_s);
+            g.admit(None, 0, &x(0.0)).unwrap();
+            let got = g.admit(Some(1), stamp, &x(to));
+            let ok = match got {
+                Err(OdometryIssue::Gap { .. }) => want_gap,
+                Err(OdometryIssue::Jump { .. }) => !want_gap,
+                _ => false,
+            };
+            assert!(ok, "bridge {bridge_s} s: {got:?}");
+        }
     }
 
     #[test]

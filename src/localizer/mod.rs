@@ -327,6 +327,23 @@ impl Localizer {
         self.tracker.verify_hint(*map_pose);
     }
 
+    /// Resumes the track of a robot that was tracked at `map_pose` just before a restart, with its odometry going
+    /// on (see `Tracker::resume_track`): the particles start around it as after a relocalization
+    /// (`relocalize_sigma_xy`, `relocalize_sigma_yaw`), the status is `unconfirmed` until an update supports it.
+    /// The odometry reference that follows (the saved odometry pose) may be up to `max_gap_s` before the
+    /// stream's next message: the restart's gap, bridged once (`OdometryGate::bridge_next_gap`), so that the
+    /// travel meanwhile moves the track.
+    pub fn resume_track(&mut self, map_pose: &Pose, max_gap_s: f64) {
+        let (sxy, syaw) = (
+            self.config.relocalize_sigma_xy,
+            self.config.relocalize_sigma_yaw,
+        );
+        self.particles_around(map_pose, sxy, syaw);
+        self.tracker.resume_track(*map_pose);
+        self.gate = OdometryGate::new(self.config.odometry_limits());
+        self.gate.bridge_next_gap(max_gap_s);
+    }
+
     /// Feeds one odometry pose `T_odom_base`; implausible increments are reported and not applied.
     pub fn on_odometry(&mut self, stamp: StampNs, t_odom_base: &Pose) -> OdometryEvent {
         match self.gate.admit(None, stamp, t_odom_base) {

@@ -327,6 +327,24 @@ impl Tracker {
         });
     }
 
+    /// The robot was tracked at `pose` just before the daemon stopped, and the same odometry stream goes on (a
+    /// restart after a crash, within seconds): the track resumes as if the updates it missed had found no
+    /// support. The pose is remembered as a confirmed fix, moved by the odometry like one; the status is
+    /// `unconfirmed` until an update supports it, and from the first update the usual rules apply (a
+    /// contradicted track is lost, a jump votes for relocalization, unconverged particles lose it).
+    pub fn resume_track(&mut self, pose: Pose) {
+        self.forget();
+        self.state = State::Tracking {
+            unsupported: 0,
+            confirmed: false,
+        };
+        self.fine = Some(FixMemory {
+            pose,
+            streak: self.rules.confirm_tracking_after.max(1),
+            age: 0,
+        });
+    }
+
     fn forget(&mut self) {
         self.not_converged = 0;
         self.fine = None;
@@ -731,14 +749,19 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_hint_off_the_map_is_carried_unchecked_for_a_bounded_stretch() {
-        let off = Evidence {
+    /// An update off the map: no registration, no place-recognition match near the fix.
+    fn off_map_unchecked() -> Evidence {
+        Evidence {
             fine_pose: None,
             hint_agrees: false,
             off_map: true,
             ..unsupported(None)
-        };
+        }
+    }
+
+    #[test]
+    fn a_hint_off_the_map_is_carried_unchecked_for_a_bounded_stretch() {
+        let off = off_map_unchecked();
         // Through 50 off-map updates the hint stands (converging); back on the map, fixes that agree verify it.
         let mut t = Tracker::new(RULES);
         t.verify_hint(at(0.0));
@@ -773,13 +796,33 @@ mod tests {
     }
 
     #[test]
+    fn a_resumed_track_is_unconfirmed_until_supported_and_lost_when_contradicted() {
+        let mut t = Tracker::new(RULES);
+        t.resume_track(at(10.0));
+        assert_eq!(t.status(), Unconfirmed);
+        assert!(!t.verifying_hint());
+        // The saved pose moved by the odometry is the recalled fix: the first agreeing fix continues a confirmed
+        // streak, so one is enough for `tracking`.
+        let p = t
+            .predicted_pose(&step_1m())
+            .expect("the saved pose is recalled");
+        assert!((p.translation.x - 11.0).abs() < 1e-12);
+        assert_eq!(t.step(&fine_at(11.0, true)).status, Tracking);
+        // A resumed robot that was carried off while the daemon was down: place recognition elsewhere, no
+        // registration, lost after lost_after_unsupported (3) contradicted updates, as any track.
+        let mut t = Tracker::new(RULES);
+        t.resume_track(at(10.0));
+        let statuses: Vec<Status> = (0..3).map(|_| t.step(&unsupported(None)).status).collect();
+        assert_eq!(statuses, [Unconfirmed, Unconfirmed, Lost]);
+        // A registration far from the saved pose is a jump, not support.
+        let mut t = Tracker::new(RULES);
+        t.resume_track(at(10.0));
+        assert_ne!(t.step(&fine_at(40.0, true)).status, Tracking);
+    }
+
+    #[test]
     fn off_the_map_the_hint_is_dead_reckoned_through_the_whole_stretch() {
-        let off = Evidence {
-            fine_pose: None,
-            hint_agrees: false,
-            off_map: true,
-            ..unsupported(None)
-        };
+        let off = off_map_unchecked();
         // 50 off-map updates of 1 m each, more than the fix memory's 30: the hint, moved by all of them, stays
         // the prediction (it does not age off the map), and the first fix back on the map can start from it.
         let mut t = Tracker::new(RULES);

@@ -50,6 +50,11 @@ pub struct ResumeConfig {
     /// While serving, the state file is also written every this many seconds, so that a crash (SIGKILL, power
     /// loss) resumes from poses at most this old; 0 writes it at shutdown only.
     pub checkpoint_s: f64,
+    /// A robot that was `tracking` at a save at most this many seconds before the restart resumes its track
+    /// (status `unconfirmed` until an update supports it; its client's odometry carries the pose across the
+    /// gap); after a longer stop, or without the saved odometry frame, the saved pose is a hint to verify
+    /// (`converging` until confirmed). 0: always verify.
+    pub track_within_s: f64,
 }
 
 impl Default for ResumeConfig {
@@ -60,6 +65,7 @@ impl Default for ResumeConfig {
             sigma_yaw: 0.3,
             drain_timeout_s: 5.0,
             checkpoint_s: 5.0,
+            track_within_s: 30.0,
         }
     }
 }
@@ -380,6 +386,13 @@ impl ServiceConfig {
             t,
             (0.0..=86_400.0).contains(&t),
             "0 to 86400",
+        )?;
+        let t = r.track_within_s;
+        check(
+            "resume.track_within_s",
+            t,
+            (0.0..=3600.0).contains(&t),
+            "0 to 3600",
         )?;
         self.metrics
             .address()

@@ -17,7 +17,7 @@ use super::handle::{ControlHandle, RunExit};
 use super::limits::{ResidentMemory, ScanBudget};
 use super::ports::{self, ControlPort, Rejection, RejectionLog, RobotPorts, ScanLimits};
 use super::registry::Registry;
-use super::robot::{Command, Robot, RunQueue};
+use super::robot::{Command, Prior, Robot, RunQueue};
 use super::session::{Claim, Session, new_token};
 use super::shared_map::SharedMap;
 use super::state::{
@@ -529,14 +529,35 @@ impl State {
             );
             return;
         };
-        let (sx, syaw) = (self.config.resume.sigma_xy, self.config.resume.sigma_yaw);
+        let r = &self.config.resume;
+        let now_unix_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX));
+        let track = step.resumes_track(now_unix_ns, r.track_within_s);
+        let prior = if track {
+            // The odometry stamps of the save and of the client's next message are at most the save's age
+            // apart in wall time; twice that allows a replay faster than real time.
+            Prior::Track {
+                max_gap_s: 2.0 * r.track_within_s,
+            }
+        } else {
+            Prior::Hint {
+                sigma_xy: r.sigma_xy,
+                sigma_yaw: r.sigma_yaw,
+            }
+        };
         let stamp = step.entry.stamp_ns;
-        ports.robot.resume(pose, stamp, step.t_map_odom, sx, syaw);
+        ports.robot.resume(pose, stamp, step.t_map_odom, prior);
         ports.robot.schedule(&self.pool);
         let (x, y) = (pose.translation.x, pose.translation.y);
+        let then = if track {
+            "tracking, unconfirmed until an update supports it"
+        } else {
+            "converging until confirmed"
+        };
         tracing::info!(
             robot = name,
-            "resumed from the saved pose ({x:.1}, {y:.1}); converging until confirmed"
+            "resumed from the saved pose ({x:.1}, {y:.1}); {then}"
         );
         self.resumed.insert(step.id, step.entry);
     }
@@ -605,6 +626,8 @@ impl State {
     fn housekeeping(&mut self) {
         self.refresh_summary();
         self.resident.measure();
+        let fine_cache = self.map.fine.as_ref().map(|f| f.cache_stats());
+        self.control.metrics().set_fine_cache(fine_cache);
         self.checkpoint();
         for (_, ports) in self.robots.iter() {
             if ports.robot.has_pending() {

@@ -6,6 +6,7 @@
 
 use super::limits::{ScanBudget, resident_bytes};
 use super::robot::Robot;
+use crate::localizer::fine::CacheStats;
 use prometheus_client::encoding::text::encode;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
@@ -34,6 +35,8 @@ pub struct Metrics {
     update_latency: HistogramFamily,
     /// The memory that waiting scans share: the daemon reserves from it and sets its bound.
     scan_budget: Arc<ScanBudget>,
+    /// The shared fine stage's cache counters at the last housekeeping tick (`None`: no fine stage).
+    fine_cache: Arc<std::sync::Mutex<Option<CacheStats>>>,
 }
 
 impl Default for Metrics {
@@ -41,6 +44,7 @@ impl Default for Metrics {
         Self {
             update_latency: Family::new_with_constructor(update_histogram),
             scan_budget: ScanBudget::new(usize::MAX),
+            fine_cache: Arc::default(),
         }
     }
 }
@@ -58,6 +62,11 @@ impl Metrics {
     /// The scan memory budget the daemon's robots share (its bound is set from `ipc.max_queued_mib`).
     pub(crate) fn scan_budget(&self) -> Arc<ScanBudget> {
         self.scan_budget.clone()
+    }
+
+    /// Records the shared fine stage's cache counters (the daemon's housekeeping tick).
+    pub fn set_fine_cache(&self, stats: Option<CacheStats>) {
+        *self.fine_cache.lock().unwrap_or_else(|e| e.into_inner()) = stats;
     }
 
     /// Drops a robot's series (on unregister).
@@ -90,6 +99,38 @@ impl Metrics {
                 "resident_bytes",
                 "Resident memory of the daemon (ipc.max_resident_mib bounds new registers)",
                 resident,
+            );
+        }
+        let fine_cache = *self.fine_cache.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(c) = fine_cache {
+            let counters = [
+                (
+                    "fine_cache_hits",
+                    "Fine-stage node targets found prepared in the shared cache",
+                    c.hits,
+                ),
+                (
+                    "fine_cache_misses",
+                    "Fine-stage node targets prepared on a cache miss",
+                    c.misses,
+                ),
+                (
+                    "fine_cache_evictions",
+                    "Fine-stage node targets dropped to respect localizer.fine.cache_nodes",
+                    c.evictions,
+                ),
+            ];
+            for (name, help, v) in counters {
+                let counter = Counter::<u64>::default();
+                counter.inc_by(v);
+                reg.register(name, help, counter);
+            }
+            let nodes = Gauge::<i64>::default();
+            nodes.set(i64::try_from(c.nodes).unwrap_or(i64::MAX));
+            reg.register(
+                "fine_cache_nodes",
+                "Fine-stage node targets held in the shared cache",
+                nodes,
             );
         }
         type CounterFamily = Family<RobotLabels, Counter>;
@@ -182,6 +223,25 @@ mod tests {
         );
         assert!(text.contains("mcl_dlf_robots 0"), "{text}");
         assert!(text.trim_end().ends_with("# EOF"), "{text}");
+        // The fine cache appears once the daemon records its counters, and goes with the fine stage.
+        assert!(!text.contains("fine_cache"), "{text}");
+        m.set_fine_cache(Some(CacheStats {
+            hits: 7,
+            misses: 3,
+            evictions: 1,
+            nodes: 2,
+        }));
+        let text = m.render(&[]).unwrap();
+        for want in [
+            "mcl_dlf_fine_cache_hits_total 7",
+            "mcl_dlf_fine_cache_misses_total 3",
+            "mcl_dlf_fine_cache_evictions_total 1",
+            "mcl_dlf_fine_cache_nodes 2",
+        ] {
+            assert!(text.contains(want), "{want}: {text}");
+        }
+        m.set_fine_cache(None);
+        assert!(!m.render(&[]).unwrap().contains("fine_cache"));
         m.remove("r1");
         assert!(!m.render(&[]).unwrap().contains("robot=\"r1\""));
         let ok = http_response("GET /metrics HTTP/1.1", || Some("x 1\n".into()));

@@ -43,6 +43,33 @@ pub enum Command {
         /// Yaw σ, radians.
         sigma_yaw: f64,
     },
+    /// Resume the track at a pose the robot was tracked at just before a restart (`T_map_base`), its odometry
+    /// going on: `unconfirmed` until an update supports it.
+    ResumeTrack {
+        /// `T_map_base`.
+        pose: Pose,
+        /// The longest gap between the saved odometry and the stream's next message that still moves the
+        /// track (the restart's gap), seconds.
+        max_gap_s: f64,
+    },
+}
+
+/// How a saved pose starts a robot again after a restart.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Prior {
+    /// The track goes on (it was tracked at a recent save, and its odometry continues, up to `max_gap_s`
+    /// seconds after the saved odometry).
+    Track {
+        /// Seconds.
+        max_gap_s: f64,
+    },
+    /// A pose hint to verify, with its spread.
+    Hint {
+        /// Position σ, metres.
+        sigma_xy: f64,
+        /// Yaw σ, radians.
+        sigma_yaw: f64,
+    },
 }
 
 /// A checked scan waiting for the worker, holding its share of the daemon's scan memory until it is dropped.
@@ -379,7 +406,8 @@ impl Robot {
     }
 
     /// IPC thread, at start: the robot was at `pose` (map frame, odometry stamp `stamp_ns`) when the daemon last
-    /// saved it. The filter starts around it (status `converging` until an update confirms it).
+    /// saved it. With `prior` [`Prior::Track`] its track goes on (status `unconfirmed` until an update supports
+    /// it); with [`Prior::Hint`] the pose is a hint to verify (status `converging` until an update confirms it).
     ///
     /// With the saved `T_map_odom`, the robot's odometry at the save (`T_odom_base = T_map_odom⁻¹ · pose`) goes to
     /// the localizer as its odometry reference, and the fused pose continues with that `T_map_odom`: when the
@@ -387,18 +415,17 @@ impl Robot {
     /// the restart moves the filter instead of being lost. A new client's odometry is a new stream (a takeover
     /// restarts the reference, [`Command::NewOdometryStream`]). Without it, the next odometry message anchors the
     /// fused pose at `pose`.
-    pub fn resume(
-        &self,
-        pose: Pose,
-        stamp_ns: StampNs,
-        t_map_odom: Option<Pose>,
-        sigma_xy: f64,
-        sigma_yaw: f64,
-    ) {
-        self.command(Command::Hint {
-            pose,
-            sigma_xy,
-            sigma_yaw,
+    pub fn resume(&self, pose: Pose, stamp_ns: StampNs, t_map_odom: Option<Pose>, prior: Prior) {
+        self.command(match prior {
+            Prior::Track { max_gap_s } => Command::ResumeTrack { pose, max_gap_s },
+            Prior::Hint {
+                sigma_xy,
+                sigma_yaw,
+            } => Command::Hint {
+                pose,
+                sigma_xy,
+                sigma_yaw,
+            },
         });
         let mut p = lock(&self.published);
         p.last_pose = pose;
@@ -492,6 +519,7 @@ impl Robot {
             (p.status, p.on_prior) = match cmd {
                 Command::ResetGlobal => (Status::Initializing, false),
                 Command::Hint { .. } => (Status::Converging, true),
+                Command::ResumeTrack { .. } => (Status::Unconfirmed, false),
                 Command::NewOdometryStream => (p.status, p.on_prior),
             };
             if cmd == Command::NewOdometryStream {
@@ -572,6 +600,7 @@ impl Robot {
                     sigma_xy,
                     sigma_yaw,
                 } => loc.set_pose_hint(&pose, sigma_xy, sigma_yaw),
+                Command::ResumeTrack { pose, max_gap_s } => loc.resume_track(&pose, max_gap_s),
             }
         }
         for o in odometry {
@@ -590,6 +619,17 @@ impl Robot {
             match loc.on_scan(scan.stamp_ns, &scan.cloud) {
                 Ok(fix) => {
                     let on_prior = loc.verifying_hint();
+                    tracing::debug!(
+                        robot = self.id.as_str(),
+                        seq = scan.seq,
+                        status = ?fix.status,
+                        source = ?fix.source,
+                        x = fix.pose.translation.x,
+                        y = fix.pose.translation.y,
+                        on_prior,
+                        fine = ?fix.fine.as_ref().map(|o| (o.node, o.fitness, o.inliers, &o.rejection)),
+                        "update"
+                    );
                     self.publish_fix(&fix, scan.seq, loc.updates() as u64, on_prior);
                     self.update_latency.observe(t0.elapsed().as_secs_f64());
                 }

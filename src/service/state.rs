@@ -341,6 +341,23 @@ pub(crate) struct ResumeStep {
     pub(crate) entry: SavedRobot,
     /// `T_map_odom` at the save, when the entry has a valid one and a prior.
     pub(crate) t_map_odom: Option<Pose>,
+    /// Wall-clock time of the save, nanoseconds since the Unix epoch.
+    pub(crate) saved_unix_ns: i64,
+}
+
+impl ResumeStep {
+    /// Whether the robot's track goes on from its saved pose rather than the pose being a hint to verify: it was
+    /// `tracking` with a valid `T_map_odom` (so its client's odometry carries the pose across the gap), and the
+    /// save is at most `track_within_s` seconds old at `now_unix_ns` (a crash and restart; after a longer
+    /// stop the robot may have been moved). A save from the future (a clock step) is verified too.
+    pub(crate) fn resumes_track(&self, now_unix_ns: i64, track_within_s: f64) -> bool {
+        let age_ns = i128::from(now_unix_ns) - i128::from(self.saved_unix_ns);
+        let within_ns = (track_within_s * 1e9) as i128;
+        self.prior.is_some()
+            && self.t_map_odom.is_some()
+            && self.entry.status == "tracking"
+            && (0..=within_ns).contains(&age_ns)
+    }
 }
 
 /// Why a state file is not used at all.
@@ -393,6 +410,7 @@ pub(crate) fn resume_plan(saved: SavedState, map_id: &str) -> Result<Vec<ResumeS
             prior,
             entry,
             t_map_odom,
+            saved_unix_ns: saved.saved_unix_ns,
         });
     }
     Ok(steps)
@@ -673,9 +691,21 @@ mod tests {
         let t = plan[0].t_map_odom.expect("the frame with the prior");
         assert!((t.rotation.angle() - 0.5).abs() < 1e-9);
         assert_eq!(plan[1].t_map_odom, None);
-        // An older file without the field resumes as before (anchor at the first odometry message).
+        // The track goes on after a restart within 30 s of the save; after a longer stop, a save "from the
+        // future" (a clock step) or without a prior, the pose is verified as a hint.
+        let saved_at = s.saved_unix_ns;
+        let at = |dt_s: f64| saved_at + (dt_s * 1e9) as i64;
+        assert!(plan[0].resumes_track(at(1.0), 30.0));
+        assert!(plan[0].resumes_track(at(30.0), 30.0));
+        assert!(!plan[0].resumes_track(at(31.0), 30.0));
+        assert!(!plan[0].resumes_track(at(-1.0), 30.0));
+        assert!(!plan[0].resumes_track(at(1.0), 0.0));
+        assert!(!plan[1].resumes_track(at(1.0), 30.0));
+        // An older file without the field resumes as before (anchor at the first odometry message), verified.
         s.robots[0].t_map_odom = None;
-        assert_eq!(resume_plan(s, "map:m:0123").unwrap()[0].t_map_odom, None);
+        let plan = resume_plan(s, "map:m:0123").unwrap();
+        assert_eq!(plan[0].t_map_odom, None);
+        assert!(!plan[0].resumes_track(at(1.0), 30.0));
     }
 
     #[test]
