@@ -3,10 +3,11 @@
 # (every MIN_S..MAX_S seconds) and restarted, KILLS times; half-way one client is SIGKILLed mid-publish too and a
 # new one takes its robot over. After every restart it reports: whether the state file left by the killed daemon
 # is valid, how long the restart took (a stale shared-memory segment would stop it), which robots resumed from
-# their saved pose, how far each robot that was tracking at the kill (within 3 m of the ground truth) drove until it
-# was tracking again (within 3 m), and whether any client hung (no fix for HANG_S seconds while the daemon served).
-# A robot not tracking at the kill (still in global localization) is shown as such: crash recovery cannot owe it a
-# track it did not have. The pipeline is the shipped one (Scan Context coarse, DLF + ICP fine with WEIGHTS), on the
+# their saved pose, how far each robot that was tracked at the kill (`tracking` or `unconfirmed`, within 3 m of the
+# ground truth) drove on the map (within 5 m of a mapping drive's pose) until it was tracking again (within 3 m),
+# and whether any client hung (no fix for HANG_S seconds while the daemon served). A robot not tracked at the kill
+# (still in global localization) is shown as such: crash recovery cannot owe it a track it did not have. One that
+# drives off the map is "held" while its fixes stay within 3 m of the truth (nothing can confirm a track there). The pipeline is the shipped one (Scan Context coarse, DLF + ICP fine with WEIGHTS), on the
 # demo's map and query drive: the map from the three winter drives (MAP_SESSIONS), the robots replaying QUERY (June,
 # 88 % of it within 5 m of a mapping drive; a single mapping drive covers only a quarter of any other drive).
 #
@@ -150,9 +151,31 @@ wait "$daemon" 2>/dev/null || true
 # Shared-memory files of this run still there once every process of it has ended: stale segments.
 stale=$(find /dev/shm -maxdepth 1 -name 'iox2_*' -newer "$WORK/run/.start" 2>/dev/null | wc -l)
 
-python3 - "$WORK/run" "$HANG_S" "$WORK" "$stale" <<'PY'
+python3 - "$WORK/run" "$HANG_S" "$WORK" "$stale" "$MAP_SESSIONS" <<'PY'
 import glob, json, math, os, re, sys
 run, hang_s, work, stale = sys.argv[1], float(sys.argv[2]), sys.argv[3], int(sys.argv[4])
+# Where the map is: the mapping drives' ground truth (every 10th pose, in the map frame: y is the file's negated),
+# hashed in 5-m cells. A robot farther than 5 m from all of it is off the map (the localizer's OFF_MAP_M), where
+# nothing can confirm a track: only the metres driven on the map count toward the 20.
+OFF_MAP_M = 5.0
+cells = {}
+for session in sys.argv[5].split(","):
+    for i, l in enumerate(open(os.path.join(work, "world", "ground_truth", f"groundtruth_{session}.csv"))):
+        f = l.split(",")
+        if i % 10 == 0 and len(f) > 2:
+            x, y = float(f[1]), -float(f[2])
+            cells.setdefault((math.floor(x / OFF_MAP_M), math.floor(y / OFF_MAP_M)), []).append((x, y))
+
+def on_map(p):
+    cx, cy = math.floor(p[0] / OFF_MAP_M), math.floor(p[1] / OFF_MAP_M)
+    return any(math.dist(p, q) <= OFF_MAP_M for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+               for q in cells.get((cx + dx, cy + dy), []))
+
+def on_map_metres(pts):
+    """The length of the path through `pts` driven on the map (each segment judged at its midpoint)."""
+    return sum(math.dist(a, b) for a, b in zip(pts, pts[1:])
+               if on_map(((a[0] + b[0]) / 2, (a[1] + b[1]) / 2)))
+
 events = [json.loads(l) for l in open(os.path.join(run, "events.jsonl"))]
 fixes = {}  # robot -> [(unix_ms, status, error_m, gt, drive_done)]
 for path in sorted(glob.glob(os.path.join(run, "*.progress"))):
@@ -180,15 +203,23 @@ for k in (e for e in events if e["event"] == "kill"):
         if not before or (not after and fx[-1][4] and fx[-1][0] < t_kill):
             dists[robot] = None  # not started yet, or its drive had ended
             continue
-        if not (before[-1][1] == "tracking" and before[-1][2] is not None and before[-1][2] <= 3.0):
+        # Tracked at the kill: `tracking`, or `unconfirmed` (a track without support at its last update, as
+        # off the map), within 3 m of the ground truth.
+        if not (before[-1][1] in ("tracking", "unconfirmed") and before[-1][2] is not None
+                and before[-1][2] <= 3.0):
             dists[robot] = "not tracking at the kill"
             continue
         back = next((f for f in after if f[1] == "tracking" and f[2] is not None and f[2] <= 3.0 and f[3]), None)
         if back is None:
-            dists[robot] = math.inf
+            # Not confirmed before the next kill: held when every fix stayed within 3 m of the truth and the
+            # robot drove at most 20 m on the map meanwhile (the rest off it, dead-reckoned).
+            pts = [before[-1][3]] + [f[3] for f in after if f[3]]
+            metres = on_map_metres(pts)
+            held = after and all(f[2] is not None and f[2] <= 3.0 for f in after) and metres <= 20.0
+            dists[robot] = f"held off the map ({metres:.1f} m on it)" if held else math.inf
         else:
             pts = [before[-1][3]] + [f[3] for f in after if f[0] <= back[0] and f[3]]
-            dists[robot] = sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
+            dists[robot] = on_map_metres(pts)
         # Hung: no answer at all for HANG_S seconds of the daemon serving (or for a whole shorter window).
         first = after[0][0] if after else min(t_next, max(f[0] for f in fx) + hang_s * 1000)
         if not after or (first - t_up) / 1000 > hang_s:
@@ -212,7 +243,7 @@ summary = {"restarts": len(rows), "restarts_ok": sum(r["ok"] for r in rows), "cl
            "dead_client_cleanups_logged": cleanup, "sessions_taken_over": took_over,
            "stale_shm_files_after": stale, "rows": rows, "ok": ok_all and len(rows) > 0 and stale == 0}
 fmt = lambda d: "–" if d is None else (d if isinstance(d, str) else f"{d:.1f}")
-out = ["| restart | state file | serving again (s) | resumed from saved pose | metres to tracking | hung clients |",
+out = ["| restart | state file | serving again (s) | resumed from saved pose | metres on the map to tracking | hung clients |",
        "|---:|---|---:|---|---|---:|"]
 for r in rows:
     m = ", ".join(f"{k} {fmt(v)}" for k, v in r["metres_to_tracking"].items())
@@ -221,13 +252,17 @@ for r in rows:
                f"{', '.join(r['resumed_from_saved_pose']) or '–'} | {m} | {len(r['hung_clients'])} |")
 tracked = [d for r in rows for d in r["metres_to_tracking"].values() if not isinstance(d, str) and d is not None]
 lost = sum(d == "not tracking at the kill" for r in rows for d in r["metres_to_tracking"].values())
-summary["tracking_at_kill"] = len(tracked) + sum(d == "never" for r in rows for d in r["metres_to_tracking"].values())
+held = sum(isinstance(d, str) and d.startswith("held") for r in rows for d in r["metres_to_tracking"].values())
+summary["tracking_at_kill"] = len(tracked) + held + sum(
+    d == "never" for r in rows for d in r["metres_to_tracking"].values())
+summary["held_off_the_map"] = held
 summary["not_tracking_at_kill"] = lost
 summary["max_metres_to_tracking"] = max(tracked) if tracked else None
 out.append("")
-out.append(f"Robots tracking at a kill: {summary['tracking_at_kill']}, back to tracking within "
-           f"{summary['max_metres_to_tracking'] or 0:.1f} m at most; not tracking at a kill (global localization "
-           f"not finished): {lost}.")
+out.append(f"Robots tracked at a kill (tracking or unconfirmed, within 3 m): {summary['tracking_at_kill']}; "
+           f"back to tracking within {summary['max_metres_to_tracking'] or 0:.1f} m driven on the map at most; "
+           f"held off the map until the next kill (within 3 m throughout): {held}; not tracking at a kill "
+           f"(global localization not finished): {lost}.")
 out.append(f"{summary['restarts_ok']} of {summary['restarts']} restarts hold every bound; {len(killed)} client "
            f"SIGKILLed mid-publish, sessions taken over by a new client: {took_over}; dead-process cleanups "
            f"logged: {cleanup}; iceoryx2 shared-memory files of the run left after it: {stale}.")

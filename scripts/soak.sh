@@ -52,11 +52,18 @@ end=$(($(date +%s) + WARMUP_S + MINUTES * 60))
 
 # One robot's loop: the drive again and again, each pass a new client process from a reset to global
 # localization; it takes the robot over once the last pass's session lease (2 s here) has run out.
+# The robots' phases are spread over the whole drive: robot i's first pass starts at scan (i - 1) * N / ROBOTS,
+# every later pass at the drive's start. Robots in step (all at the same stretch of the drive at once) make the
+# load come in waves of the drive's content, which no growth figure can tell from a leak.
+SCANS=$(find "$WORK/world/2025-02-04/velodyne_sync" -maxdepth 1 -type f | wc -l)
 robot_loop() {
-  local i=$1 pass=0
+  local i=$1 pass=0 first
   while [ "$(date +%s)" -lt "$end" ]; do
-    "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "soak$i" --rate 1 \
-      --start-scan $(((i * 7) % 40)) --reset --wait-daemon-s 30 --json --settle-s 1 \
+    first=$([ "$pass" -eq 0 ] && echo $(((i - 1) * SCANS / ROBOTS)) || echo 0)
+    # The last pass is cut after the last sample (it would otherwise drive on for up to a whole drive); the
+    # last sample comes up to SAMPLE_S after the end.
+    timeout "$((end - $(date +%s) + SAMPLE_S + 15))s" "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "soak$i" --rate 1 \
+      --start-scan "$first" --reset --wait-daemon-s 30 --json --settle-s 1 \
       --out "$WORK/run/soak$i-$pass" >"$WORK/run/soak$i-$pass.json" 2>>"$WORK/run/soak$i.err" || true
     pass=$((pass + 1))
   done
@@ -64,7 +71,7 @@ robot_loop() {
 pids=()
 for i in $(seq 1 "$ROBOTS"); do robot_loop "$i" & pids+=($!); done
 
-echo "minute,rss_mib,anon_mib,shm_mib,fds,p50_ms,p99_ms,p50_window_ms,p99_window_ms,fixes_per_scan,updates,scans,cpu_ms_per_update,steal_pct,cache_miss_pct" \
+echo "minute,rss_mib,anon_mib,shm_mib,fds,p50_ms,p99_ms,p50_window_ms,p99_window_ms,fixes_per_scan,updates,scans,cpu_ms_per_update,steal_pct,cache_miss_pct,busy_pct,major_faults,probe_ms" \
   >"$WORK/soak.csv"
 sleep "$WARMUP_S"
 # Metrics snapshots: metrics.0 at the end of the warm-up, metrics.K at sample K.
@@ -72,10 +79,25 @@ curl -s "http://127.0.0.1:$PORT/metrics" >"$WORK/run/metrics.0" || true
 # The daemon's CPU time (user + system ticks) and the machine's stolen time (a virtual machine's host running
 # others): per-update CPU that grows is the daemon's work growing; latency that grows while they stay flat is
 # waiting (the machine, other processes).
+# The machine's busy time (all but idle and I/O wait) and the daemon's major page faults (pages read from disk,
+# the map file's among them) tell a daemon that waits on the disk or a lock (busy low) from one short of CPU.
 cpu_ticks() { awk '{print $14 + $15}' "/proc/$daemon/stat"; }
-steal_ticks() { awk '/^cpu / {print $9, $2 + $3 + $4 + $5 + $6 + $7 + $8 + $9}' /proc/stat; }
+steal_ticks() { awk '/^cpu / {print $9, $2 + $3 + $4 + $5 + $6 + $7 + $8 + $9, $5 + $6}' /proc/stat; }
+majflt() { awk '{print $12}' "/proc/$daemon/stat"; }
+# A fixed single-threaded computation timed at every sample: the machine's own speed. The same work per update
+# taking more CPU time while this probe slows too is the host (other guests on a shared machine, its clock), not
+# the daemon.
+probe_ms() {
+  python3 -c 'import time
+t = time.perf_counter()
+s = 0
+for i in range(1_000_000):
+    s += i * i
+print(f"{(time.perf_counter() - t) * 1000:.0f}")'
+}
 cpu_prev=$(cpu_ticks)
 steal_prev=$(steal_ticks)
+majflt_prev=$(majflt)
 t0=$(date +%s)
 k=0
 while [ "$(date +%s)" -lt "$end" ]; do
@@ -91,13 +113,18 @@ while [ "$(date +%s)" -lt "$end" ]; do
   cpu_now=$(cpu_ticks)
   steal_now=$(steal_ticks)
   cpu_ms=$(((cpu_now - cpu_prev) * 1000 / $(getconf CLK_TCK)))
-  steal=$(echo "$steal_prev $steal_now" | awk '{d = $4 - $2; printf "%.1f", d > 0 ? 100 * ($3 - $1) / d : 0}')
+  steal=$(echo "$steal_prev $steal_now" | awk '{d = $5 - $2; printf "%.1f", (d > 0 ? 100 * ($4 - $1) / d : 0)}')
+  busy=$(echo "$steal_prev $steal_now" | awk '{d = $5 - $2; printf "%.1f", (d > 0 ? 100 * (d - ($6 - $3)) / d : 0)}')
+  majflt_now=$(majflt)
+  faults=$((majflt_now - majflt_prev))
+  probe=$(probe_ms)
   cpu_prev=$cpu_now
   steal_prev=$steal_now
-  python3 - "$WORK/run" "$k" "$WINDOW" "$(awk -v s=$(($(date +%s) - t0)) 'BEGIN { printf "%.1f", s / 60 }')" "$rss" "$shm" "$fds" "$anon" "$cpu_ms" "$steal" \
+  majflt_prev=$majflt_now
+  python3 - "$WORK/run" "$k" "$WINDOW" "$(awk -v s=$(($(date +%s) - t0)) 'BEGIN { printf "%.1f", s / 60 }')" "$rss" "$shm" "$fds" "$anon" "$cpu_ms" "$steal" "$busy" "$faults" "$probe" \
     >>"$WORK/soak.csv" <<'PY'
 import json, os, re, sys
-run, k, window, minute, rss_kib, shm_b, fds, anon_kib, cpu_ms, steal = sys.argv[1:11]
+run, k, window, minute, rss_kib, shm_b, fds, anon_kib, cpu_ms, steal, busy, faults, probe = sys.argv[1:14]
 k, window = int(k), int(window)
 
 def read(path):
@@ -171,7 +198,7 @@ fps = du / ds if ds > 0 else float("nan")
 print(f"{minute},{int(rss_kib) / 1024:.1f},{int(anon_kib) / 1024:.1f},{int(shm_b) / 2**20:.1f},{fds},"
       f"{quantile(minute_b, 0.5):.1f},{quantile(minute_b, 0.99):.1f},"
       f"{quantile(window_b, 0.5):.1f},{quantile(window_b, 0.99):.1f},{fps:.2f},{du:.0f},{ds:.0f},"
-      f"{float(cpu_ms) / du if du > 0 else float('nan'):.1f},{steal},{miss_pct:.1f}")
+      f"{float(cpu_ms) / du if du > 0 else float('nan'):.1f},{steal},{miss_pct:.1f},{busy},{faults},{probe}")
 PY
 done
 for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
@@ -184,7 +211,7 @@ work = sys.argv[1]
 rows = list(csv.DictReader(open(os.path.join(work, "soak.csv"))))
 cols = [c for c in ["rss_mib", "anon_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "p50_window_ms",
                     "p99_window_ms", "fixes_per_scan", "cpu_ms_per_update", "steal_pct",
-                    "cache_miss_pct"] if rows and c in rows[0]]
+                    "cache_miss_pct", "busy_pct", "major_faults", "probe_ms"] if rows and c in rows[0]]
 vals = {c: [float(r[c]) for r in rows] for c in cols}
 minutes = [float(r["minute"]) for r in rows]
 growth = lambda c: (vals[c][-1] / vals[c][1] - 1.0) if len(rows) > 2 and vals[c][1] > 0 else float("nan")
@@ -208,7 +235,9 @@ panels = [("resident memory (and its anonymous part), MiB", [c for c in ["rss_mi
           ("update latency p50 / p99 of each interval, ms", ["p50_ms", "p99_ms"]),
           ("fixes per scan", ["fixes_per_scan"]),
           ("daemon CPU ms per update, machine steal %", [c for c in ["cpu_ms_per_update", "steal_pct"] if c in vals]),
-          ("fine-stage cache misses, % of lookups", [c for c in ["cache_miss_pct"] if c in vals])]
+          ("fine-stage cache misses, % of lookups; machine busy %", [c for c in ["cache_miss_pct", "busy_pct"] if c in vals]),
+          ("daemon major page faults per interval", [c for c in ["major_faults"] if c in vals]),
+          ("machine speed probe (fixed computation), ms", [c for c in ["probe_ms"] if c in vals])]
 colors = ["#1f77b4", "#d62728"]
 svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H * len(panels) + 30}" '
        f'font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/>',

@@ -547,12 +547,13 @@ impl Localizer {
         })
     }
 
-    /// The pose hint under verification moved by the odometry (`increment` included), when it lies off the map
-    /// (farther than [`tracker::OFF_MAP_M`] from every node): there the map observes nothing, and an observation
-    /// step would only move the particles toward the nearest look-alike places on the map (a particle near a
-    /// node outweighs one off the map). The filter then only predicts, and the fix is this dead-reckoned pose.
+    /// The pose hint under verification, or a tracked robot's last fix, moved by the odometry (`increment`
+    /// included), when it lies off the map (farther than [`tracker::OFF_MAP_M`] from every node): there the map
+    /// observes nothing, and an observation step would only move the particles toward the nearest look-alike
+    /// places on the map (a particle near a node outweighs one off the map). The filter then only predicts, and
+    /// the fix is this dead-reckoned pose.
     fn held_prediction(&self, increment: &Pose) -> Option<Pose> {
-        self.tracker.hint_prediction(increment).filter(|p| {
+        self.tracker.held_prediction(increment).filter(|p| {
             self.nodes
                 .nearest_node([p.translation.x, p.translation.y])
                 .1
@@ -836,6 +837,38 @@ mod tests {
             / l.filter().particles().len() as f64;
         assert!(
             mean_y > 4.5,
+            "particles pulled toward the nodes: mean y {mean_y}"
+        );
+    }
+
+    #[test]
+    fn a_tracked_robot_driving_off_the_map_is_dead_reckoned_and_not_lost() {
+        let mut l = localizer();
+        // Tracked 4.5 m beside the end of the nodes (x = 10, y = 0), the robot drives away from the map: 1 m per
+        // update along y, off the map from the first update on (OFF_MAP_M is 5 m), for twice lost_after_updates
+        // updates and more. No fine stage runs; the scans are of the map's scene, so place recognition would
+        // contradict the track (matches elsewhere) if it were consulted.
+        let start = pose_from_xyz_rpy(10.0, 4.5, 0.0, 0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        l.resume_track(&start, 30.0);
+        l.on_odometry(0, &Pose::identity());
+        let lost_after = l.config.lost_after_updates;
+        let updates = 2 * lost_after + 2;
+        for step in 1..=updates {
+            let stamp = step as i64 * 200_000_000;
+            let odom = pose_from_xyz_rpy(step as f64, 0.0, 0.0, 0.0, 0.0, 0.0);
+            assert_eq!(l.on_odometry(stamp, &odom), OdometryEvent::Applied);
+            let fix = l.on_scan(stamp, &scan_at([-15.0, 15.0])).unwrap();
+            assert_ne!(fix.status, Status::Lost, "update {step}");
+            let want = start * odom;
+            let err = (fix.pose.translation.vector - want.translation.vector).norm();
+            assert!(err < 1e-9, "update {step}: {err} m from the dead reckoning");
+            assert_eq!(fix.status, Status::Unconfirmed, "update {step}");
+        }
+        // The particles were only moved by the odometry off the map: their mean is out there with the robot.
+        let mean_y = l.filter().particles().iter().map(|p| p.y).sum::<f64>()
+            / l.filter().particles().len() as f64;
+        assert!(
+            mean_y > 8.0,
             "particles pulled toward the nodes: mean y {mean_y}"
         );
     }

@@ -33,6 +33,10 @@ pub const OFF_MAP_M: f64 = 5.0;
 /// Off-map fixes a hint may drive through unchecked (it stays `converging`); beyond them they count as misses, so
 /// that a wrong hint off the map is still refused.
 pub const HINT_OFF_MAP_UPDATES: usize = 50;
+/// Consecutive off-map updates a tracked robot may drive through on dead reckoning from its last fix (it reports
+/// `unconfirmed`, and the updates do not count as unconverged); beyond them the usual rules apply, so that a
+/// robot that never comes back to the map is still lost.
+pub const TRACK_OFF_MAP_UPDATES: usize = 50;
 
 /// Two map poses of the robot agree: within 1.5 m and 0.2 rad (odometry drift over an update plus the fine
 /// stage's error, with margin; a wrong place is metres or a large turn away).
@@ -247,6 +251,8 @@ pub struct Tracker {
     not_converged: usize,
     /// The last accepted fine fix of the track, moved by odometry.
     fine: Option<FixMemory>,
+    /// Consecutive updates of a tracked robot held off the map (dead-reckoned from its last fix).
+    held_off_map: usize,
 }
 
 /// The status-defining part of a step, before relocalization and the hint check.
@@ -270,6 +276,7 @@ impl Tracker {
             state: State::Initializing,
             not_converged: 0,
             fine: None,
+            held_off_map: 0,
         }
     }
 
@@ -348,6 +355,7 @@ impl Tracker {
     fn forget(&mut self) {
         self.not_converged = 0;
         self.fine = None;
+        self.held_off_map = 0;
     }
 
     fn tracked(&self) -> Option<usize> {
@@ -377,16 +385,57 @@ impl Tracker {
             .flatten()
     }
 
-    /// While a hint is verified and may still drive off the map unchecked (fewer than [`HINT_OFF_MAP_UPDATES`]
-    /// off-map fixes so far): the hint moved by the odometry since, this update's `increment` included. Off the
-    /// map this is the robot's pose (dead reckoning from the hint); the particles are not observed there.
-    pub fn hint_prediction(&self, increment: &Pose) -> Option<Pose> {
-        match self.state {
-            State::VerifyingHint { off_map, .. } if off_map < HINT_OFF_MAP_UPDATES => {
-                self.recalled(increment).map(|m| m.pose)
-            }
-            _ => None,
+    /// The pose this update may be held at, should it lie off the map: while a hint is verified and may still
+    /// drive off the map unchecked (fewer than [`HINT_OFF_MAP_UPDATES`] off-map fixes so far), or while a tracked
+    /// robot may still drive off the map on dead reckoning (fewer than [`TRACK_OFF_MAP_UPDATES`] held updates in a
+    /// row), the hint or the last fix moved by the odometry since, this update's `increment` included. Off the
+    /// map this is the robot's pose (dead reckoning); the particles are not observed there.
+    pub fn held_prediction(&self, increment: &Pose) -> Option<Pose> {
+        let may_hold = match self.state {
+            State::VerifyingHint { off_map, .. } => off_map < HINT_OFF_MAP_UPDATES,
+            State::Tracking { .. } => self.held_off_map < TRACK_OFF_MAP_UPDATES,
+            _ => false,
+        };
+        may_hold
+            .then(|| self.recalled(increment).map(|m| m.pose))
+            .flatten()
+    }
+
+    /// The fix memory of a held update: moved by the odometry (`b`'s recalled fix), not aged, since off the map
+    /// it is the only estimate.
+    fn hold_fix(&mut self, b: &Base) {
+        let age = self.fine.map(|m| m.age);
+        self.fine = b.fine.map(|m| FixMemory {
+            age: age.unwrap_or(m.age),
+            ..m
+        });
+    }
+
+    /// A tracked robot off the map with no accepted registration, while its last fix is recalled and the hold
+    /// lasts (fewer than [`TRACK_OFF_MAP_UPDATES`] held updates): the map can neither support nor contradict
+    /// the track there, so the update only moves the fix by odometry. It reports `unconfirmed`, and neither the
+    /// unconverged nor the unsupported count moves: the particles spread out off the map by design.
+    fn hold_track(&mut self, e: &Evidence, b: &Base) -> Option<Step> {
+        let State::Tracking { unsupported, .. } = self.state else {
+            return None;
+        };
+        if !e.off_map
+            || e.fine_pose.is_some()
+            || self.held_off_map >= TRACK_OFF_MAP_UPDATES
+            || self.recalled(&e.increment).is_none()
+        {
+            return None;
         }
+        self.held_off_map += 1;
+        self.hold_fix(b);
+        self.state = State::Tracking {
+            unsupported,
+            confirmed: false,
+        };
+        Some(Step {
+            status: self.status(),
+            action: Action::None,
+        })
     }
 
     /// How this update's fine pose relates to the recalled fix.
@@ -499,6 +548,13 @@ impl Tracker {
         if let State::VerifyingHint { .. } = self.state {
             return self.step_hint(e, b);
         }
+        if let Some(step) = self.hold_track(e, &b) {
+            return step;
+        }
+        if !e.off_map || e.fine_pose.is_some() {
+            // Back on the map (or registered off it): the next stretch off the map may be held again.
+            self.held_off_map = 0;
+        }
         // A place away from the track, verified by registration: a candidate the localizer looked for, or a
         // tracked robot's accepted fix that jumped away from its recalled one. Either is a relocalization vote.
         let candidate = if self.wants_candidate(e) {
@@ -608,12 +664,7 @@ impl Tracker {
         // is reached, for a bounded stretch.
         if e.off_map && e.fine_pose.is_none() && off_map < HINT_OFF_MAP_UPDATES {
             self.not_converged = b.not_converged;
-            // The hint moves with the odometry and does not age: off the map it is the only estimate.
-            let age = self.fine.map(|m| m.age);
-            self.fine = b.fine.map(|m| FixMemory {
-                age: age.unwrap_or(m.age),
-                ..m
-            });
+            self.hold_fix(&b);
             self.state = State::VerifyingHint {
                 hint,
                 checks,
@@ -821,6 +872,63 @@ mod tests {
     }
 
     #[test]
+    fn a_tracked_robot_off_the_map_is_dead_reckoned_and_found_again_on_it() {
+        // Off the map: the registration fails, the particles spread out, nothing is recognised.
+        let off = Evidence {
+            converged: false,
+            recognition: Recognition::Nowhere,
+            ..off_map_unchecked()
+        };
+        let tracked = || {
+            let mut t = Tracker::new(RULES);
+            t.step(&fine_at(0.0, true));
+            assert_eq!(t.step(&fine_at(1.0, true)).status, Tracking);
+            t
+        };
+        // Through the whole stretch the last fix, moved by every update's odometry, is the pose; the robot
+        // reports unconfirmed and is not lost, although no update converged.
+        let mut t = tracked();
+        for k in 0..TRACK_OFF_MAP_UPDATES {
+            let p = t
+                .held_prediction(&step_1m())
+                .expect("a dead-reckoned track");
+            assert!(
+                (p.translation.x - (k + 2) as f64).abs() < 1e-9,
+                "update {k}"
+            );
+            assert_eq!(t.step(&off).status, Unconfirmed, "update {k}");
+        }
+        // Back on the map, a registration where dead reckoning put the robot continues the track.
+        let back = 1.0 + TRACK_OFF_MAP_UPDATES as f64 + 1.0;
+        assert_eq!(t.step(&fine_at(back, false)).status, Tracking);
+        // The same updates on the map lose the track after lost_after_updates (5), as before.
+        let on = Evidence {
+            off_map: false,
+            ..off
+        };
+        let mut t = tracked();
+        let statuses: Vec<Status> = (0..5).map(|_| t.step(&on).status).collect();
+        assert_eq!(
+            statuses,
+            [Unconfirmed, Unconfirmed, Unconfirmed, Unconfirmed, Lost]
+        );
+        // A robot that never comes back is lost once the stretch is used up.
+        let mut t = tracked();
+        let lost_at = (0..TRACK_OFF_MAP_UPDATES + 10).position(|_| t.step(&off).status == Lost);
+        assert_eq!(lost_at, Some(TRACK_OFF_MAP_UPDATES + 4));
+        // An on-map update ends a hold, and the next stretch off the map starts afresh.
+        let mut t = tracked();
+        for _ in 0..TRACK_OFF_MAP_UPDATES - 1 {
+            t.step(&off);
+        }
+        t.step(&fine_at(1.0 + TRACK_OFF_MAP_UPDATES as f64, true));
+        assert!(t.held_prediction(&step_1m()).is_some());
+        for _ in 0..TRACK_OFF_MAP_UPDATES {
+            assert_eq!(t.step(&off).status, Unconfirmed);
+        }
+    }
+
+    #[test]
     fn off_the_map_the_hint_is_dead_reckoned_through_the_whole_stretch() {
         let off = off_map_unchecked();
         // 50 off-map updates of 1 m each, more than the fix memory's 30: the hint, moved by all of them, stays
@@ -828,7 +936,7 @@ mod tests {
         let mut t = Tracker::new(RULES);
         t.verify_hint(at(0.0));
         for k in 0..HINT_OFF_MAP_UPDATES {
-            let p = t.hint_prediction(&step_1m()).expect("a dead-reckoned hint");
+            let p = t.held_prediction(&step_1m()).expect("a dead-reckoned hint");
             assert!(
                 (p.translation.x - (k + 1) as f64).abs() < 1e-9,
                 "update {k}"
@@ -837,15 +945,15 @@ mod tests {
         }
         assert!(t.verifying_hint());
         // The stretch is used up: no more dead reckoning, though the hint is still checked (and starts ICP).
-        assert_eq!(t.hint_prediction(&step_1m()), None);
+        assert_eq!(t.held_prediction(&step_1m()), None);
         let p = t
             .predicted_pose(&step_1m())
             .expect("still the registration start");
         assert!((p.translation.x - 51.0).abs() < 1e-9);
-        // Outside hint verification there is no held prediction.
+        // Outside hint verification and tracking (converging here) there is no held prediction.
         let mut t = Tracker::new(RULES);
-        t.step(&fine_at(0.0, true));
-        assert_eq!(t.hint_prediction(&step_1m()), None);
+        assert_eq!(t.step(&fine_at(0.0, false)).status, Converging);
+        assert_eq!(t.held_prediction(&step_1m()), None);
     }
 
     #[test]

@@ -50,7 +50,8 @@ pub struct ResumeConfig {
     /// While serving, the state file is also written every this many seconds, so that a crash (SIGKILL, power
     /// loss) resumes from poses at most this old; 0 writes it at shutdown only.
     pub checkpoint_s: f64,
-    /// A robot that was `tracking` at a save at most this many seconds before the restart resumes its track
+    /// A robot that was tracked (`tracking` or `unconfirmed`) at a save at most this many seconds before the
+    /// restart resumes its track
     /// (status `unconfirmed` until an update supports it; its client's odometry carries the pose across the
     /// gap); after a longer stop, or without the saved odometry frame, the saved pose is a hint to verify
     /// (`converging` until confirmed). 0: always verify.

@@ -14,7 +14,7 @@
 use super::config::{ConfigError, RobotConfig, ServiceConfig};
 use super::control;
 use super::handle::{ControlHandle, RunExit};
-use super::limits::{ResidentMemory, ScanBudget};
+use super::limits::{HeapTrim, ResidentMemory, ScanBudget};
 use super::ports::{self, ControlPort, Rejection, RejectionLog, RobotPorts, ScanLimits};
 use super::registry::Registry;
 use super::robot::{Command, Prior, Robot, RunQueue};
@@ -40,6 +40,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// How often the allocator's free pages are handed back to the system.
+const HEAP_TRIM_EVERY: Duration = Duration::from_secs(60);
+
 /// Everything the event loop mutates, apart from the control server.
 struct State {
     config: ServiceConfig,
@@ -62,6 +65,8 @@ struct State {
     scan_budget: Arc<ScanBudget>,
     /// The resident-memory bound (`ipc.max_resident_mib`) and the last measurement against it.
     resident: ResidentMemory,
+    /// The allocator's free pages handed back every minute.
+    heap_trim: HeapTrim,
 }
 
 /// The daemon: construct with [`Daemon::new`], then [`Daemon::run`] on the thread that should be the IPC thread.
@@ -101,6 +106,7 @@ impl Daemon {
             checkpoint: (Instant::now(), false),
             scan_budget,
             resident,
+            heap_trim: HeapTrim::new(HEAP_TRIM_EVERY, Instant::now()),
         };
         for r in &robots_cfg {
             state.add_configured(r)?;
@@ -625,6 +631,7 @@ impl State {
     /// client processes.
     fn housekeeping(&mut self) {
         self.refresh_summary();
+        self.heap_trim.tick(Instant::now());
         self.resident.measure();
         let fine_cache = self.map.fine.as_ref().map(|f| f.cache_stats());
         self.control.metrics().set_fine_cache(fine_cache);

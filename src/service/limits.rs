@@ -7,6 +7,7 @@
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
 
 /// Bytes a waiting scan holds per point: its position (3 × f32) and intensity (f32) in `base_link`.
 pub(crate) const QUEUED_POINT_BYTES: usize = 16;
@@ -162,6 +163,48 @@ impl ResidentMemory {
     }
 }
 
+/// Hands the allocator's free memory back to the system every `every`: glibc keeps the pages of freed chunks
+/// inside its heaps (one arena per thread that allocated), so the resident memory of a daemon whose robots come
+/// and go keeps its high-water mark; `malloc_trim` returns every whole free page of every arena.
+#[derive(Debug)]
+pub(crate) struct HeapTrim {
+    every: Duration,
+    last: Instant,
+}
+
+impl HeapTrim {
+    /// A trim every `every`, the first one `every` from `now`.
+    pub(crate) fn new(every: Duration, now: Instant) -> Self {
+        Self { every, last: now }
+    }
+
+    /// Whether a trim is due at `now` (and if so, the next one is `every` later).
+    pub(crate) fn due(&mut self, now: Instant) -> bool {
+        let due = now.saturating_duration_since(self.last) >= self.every;
+        if due {
+            self.last = now;
+        }
+        due
+    }
+
+    /// Trims when due.
+    pub(crate) fn tick(&mut self, now: Instant) {
+        if self.due(now) {
+            let t = Instant::now();
+            trim_heap();
+            tracing::debug!(ms = t.elapsed().as_secs_f64() * 1e3, "heap trimmed");
+        }
+    }
+}
+
+fn trim_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks the allocator's own arenas under their locks.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// The process's resident set size, from `/proc/self/statm` (pages × page size); `None` where it cannot be read.
 pub(crate) fn resident_bytes() -> Option<u64> {
     let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
@@ -174,6 +217,20 @@ pub(crate) fn resident_bytes() -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_heap_is_trimmed_once_per_interval() {
+        let t0 = Instant::now();
+        let mut trim = HeapTrim::new(Duration::from_secs(60), t0);
+        let at = |s: u64| t0 + Duration::from_secs(s);
+        let due: Vec<bool> = [0, 59, 60, 61, 119, 120, 500]
+            .map(|s| trim.due(at(s)))
+            .to_vec();
+        assert_eq!(due, [false, false, true, false, false, true, true]);
+        // A clock that goes back (an Instant never does, but the arithmetic must not panic) is not due.
+        assert!(!trim.due(t0));
+        trim.tick(at(600));
+    }
 
     #[test]
     fn a_full_queue_pushes_out_its_oldest_scans() {

@@ -345,9 +345,15 @@ pub(crate) struct ResumeStep {
     pub(crate) saved_unix_ns: i64,
 }
 
+/// The saved statuses of a tracked robot: its pose is a prior at restart. An `unconfirmed` track is one whose last
+/// update had no support (off the map, a changed scene, or a contradiction the rules have not yet ruled on); the
+/// tracker's rules go on from it after the restart as they would have without one.
+const TRACKED: [&str; 2] = ["tracking", "unconfirmed"];
+
 impl ResumeStep {
     /// Whether the robot's track goes on from its saved pose rather than the pose being a hint to verify: it was
-    /// `tracking` with a valid `T_map_odom` (so its client's odometry carries the pose across the gap), and the
+    /// tracked (`tracking`, or `unconfirmed`: tracked without support at its last update, as off the map) with a
+    /// valid `T_map_odom` (so its client's odometry carries the pose across the gap), and the
     /// save is at most `track_within_s` seconds old at `now_unix_ns` (a crash and restart; after a longer
     /// stop the robot may have been moved). A save from the future (a clock step) is verified too.
     pub(crate) fn resumes_track(&self, now_unix_ns: i64, track_within_s: f64) -> bool {
@@ -355,7 +361,7 @@ impl ResumeStep {
         let within_ns = (track_within_s * 1e9) as i128;
         self.prior.is_some()
             && self.t_map_odom.is_some()
-            && self.entry.status == "tracking"
+            && TRACKED.contains(&self.entry.status.as_str())
             && (0..=within_ns).contains(&age_ns)
     }
 }
@@ -398,7 +404,7 @@ pub(crate) fn resume_plan(saved: SavedState, map_id: &str) -> Result<Vec<ResumeS
             continue;
         }
         let prior = match entry.status.as_str() {
-            "tracking" => pose_from_saved(&entry.pose),
+            s if TRACKED.contains(&s) => pose_from_saved(&entry.pose),
             "converging" if entry.on_prior => pose_from_saved(&entry.pose),
             _ => None,
         };
@@ -605,10 +611,15 @@ mod tests {
             ),
             robot("z", "tracking", [0.0; 7]),
             robot("t", "lost", ok),
+            robot("u", "unconfirmed", ok),
+            robot("l", "lost", ok),
         ];
         let plan = resume_plan(s.clone(), "map:m:0123").unwrap();
         let ids: Vec<_> = plan.iter().map(|p| p.id.as_str().to_string()).collect();
-        assert_eq!(ids, ["t", "c", "z"]);
+        assert_eq!(ids, ["t", "c", "z", "u", "l"]);
+        // A track unconfirmed at the save (off the map, say) resumes as one; a lost robot does not.
+        assert!(plan[3].prior.is_some());
+        assert_eq!(plan[4].prior, None);
         let prior = plan[0]
             .prior
             .expect("a tracking robot resumes from its pose");
@@ -684,9 +695,19 @@ mod tests {
         let back = pose_from_saved(saved.t_map_odom.as_ref().unwrap()).unwrap();
         assert!((back.translation.vector - frame.translation.vector).norm() < 1e-12);
         let global = saved_robot(&id, last(here, 9, Status::Converging, 3), None, None);
+        let unconfirmed = saved_robot(
+            &id,
+            LastState {
+                t_map_odom: frame,
+                ..last(here, 9, Status::Unconfirmed, 3)
+            },
+            None,
+            None,
+        );
         let mut s = sample();
-        s.robots = vec![saved, global];
+        s.robots = vec![saved, global, unconfirmed];
         s.robots[1].id = "g".into();
+        s.robots[2].id = "u".into();
         let plan = resume_plan(s.clone(), "map:m:0123").unwrap();
         let t = plan[0].t_map_odom.expect("the frame with the prior");
         assert!((t.rotation.angle() - 0.5).abs() < 1e-9);
@@ -701,6 +722,8 @@ mod tests {
         assert!(!plan[0].resumes_track(at(-1.0), 30.0));
         assert!(!plan[0].resumes_track(at(1.0), 0.0));
         assert!(!plan[1].resumes_track(at(1.0), 30.0));
+        assert!(plan[2].resumes_track(at(1.0), 30.0));
+        assert!(!plan[2].resumes_track(at(31.0), 30.0));
         // An older file without the field resumes as before (anchor at the first odometry message), verified.
         s.robots[0].t_map_odom = None;
         let plan = resume_plan(s, "map:m:0123").unwrap();
