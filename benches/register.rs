@@ -2,7 +2,7 @@
 //! of `benches/peers/register_peers.py` (Open3D point-to-plane ICP, Open3D correspondence RANSAC on **our**
 //! correspondences, small_gicp point-to-plane ICP, KISS-ICP) on the same clouds in the same run, plus the fine step
 //! without the network (matching + RANSAC + ICP) on ~5k-point clouds.
-//! `cargo bench --bench register [-- --repeat N] [--no-peer] [--fine-only]`; prints Markdown tables. Timings are medians of N runs
+//! `cargo bench --bench register [-- --repeat N] [--no-peer] [--fine-only] [--tracking]`; prints Markdown tables. Timings are medians of N runs
 //! after one warm-up; never used in pass/fail tests.
 
 use mcl_dlf::cloud::filters::voxel_downsample;
@@ -12,6 +12,8 @@ use mcl_dlf::geometry::{kitti_lidar_pose, pose_to_4x4};
 use mcl_dlf::register::icp::{
     CorrespondenceSearch, IcpParams, IcpTarget, RobustKernel, point_to_plane,
 };
+use mcl_dlf::cloud::normals::estimate_normals;
+use mcl_dlf::register::local_map::{LocalMap, Neighbourhood};
 use mcl_dlf::register::matching::{MatchParams, match_features};
 use mcl_dlf::register::pipeline::{Polish, fpfh_features};
 use mcl_dlf::register::ransac::{RansacParams, ransac};
@@ -156,6 +158,10 @@ fn main() {
         fine_step(repeat);
         return;
     }
+    if args.iter().any(|a| a == "--tracking") {
+        tracking_step(repeat);
+        return;
+    }
     let work = PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/target/register-bench"
@@ -213,6 +219,32 @@ fn main() {
         let walk_e = r
             .as_ref()
             .map_or((f64::NAN, f64::NAN), |r| err(&r.transform, &truth));
+        // The same ICP on the voxel-hash search of `register::local_map` (1 m cells: 27 of them are exact within
+        // the 1 m threshold, 7 are the face neighbours), on the same points and normals.
+        let normals = estimate_normals(&tgt, &cfg.icp.normals);
+        let mut voxel_rows = Vec::new();
+        for (label, hood) in [
+            ("27", Neighbourhood::TwentySeven),
+            ("7", Neighbourhood::Seven),
+        ] {
+            let t_build = Instant::now();
+            let Ok(mut local) = LocalMap::new(1.0, 0.001, hood) else {
+                continue;
+            };
+            if local
+                .insert(0, &Isometry3::identity(), &tgt.points, &normals.normals)
+                .is_err()
+            {
+                continue;
+            }
+            let build_ms = t_build.elapsed().as_secs_f64() * 1e3;
+            let (ms, r) = median_ms(repeat, || local.align(&src.points, &init, &icp_same));
+            let (e, it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
+                (err(&r.transform, &truth), r.iterations)
+            });
+            voxel_rows.push(json!({"cells": label, "ms": ms, "err": [e.0, e.1], "it": it,
+                "build_ms": build_ms, "points": local.len()}));
+        }
         let (def_ms, r) = median_ms(repeat, || {
             register_clouds(&source, &target, Method::Icp, Some(&init), &cfg)
         });
@@ -290,7 +322,7 @@ fn main() {
             json!({"pair": name, "slug": slug, "src_pts": src.len(), "tgt_pts": tgt.len(),
             "icp_ms": icp_ms, "icp_err": [icp_e.0, icp_e.1], "icp_it": icp_it, "default_ms": def_ms,
             "walk_ms": walk_ms, "walk_err": [walk_e.0, walk_e.1], "graph_ms": graph_ms,
-            "default_err": [def_e.0, def_e.1], "ransac": ransac_rows}),
+            "default_err": [def_e.0, def_e.1], "ransac": ransac_rows, "voxel": voxel_rows}),
         );
     }
     let manifest_path = work.join("manifest.json");
@@ -396,6 +428,30 @@ fn main() {
             row_f(&p["open3d"], "ms") / row_f(o, "walk_ms"),
             row_f(o, "icp_ms") / row_f(o, "walk_ms"),
         );
+    }
+    println!(
+        "\nThe same ICP with the voxel-hash search of the tracking local map (1 m cells; 27 cells: exact within 1 m, 7: the face neighbours):\n"
+    );
+    println!(
+        "| pair | cells | ours voxel ms | err | iterations | map build ms (once per target) | small_gicp ms | small_gicp / ours voxel | ours k-d tree / voxel |"
+    );
+    println!("|---|---:|---:|---|---:|---:|---:|---:|---:|");
+    for o in &ours {
+        let pair = o["pair"].as_str().unwrap_or("");
+        let p = peer_of("icp", pair, None);
+        for v in o["voxel"].as_array().into_iter().flatten() {
+            println!(
+                "| {pair} | {} | {:.1} | {} | {} | {:.1} | {:.1} | {:.2} | {:.2} |",
+                v["cells"].as_str().unwrap_or(""),
+                row_f(v, "ms"),
+                e2(&v["err"]),
+                v["it"],
+                row_f(v, "build_ms"),
+                row_f(&p["small_gicp"], "ms"),
+                row_f(&p["small_gicp"], "ms") / row_f(v, "ms"),
+                row_f(o, "icp_ms") / row_f(v, "ms"),
+            );
+        }
     }
     println!(
         "\nRANSAC on our FPFH mutual matches ({RUNS} seeds each; success = within 0.2 m / 2°):\n"
@@ -695,4 +751,121 @@ fn fine_step_table(
     } else if let Err(e) = r {
         println!("| failed | {e} |");
     }
+}
+
+/// The scan-to-local-map step of scan tracking on a simulated drive (the `tiny` world, HDL-32E, seed 1): a
+/// Scan Context map of one mapping drive, the local map of the 3 nodes nearest to each scan of a later drive
+/// (points every 0.25 m, normals from 20 neighbours), the scan at 0.5 m voxels, a warm start off the ground truth
+/// by what odometry drifts between two scans (2 cm, 1 cm, 0.2°), ≤ 15 iterations, 0.5 m threshold, Huber 0.1 m.
+/// Ours (voxel-hash search, 7 cells) beside the same ICP on a k-d tree over the same local map.
+fn tracking_step(repeat: usize) {
+    use mcl_dlf::map::Map;
+    use mcl_dlf::map::builder::{BuildOptions, build_map};
+    use mcl_dlf::map::descriptor::build_descriptor;
+    use mcl_dlf::map::format::write_map;
+    use mcl_dlf::net::descriptor::DescriptorKind;
+    use mcl_dlf::sim::{self, SimOptions, WorldPreset};
+    let work = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/target/register-bench/tracking"));
+    let data = work.join("tiny");
+    let map_path = work.join("map.safetensors");
+    if !work.join(".complete").exists() {
+        let opts = SimOptions { scan_spacing: 1.0, ..SimOptions::default() };
+        let built = sim::generate(WorldPreset::Tiny, 1, &opts, &data)
+            .map_err(|e| e.to_string())
+            .and_then(|_| build_descriptor(DescriptorKind::Scancontext, None).map_err(|e| e.to_string()))
+            .and_then(|(d, id)| {
+                build_map(&data, &["2025-01-15".to_string()], d.as_ref(), &id, &BuildOptions::default(), &|| {})
+                    .map_err(|e| e.to_string())
+            })
+            .and_then(|m| write_map(&map_path, &m).map_err(|e| e.to_string()))
+            .and_then(|_| std::fs::write(work.join(".complete"), b"").map_err(|e| e.to_string()));
+        if let Err(e) = built {
+            eprintln!("error: tracking world: {e}");
+            std::process::exit(1);
+        }
+    }
+    let (Ok(map), Ok(session)) = (Map::open(&map_path), mcl_dlf::dataset::open(&data.join("2025-06-15"))) else {
+        eprintln!("error: tracking world unreadable");
+        std::process::exit(1);
+    };
+    let Ok(nodes) = map.nodes_for_mcl() else {
+        eprintln!("error: map nodes");
+        std::process::exit(1);
+    };
+    let params = IcpParams {
+        max_correspondence_distance: 0.5,
+        max_iterations: 15,
+        kernel: RobustKernel::Huber(0.1),
+        min_update: 1e-4,
+        correspondence: CorrespondenceSearch::KdTree,
+        ..IcpParams::default()
+    };
+    let normal_params = mcl_dlf::cloud::normals::NormalParams { k: 20, radius: Some(1.0), viewpoint: Point3::origin() };
+    let drift = Isometry3::new(Vector3::new(0.02, 0.01, 0.0), Vector3::new(0.0, 0.0, 0.2f64.to_radians()));
+    let (mut ours_ms, mut kd_ms, mut refresh_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut ours_err, mut kd_err, mut raw_pts, mut scan_pts, mut map_pts) = (Vec::new(), Vec::new(), 0, 0, 0);
+    let mut local = match LocalMap::new(0.5, 0.25, Neighbourhood::Seven) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    };
+    let n = session.len().min(60);
+    for i in 0..n {
+        let (Ok(scan), Some(gt)) = (session.read_scan(i), session.ground_truth_at(i)) else { continue };
+        let gt = *gt;
+        let t0 = Instant::now();
+        let want = nodes.nearest_nodes([gt.translation.x, gt.translation.y], 3);
+        let stale: Vec<usize> = local.sources().filter(|s| !want.contains(s)).collect();
+        for s in stale {
+            local.remove(s);
+        }
+        for &j in &want {
+            if local.contains(j) {
+                continue;
+            }
+            let Ok(cloud) = map.node_cloud(j) else { continue };
+            let cloud = voxel_downsample(&cloud, 0.25);
+            let nrm = estimate_normals(&cloud, &normal_params);
+            let _ = local.insert(j, &map.nodes()[j].pose(), &cloud.points, &nrm.normals);
+        }
+        refresh_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        let src = voxel_downsample(&scan.without_non_finite().0, 0.5);
+        raw_pts += scan.len();
+        scan_pts += src.len();
+        map_pts += local.len();
+        let init = gt * drift;
+        let (ms, r) = median_ms(repeat, || local.align(&src.points, &init, &params));
+        if let Ok(r) = r {
+            ours_ms.push(ms);
+            ours_err.push(err(&r.transform, &gt).0);
+        }
+        let pts: Vec<Point3<f32>> = local.points().iter().map(|p| Point3::new(p[0], p[1], p[2])).collect();
+        let Ok(kd) = IcpTarget::with_normals(&pts, local.normals()) else { continue };
+        let (ms, r) = median_ms(repeat, || point_to_plane(&src.points, &kd, &init, &params));
+        if let Ok(r) = r {
+            kd_ms.push(ms);
+            kd_err.push(err(&r.transform, &gt).0);
+        }
+    }
+    let med = |v: &mut Vec<f64>| -> f64 {
+        if v.is_empty() {
+            return f64::NAN;
+        }
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let k = n.max(1);
+    println!(
+        "Scan-to-local-map ICP, simulated HDL-32E drive (tiny world, {n} scans; {} raw points, {} after the 0.5 m voxel; local map {} points from 3 nodes):\n",
+        raw_pts / k, scan_pts / k, map_pts / k
+    );
+    println!("| search | ICP ms median | p90 | error median | local-map refresh ms median | k-d tree / voxel |");
+    println!("|---|---:|---:|---:|---:|---:|");
+    let p90 = |v: &[f64]| if v.is_empty() { f64::NAN } else { v[(v.len() * 9 / 10).min(v.len() - 1)] };
+    let (om, km) = (med(&mut ours_ms), med(&mut kd_ms));
+    let (oe, ke, rm) = (med(&mut ours_err), med(&mut kd_err), med(&mut refresh_ms));
+    println!("| voxel hash, 7 cells (ours) | {om:.2} | {:.2} | {oe:.3} m | {rm:.1} | {:.2} |", p90(&ours_ms), km / om);
+    println!("| k-d tree (same ICP, same local map) | {km:.2} | {:.2} | {ke:.3} m | - | 1.00 |", p90(&kd_ms));
 }

@@ -6,13 +6,18 @@
 # latest-wins hand-off, and all end `tracking`.
 #
 #   cargo build --release && scripts/bench-capacity.sh 1 4 8 12 16
+#   TRACKING=1 SPACING=0.125 scripts/bench-capacity.sh 1 4 8    # scan tracking on, scans at 10 Hz
 #
-# Prints a Markdown table; WORK=DIR keeps the world and the reports there.
+# Prints a Markdown table; WORK=DIR keeps the world and the reports there. TRACKING=1 turns on
+# [localizer.scan_tracking] (a fix for every scan once tracking); SPACING is the metres between scans (1: one per
+# metre, 0.125: 10 Hz at 1.25 m/s); SCANS defaults to 60 m of driving.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=target/release/mcl-dlf
 REPLAY=target/release/mcl-dlf-replay
-SCANS=${SCANS:-60}
+SPACING=${SPACING:-1}
+TRACKING=${TRACKING:-0}
+SCANS=${SCANS:-$(python3 -c "print(round(60 / $SPACING))")}
 WEIGHTS=${WEIGHTS:-models/minkunext-tiny-sim.safetensors}
 PORT=${PORT:-9477}
 COUNTS=("$@")
@@ -21,9 +26,10 @@ WORK=${WORK:-$(mktemp -d)}
 mkdir -p "$WORK"
 [ -x "$BIN" ] && [ -x "$REPLAY" ] || { echo "build first: cargo build --release" >&2; exit 2; }
 
-if [ ! -f "$WORK/world/.complete" ]; then
-  "$BIN" simulate --world tiny --seed 1 --drives 2 --scan-spacing 1 --force --out "$WORK/world" >/dev/null
-  touch "$WORK/world/.complete"
+if [ ! -f "$WORK/world/.complete" ] || [ "$(cat "$WORK/world/.complete")" != "$SPACING" ]; then
+  "$BIN" simulate --world tiny --seed 1 --drives 2 --scan-spacing "$SPACING" --force --out "$WORK/world" >/dev/null
+  echo "$SPACING" >"$WORK/world/.complete"
+  rm -f "$WORK/map.safetensors"
 fi
 [ -f "$WORK/map.safetensors" ] ||
   "$BIN" map build --dataset "$WORK/world" --sessions 2025-01-15 --descriptor scancontext \
@@ -36,10 +42,12 @@ max_robots = $((MAX + 1))
 listen = "127.0.0.1:$PORT"
 [localizer.fine]
 method = "dlf+icp"
+[localizer.scan_tracking]
+enabled = $([ "$TRACKING" = 1 ] && echo true || echo false)
 TOML
 
-echo "| robots | scans sent | fixes | fixes/scan | scans dropped | update mean ms | tracking at end | load avg |"
-echo "|---:|---:|---:|---:|---:|---:|---:|---:|"
+echo "| robots | scans sent | fixes | fixes/scan | fixes/scan once tracking | scans dropped | update mean ms | update p99 ms | tracking at end | median error tracking | load avg |"
+echo "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
 for n in "${COUNTS[@]}"; do
   rm -rf "$WORK/state" "$WORK/run-$n"
   mkdir -p "$WORK/run-$n"
@@ -51,7 +59,7 @@ for n in "${COUNTS[@]}"; do
   for i in $(seq 1 "$n"); do
     # Staggered starts along the drive so the robots do not all ask for the same node at once.
     "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "cap$i" --rate 1 \
-      --start-scan $(((i * 7) % 40)) --max-scans "$SCANS" --json --out "$WORK/run-$n/cap$i" \
+      --start-scan $(python3 -c "print(round(($i * 7) % 40 / $SPACING))") --max-scans "$SCANS" --json --out "$WORK/run-$n/cap$i" \
       >"$WORK/run-$n/cap$i.json" 2>"$WORK/run-$n/cap$i.log" &
     pids+=($!)
   done
@@ -62,20 +70,46 @@ for n in "${COUNTS[@]}"; do
   python3 - "$WORK/run-$n" "$n" "$load" <<'PY'
 import json, re, sys, pathlib
 run, n, load = pathlib.Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+import csv
 sent = fixes = tracking = 0
+after_scans = after_fixes = 0
+errors = []
 for i in range(1, n + 1):
     try:
         s = json.loads((run / f"cap{i}.json").read_text())
     except Exception:
         continue
     sent += s["scans_sent"]; fixes += s["fixes"]; tracking += s["final_status"] == "tracking"
+    if s.get("median_error_tracking_m") is not None:
+        errors.append(s["median_error_tracking_m"])
+    # Fixes per scan from the robot's first tracking fix on (results.csv: one row per fix, by scan index).
+    try:
+        rows = list(csv.DictReader(open(run / f"cap{i}" / "results.csv")))
+    except Exception:
+        rows = []
+    first = next((int(r["scan_index"]) for r in rows if r["status"] == "tracking"), None)
+    if first is not None:
+        last = int(rows[-1]["scan_index"])
+        after_scans += last - first + 1
+        after_fixes += len({int(r["scan_index"]) for r in rows if int(r["scan_index"]) >= first})
 m = (run / "metrics.txt").read_text() if (run / "metrics.txt").exists() else ""
 def total(name):
     return sum(float(v) for v in re.findall(rf'^mcl_dlf_{name}{{[^}}]*}} ([0-9.e+-]+)', m, re.M))
 dropped = total("scans_dropped")
 lat_sum, lat_n = total("update_latency_seconds_sum"), total("update_latency_seconds_count")
 mean_ms = 1000 * lat_sum / lat_n if lat_n else float("nan")
+# p99 from the latency histogram's buckets (upper bound of the bucket that holds the 99th percentile).
+buckets = {}
+for le, v in re.findall(r'^mcl_dlf_update_latency_seconds_bucket{[^}]*le="([^"]+)"[^}]*} ([0-9.e+-]+)', m, re.M):
+    buckets[le] = buckets.get(le, 0.0) + float(v)
+p99 = float("nan")
+for le, c in sorted(((float(k), v) for k, v in buckets.items() if k != "+Inf")):
+    if lat_n and c >= 0.99 * lat_n:
+        p99 = 1000 * le
+        break
 ratio = fixes / sent if sent else float("nan")
-print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {int(dropped)} | {mean_ms:.0f} | {tracking}/{n} | {load} |")
+after = after_fixes / after_scans if after_scans else float("nan")
+err = sorted(errors)[len(errors) // 2] if errors else float("nan")
+print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {after:.2f} | {int(dropped)} | {mean_ms:.0f} | {p99:.0f} | {tracking}/{n} | {err:.3f} m | {load} |")
 PY
 done

@@ -11,7 +11,7 @@
 #
 #   cargo build --release && scripts/soak.sh                # 8 robots, 20 minutes, the tiny world
 #
-# Environment: ROBOTS=8 MINUTES=20 SAMPLE_S=60 WARMUP_S=120 WINDOW=5 WORK=DIR PORT=9478
+# Environment: ROBOTS=8 MINUTES=20 SAMPLE_S=60 WARMUP_S=120 WINDOW=5 WORK=DIR PORT=9478 ARENAS=2 (ipc.allocator_arenas)
 # BIN=target/release/mcl-dlf REPLAY=target/release/mcl-dlf-replay. Writes WORK/soak.csv, WORK/soak.md (the table)
 # and WORK/soak.svg (the plot); the exit status is 0 when it holds.
 set -euo pipefail
@@ -24,6 +24,7 @@ SAMPLE_S=${SAMPLE_S:-60}
 WARMUP_S=${WARMUP_S:-120}
 WINDOW=${WINDOW:-5}
 PORT=${PORT:-9478}
+ARENAS=${ARENAS:-2}
 WORK=${WORK:-$(mktemp -d)}
 mkdir -p "$WORK"
 [ -x "$BIN" ] && [ -x "$REPLAY" ] || { echo "build first: cargo build --release" >&2; exit 2; }
@@ -39,6 +40,7 @@ cat >"$WORK/daemon.toml" <<TOML
 [ipc]
 max_robots = $((ROBOTS + 1))
 session_lease_s = 2.0
+allocator_arenas = $ARENAS
 [metrics]
 listen = "127.0.0.1:$PORT"
 TOML

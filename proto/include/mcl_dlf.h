@@ -47,7 +47,8 @@ enum mcl_dlf_pose_source {
     MCL_DLF_SOURCE_ODOMETRY = 1,
     MCL_DLF_SOURCE_COARSE = 2,
     MCL_DLF_SOURCE_FINE = 3,
-    MCL_DLF_SOURCE_REJECTION = 4
+    MCL_DLF_SOURCE_REJECTION = 4,
+    MCL_DLF_SOURCE_TRACKED = 5
 };
 
 enum mcl_dlf_fine_method {

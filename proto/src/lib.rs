@@ -380,6 +380,8 @@ pub enum PoseSource {
     Fine = 3,
     /// The answer to a rejected input: `error` says why, the pose is the latest fused pose.
     Rejection = 4,
+    /// A scan between two updates registered against the local map around the tracked pose (scan tracking).
+    Tracked = 5,
 }
 
 impl PoseSource {
@@ -390,6 +392,7 @@ impl PoseSource {
             2 => Self::Coarse,
             3 => Self::Fine,
             4 => Self::Rejection,
+            5 => Self::Tracked,
             _ => return None,
         })
     }

@@ -467,9 +467,12 @@ impl Drive {
     }
 }
 
-/// Whether an answer is a fix (coarse or fine), not an odometry-fused pose or a rejection.
+/// Whether an answer is a fix (coarse, fine or tracked), not an odometry-fused pose or a rejection.
 fn is_fix(e: &PoseEstimate) -> bool {
-    e.source == PoseSource::Coarse as u32 || e.source == PoseSource::Fine as u32
+    matches!(
+        PoseSource::from_u32(e.source),
+        Some(PoseSource::Coarse | PoseSource::Fine | PoseSource::Tracked)
+    )
 }
 
 pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
@@ -700,10 +703,10 @@ fn write_row(
         "{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{:.3},{:.2},{},{},{},{:.4},{:.4},{}",
         e.stamp_ns,
         i,
-        if e.source == PoseSource::Fine as u32 {
-            "fine"
-        } else {
-            "coarse"
+        match PoseSource::from_u32(e.source) {
+            Some(PoseSource::Fine) => "fine",
+            Some(PoseSource::Tracked) => "tracked",
+            _ => "coarse",
         },
         status_name(e.status),
         p.translation.x,

@@ -184,8 +184,11 @@ pub struct UpdateRecord {
     pub truth: [f64; 3],
     /// The coarse (particle filter) estimate.
     pub coarse: ScoredPose,
-    /// The fine (registration) estimate, when fine registration ran.
+    /// The fine (registration) estimate, when fine registration ran; for a tracked fix, the tracked pose.
     pub fine: Option<ScoredPose>,
+    /// A fix of scan tracking between two updates (its `coarse` is the last update's estimate).
+    #[serde(default)]
+    pub tracked: bool,
     /// Localizer status after the update.
     pub status: Status,
     /// Indoor flag of the scan, when the drive has `segments.csv`.
@@ -303,6 +306,7 @@ pub fn skip_name(r: &SkipReason) -> &'static str {
         SkipReason::Descriptor(_) => "descriptor",
         SkipReason::Filter(_) => "filter",
         SkipReason::HintRefused { .. } => "hint_refused",
+        SkipReason::Tracking(_) => "tracking_rejected",
     }
 }
 
@@ -408,7 +412,9 @@ pub fn replay_session_fine(
                 continue;
             }
         };
-        iteration += 1;
+        if fix.source != FixSource::Tracked {
+            iteration += 1;
+        }
         let truth = &session.ground_truth[i];
         let fine_methods = if with_fine {
             fine_records(&runs, &fixes, truth)
@@ -495,7 +501,9 @@ fn record(
     // The filter's estimate is the coarse pose; a fine fix's pose is the refined one.
     let est = &fix.estimate;
     let coarse = ScoredPose::score(&pose_from_xy_yaw(est.x, est.y, est.yaw), truth);
-    let fine = (fix.source == FixSource::Fine).then(|| ScoredPose::score(&fix.pose, truth));
+    let tracked = fix.source == FixSource::Tracked;
+    let fine = (fix.source == FixSource::Fine || tracked)
+        .then(|| ScoredPose::score(&fix.pose, truth));
     UpdateRecord {
         session: session.name.clone(),
         update,
@@ -505,6 +513,7 @@ fn record(
         truth: [truth.translation.x, truth.translation.y, yaw_of(truth)],
         coarse,
         fine,
+        tracked,
         status: fix.status,
         indoor: session.segments.as_ref().and_then(|s| s.get(i).copied()),
         truth_to_map_m: nodes
@@ -554,6 +563,7 @@ pub(crate) mod tests {
                 error_deg,
             },
             fine: None,
+            tracked: false,
             status: Status::Tracking,
             indoor,
             truth_to_map_m: 0.5,

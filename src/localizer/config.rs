@@ -110,6 +110,8 @@ pub struct LocalizerConfig {
     /// The fine stage (`[localizer.fine]`); used when a [`FineStage`](super::FineStage) is attached with
     /// [`Localizer::with_fine`](super::Localizer::with_fine).
     pub fine: FineConfig,
+    /// Scan-rate tracking between updates (`[localizer.scan_tracking]`; needs a fine stage).
+    pub scan_tracking: super::ScanTrackingConfig,
 }
 
 impl LocalizerConfig {
@@ -175,6 +177,7 @@ impl Default for LocalizerConfig {
             relocalize_sigma_yaw: 0.15,
             mcl: MclParams::default(),
             fine: FineConfig::default(),
+            scan_tracking: super::ScanTrackingConfig::default(),
         }
     }
 }
@@ -299,8 +302,30 @@ impl LocalizerConfig {
         positive(&k("relocalize_sigma_yaw"), self.relocalize_sigma_yaw)?;
         validate_mcl(&self.mcl, &k("mcl"))?;
         self.fine.validate()?;
+        validate_scan_tracking(&self.scan_tracking, &k("scan_tracking"))?;
         Ok(())
     }
+}
+
+/// The ranges of `[localizer.scan_tracking]`.
+fn validate_scan_tracking(t: &super::ScanTrackingConfig, section: &str) -> Result<(), ConfigError> {
+    let k = |name: &str| format!("{section}.{name}");
+    positive(&k("scan_voxel"), t.scan_voxel as f64)?;
+    positive(&k("map_voxel"), t.map_voxel as f64)?;
+    positive(&k("max_correspondence_m"), t.max_correspondence_m)?;
+    let (v, c) = (t.map_voxel as f64, t.max_correspondence_m);
+    check(&k("map_voxel"), v, v <= c, "at most max_correspondence_m")?;
+    check(&k("nodes"), t.nodes, (1..=64).contains(&t.nodes), "1 to 64")?;
+    non_negative(&k("refresh_m"), t.refresh_m)?;
+    positive(&k("huber_m"), t.huber_m)?;
+    let n = t.max_iterations;
+    check(&k("max_iterations"), n, (1..=1000).contains(&n), "1 to 1000")?;
+    share(&k("min_fitness"), t.min_fitness)?;
+    positive(&k("max_correction_m"), t.max_correction_m)?;
+    let n = t.max_failures;
+    check(&k("max_failures"), n, n >= 1, "an integer >= 1")?;
+    positive(&k("max_disagreement_m"), t.max_disagreement_m)?;
+    Ok(())
 }
 
 /// The ranges of `[localizer.mcl]` (checked here: the filter's own module trusts its parameters).

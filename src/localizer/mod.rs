@@ -12,11 +12,13 @@ pub mod calibrate;
 pub mod config;
 pub mod fine;
 pub(crate) mod gate;
+pub mod scan_track;
 pub(crate) mod tracker;
 
 pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
 pub use gate::OdometryIssue;
+pub use scan_track::{ScanTrackingConfig, TrackRejection, Tracked};
 pub(crate) use gate::{Admitted, OdometryGate, OdometryLimits};
 pub use tracker::Recognition;
 pub(crate) use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
@@ -55,6 +57,9 @@ pub enum FixSource {
     Coarse,
     /// The coarse estimate refined by scan registration.
     Fine,
+    /// A scan between two updates registered against the local map around the tracked pose
+    /// (`[localizer.scan_tracking]`).
+    Tracked,
 }
 
 /// Result of feeding one odometry message.
@@ -81,6 +86,8 @@ pub enum SkipReason {
     Descriptor(String),
     /// The filter refused the input.
     Filter(String),
+    /// Tracking is armed and this scan between updates was registered, but the registration was rejected.
+    Tracking(TrackRejection),
     /// The pose hint was refused: too many of its checked fixes had no place-recognition match nearby. The
     /// filter is back in global localization and this update's fix must not be used.
     HintRefused {
@@ -184,6 +191,10 @@ pub struct Localizer {
     /// Descriptor distance up to which a match near the estimate supports it (the config's, else the map's
     /// calibration; infinite without either).
     support_distance: f32,
+    /// Scan-rate tracking between updates (with a fine stage and `scan_tracking.enabled`).
+    scan_tracker: Option<scan_track::ScanTracker>,
+    /// The last update's quality figures and filter estimate, which a tracked fix carries on.
+    last_update: Option<(Quality, Estimate)>,
 }
 
 /// What the coarse stage of one update produced.
@@ -237,6 +248,8 @@ impl Localizer {
             fine: None,
             prev_coarse: None,
             support_distance,
+            scan_tracker: None,
+            last_update: None,
         }
     }
 
@@ -249,7 +262,34 @@ impl Localizer {
     pub fn with_fine(mut self, fine: Arc<FineStage>) -> Self {
         self.tracker = Tracker::new(self.config.tracker_rules(fine.config().method.method()));
         self.fine = Some(fine);
+        self.scan_tracker = self.new_scan_tracker();
         self
+    }
+
+    /// A scan tracker when the config enables one and a fine stage (the map's clouds) is attached.
+    fn new_scan_tracker(&self) -> Option<scan_track::ScanTracker> {
+        if !self.config.scan_tracking.enabled || self.fine.is_none() {
+            return None;
+        }
+        match scan_track::ScanTracker::new(self.config.scan_tracking) {
+            Ok(t) => Some(t),
+            Err(e) => {
+                // The config was validated; a refusal here is logged and tracking stays off.
+                tracing::warn!("scan tracking off: {e}");
+                None
+            }
+        }
+    }
+
+    /// Whether scans between updates are being registered (scan tracking armed).
+    pub fn scan_tracking(&self) -> bool {
+        self.scan_tracker.as_ref().is_some_and(|t| t.armed())
+    }
+
+    fn disarm_scan_tracking(&mut self) {
+        if let Some(t) = self.scan_tracker.as_mut() {
+            t.after_update(false, &Pose::identity(), None);
+        }
     }
 
     /// The attached fine stage.
@@ -284,7 +324,8 @@ impl Localizer {
         self.gate.last().is_some()
             && (self.updates == 0
                 || self.status() == Status::Initializing
-                || self.travelled >= self.config.update_distance)
+                || self.travelled >= self.config.update_distance
+                || self.scan_tracking())
     }
 
     /// Number of updates run.
@@ -302,6 +343,7 @@ impl Localizer {
         self.filter.init_global();
         self.tracker.reset();
         self.prev_coarse = None;
+        self.disarm_scan_tracking();
     }
 
     /// The odometry comes from a new stream (a new client process for the robot, whose odometry frame and
@@ -309,6 +351,7 @@ impl Localizer {
     /// stays; the filter keeps its estimate.
     pub fn restart_odometry(&mut self) {
         self.gate = OdometryGate::new(self.config.odometry_limits());
+        self.disarm_scan_tracking();
     }
 
     fn particles_around(&mut self, p: &Pose, sigma_xy: f64, sigma_yaw: f64) {
@@ -317,6 +360,7 @@ impl Localizer {
         self.filter
             .init_around(x, y, yaw, sigma_xy, sigma_yaw, count);
         self.prev_coarse = None;
+        self.disarm_scan_tracking();
     }
 
     /// Starts from a pose hint (an operator's initial pose, or a saved pose) instead of the whole map. The
@@ -365,7 +409,90 @@ impl Localizer {
     /// refinement (fine registration at the estimate, and a relocalization candidate when the tracker asks for
     /// one), then the tracker's step and its action.
     pub fn on_scan(&mut self, stamp: StampNs, scan: &PointCloud) -> Result<Fix, SkipReason> {
-        let t_odom_base = self.check_due(scan)?;
+        let t_odom_base = match self.check_due(scan) {
+            Err(SkipReason::NotDue { travelled_m }) if self.scan_tracking() => {
+                return self.track_scan(stamp, scan, travelled_m);
+            }
+            due => due?,
+        };
+        let tracked_before = self
+            .scan_tracking()
+            .then(|| self.t_map_odom * t_odom_base);
+        let fix = self.update(stamp, scan, t_odom_base)?;
+        self.last_update = Some((fix.quality, fix.estimate));
+        if let Some(t) = self.scan_tracker.as_mut() {
+            let confirmed = fix.status == Status::Tracking && fix.source == FixSource::Fine;
+            if let Some(gap) = t.after_update(confirmed, &fix.pose, tracked_before.as_ref()) {
+                tracing::debug!(
+                    metres = gap,
+                    "scan tracking disagrees with the update: handed back to the MCL"
+                );
+            }
+        }
+        Ok(fix)
+    }
+
+    /// One scan between updates while scan tracking is armed: registered against the local map from the fused
+    /// pose; an accepted registration moves `T_map_odom` and is a [`FixSource::Tracked`] fix.
+    fn track_scan(
+        &mut self,
+        stamp: StampNs,
+        scan: &PointCloud,
+        travelled_m: f64,
+    ) -> Result<Fix, SkipReason> {
+        let (Some(tracker), Some(stage), Some((_, t_odom_base)), Some((quality, estimate))) = (
+            self.scan_tracker.as_mut(),
+            self.fine.as_ref(),
+            self.gate.last(),
+            self.last_update,
+        ) else {
+            return Err(SkipReason::NotDue { travelled_m });
+        };
+        let t0 = Instant::now();
+        let (clean, _) = scan.without_non_finite();
+        let guess = self.t_map_odom * t_odom_base;
+        let tracked = tracker
+            .track(stage.map(), &self.nodes, &clean, &guess)
+            .map_err(SkipReason::Tracking)?;
+        self.t_map_odom = tracked.pose * t_odom_base.inverse();
+        let mut covariance = [[0.0; 6]; 6];
+        for (i, row) in covariance.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = tracked.covariance[(i, j)];
+            }
+        }
+        Ok(Fix {
+            stamp_ns: stamp,
+            pose: tracked.pose,
+            t_map_odom: self.t_map_odom,
+            covariance,
+            status: self.tracker.status(),
+            source: FixSource::Tracked,
+            quality: Quality {
+                nearest_node: self
+                    .nodes
+                    .nearest_node([tracked.pose.translation.x, tracked.pose.translation.y])
+                    .0,
+                ..quality
+            },
+            estimate,
+            update_index: self.updates,
+            timing: UpdateTiming {
+                fine_ms: t0.elapsed().as_secs_f64() * 1e3,
+                ..UpdateTiming::default()
+            },
+            heading_yaw: None,
+            fine: None,
+        })
+    }
+
+    /// One MCL update of a due scan: the coarse stage, the refinement, the tracker's step and its action.
+    fn update(
+        &mut self,
+        stamp: StampNs,
+        scan: &PointCloud,
+        t_odom_base: Pose,
+    ) -> Result<Fix, SkipReason> {
         let (clean, _) = scan.without_non_finite();
         let was_tracking = matches!(
             self.tracker.status(),

@@ -328,6 +328,35 @@ impl IcpTarget {
     }
 }
 
+/// A target that ICP can search: the nearest target point of a query, and each point's position and normal.
+pub(crate) trait NearestTarget: Sync {
+    /// The nearest target point to `q` (index, squared distance): exact, or with `walk` a local search from
+    /// `*last` where the target has one; `*last` becomes the answer. `None`: nothing near enough to be found.
+    fn find(&self, q: &[f32; 3], last: &mut u32, walk: bool) -> Option<(usize, f32)>;
+    /// Position of point `i`.
+    fn point(&self, i: usize) -> [f32; 3];
+    /// Unit normal of point `i`.
+    fn normal(&self, i: usize) -> Vector3<f32>;
+}
+
+impl NearestTarget for IcpTarget {
+    fn find(&self, q: &[f32; 3], last: &mut u32, walk: bool) -> Option<(usize, f32)> {
+        let (j, d2) = if walk {
+            self.walk(self.graph(), q, *last as usize)
+        } else {
+            self.nearest(q)
+        };
+        *last = j as u32;
+        Some((j, d2))
+    }
+    fn point(&self, i: usize) -> [f32; 3] {
+        self.points[i]
+    }
+    fn normal(&self, i: usize) -> Vector3<f32> {
+        self.normals[i]
+    }
+}
+
 /// Result of [`point_to_plane`].
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct IcpResult {
@@ -341,6 +370,47 @@ pub struct IcpResult {
     pub inliers: usize,
     /// Gauss–Newton updates applied.
     pub iterations: usize,
+    /// The normal-equation matrix Σ w·J·Jᵀ of the final correspondences, over the left perturbation
+    /// (rotation ω, translation v) of `transform` in the target frame.
+    pub hessian: Matrix6<f64>,
+    /// Weighted mean of the squared point-to-plane residuals of those correspondences (m²).
+    pub residual_variance: f64,
+    /// The point, in the target frame, about which the rotation of the perturbation turns (the origin for
+    /// [`point_to_plane`]; the warm start's position for a map-frame target, whose coordinates can be kilometres
+    /// from the origin, so that rotation and translation stay apart in the normal equations).
+    pub pivot: Vector3<f64>,
+}
+
+/// Relative damping that keeps the covariance's inverse defined when a direction has no constraint at all.
+const COVARIANCE_EPS: f64 = 1e-12;
+
+impl IcpResult {
+    /// Covariance of `transform` over (x, y, z, roll, pitch, yaw) of the target frame: σ²·H⁻¹ over the left
+    /// perturbation, with σ² the residual variance (at least `min_variance`, m²), mapped to the position
+    /// (dp = v + ω × t) and the small rotation angles (ω). A direction the correspondences do not constrain (a
+    /// corridor's axis, an open field's plane) has a near-zero eigenvalue in H and gets a huge variance.
+    pub fn covariance(&self, min_variance: f64) -> Matrix6<f64> {
+        let mut h = self.hessian;
+        let eps = COVARIANCE_EPS * h.trace().max(1.0);
+        for i in 0..6 {
+            h[(i, i)] += eps;
+        }
+        let Some(inv) = h.try_inverse() else {
+            return Matrix6::identity() * f64::MAX.sqrt();
+        };
+        let sigma2 = self.residual_variance.max(min_variance);
+        let t = self.transform.translation.vector - self.pivot;
+        let mut j = Matrix6::zeros();
+        // Rows: position, then angles; columns: ω, then v.
+        j.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(-t.cross_matrix()));
+        j.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&nalgebra::Matrix3::identity());
+        j.fixed_view_mut::<3, 3>(3, 0)
+            .copy_from(&nalgebra::Matrix3::identity());
+        let c = j * inv * j.transpose() * sigma2;
+        (c + c.transpose()) * 0.5
+    }
 }
 
 /// Normal equations and statistics of one correspondence pass.
@@ -350,6 +420,9 @@ struct Pass {
     g: Vector6<f64>,
     count: usize,
     sse: f64,
+    /// Σ w·r² and Σ w of the point-to-plane residuals.
+    wrss: f64,
+    wsum: f64,
 }
 
 impl Pass {
@@ -359,6 +432,8 @@ impl Pass {
             g: Vector6::zeros(),
             count: 0,
             sse: 0.0,
+            wrss: 0.0,
+            wsum: 0.0,
         }
     }
     fn add(mut self, o: &Self) -> Self {
@@ -366,6 +441,8 @@ impl Pass {
         self.g += o.g;
         self.count += o.count;
         self.sse += o.sse;
+        self.wrss += o.wrss;
+        self.wsum += o.wsum;
         self
     }
 }
@@ -373,18 +450,18 @@ impl Pass {
 /// Fixed chunk size so that the floating-point sums do not depend on the thread count.
 const CHUNK: usize = 1024;
 
-/// One correspondence pass: exact (k-d tree) or, with `walk`, downhill from `prev`; either way `prev` ends up
+/// One correspondence pass: exact or, with `walk`, a local search from `prev`; either way `prev` ends up
 /// holding every source point's correspondence.
-fn pass(
+fn pass<T: NearestTarget>(
     source: &[Point3<f64>],
-    target: &IcpTarget,
+    target: &T,
     t: &Isometry3<f64>,
     p: &IcpParams,
     prev: &mut [u32],
     walk: bool,
+    pivot: &Vector3<f64>,
 ) -> Pass {
     let d2 = (p.max_correspondence_distance * p.max_correspondence_distance) as f32;
-    let graph = if walk { Some(target.graph()) } else { None };
     let parts: Vec<Pass> = source
         .par_chunks(CHUNK)
         .zip(prev.par_chunks_mut(CHUNK))
@@ -393,16 +470,14 @@ fn pass(
             for (s, last) in chunk.iter().zip(prev.iter_mut()) {
                 let q = t * s;
                 let qf = [q.x as f32, q.y as f32, q.z as f32];
-                let (j, dist2) = match graph {
-                    Some(g) => target.walk(g, &qf, *last as usize),
-                    None => target.nearest(&qf),
+                let Some((j, dist2)) = target.find(&qf, last, walk) else {
+                    continue;
                 };
-                *last = j as u32;
                 if dist2 > d2 {
                     continue;
                 }
-                let tp = target.points[j];
-                let n = target.normals[j].cast::<f64>();
+                let tp = target.point(j);
+                let n = target.normal(j).cast::<f64>();
                 let diff = q.coords - Vector3::new(tp[0] as f64, tp[1] as f64, tp[2] as f64);
                 let r = n.dot(&diff);
                 let w = p.kernel.weight(r);
@@ -411,7 +486,9 @@ fn pass(
                 if w <= 0.0 {
                     continue;
                 }
-                let c = q.coords.cross(&n);
+                acc.wrss += w * r * r;
+                acc.wsum += w;
+                let c = (q.coords - pivot).cross(&n);
                 let jac = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
                 acc.h += w * jac * jac.transpose();
                 acc.g += w * r * jac;
@@ -429,6 +506,22 @@ pub fn point_to_plane(
     target: &IcpTarget,
     init: &Isometry3<f64>,
     params: &IcpParams,
+) -> Result<IcpResult, RegistrationError> {
+    solve(source, target, init, params, 0.0, Vector3::zeros())
+}
+
+/// The Gauss–Newton loop over any [`NearestTarget`]. `damping` > 0 adds `damping · trace(H) / 6` to the
+/// diagonal of the normal equations (Levenberg–Marquardt): a direction the geometry does not constrain (a
+/// corridor's axis) then moves by almost nothing instead of making the system singular, and the returned
+/// `hessian` shows it as a near-zero eigenvalue. 0: plain Gauss–Newton, singular systems are errors. The
+/// perturbation's rotation turns about `pivot` (target frame): `T ← Tr(pivot) · exp(δ) · Tr(−pivot) · T`.
+pub(crate) fn solve<T: NearestTarget>(
+    source: &[Point3<f32>],
+    target: &T,
+    init: &Isometry3<f64>,
+    params: &IcpParams,
+    damping: f64,
+    pivot: Vector3<f64>,
 ) -> Result<IcpResult, RegistrationError> {
     check_points("ICP source", source, 3)?;
     if super::not_positive(params.max_correspondence_distance) {
@@ -454,7 +547,7 @@ pub fn point_to_plane(
         CorrespondenceSearch::KdTree => 1,
         CorrespondenceSearch::GraphWalk { exact_every } => exact_every.max(1),
     };
-    let mut cur = pass(&src, target, &t, params, &mut prev, false);
+    let mut cur = pass(&src, target, &t, params, &mut prev, false, &pivot);
     let mut cur_exact = true;
     let need = params.min_correspondences.max(6);
     let stats = |p: &Pass| {
@@ -473,7 +566,14 @@ pub fn point_to_plane(
                 source_points: src.len(),
             }));
         }
-        let Some(chol) = cur.h.cholesky() else {
+        let mut h = cur.h;
+        if damping > 0.0 {
+            let lambda = damping * h.trace() / 6.0;
+            for i in 0..6 {
+                h[(i, i)] += lambda;
+            }
+        }
+        let Some(chol) = h.cholesky() else {
             return Err(RegistrationError::failed(FailureReason::SingularSystem));
         };
         let delta = -chol.solve(&cur.g);
@@ -484,11 +584,11 @@ pub fn point_to_plane(
         let v = Vector3::new(delta[3], delta[4], delta[5]);
         let update =
             Isometry3::from_parts(Translation3::from(v), UnitQuaternion::from_scaled_axis(w));
-        t = update * t;
+        t = Translation3::from(pivot) * update * Translation3::from(-pivot) * t;
         iterations += 1;
         let before = stats(&cur);
         let walk = !iterations.is_multiple_of(exact_every);
-        cur = pass(&src, target, &t, params, &mut prev, walk);
+        cur = pass(&src, target, &t, params, &mut prev, walk, &pivot);
         cur_exact = !walk;
         let now = stats(&cur);
         if (before.0 - now.0).abs() < params.relative_fitness
@@ -501,7 +601,7 @@ pub fn point_to_plane(
         }
     }
     if !cur_exact {
-        cur = pass(&src, target, &t, params, &mut prev, false);
+        cur = pass(&src, target, &t, params, &mut prev, false, &pivot);
     }
     if cur.count < need {
         return Err(RegistrationError::failed(FailureReason::NoOverlap {
@@ -516,6 +616,13 @@ pub fn point_to_plane(
         rmse,
         inliers: cur.count,
         iterations,
+        hessian: cur.h,
+        residual_variance: if cur.wsum > 0.0 {
+            cur.wrss / cur.wsum
+        } else {
+            0.0
+        },
+        pivot,
     })
 }
 

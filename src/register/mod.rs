@@ -6,6 +6,7 @@
 //! - [`matching`]: mutual-nearest-neighbour feature matching with blocked GEMM distances, any dimension;
 //! - [`ransac`]: correspondence RANSAC on 3-point samples with adaptive stopping, seeded and thread-count independent;
 //! - [`kabsch`]: closed-form rigid alignment of paired points;
+//! - [`local_map`]: a voxel-hashed, incrementally updated target for scan-to-map ICP (tracking);
 //! - [`pipeline`]: the variants ([`Method`]) composed from the above: `icp`, `fpfh`, `fpfh+icp`, and
 //!   "features supplied by the caller → matching → RANSAC → optional ICP" for the deep-local-feature variants.
 //!
@@ -14,6 +15,7 @@
 pub mod fpfh;
 pub mod icp;
 pub mod kabsch;
+pub mod local_map;
 pub mod matching;
 pub mod pipeline;
 pub mod ransac;

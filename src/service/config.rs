@@ -185,6 +185,10 @@ pub struct IpcConfig {
     /// `memory_limit` (measured every housekeeping tick; the robots already served keep being served).
     /// 0: no bound.
     pub max_resident_mib: usize,
+    /// Most glibc malloc arenas (`mallopt(M_ARENA_MAX)`, set once at start, before the worker threads exist): each
+    /// thread that allocates otherwise gets an arena of its own, up to 8 per core, whose freed pages stay resident.
+    /// 0: the allocator's default. The environment's `MALLOC_ARENA_MAX`, where set, wins.
+    pub allocator_arenas: usize,
     /// Interval of the housekeeping tick (dead-client cleanup, statistics), seconds.
     pub housekeeping_s: f64,
     /// How long a robot's session stays with a client that has gone silent, seconds: until then a register
@@ -202,6 +206,7 @@ impl Default for IpcConfig {
             scan_queue_depth: 1,
             max_queued_mib: 512,
             max_resident_mib: 0,
+            allocator_arenas: 2,
             housekeeping_s: 1.0,
             session_lease_s: 10.0,
         }
@@ -352,6 +357,13 @@ impl ServiceConfig {
             n,
             n <= 1 << 30,
             "0 (no bound) to 1073741824",
+        )?;
+        let n = ipc.allocator_arenas;
+        check(
+            "ipc.allocator_arenas",
+            n,
+            n <= 1024,
+            "0 (the allocator's default) to 1024",
         )?;
         // Both become a `Duration`, which holds no more than u64 seconds: bounded well below that.
         let t = ipc.housekeeping_s;

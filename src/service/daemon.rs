@@ -588,6 +588,18 @@ impl State {
                 ports.robot.schedule(&self.pool);
             }
         }
+        for (key, old, new) in [
+            ("workers", self.config.workers, reload.config.workers),
+            (
+                "ipc.allocator_arenas",
+                self.config.ipc.allocator_arenas,
+                reload.config.ipc.allocator_arenas,
+            ),
+        ] {
+            if old != new {
+                tracing::warn!("{key} {old} -> {new} takes effect at the next start, not on reload");
+            }
+        }
         let old_id = std::mem::take(&mut self.map.map_id);
         self.map = reload.map;
         self.config = reload.config;

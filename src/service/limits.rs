@@ -205,6 +205,50 @@ fn trim_heap() {
     }
 }
 
+/// How the allocator's arenas were bounded at start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum ArenaBound {
+    /// `M_ARENA_MAX` set to this.
+    Set(usize),
+    /// The environment's `MALLOC_ARENA_MAX` decides (glibc read it at start).
+    FromEnvironment,
+    /// The config asks for the allocator's default (0).
+    Default,
+    /// Not glibc, or `mallopt` refused the value.
+    Unavailable,
+}
+
+/// Bounds the allocator's arenas to `arenas` (0: leave the default) unless `MALLOC_ARENA_MAX` is in the
+/// environment. Call it before the worker threads exist: an arena that exists stays.
+pub(crate) fn bound_arenas(arenas: usize) -> ArenaBound {
+    if std::env::var_os("MALLOC_ARENA_MAX").is_some() {
+        return ArenaBound::FromEnvironment;
+    }
+    if arenas == 0 {
+        return ArenaBound::Default;
+    }
+    set_arena_max(arenas)
+}
+
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn set_arena_max(arenas: usize) -> ArenaBound {
+    let Ok(n) = libc::c_int::try_from(arenas) else {
+        return ArenaBound::Unavailable;
+    };
+    // SAFETY: mallopt only sets an allocator parameter; M_ARENA_MAX takes any positive count.
+    let ok = unsafe { libc::mallopt(libc::M_ARENA_MAX, n) };
+    if ok == 1 {
+        ArenaBound::Set(arenas)
+    } else {
+        ArenaBound::Unavailable
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn set_arena_max(_arenas: usize) -> ArenaBound {
+    ArenaBound::Unavailable
+}
+
 /// The process's resident set size, from `/proc/self/statm` (pages × page size); `None` where it cannot be read.
 pub(crate) fn resident_bytes() -> Option<u64> {
     let statm = std::fs::read_to_string("/proc/self/statm").ok()?;

@@ -88,6 +88,17 @@ struct Plane {
 pub fn serve(config_file: Option<PathBuf>, overrides: Overrides) -> Result<RunExit, ServiceError> {
     let config = overrides.load(config_file.as_deref())?;
     super::state::check_state_dir(&config.state_dir)?;
+    match super::limits::bound_arenas(config.ipc.allocator_arenas) {
+        super::limits::ArenaBound::Set(n) => tracing::info!("at most {n} allocator arenas"),
+        super::limits::ArenaBound::FromEnvironment => {
+            tracing::info!("allocator arenas as MALLOC_ARENA_MAX says")
+        }
+        super::limits::ArenaBound::Default => {}
+        super::limits::ArenaBound::Unavailable => tracing::warn!(
+            "ipc.allocator_arenas = {} could not be set (not glibc?): the allocator's default applies",
+            config.ipc.allocator_arenas
+        ),
+    }
     let metrics_addr = config
         .metrics
         .address()

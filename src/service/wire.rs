@@ -51,6 +51,7 @@ pub fn source_to_wire(s: FixSource) -> PoseSource {
     match s {
         FixSource::Coarse => PoseSource::Coarse,
         FixSource::Fine => PoseSource::Fine,
+        FixSource::Tracked => PoseSource::Tracked,
     }
 }
 

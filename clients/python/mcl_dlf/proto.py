@@ -22,7 +22,7 @@ ODOM_HAS_TWIST = 1
 ODOM_HAS_COVARIANCE = 2
 
 STATUS = {1: "initializing", 2: "converging", 3: "tracking", 4: "lost", 5: "unconfirmed"}
-SOURCE = {1: "odometry", 2: "coarse", 3: "fine", 4: "rejection"}
+SOURCE = {1: "odometry", 2: "coarse", 3: "fine", 4: "rejection", 5: "tracked"}
 FINE_METHOD = {0: "none", 1: "icp", 2: "fpfh", 3: "fpfh+icp", 4: "dlf", 5: "dlf+icp"}
 FINE_RESULT = {0: "not_run", 1: "accepted", 2: "rejected"}
 ERROR_CODES = [

@@ -1,0 +1,311 @@
+//! Scan-rate tracking: between two MCL updates, every scan of a tracked robot is registered against a local map
+//! built from the clouds of the map nodes around its estimate (point-to-plane ICP, warm-started from the fused
+//! pose `T_map_odom · T_odom_base`, a Huber kernel), and an accepted registration becomes a fix of its own.
+//!
+//! The MCL and fine-stage updates keep running every `update_distance` as the monitor: tracking is armed only by
+//! an update that leaves the robot `tracking` with an accepted fine registration, and disarmed by any other
+//! update, by `max_failures` rejected registrations in a row, or by an update whose pose disagrees with the
+//! tracked one by more than `max_disagreement_m` (the robot is handed back to the MCL; a kidnapping is then
+//! found by the usual rules). This module holds the local map and the decision; the localizer feeds it.
+
+use crate::cloud::PointCloud;
+use crate::cloud::filters::try_voxel_downsample;
+use crate::cloud::normals::{NormalParams, estimate_normals};
+use crate::geometry::Pose;
+use crate::map::Map;
+use crate::mcl::MapNodes;
+use crate::register::RegistrationError;
+use crate::register::icp::{IcpParams, IcpResult, RobustKernel};
+use crate::register::local_map::{LocalMap, LocalMapError, Neighbourhood};
+use nalgebra::{Matrix6, Point3};
+use std::fmt;
+
+/// `[localizer.scan_tracking]`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScanTrackingConfig {
+    /// Register every scan of a tracked robot between MCL updates and publish a fix for it.
+    pub enabled: bool,
+    /// Voxel of the scan before registration, metres.
+    pub scan_voxel: f32,
+    /// Spacing of the local map's points (one per voxel of this size), metres.
+    pub map_voxel: f32,
+    /// Map nodes whose clouds make up the local map: the ones nearest to the estimate.
+    pub nodes: usize,
+    /// The estimate's travel after which the local map's nodes are chosen again, metres.
+    pub refresh_m: f64,
+    /// Correspondence distance (also the search cell's size), metres.
+    pub max_correspondence_m: f64,
+    /// Search cells around a point's own: 1, 7 or 27 (`one`, `seven`, `twentyseven`).
+    pub neighbourhood: Neighbourhood,
+    /// Huber kernel scale on the point-to-plane residual, metres.
+    pub huber_m: f64,
+    /// Gauss–Newton iteration limit.
+    pub max_iterations: usize,
+    /// A registration is accepted when this share of the scan's points has a correspondence, at least.
+    pub min_fitness: f64,
+    /// ...and when it moves the warm start by at most this, metres (the odometry between two scans is
+    /// centimetres off; a larger correction is a wrong convergence).
+    pub max_correction_m: f64,
+    /// Rejected registrations in a row after which tracking is disarmed until the next confirming update.
+    pub max_failures: usize,
+    /// An MCL update whose pose is farther than this from the tracked pose disarms tracking, metres.
+    pub max_disagreement_m: f64,
+}
+
+impl Default for ScanTrackingConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            scan_voxel: 0.5,
+            map_voxel: 0.25,
+            nodes: 3,
+            refresh_m: 1.0,
+            max_correspondence_m: 0.5,
+            neighbourhood: Neighbourhood::Seven,
+            huber_m: 0.1,
+            max_iterations: 15,
+            min_fitness: 0.5,
+            max_correction_m: 0.5,
+            max_failures: 3,
+            max_disagreement_m: 1.0,
+        }
+    }
+}
+
+/// Normals of the local map's points: 20 neighbours within 1 m, turned toward the node's sensor.
+const MAP_NORMALS: NormalParams = NormalParams {
+    k: 20,
+    radius: Some(1.0),
+    viewpoint: Point3::new(0.0, 0.0, 0.0),
+};
+
+/// Smallest standard deviations a tracked fix claims (the map nodes' own error, and what ICP's Hessian leaves out:
+/// correlated residuals): position, metres, and angles, radians.
+const MIN_SIGMA_M: f64 = 0.02;
+const MIN_SIGMA_RAD: f64 = 0.002;
+/// Residual variance floor of the Hessian covariance (1 cm point-to-plane), m².
+const MIN_RESIDUAL_VARIANCE: f64 = 1e-4;
+
+/// Why a scan got no tracked fix.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrackRejection {
+    /// Too few of the scan's points found a map point.
+    LowFitness {
+        /// Share of points with a correspondence.
+        fitness: f64,
+    },
+    /// The registration moved the warm start too far.
+    Correction {
+        /// Distance moved, metres.
+        metres: f64,
+    },
+    /// The registration failed (too few correspondences, a bad scan): the registration error's text.
+    Failed(String),
+    /// The local map could not be built (no node cloud near the estimate).
+    NoLocalMap(String),
+}
+
+impl fmt::Display for TrackRejection {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::LowFitness { fitness } => write!(f, "tracking fitness {fitness:.3} is too low"),
+            Self::Correction { metres } => {
+                write!(f, "tracking moved the odometry's pose by {metres:.2} m")
+            }
+            Self::Failed(e) => write!(f, "tracking registration failed: {e}"),
+            Self::NoLocalMap(why) => write!(f, "no local map: {why}"),
+        }
+    }
+}
+
+/// An accepted scan registration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tracked {
+    /// `T_map_base`.
+    pub pose: Pose,
+    /// Covariance over (x, y, z, roll, pitch, yaw), from the registration's Hessian.
+    pub covariance: Matrix6<f64>,
+    /// The registration.
+    pub result: IcpResult,
+    /// Points of the scan registered, and of the local map.
+    pub scan_points: usize,
+    /// Points of the local map.
+    pub map_points: usize,
+}
+
+/// Whether tracking runs, and why not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Mode {
+    /// Waiting for an update that confirms the track.
+    Disarmed,
+    /// Every scan between updates is registered; the count of rejections in a row.
+    Armed { failures: usize },
+}
+
+/// The tracking state of one robot: its local map and its mode.
+pub(crate) struct ScanTracker {
+    config: ScanTrackingConfig,
+    local: LocalMap,
+    refreshed_at: Option<[f64; 2]>,
+    mode: Mode,
+}
+
+impl fmt::Debug for ScanTracker {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("ScanTracker")
+            .field("mode", &self.mode)
+            .field("local", &self.local)
+            .finish()
+    }
+}
+
+impl ScanTracker {
+    /// A disarmed tracker with an empty local map.
+    pub(crate) fn new(config: ScanTrackingConfig) -> Result<Self, LocalMapError> {
+        let local = LocalMap::new(
+            config.max_correspondence_m as f32,
+            config.map_voxel,
+            config.neighbourhood,
+        )?;
+        Ok(Self {
+            config,
+            local,
+            refreshed_at: None,
+            mode: Mode::Disarmed,
+        })
+    }
+
+    /// Whether the next scan between updates is registered.
+    pub(crate) fn armed(&self) -> bool {
+        matches!(self.mode, Mode::Armed { .. })
+    }
+
+    /// After an MCL update with output `pose`: armed when `confirmed` (tracking, fine registration accepted) and
+    /// the pose agrees with where tracking had the robot (`tracked`, the fused pose before the update's own
+    /// correction); disarmed otherwise. Returns the disagreement that disarmed it, if that was the reason.
+    pub(crate) fn after_update(
+        &mut self,
+        confirmed: bool,
+        pose: &Pose,
+        tracked: Option<&Pose>,
+    ) -> Option<f64> {
+        let gap = tracked
+            .filter(|_| self.armed())
+            .map(|t| (t.translation.vector - pose.translation.vector).norm())
+            .filter(|&d| d > self.config.max_disagreement_m);
+        self.mode = if confirmed && gap.is_none() {
+            Mode::Armed { failures: 0 }
+        } else {
+            Mode::Disarmed
+        };
+        gap
+    }
+
+    /// Registers `scan` (base frame) from the warm start `guess` (`T_map_base`) against the local map around it.
+    pub(crate) fn track(
+        &mut self,
+        map: &Map,
+        nodes: &MapNodes,
+        scan: &PointCloud,
+        guess: &Pose,
+    ) -> Result<Tracked, TrackRejection> {
+        let outcome = self.register(map, nodes, scan, guess);
+        if let Mode::Armed { failures } = &mut self.mode {
+            match &outcome {
+                Ok(_) => *failures = 0,
+                Err(_) => {
+                    *failures += 1;
+                    if *failures >= self.config.max_failures {
+                        self.mode = Mode::Disarmed;
+                    }
+                }
+            }
+        }
+        outcome
+    }
+
+    fn register(
+        &mut self,
+        map: &Map,
+        nodes: &MapNodes,
+        scan: &PointCloud,
+        guess: &Pose,
+    ) -> Result<Tracked, TrackRejection> {
+        self.refresh(map, nodes, [guess.translation.x, guess.translation.y])?;
+        let cloud = try_voxel_downsample(scan, self.config.scan_voxel)
+            .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+        let params = IcpParams {
+            max_correspondence_distance: self.config.max_correspondence_m,
+            max_iterations: self.config.max_iterations,
+            kernel: RobustKernel::Huber(self.config.huber_m),
+            min_update: 1e-4,
+            ..IcpParams::default()
+        };
+        let result = self
+            .local
+            .align(&cloud.points, guess, &params)
+            .map_err(|e: RegistrationError| TrackRejection::Failed(e.to_string()))?;
+        if result.fitness < self.config.min_fitness {
+            return Err(TrackRejection::LowFitness {
+                fitness: result.fitness,
+            });
+        }
+        let metres = (result.transform.translation.vector - guess.translation.vector).norm();
+        if metres > self.config.max_correction_m {
+            return Err(TrackRejection::Correction { metres });
+        }
+        let mut covariance = result.covariance(MIN_RESIDUAL_VARIANCE);
+        for i in 0..6 {
+            let floor = if i < 3 { MIN_SIGMA_M } else { MIN_SIGMA_RAD };
+            covariance[(i, i)] += floor * floor;
+        }
+        Ok(Tracked {
+            pose: result.transform,
+            covariance,
+            scan_points: cloud.len(),
+            map_points: self.local.len(),
+            result,
+        })
+    }
+
+    /// Chooses the local map's nodes again when the estimate has moved `refresh_m` since the last choice: the
+    /// `nodes` nearest to `at`; the clouds of new ones go in, the others out.
+    fn refresh(&mut self, map: &Map, nodes: &MapNodes, at: [f64; 2]) -> Result<(), TrackRejection> {
+        let moved = self
+            .refreshed_at
+            .is_none_or(|p| (p[0] - at[0]).hypot(p[1] - at[1]) >= self.config.refresh_m);
+        if !moved && !self.local.is_empty() {
+            return Ok(());
+        }
+        let want = nodes.nearest_nodes(at, self.config.nodes.max(1));
+        let stale: Vec<usize> = self.local.sources().filter(|s| !want.contains(s)).collect();
+        for s in stale {
+            self.local.remove(s);
+        }
+        for &n in &want {
+            if self.local.contains(n) {
+                continue;
+            }
+            let cloud = map
+                .node_cloud(n)
+                .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+            let cloud = try_voxel_downsample(&cloud, self.config.map_voxel)
+                .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+            let normals = estimate_normals(&cloud, &MAP_NORMALS);
+            let Some(node_pose) = map.nodes().get(n).map(|node| node.pose()) else {
+                return Err(TrackRejection::NoLocalMap(format!("node {n} is not in the map")));
+            };
+            self.local
+                .insert(n, &node_pose, &cloud.points, &normals.normals)
+                .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+        }
+        self.refreshed_at = Some(at);
+        if self.local.is_empty() {
+            return Err(TrackRejection::NoLocalMap(
+                "the nearest nodes have no points".into(),
+            ));
+        }
+        Ok(())
+    }
+}

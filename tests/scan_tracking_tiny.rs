@@ -1,0 +1,187 @@
+//! Scan tracking (`[localizer.scan_tracking]`) on the simulator's `tiny` world with scans 0.5 m apart (two scans
+//! per MCL update): once tracking, every scan gets a fix (the MCL updates and, between them, the tracked ones),
+//! the tracked fixes stay on the ground truth, and a kidnapping in tracking mode is still reported and recovered
+//! from within 20 m.
+
+use mcl_dlf::geometry::Pose;
+use mcl_dlf::localizer::{
+    FineConfig, FineMethod, FineStage, FixSource, Localizer, LocalizerConfig, ScanTrackingConfig,
+    SkipReason, Status,
+};
+use mcl_dlf::map::Map;
+use mcl_dlf::map::descriptor::build_descriptor;
+use mcl_dlf::net::descriptor::DescriptorKind;
+use mcl_dlf::register::Method;
+use std::sync::{Arc, OnceLock};
+
+mod common;
+
+const QUERY: &str = "2025-06-15";
+/// Seconds between scans: 0.5 m at 1.25 m/s.
+const SCAN_DT_NS: i64 = 400_000_000;
+
+fn world() -> &'static common::TinyWorld {
+    static W: OnceLock<common::TinyWorld> = OnceLock::new();
+    W.get_or_init(|| common::tiny_scancontext_world("scan_tracking_tiny", 0.5))
+}
+
+fn localizer(map: &Arc<Map>, tracking: bool, method: Method) -> Localizer {
+    let (d, _) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
+    let config = LocalizerConfig {
+        scan_tracking: ScanTrackingConfig {
+            enabled: tracking,
+            ..ScanTrackingConfig::default()
+        },
+        ..LocalizerConfig::default()
+    };
+    let fine = FineConfig {
+        method: FineMethod::Register(method),
+        ..FineConfig::default()
+    };
+    let stage = Arc::new(FineStage::new(map.clone(), None, fine).unwrap());
+    Localizer::new(Arc::new(map.nodes_for_mcl().unwrap()), d, config).with_fine(stage)
+}
+
+fn planar_error(a: &Pose, b: &Pose) -> f64 {
+    (a.translation.vector - b.translation.vector).xy().norm()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    assert!(!v.is_empty());
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Replays the first `n` scans; per scan: the fix's source and error, or `None` when no fix came.
+fn replay(l: &mut Localizer, n: usize) -> Vec<Option<(FixSource, Status, f64)>> {
+    let w = world();
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let odo = session.odometry.as_ref().unwrap();
+    let mut out = Vec::new();
+    for (i, o) in odo.iter().enumerate().take(n.min(session.len())) {
+        let stamp = i as i64 * SCAN_DT_NS;
+        l.on_odometry(stamp, o);
+        let gt = *session.ground_truth_at(i).unwrap();
+        out.push(
+            match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
+                Ok(fix) => Some((fix.source, fix.status, planar_error(&fix.pose, &gt))),
+                Err(SkipReason::NotDue { .. } | SkipReason::Tracking(_)) => None,
+                Err(e) => panic!("scan {i}: {e:?}"),
+            },
+        );
+    }
+    out
+}
+
+#[test]
+fn once_tracking_every_scan_gets_a_fix_and_the_tracked_ones_stay_on_the_truth() {
+    let map = Arc::new(Map::open(&world().map).unwrap());
+    const N: usize = 160;
+    let mut on = localizer(&map, true, Method::Icp);
+    let with = replay(&mut on, N);
+    let first = with
+        .iter()
+        .position(|f| matches!(f, Some((FixSource::Tracked, _, _))))
+        .expect("scan tracking never armed");
+    let after = &with[first..];
+    let fixes = after.iter().filter(|f| f.is_some()).count();
+    let tracked: Vec<f64> = after
+        .iter()
+        .filter_map(|f| match f {
+            Some((FixSource::Tracked, _, e)) => Some(*e),
+            _ => None,
+        })
+        .collect();
+    eprintln!(
+        "armed at scan {first}; {fixes} fixes for {} scans, {} tracked, median {:.3} m, max {:.3} m",
+        after.len(),
+        tracked.len(),
+        median(tracked.clone()),
+        tracked.iter().cloned().fold(0.0, f64::max)
+    );
+    assert!(first < 40, "armed only at scan {first}");
+    assert!(
+        fixes as f64 >= 0.95 * after.len() as f64,
+        "{fixes} fixes for {} scans once tracking",
+        after.len()
+    );
+    // Half the scans fall between two updates.
+    assert!(
+        tracked.len() as f64 >= 0.4 * after.len() as f64,
+        "{} tracked",
+        tracked.len()
+    );
+    assert!(median(tracked.clone()) < 0.10, "median {}", median(tracked));
+    // Without tracking the same drive gets a fix only at the updates: every other scan.
+    let mut off = localizer(&map, false, Method::Icp);
+    let without = replay(&mut off, N);
+    let plain = without[first..].iter().filter(|f| f.is_some()).count();
+    assert!(
+        (plain as f64) < 0.6 * after.len() as f64,
+        "{plain} fixes without tracking"
+    );
+    assert!(
+        without.iter().flatten().all(|f| f.0 != FixSource::Tracked),
+        "tracked fixes with tracking off"
+    );
+}
+
+#[test]
+fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
+    let w = world();
+    let map = Arc::new(Map::open(&w.map).unwrap());
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let odo = session.odometry.as_ref().unwrap();
+    let mut l = localizer(&map, true, Method::FpfhIcp);
+    // Scans 0..KIDNAP_AT, then the robot is carried to scan RESUME (about 60 m on, on the map) while its odometry
+    // runs on from where it was.
+    const KIDNAP_AT: usize = 32;
+    const RESUME: usize = 92;
+    let rebase = odo[KIDNAP_AT - 1] * odo[RESUME].inverse();
+    let gt = |i: usize| *session.ground_truth_at(i).unwrap();
+    let (mut tracked_before, mut lost_at, mut found_at) = (false, None, None);
+    let (mut travel, mut prev_gt): (f64, Option<Pose>) = (0.0, None);
+    let mut stamp = 0i64;
+    let mut updates_after = 0;
+    for i in (0..KIDNAP_AT).chain(RESUME..session.len().min(RESUME + 60)) {
+        let kidnapped = i >= RESUME;
+        stamp += SCAN_DT_NS;
+        if kidnapped {
+            if let Some(p) = prev_gt {
+                travel += planar_error(&gt(i), &p);
+            }
+            prev_gt = Some(gt(i));
+        }
+        l.on_odometry(stamp, &if kidnapped { rebase * odo[i] } else { odo[i] });
+        let fix = match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
+            Ok(f) => f,
+            Err(SkipReason::NotDue { .. } | SkipReason::Tracking(_)) => continue,
+            Err(e) => panic!("{e:?}"),
+        };
+        let err = planar_error(&fix.pose, &gt(i));
+        eprintln!(
+            "scan {i}: {:?} {:?} error {err:.2} m, travel after kidnapping {travel:.1} m",
+            fix.status, fix.source
+        );
+        if !kidnapped {
+            tracked_before |= fix.source == FixSource::Tracked && err < 0.5;
+            continue;
+        }
+        // A tracked fix after the kidnapping is never confidently wrong for long: tracking is handed back.
+        if fix.source != FixSource::Tracked {
+            updates_after += 1;
+        }
+        if fix.status == Status::Lost && lost_at.is_none() {
+            lost_at = Some(updates_after);
+        }
+        if lost_at.is_some() && found_at.is_none() && fix.status == Status::Tracking {
+            assert!(err < 3.0, "tracking again, but {err:.1} m off");
+            found_at = Some(travel);
+        }
+    }
+    assert!(tracked_before, "scan tracking never ran before the kidnapping");
+    let lost = lost_at.expect("the kidnapping was never reported");
+    assert!(lost <= 4, "reported lost only at update {lost} after it");
+    let found = found_at.expect("never tracking again after the kidnapping");
+    assert!(found <= 20.0, "tracking again only after {found:.1} m");
+}
