@@ -6,13 +6,13 @@
 //! after one warm-up; never used in pass/fail tests.
 
 use mcl_dlf::cloud::filters::voxel_downsample;
+use mcl_dlf::cloud::normals::estimate_normals;
 use mcl_dlf::cloud::{PointCloud, read_cloud};
 use mcl_dlf::dataset::kitti::{read_calib_tr, read_poses};
 use mcl_dlf::geometry::{kitti_lidar_pose, pose_to_4x4};
 use mcl_dlf::register::icp::{
     CorrespondenceSearch, IcpParams, IcpTarget, RobustKernel, point_to_plane,
 };
-use mcl_dlf::cloud::normals::estimate_normals;
 use mcl_dlf::register::local_map::{LocalMap, Neighbourhood};
 use mcl_dlf::register::matching::{MatchParams, match_features};
 use mcl_dlf::register::pipeline::{Polish, fpfh_features};
@@ -242,8 +242,10 @@ fn main() {
             let (e, it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
                 (err(&r.transform, &truth), r.iterations)
             });
-            voxel_rows.push(json!({"cells": label, "ms": ms, "err": [e.0, e.1], "it": it,
-                "build_ms": build_ms, "points": local.len()}));
+            voxel_rows.push(
+                json!({"cells": label, "ms": ms, "err": [e.0, e.1], "it": it,
+                "build_ms": build_ms, "points": local.len()}),
+            );
         }
         let (def_ms, r) = median_ms(repeat, || {
             register_clouds(&source, &target, Method::Icp, Some(&init), &cfg)
@@ -765,17 +767,32 @@ fn tracking_step(repeat: usize) {
     use mcl_dlf::map::format::write_map;
     use mcl_dlf::net::descriptor::DescriptorKind;
     use mcl_dlf::sim::{self, SimOptions, WorldPreset};
-    let work = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/target/register-bench/tracking"));
+    let work = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/target/register-bench/tracking"
+    ));
     let data = work.join("tiny");
     let map_path = work.join("map.safetensors");
     if !work.join(".complete").exists() {
-        let opts = SimOptions { scan_spacing: 1.0, ..SimOptions::default() };
+        let opts = SimOptions {
+            scan_spacing: 1.0,
+            ..SimOptions::default()
+        };
         let built = sim::generate(WorldPreset::Tiny, 1, &opts, &data)
             .map_err(|e| e.to_string())
-            .and_then(|_| build_descriptor(DescriptorKind::Scancontext, None).map_err(|e| e.to_string()))
+            .and_then(|_| {
+                build_descriptor(DescriptorKind::Scancontext, None).map_err(|e| e.to_string())
+            })
             .and_then(|(d, id)| {
-                build_map(&data, &["2025-01-15".to_string()], d.as_ref(), &id, &BuildOptions::default(), &|| {})
-                    .map_err(|e| e.to_string())
+                build_map(
+                    &data,
+                    &["2025-01-15".to_string()],
+                    d.as_ref(),
+                    &id,
+                    &BuildOptions::default(),
+                    &|| {},
+                )
+                .map_err(|e| e.to_string())
             })
             .and_then(|m| write_map(&map_path, &m).map_err(|e| e.to_string()))
             .and_then(|_| std::fs::write(work.join(".complete"), b"").map_err(|e| e.to_string()));
@@ -784,7 +801,10 @@ fn tracking_step(repeat: usize) {
             std::process::exit(1);
         }
     }
-    let (Ok(map), Ok(session)) = (Map::open(&map_path), mcl_dlf::dataset::open(&data.join("2025-06-15"))) else {
+    let (Ok(map), Ok(session)) = (
+        Map::open(&map_path),
+        mcl_dlf::dataset::open(&data.join("2025-06-15")),
+    ) else {
         eprintln!("error: tracking world unreadable");
         std::process::exit(1);
     };
@@ -800,10 +820,18 @@ fn tracking_step(repeat: usize) {
         correspondence: CorrespondenceSearch::KdTree,
         ..IcpParams::default()
     };
-    let normal_params = mcl_dlf::cloud::normals::NormalParams { k: 20, radius: Some(1.0), viewpoint: Point3::origin() };
-    let drift = Isometry3::new(Vector3::new(0.02, 0.01, 0.0), Vector3::new(0.0, 0.0, 0.2f64.to_radians()));
+    let normal_params = mcl_dlf::cloud::normals::NormalParams {
+        k: 20,
+        radius: Some(1.0),
+        viewpoint: Point3::origin(),
+    };
+    let drift = Isometry3::new(
+        Vector3::new(0.02, 0.01, 0.0),
+        Vector3::new(0.0, 0.0, 0.2f64.to_radians()),
+    );
     let (mut ours_ms, mut kd_ms, mut refresh_ms) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut ours_err, mut kd_err, mut raw_pts, mut scan_pts, mut map_pts) = (Vec::new(), Vec::new(), 0, 0, 0);
+    let (mut ours_err, mut kd_err, mut raw_pts, mut scan_pts, mut map_pts) =
+        (Vec::new(), Vec::new(), 0, 0, 0);
     let mut local = match LocalMap::new(0.5, 0.25, Neighbourhood::Seven) {
         Ok(l) => l,
         Err(e) => {
@@ -813,7 +841,9 @@ fn tracking_step(repeat: usize) {
     };
     let n = session.len().min(60);
     for i in 0..n {
-        let (Ok(scan), Some(gt)) = (session.read_scan(i), session.ground_truth_at(i)) else { continue };
+        let (Ok(scan), Some(gt)) = (session.read_scan(i), session.ground_truth_at(i)) else {
+            continue;
+        };
         let gt = *gt;
         let t0 = Instant::now();
         let want = nodes.nearest_nodes([gt.translation.x, gt.translation.y], 3);
@@ -825,7 +855,9 @@ fn tracking_step(repeat: usize) {
             if local.contains(j) {
                 continue;
             }
-            let Ok(cloud) = map.node_cloud(j) else { continue };
+            let Ok(cloud) = map.node_cloud(j) else {
+                continue;
+            };
             let cloud = voxel_downsample(&cloud, 0.25);
             let nrm = estimate_normals(&cloud, &normal_params);
             let _ = local.insert(j, &map.nodes()[j].pose(), &cloud.points, &nrm.normals);
@@ -841,8 +873,14 @@ fn tracking_step(repeat: usize) {
             ours_ms.push(ms);
             ours_err.push(err(&r.transform, &gt).0);
         }
-        let pts: Vec<Point3<f32>> = local.points().iter().map(|p| Point3::new(p[0], p[1], p[2])).collect();
-        let Ok(kd) = IcpTarget::with_normals(&pts, local.normals()) else { continue };
+        let pts: Vec<Point3<f32>> = local
+            .points()
+            .iter()
+            .map(|p| Point3::new(p[0], p[1], p[2]))
+            .collect();
+        let Ok(kd) = IcpTarget::with_normals(&pts, local.normals()) else {
+            continue;
+        };
         let (ms, r) = median_ms(repeat, || point_to_plane(&src.points, &kd, &init, &params));
         if let Ok(r) = r {
             kd_ms.push(ms);
@@ -859,13 +897,30 @@ fn tracking_step(repeat: usize) {
     let k = n.max(1);
     println!(
         "Scan-to-local-map ICP, simulated HDL-32E drive (tiny world, {n} scans; {} raw points, {} after the 0.5 m voxel; local map {} points from 3 nodes):\n",
-        raw_pts / k, scan_pts / k, map_pts / k
+        raw_pts / k,
+        scan_pts / k,
+        map_pts / k
     );
-    println!("| search | ICP ms median | p90 | error median | local-map refresh ms median | k-d tree / voxel |");
+    println!(
+        "| search | ICP ms median | p90 | error median | local-map refresh ms median | k-d tree / voxel |"
+    );
     println!("|---|---:|---:|---:|---:|---:|");
-    let p90 = |v: &[f64]| if v.is_empty() { f64::NAN } else { v[(v.len() * 9 / 10).min(v.len() - 1)] };
+    let p90 = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v[(v.len() * 9 / 10).min(v.len() - 1)]
+        }
+    };
     let (om, km) = (med(&mut ours_ms), med(&mut kd_ms));
     let (oe, ke, rm) = (med(&mut ours_err), med(&mut kd_err), med(&mut refresh_ms));
-    println!("| voxel hash, 7 cells (ours) | {om:.2} | {:.2} | {oe:.3} m | {rm:.1} | {:.2} |", p90(&ours_ms), km / om);
-    println!("| k-d tree (same ICP, same local map) | {km:.2} | {:.2} | {ke:.3} m | - | 1.00 |", p90(&kd_ms));
+    println!(
+        "| voxel hash, 7 cells (ours) | {om:.2} | {:.2} | {oe:.3} m | {rm:.1} | {:.2} |",
+        p90(&ours_ms),
+        km / om
+    );
+    println!(
+        "| k-d tree (same ICP, same local map) | {km:.2} | {:.2} | {ke:.3} m | - | 1.00 |",
+        p90(&kd_ms)
+    );
 }

@@ -62,13 +62,11 @@ fn replay(l: &mut Localizer, n: usize) -> Vec<Option<(FixSource, Status, f64)>> 
         let stamp = i as i64 * SCAN_DT_NS;
         l.on_odometry(stamp, o);
         let gt = *session.ground_truth_at(i).unwrap();
-        out.push(
-            match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
-                Ok(fix) => Some((fix.source, fix.status, planar_error(&fix.pose, &gt))),
-                Err(SkipReason::NotDue { .. } | SkipReason::Tracking(_)) => None,
-                Err(e) => panic!("scan {i}: {e:?}"),
-            },
-        );
+        out.push(match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
+            Ok(fix) => Some((fix.source, fix.status, planar_error(&fix.pose, &gt))),
+            Err(SkipReason::NotDue { .. } | SkipReason::Tracking(_)) => None,
+            Err(e) => panic!("scan {i}: {e:?}"),
+        });
     }
     out
 }
@@ -155,7 +153,11 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
         l.on_odometry(stamp, &if kidnapped { rebase * odo[i] } else { odo[i] });
         let fix = match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
             Ok(f) => f,
-            Err(SkipReason::NotDue { .. } | SkipReason::Tracking(_)) => continue,
+            Err(SkipReason::Tracking(why)) => {
+                eprintln!("scan {i}: not tracked: {why}");
+                continue;
+            }
+            Err(SkipReason::NotDue { .. }) => continue,
             Err(e) => panic!("{e:?}"),
         };
         let err = planar_error(&fix.pose, &gt(i));
@@ -172,16 +174,23 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
             updates_after += 1;
         }
         if fix.status == Status::Lost && lost_at.is_none() {
-            lost_at = Some(updates_after);
+            lost_at = Some((updates_after, travel));
         }
         if lost_at.is_some() && found_at.is_none() && fix.status == Status::Tracking {
             assert!(err < 3.0, "tracking again, but {err:.1} m off");
             found_at = Some(travel);
         }
     }
-    assert!(tracked_before, "scan tracking never ran before the kidnapping");
-    let lost = lost_at.expect("the kidnapping was never reported");
-    assert!(lost <= 4, "reported lost only at update {lost} after it");
+    assert!(
+        tracked_before,
+        "scan tracking never ran before the kidnapping"
+    );
+    // The kidnap test of `fine_tiny` (an update every 2 m) bounds this by 4 updates: 8 m of driving.
+    let (lost, lost_travel) = lost_at.expect("the kidnapping was never reported");
+    assert!(
+        lost_travel <= 8.0,
+        "reported lost only at update {lost}, {lost_travel:.1} m after it"
+    );
     let found = found_at.expect("never tracking again after the kidnapping");
     assert!(found <= 20.0, "tracking again only after {found:.1} m");
 }

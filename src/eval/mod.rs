@@ -502,8 +502,8 @@ fn record(
     let est = &fix.estimate;
     let coarse = ScoredPose::score(&pose_from_xy_yaw(est.x, est.y, est.yaw), truth);
     let tracked = fix.source == FixSource::Tracked;
-    let fine = (fix.source == FixSource::Fine || tracked)
-        .then(|| ScoredPose::score(&fix.pose, truth));
+    let fine =
+        (fix.source == FixSource::Fine || tracked).then(|| ScoredPose::score(&fix.pose, truth));
     UpdateRecord {
         session: session.name.clone(),
         update,

@@ -319,7 +319,12 @@ fn validate_scan_tracking(t: &super::ScanTrackingConfig, section: &str) -> Resul
     non_negative(&k("refresh_m"), t.refresh_m)?;
     positive(&k("huber_m"), t.huber_m)?;
     let n = t.max_iterations;
-    check(&k("max_iterations"), n, (1..=1000).contains(&n), "1 to 1000")?;
+    check(
+        &k("max_iterations"),
+        n,
+        (1..=1000).contains(&n),
+        "1 to 1000",
+    )?;
     share(&k("min_fitness"), t.min_fitness)?;
     positive(&k("max_correction_m"), t.max_correction_m)?;
     let n = t.max_failures;

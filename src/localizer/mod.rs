@@ -18,8 +18,8 @@ pub(crate) mod tracker;
 pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
 pub use gate::OdometryIssue;
-pub use scan_track::{ScanTrackingConfig, TrackRejection, Tracked};
 pub(crate) use gate::{Admitted, OdometryGate, OdometryLimits};
+pub use scan_track::{ScanTrackingConfig, TrackRejection, Tracked};
 pub use tracker::Recognition;
 pub(crate) use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
 
@@ -415,9 +415,7 @@ impl Localizer {
             }
             due => due?,
         };
-        let tracked_before = self
-            .scan_tracking()
-            .then(|| self.t_map_odom * t_odom_base);
+        let tracked_before = self.scan_tracking().then(|| self.t_map_odom * t_odom_base);
         let fix = self.update(stamp, scan, t_odom_base)?;
         self.last_update = Some((fix.quality, fix.estimate));
         if let Some(t) = self.scan_tracker.as_mut() {

@@ -42,7 +42,8 @@ pub struct ScanTrackingConfig {
     pub huber_m: f64,
     /// Gauss–Newton iteration limit.
     pub max_iterations: usize,
-    /// A registration is accepted when this share of the scan's points has a correspondence, at least.
+    /// A registration is accepted when this share of the scan's points has a correspondence, at least (on the
+    /// tiny world a June scan against January nodes scored 0.41–0.47 where it was, 0.08 after a kidnapping).
     pub min_fitness: f64,
     /// ...and when it moves the warm start by at most this, metres (the odometry between two scans is
     /// centimetres off; a larger correction is a wrong convergence).
@@ -65,7 +66,7 @@ impl Default for ScanTrackingConfig {
             neighbourhood: Neighbourhood::Seven,
             huber_m: 0.1,
             max_iterations: 15,
-            min_fitness: 0.5,
+            min_fitness: 0.3,
             max_correction_m: 0.5,
             max_failures: 3,
             max_disagreement_m: 1.0,
@@ -294,7 +295,9 @@ impl ScanTracker {
                 .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
             let normals = estimate_normals(&cloud, &MAP_NORMALS);
             let Some(node_pose) = map.nodes().get(n).map(|node| node.pose()) else {
-                return Err(TrackRejection::NoLocalMap(format!("node {n} is not in the map")));
+                return Err(TrackRejection::NoLocalMap(format!(
+                    "node {n} is not in the map"
+                )));
             };
             self.local
                 .insert(n, &node_pose, &cloud.points, &normals.normals)

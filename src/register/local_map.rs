@@ -43,7 +43,11 @@ impl Neighbourhood {
             let mut a = [[0i32; 3]; 27];
             let mut i = 0;
             while i < 27 {
-                a[i] = [(i % 3) as i32 - 1, ((i / 3) % 3) as i32 - 1, (i / 9) as i32 - 1];
+                a[i] = [
+                    (i % 3) as i32 - 1,
+                    ((i / 3) % 3) as i32 - 1,
+                    (i / 9) as i32 - 1,
+                ];
                 i += 1;
             }
             a
@@ -243,7 +247,10 @@ impl LocalMap {
         self.points.push(*p);
         self.normals.push(*n);
         self.owner.push(id);
-        self.cells.entry(key(p, 1.0 / self.cell)).or_default().push(i);
+        self.cells
+            .entry(key(p, 1.0 / self.cell))
+            .or_default()
+            .push(i);
         true
     }
 
@@ -291,7 +298,10 @@ impl LocalMap {
         self.cells.clear();
         self.voxels.clear();
         for (i, p) in self.points.iter().enumerate() {
-            self.cells.entry(key(p, inv_cell)).or_default().push(i as u32);
+            self.cells
+                .entry(key(p, inv_cell))
+                .or_default()
+                .push(i as u32);
             self.voxels.insert(key(p, inv_dedup));
         }
     }
@@ -457,7 +467,8 @@ mod tests {
         let half = p.len() / 2;
         // Two sources that each hold part of the scene, placed 100 m from the origin (as map nodes are).
         let at = Isometry3::translation(100.0, -50.0, 2.0);
-        m.insert(1, &at, &p[..half + 600], &n[..half + 600]).expect("a");
+        m.insert(1, &at, &p[..half + 600], &n[..half + 600])
+            .expect("a");
         m.insert(2, &at, &p[half..], &n[half..]).expect("b");
         assert_eq!(m.len(), p.len());
         let truth = at
@@ -506,7 +517,9 @@ mod tests {
             ..Default::default()
         };
         let init = Isometry3::translation(0.0, 0.05, 0.0);
-        let r = m.align(&p, &init, &params).expect("align converges, damped");
+        let r = m
+            .align(&p, &init, &params)
+            .expect("align converges, damped");
         // y and z are found; x stays where the guess put it.
         assert!(r.transform.translation.y.abs() < 1e-3, "{:?}", r.transform);
         let c = r.covariance(1e-4);

@@ -597,7 +597,9 @@ impl State {
             ),
         ] {
             if old != new {
-                tracing::warn!("{key} {old} -> {new} takes effect at the next start, not on reload");
+                tracing::warn!(
+                    "{key} {old} -> {new} takes effect at the next start, not on reload"
+                );
             }
         }
         let old_id = std::mem::take(&mut self.map.map_id);
