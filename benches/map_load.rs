@@ -45,6 +45,8 @@ fn main() {
             y: (i / 600) as f64 * 3.0,
             z: 0.0,
             yaw: rng.random_range(-3.0..3.0),
+            roll: 0.0,
+            pitch: 0.0,
             drive: (i % 4) as u32,
             stamp_ns: i as i64,
         })

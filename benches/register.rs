@@ -756,11 +756,12 @@ fn fine_step_table(
 }
 
 /// The scan-to-local-map step of scan tracking on a simulated drive (the `tiny` world, HDL-32E, seed 1): a
-/// Scan Context map of one mapping drive, the local map of the 3 nodes nearest to each scan of a later drive
+/// Scan Context map of the three mapping drives, the local map of the 3 nodes nearest to each scan of a later drive
 /// (points every 0.25 m, normals from 20 neighbours), the scan at 0.5 m voxels, a warm start off the ground truth
 /// by what odometry drifts between two scans (2 cm, 1 cm, 0.2°), ≤ 15 iterations, 0.5 m threshold, Huber 0.1 m.
 /// Ours (voxel-hash search, 7 cells) beside the same ICP on a k-d tree over the same local map.
 fn tracking_step(repeat: usize) {
+    const MAPPING: [&str; 3] = ["2025-01-15", "2025-02-04", "2025-02-19"];
     use mcl_dlf::map::Map;
     use mcl_dlf::map::builder::{BuildOptions, build_map};
     use mcl_dlf::map::descriptor::build_descriptor;
@@ -778,6 +779,7 @@ fn tracking_step(repeat: usize) {
             scan_spacing: 1.0,
             ..SimOptions::default()
         };
+        let _ = std::fs::remove_dir_all(&data);
         let built = sim::generate(WorldPreset::Tiny, 1, &opts, &data)
             .map_err(|e| e.to_string())
             .and_then(|_| {
@@ -786,7 +788,7 @@ fn tracking_step(repeat: usize) {
             .and_then(|(d, id)| {
                 build_map(
                     &data,
-                    &["2025-01-15".to_string()],
+                    &MAPPING.map(String::from),
                     d.as_ref(),
                     &id,
                     &BuildOptions::default(),
@@ -832,6 +834,7 @@ fn tracking_step(repeat: usize) {
     let (mut ours_ms, mut kd_ms, mut refresh_ms) = (Vec::new(), Vec::new(), Vec::new());
     let (mut ours_err, mut kd_err, mut raw_pts, mut scan_pts, mut map_pts) =
         (Vec::new(), Vec::new(), 0, 0, 0);
+    let (mut ours_z, mut kd_z) = (Vec::new(), Vec::new());
     let mut local = match LocalMap::new(0.5, 0.25, Neighbourhood::Seven) {
         Ok(l) => l,
         Err(e) => {
@@ -869,9 +872,16 @@ fn tracking_step(repeat: usize) {
         map_pts += local.len();
         let init = gt * drift;
         let (ms, r) = median_ms(repeat, || local.align(&src.points, &init, &params));
+        let xy = |t: &Isometry3<f64>| (t.translation.vector - gt.translation.vector).xy().norm();
         if let Ok(r) = r {
             ours_ms.push(ms);
-            ours_err.push(err(&r.transform, &gt).0);
+            ours_err.push(xy(&r.transform));
+            ours_z.push((r.transform.translation.z - gt.translation.z).abs());
+            let d = gt.inverse() * r.transform;
+            eprintln!(
+                "DBG scan {i} body err x {:.3} y {:.3} z {:.3} fit {:.2} it {}",
+                d.translation.x, d.translation.y, d.translation.z, r.fitness, r.iterations
+            );
         }
         let pts: Vec<Point3<f32>> = local
             .points()
@@ -884,7 +894,8 @@ fn tracking_step(repeat: usize) {
         let (ms, r) = median_ms(repeat, || point_to_plane(&src.points, &kd, &init, &params));
         if let Ok(r) = r {
             kd_ms.push(ms);
-            kd_err.push(err(&r.transform, &gt).0);
+            kd_err.push(xy(&r.transform));
+            kd_z.push((r.transform.translation.z - gt.translation.z).abs());
         }
     }
     let med = |v: &mut Vec<f64>| -> f64 {
@@ -902,9 +913,9 @@ fn tracking_step(repeat: usize) {
         map_pts / k
     );
     println!(
-        "| search | ICP ms median | p90 | error median | local-map refresh ms median | k-d tree / voxel |"
+        "| search | ICP ms median | p90 | planar error median | z error median | local-map refresh ms median | k-d tree / voxel |"
     );
-    println!("|---|---:|---:|---:|---:|---:|");
+    println!("|---|---:|---:|---:|---:|---:|---:|");
     let p90 = |v: &[f64]| {
         if v.is_empty() {
             f64::NAN
@@ -914,13 +925,14 @@ fn tracking_step(repeat: usize) {
     };
     let (om, km) = (med(&mut ours_ms), med(&mut kd_ms));
     let (oe, ke, rm) = (med(&mut ours_err), med(&mut kd_err), med(&mut refresh_ms));
+    let (oz, kz) = (med(&mut ours_z), med(&mut kd_z));
     println!(
-        "| voxel hash, 7 cells (ours) | {om:.2} | {:.2} | {oe:.3} m | {rm:.1} | {:.2} |",
+        "| voxel hash, 7 cells (ours) | {om:.2} | {:.2} | {oe:.3} m | {oz:.3} m | {rm:.1} | {:.2} |",
         p90(&ours_ms),
         km / om
     );
     println!(
-        "| k-d tree (same ICP, same local map) | {km:.2} | {:.2} | {ke:.3} m | - | 1.00 |",
+        "| k-d tree (same ICP, same local map) | {km:.2} | {:.2} | {ke:.3} m | {kz:.3} m | - | 1.00 |",
         p90(&kd_ms)
     );
 }

@@ -1112,6 +1112,8 @@ fn map_seed_data(calibrated: bool) -> MapData {
             y: t.z,
             z: t.y,
             yaw: yaw_of(&pose),
+            roll: 0.0,
+            pitch: 0.0,
             drive: (k / 2) as u32,
             stamp_ns: frame.parse::<i64>().expect("frame") * 100_000_000,
         });

@@ -386,6 +386,8 @@ mod tests {
         assert!(e.contains("localizer.mcl.motion_noise.translation"), "{e}");
         let e = parse("[fine]\nmethd = \"icp\"\n").unwrap_err();
         assert!(e.contains("methd"), "{e}");
+        let e = parse("[scan_tracking]\nenable = true\n").unwrap_err();
+        assert!(e.contains("enable"), "{e}");
         // Known keys still parse, integers where floats are expected included.
         let c = parse("[mcl]\nparticles_per_node = 2\nsigma_position = 3\n[mcl.motion_noise]\nrotation_frac = 0.2\n")
             .unwrap();
@@ -398,7 +400,7 @@ mod tests {
     #[test]
     fn out_of_range_values_name_the_key_and_the_range() {
         assert_eq!(LocalizerConfig::default().validate("localizer"), Ok(()));
-        let cases: [(&str, &str); 6] = [
+        let cases: [(&str, &str); 7] = [
             ("max_speed = -1.0\n", "localizer.max_speed"),
             ("lost_after_updates = 0\n", "localizer.lost_after_updates"),
             ("[mcl]\nb_closest = 0\n", "localizer.mcl.b_closest"),
@@ -411,6 +413,10 @@ mod tests {
                 "localizer.mcl.motion_noise.rotation_frac",
             ),
             ("[fine]\nvoxel = 0.0\n", "voxel"),
+            (
+                "[scan_tracking]\nmap_voxel = 0.6\n",
+                "localizer.scan_tracking.map_voxel",
+            ),
         ];
         for (text, key) in cases {
             let e = parse(text).unwrap().validate("localizer").unwrap_err();

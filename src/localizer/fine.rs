@@ -1159,6 +1159,8 @@ mod tests {
             y: -15.0,
             z: 0.5,
             yaw: 0.6,
+            roll: 0.0,
+            pitch: 0.0,
             drive: 0,
             stamp_ns: 0,
         }

@@ -212,18 +212,22 @@ impl ScanTracker {
         guess: &Pose,
     ) -> Result<Tracked, TrackRejection> {
         let outcome = self.register(map, nodes, scan, guess);
+        self.note(outcome.is_ok());
+        outcome
+    }
+
+    /// Counts a registration's outcome: `max_failures` rejections in a row disarm.
+    fn note(&mut self, accepted: bool) {
         if let Mode::Armed { failures } = &mut self.mode {
-            match &outcome {
-                Ok(_) => *failures = 0,
-                Err(_) => {
-                    *failures += 1;
-                    if *failures >= self.config.max_failures {
-                        self.mode = Mode::Disarmed;
-                    }
+            if accepted {
+                *failures = 0;
+            } else {
+                *failures += 1;
+                if *failures >= self.config.max_failures {
+                    self.mode = Mode::Disarmed;
                 }
             }
         }
-        outcome
     }
 
     fn register(
@@ -310,5 +314,58 @@ impl ScanTracker {
             ));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose_from_xyz_rpy;
+
+    #[test]
+    fn armed_by_a_confirming_update_and_disarmed_by_anything_else() {
+        let mut t = ScanTracker::new(ScanTrackingConfig::default()).expect("tracker");
+        let at = |x: f64| pose_from_xyz_rpy(x, 0.0, 0.0, 0.0, 0.0, 0.0);
+        assert!(!t.armed());
+        // Not confirmed (coarse, or not tracking): stays disarmed.
+        assert_eq!(t.after_update(false, &at(0.0), None), None);
+        assert!(!t.armed());
+        assert_eq!(t.after_update(true, &at(0.0), None), None);
+        assert!(t.armed());
+        // Two rejections, then an accepted registration: the count starts again.
+        t.note(false);
+        t.note(false);
+        t.note(true);
+        t.note(false);
+        t.note(false);
+        assert!(t.armed(), "{:?}", t.mode);
+        t.note(false);
+        assert!(!t.armed(), "three rejections in a row disarm");
+        // Armed again; a confirming update 0.8 m from the tracked pose keeps it armed, one 1.5 m away disarms
+        // and says so.
+        assert_eq!(t.after_update(true, &at(1.0), None), None);
+        assert_eq!(t.after_update(true, &at(1.0), Some(&at(1.8))), None);
+        assert!(t.armed());
+        let gap = t.after_update(true, &at(2.0), Some(&at(3.5)));
+        assert!(gap.is_some_and(|g| (g - 1.5).abs() < 1e-9), "{gap:?}");
+        assert!(!t.armed());
+        // Disarmed, the tracked pose is not compared: the next confirming update arms.
+        assert_eq!(t.after_update(true, &at(2.0), Some(&at(9.0))), None);
+        assert!(t.armed());
+        assert_eq!(t.after_update(false, &at(2.0), None), None);
+        assert!(!t.armed());
+    }
+
+    #[test]
+    fn a_local_map_that_cannot_exist_is_refused() {
+        let bad = ScanTrackingConfig {
+            map_voxel: 1.0,
+            max_correspondence_m: 0.5,
+            ..ScanTrackingConfig::default()
+        };
+        assert!(matches!(
+            ScanTracker::new(bad),
+            Err(LocalMapError::DedupOverCell { .. })
+        ));
     }
 }

@@ -141,11 +141,14 @@ pub fn build_map(
                     source: e,
                 })?;
             let (cm, _) = encode_cloud(&preprocess_cloud(&cloud, &opts.preprocess));
+            let [_, _, _, roll, pitch, _] = crate::geometry::xyz_rpy_from_pose(gt);
             let node = MapNode {
                 x: gt.translation.x,
                 y: gt.translation.y,
                 z: gt.translation.z,
                 yaw: yaw_of(gt),
+                roll,
+                pitch,
                 drive: d as u32,
                 stamp_ns: s.scans[i].stamp_ns,
             };

@@ -1,4 +1,5 @@
-//! The map file: one safetensors file with tensors `node_pose` (f64, N×4: x, y, z, yaw), `node_stamp` (i64, N),
+//! The map file: one safetensors file with tensors `node_pose` (f64, N×4: x, y, z, yaw), from version 4 on
+//! `node_tilt` (f64, N×2: roll, pitch of each node's sensor; older files load with 0), `node_stamp` (i64, N),
 //! `node_drive` (u32, N), `descriptors` (f32, N×D), `cloud_offsets` (u64, N+1) and `cloud_points` (i16, P×3,
 //! centimetres in each node's sensor frame), and string metadata `format_version`, `weights_id`,
 //! `descriptor_kind`, `descriptor_dim`, `spacing`, `preprocess` (JSON), `drives` (JSON list) and, from version 2
@@ -20,7 +21,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 /// Version of the map file layout this build writes (it reads 1 up to this one).
-pub const FORMAT_VERSION: u32 = 3;
+pub const FORMAT_VERSION: u32 = 4;
 
 /// The `checksum` value of a safetensors file's bytes: the CRC-32 of its data section (after the 8-byte header
 /// length and the header). `None` when the bytes are too short to hold the header they announce.
@@ -111,6 +112,7 @@ pub fn map_bytes(path: &Path, map: &MapData) -> Result<Vec<u8>, MapError> {
         .iter()
         .flat_map(|p| [p.x, p.y, p.z, p.yaw])
         .collect();
+    let tilt: Vec<f64> = map.nodes.iter().flat_map(|p| [p.roll, p.pitch]).collect();
     let stamps: Vec<i64> = map.nodes.iter().map(|p| p.stamp_ns).collect();
     let drives: Vec<u32> = map.nodes.iter().map(|p| p.drive).collect();
     let buffers = [
@@ -119,6 +121,12 @@ pub fn map_bytes(path: &Path, map: &MapData) -> Result<Vec<u8>, MapError> {
             Dtype::F64,
             vec![n, 4],
             bytes_of(&pose, f64::to_le_bytes),
+        ),
+        (
+            "node_tilt",
+            Dtype::F64,
+            vec![n, 2],
+            bytes_of(&tilt, f64::to_le_bytes),
         ),
         (
             "node_stamp",
@@ -370,6 +378,16 @@ impl Map {
         if n == 0 {
             return Err(MapError::Empty(p()));
         }
+        // Absent before version 4: level nodes.
+        let tilt: Vec<f64> = if v >= 4 {
+            tensor("node_tilt", Dtype::F64, &[Some(n), Some(2)])?
+                .data()
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+                .collect()
+        } else {
+            vec![0.0; 2 * n]
+        };
         let stamps = tensor("node_stamp", Dtype::I64, &[Some(n)])?;
         let drive = tensor("node_drive", Dtype::U32, &[Some(n)])?;
         let desc = tensor("descriptors", Dtype::F32, &[Some(n), Some(dim)])?;
@@ -425,7 +443,9 @@ impl Map {
                 ),
             ));
         }
-        if !pose.iter().all(|v| v.is_finite()) || !descriptors.iter().all(|v| v.is_finite()) {
+        if !pose.iter().chain(&tilt).all(|v| v.is_finite())
+            || !descriptors.iter().all(|v| v.is_finite())
+        {
             return Err(MapError::Shape {
                 path: p(),
                 name: "node_pose/descriptors",
@@ -439,6 +459,8 @@ impl Map {
                 y: pose[4 * i + 1],
                 z: pose[4 * i + 2],
                 yaw: pose[4 * i + 3],
+                roll: tilt[2 * i],
+                pitch: tilt[2 * i + 1],
                 drive: drive[i],
                 stamp_ns: stamps[i],
             })
@@ -488,6 +510,8 @@ mod tests {
                     y: 2.0,
                     z: 0.5,
                     yaw: 0.3,
+                    roll: 0.0,
+                    pitch: 0.0,
                     drive: 0,
                     stamp_ns: 10,
                 },
@@ -496,6 +520,8 @@ mod tests {
                     y: 7.5,
                     z: 0.0,
                     yaw: -3.0,
+                    roll: 0.0,
+                    pitch: 0.0,
                     drive: 1,
                     stamp_ns: 20,
                 },
@@ -633,6 +659,27 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn node_tilt_round_trips_and_a_format_3_map_has_level_nodes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let mut data = sample();
+        data.nodes[0].roll = 0.02;
+        data.nodes[0].pitch = -0.03;
+        write_map(&path, &data).unwrap();
+        let m = Map::open(&path).unwrap();
+        assert_eq!((m.nodes()[0].roll, m.nodes()[0].pitch), (0.02, -0.03));
+        let (r, p, y) = m.nodes()[0].pose().rotation.euler_angles();
+        assert!((r - 0.02).abs() < 1e-12 && (p + 0.03).abs() < 1e-12 && (y - 0.3).abs() < 1e-12);
+        // Format 3 did not keep the tilt: its nodes are level, whatever else the file holds.
+        write_edited(&path, &data, |m| {
+            m.insert("format_version".into(), "3".into());
+        });
+        let m = Map::open(&path).unwrap();
+        assert_eq!((m.nodes()[0].roll, m.nodes()[0].pitch), (0.0, 0.0));
+        assert_eq!(m.nodes()[0].yaw, 0.3);
     }
 
     #[test]

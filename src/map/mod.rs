@@ -240,6 +240,11 @@ pub struct MapNode {
     pub z: f64,
     /// Heading, radians.
     pub yaw: f64,
+    /// Roll and pitch of the node's sensor (R = Rz(yaw)·Ry(pitch)·Rx(roll)), radians; its cloud is in that tilted
+    /// frame. 0 in maps of format 3 and older, which did not keep them.
+    pub roll: f64,
+    /// See `roll`.
+    pub pitch: f64,
     /// Index into [`MapMeta::drives`].
     pub drive: u32,
     /// Stamp of the node's scan, nanoseconds.
@@ -247,9 +252,9 @@ pub struct MapNode {
 }
 
 impl MapNode {
-    /// The node's planar pose as an SE(3) pose (z kept, roll = pitch = 0).
+    /// The pose of the node's sensor, `T_map_node` (the frame its cloud is in).
     pub fn pose(&self) -> crate::geometry::Pose {
-        crate::geometry::pose_from_xyz_rpy(self.x, self.y, self.z, 0.0, 0.0, self.yaw)
+        crate::geometry::pose_from_xyz_rpy(self.x, self.y, self.z, self.roll, self.pitch, self.yaw)
     }
 }
 

@@ -137,6 +137,8 @@ mod tests {
             y,
             z: 0.0,
             yaw: 0.0,
+            roll: 0.0,
+            pitch: 0.0,
             drive,
             stamp_ns: 0,
         }

@@ -270,6 +270,8 @@ mod tests {
             y: 0.0,
             z: 0.0,
             yaw: 0.0,
+            roll: 0.0,
+            pitch: 0.0,
             drive: 0,
             stamp_ns: 0,
         };
