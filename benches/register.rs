@@ -877,11 +877,6 @@ fn tracking_step(repeat: usize) {
             ours_ms.push(ms);
             ours_err.push(xy(&r.transform));
             ours_z.push((r.transform.translation.z - gt.translation.z).abs());
-            let d = gt.inverse() * r.transform;
-            eprintln!(
-                "DBG scan {i} body err x {:.3} y {:.3} z {:.3} fit {:.2} it {}",
-                d.translation.x, d.translation.y, d.translation.z, r.fitness, r.iterations
-            );
         }
         let pts: Vec<Point3<f32>> = local
             .points()
