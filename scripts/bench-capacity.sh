@@ -95,7 +95,7 @@ for i in range(1, n + 1):
 m = (run / "metrics.txt").read_text() if (run / "metrics.txt").exists() else ""
 def total(name):
     return sum(float(v) for v in re.findall(rf'^mcl_dlf_{name}{{[^}}]*}} ([0-9.e+-]+)', m, re.M))
-dropped = total("scans_dropped")
+dropped = total("scans_dropped_total")
 lat_sum, lat_n = total("update_latency_seconds_sum"), total("update_latency_seconds_count")
 mean_ms = 1000 * lat_sum / lat_n if lat_n else float("nan")
 # p99 from the latency histogram's buckets (upper bound of the bucket that holds the 99th percentile).
