@@ -211,7 +211,9 @@ impl ScanTracker {
         scan: &PointCloud,
         guess: &Pose,
     ) -> Result<Tracked, TrackRejection> {
-        let outcome = self.register(map, nodes, scan, guess);
+        let outcome = self
+            .refresh(map, nodes, [guess.translation.x, guess.translation.y])
+            .and_then(|()| self.register(scan, guess));
         self.note(outcome.is_ok());
         outcome
     }
@@ -230,14 +232,8 @@ impl ScanTracker {
         }
     }
 
-    fn register(
-        &mut self,
-        map: &Map,
-        nodes: &MapNodes,
-        scan: &PointCloud,
-        guess: &Pose,
-    ) -> Result<Tracked, TrackRejection> {
-        self.refresh(map, nodes, [guess.translation.x, guess.translation.y])?;
+    /// ICP of the scan against the local map from `guess`, and the acceptance tests.
+    fn register(&self, scan: &PointCloud, guess: &Pose) -> Result<Tracked, TrackRejection> {
         let cloud = try_voxel_downsample(scan, self.config.scan_voxel)
             .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
         let params = IcpParams {
