@@ -219,6 +219,18 @@ fn main() {
         let walk_e = r
             .as_ref()
             .map_or((f64::NAN, f64::NAN), |r| err(&r.transform, &truth));
+        // The graph walk with small_gicp's kind of stopping rule (an update below 1e-3 m and 1e-3 rad) instead of
+        // Open3D's (fitness and RMSE changing by less than 1e-6), which is what small_gicp is timed with.
+        let icp_early = IcpParams {
+            min_update: 1e-3,
+            ..icp_walk
+        };
+        let (early_ms, r) = median_ms(repeat, || {
+            point_to_plane(&src.points, &icp_target, &init, &icp_early)
+        });
+        let (early_e, early_it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
+            (err(&r.transform, &truth), r.iterations)
+        });
         // The same ICP on the voxel-hash search of `register::local_map` (1 m cells: 27 of them are exact within
         // the 1 m threshold, 7 are the face neighbours), on the same points and normals.
         let normals = estimate_normals(&tgt, &cfg.icp.normals);
@@ -324,6 +336,7 @@ fn main() {
             json!({"pair": name, "slug": slug, "src_pts": src.len(), "tgt_pts": tgt.len(),
             "icp_ms": icp_ms, "icp_err": [icp_e.0, icp_e.1], "icp_it": icp_it, "default_ms": def_ms,
             "walk_ms": walk_ms, "walk_err": [walk_e.0, walk_e.1], "graph_ms": graph_ms,
+            "early_ms": early_ms, "early_err": [early_e.0, early_e.1], "early_it": early_it,
             "default_err": [def_e.0, def_e.1], "ransac": ransac_rows, "voxel": voxel_rows}),
         );
     }
@@ -429,6 +442,26 @@ fn main() {
             row_f(o, "graph_ms"),
             row_f(&p["open3d"], "ms") / row_f(o, "walk_ms"),
             row_f(o, "icp_ms") / row_f(o, "walk_ms"),
+        );
+    }
+    println!(
+        "\nThe graph-walk ICP stopping on an update below 1e-3 m and 1e-3 rad (small_gicp's kind of rule), beside small_gicp:\n"
+    );
+    println!(
+        "| pair | ours ms | err | iterations | small_gicp ms | small_gicp err | small_gicp / ours |"
+    );
+    println!("|---|---:|---|---:|---:|---|---:|");
+    for o in &ours {
+        let pair = o["pair"].as_str().unwrap_or("");
+        let p = peer_of("icp", pair, None);
+        println!(
+            "| {pair} | {:.1} | {} | {} | {:.1} | {} | {:.2} |",
+            row_f(o, "early_ms"),
+            e2(&o["early_err"]),
+            o["early_it"],
+            row_f(&p["small_gicp"], "ms"),
+            e2(&p["small_gicp"]["err"]),
+            row_f(&p["small_gicp"], "ms") / row_f(o, "early_ms"),
         );
     }
     println!(
