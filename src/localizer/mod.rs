@@ -448,6 +448,13 @@ impl Localizer {
         };
         let t0 = Instant::now();
         let (clean, _) = scan.without_non_finite();
+        // The same floor as an update's: a sparse scan is skipped, not registered.
+        if clean.len() < self.config.min_scan_points {
+            return Err(SkipReason::TooFewPoints {
+                got: clean.len(),
+                need: self.config.min_scan_points,
+            });
+        }
         let guess = self.t_map_odom * t_odom_base;
         let tracked = tracker
             .track(stage.map(), &self.nodes, &clean, &guess)
