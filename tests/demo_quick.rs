@@ -51,7 +51,14 @@ fn quick_demo_localizes_both_robots_and_recovers_the_kidnapped_one() {
         assert!(tracking <= 0.2, "median while tracking {tracking} m: {r}");
     }
     let bravo = &robots[1];
+    // Noticed: the daemon withdrew `tracking` (lost, converging or unconfirmed) before it recovered, and claimed
+    // `tracking` at the wrong place for a few fixes at most (it notices at its next updates).
     assert_eq!(bravo["kidnap_detected"], serde_json::json!(true), "{bravo}");
+    let wrong = bravo["kidnap_wrong_tracking"].as_u64().unwrap();
+    assert!(
+        wrong <= 5,
+        "{wrong} wrong tracking fixes after the kidnapping: {bravo}"
+    );
     let recovery = bravo["kidnap_recovery_m"]
         .as_f64()
         .expect("the kidnapped robot recovers");

@@ -141,6 +141,8 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
     let (mut travel, mut prev_gt): (f64, Option<Pose>) = (0.0, None);
     let mut stamp = 0i64;
     let mut updates_after = 0;
+    // The registration method of each update before the kidnapping, and whether tracking was armed for it.
+    let mut methods_before: Vec<(bool, Method)> = Vec::new();
     for i in (0..KIDNAP_AT).chain(RESUME..session.len().min(RESUME + 60)) {
         let kidnapped = i >= RESUME;
         stamp += SCAN_DT_NS;
@@ -151,6 +153,7 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
             prev_gt = Some(gt(i));
         }
         l.on_odometry(stamp, &if kidnapped { rebase * odo[i] } else { odo[i] });
+        let armed = l.scan_tracking();
         let fix = match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
             Ok(f) => f,
             Err(SkipReason::Tracking(why)) => {
@@ -167,6 +170,9 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
         );
         if !kidnapped {
             tracked_before |= fix.source == FixSource::Tracked && err < 0.5;
+            if let (FixSource::Fine, Some(o)) = (fix.source, &fix.fine) {
+                methods_before.push((armed, o.method));
+            }
             continue;
         }
         // A tracked fix after the kidnapping is never confidently wrong for long: tracking is handed back.
@@ -184,6 +190,22 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
     assert!(
         tracked_before,
         "scan tracking never ran before the kidnapping"
+    );
+    // An update while tracking is armed registers with ICP from the tracked pose (no FPFH matching and RANSAC);
+    // one that is not armed runs the configured method.
+    assert!(
+        methods_before.contains(&(true, Method::Icp)),
+        "{methods_before:?}"
+    );
+    assert!(
+        methods_before.contains(&(false, Method::FpfhIcp)),
+        "{methods_before:?}"
+    );
+    assert!(
+        methods_before
+            .iter()
+            .all(|&(armed, m)| armed || m == Method::FpfhIcp),
+        "{methods_before:?}"
     );
     // The kidnap test of `fine_tiny` (an update every 2 m) bounds this by 4 updates: 8 m of driving.
     let (lost, lost_travel) = lost_at.expect("the kidnapping was never reported");

@@ -139,8 +139,14 @@ pub struct RobotSummary {
     pub first_fix_travel_m: Option<f64>,
     /// Kidnapped robots: travel after the kidnapping until `tracking` within 3 m of the truth again, m.
     pub kidnap_recovery_m: Option<f64>,
-    /// Kidnapped robots: whether the daemon reported `lost` after the kidnapping.
+    /// Kidnapped robots: whether the daemon withdrew its `tracking` claim after the kidnapping and before it
+    /// recovered (it reported `lost`, `converging` or `unconfirmed`), rather than tracking the wrong place.
     pub kidnap_detected: Option<bool>,
+    /// Kidnapped robots: whether one of those statuses was `lost`.
+    pub kidnap_lost_reported: Option<bool>,
+    /// Kidnapped robots: fixes after the kidnapping reported `tracking` more than [`LOCALIZED_M`] from the truth
+    /// (the daemon had not yet noticed).
+    pub kidnap_wrong_tracking: Option<usize>,
 }
 
 /// A fix counts as localized when tracking and within this distance of the truth, metres.
@@ -151,20 +157,17 @@ pub fn summarize_robot(r: &RobotRun, fixes: &[FixRow]) -> RobotSummary {
     let n = fixes.len().max(1) as f64;
     let localized = |f: &FixRow| f.status == "tracking" && f.error_m <= LOCALIZED_M;
     let first_fix_travel_m = fixes.iter().find(|f| localized(f)).map(|f| f.travel_m);
-    let (kidnap_recovery_m, kidnap_detected) = if r.kidnapped {
-        let after: Vec<&FixRow> = fixes.iter().filter(|f| f.kidnapped).collect();
-        let start = after.first().map_or(0.0, |f| f.travel_m);
-        // Recovery: the first localized fix after which the robot stays localized for five fixes.
-        let rec = (0..after.len()).find(|&i| {
-            after[i..].iter().take(5).all(|f| localized(f)) && after.len() - i >= 5.min(after.len())
-        });
-        (
-            rec.map(|i| after[i].travel_m - start),
-            Some(after.iter().any(|f| f.status == "lost")),
-        )
-    } else {
-        (None, None)
-    };
+    let kidnap = r.kidnapped.then(|| kidnap_figures(fixes, localized));
+    let (kidnap_recovery_m, kidnap_detected, kidnap_lost_reported, kidnap_wrong_tracking) =
+        match kidnap {
+            Some(k) => (
+                k.recovery_m,
+                Some(k.detected),
+                Some(k.lost_reported),
+                Some(k.wrong_tracking),
+            ),
+            None => (None, None, None, None),
+        };
     RobotSummary {
         robot: r.id.clone(),
         session: r.session.clone(),
@@ -183,6 +186,35 @@ pub fn summarize_robot(r: &RobotRun, fixes: &[FixRow]) -> RobotSummary {
         first_fix_travel_m,
         kidnap_recovery_m,
         kidnap_detected,
+        kidnap_lost_reported,
+        kidnap_wrong_tracking,
+    }
+}
+
+/// What happened after a kidnapping.
+struct KidnapFigures {
+    recovery_m: Option<f64>,
+    detected: bool,
+    lost_reported: bool,
+    wrong_tracking: usize,
+}
+
+fn kidnap_figures(fixes: &[FixRow], localized: impl Fn(&FixRow) -> bool) -> KidnapFigures {
+    let after: Vec<&FixRow> = fixes.iter().filter(|f| f.kidnapped).collect();
+    let start = after.first().map_or(0.0, |f| f.travel_m);
+    // Recovery: the first localized fix after which the robot stays localized for five fixes.
+    let rec = (0..after.len()).find(|&i| {
+        after[i..].iter().take(5).all(|f| localized(f)) && after.len() - i >= 5.min(after.len())
+    });
+    let before_recovery = &after[..rec.unwrap_or(after.len())];
+    KidnapFigures {
+        recovery_m: rec.map(|i| after[i].travel_m - start),
+        detected: before_recovery.iter().any(|f| f.status != "tracking"),
+        lost_reported: before_recovery.iter().any(|f| f.status == "lost"),
+        wrong_tracking: after
+            .iter()
+            .filter(|f| f.status == "tracking" && f.error_m > LOCALIZED_M)
+            .count(),
     }
 }
 
@@ -219,13 +251,21 @@ pub fn robots_table(rs: &[RobotSummary], fine: &str) -> String {
             100.0 * r.tracking_share,
             fmt_stats(&r.position_tracking),
             opt_m(r.first_fix_travel_m),
-            match (r.kidnap_recovery_m, r.kidnap_detected) {
-                (None, None) => "–".to_string(),
-                (rec, det) => format!(
-                    "{} (lost reported: {})",
-                    opt_m(rec),
-                    if det == Some(true) { "yes" } else { "no" }
+            match (
+                r.kidnap_detected,
+                r.kidnap_lost_reported,
+                r.kidnap_wrong_tracking
+            ) {
+                (Some(det), Some(lost), Some(wrong)) => format!(
+                    "{} ({}; {wrong} wrong `tracking` fixes)",
+                    opt_m(r.kidnap_recovery_m),
+                    match (det, lost) {
+                        (_, true) => "lost reported",
+                        (true, false) => "noticed, not reported lost",
+                        (false, _) => "not noticed",
+                    }
                 ),
+                _ => "–".to_string(),
             }
         );
     }
@@ -645,6 +685,8 @@ mod tests {
             first_fix_travel_m: None,
             kidnap_recovery_m: None,
             kidnap_detected: None,
+            kidnap_lost_reported: None,
+            kidnap_wrong_tracking: None,
         }
     }
 
@@ -750,5 +792,52 @@ mod tests {
         assert_eq!(md, "\ntext\n\n### On the map\n| a |\n");
         assert_eq!(error_axis_top([0.3, 150.0].into_iter()), 1000.0);
         assert_eq!(error_axis_top([0.3].into_iter()), 10.0);
+    }
+
+    fn kidnapped(travel_m: f64, status: &str, error_m: f64) -> FixRow {
+        FixRow {
+            kidnapped: true,
+            ..fix(travel_m, status, error_m)
+        }
+    }
+
+    #[test]
+    fn a_kidnapping_is_noticed_when_tracking_is_withdrawn_before_the_recovery() {
+        let mut r = run("bravo");
+        r.kidnapped = true;
+        // Two stale `tracking` fixes, then converging, then five localized fixes from 14 m on.
+        let mut fixes = vec![fix(0.0, "tracking", 0.02), fix(1.0, "tracking", 0.02)];
+        fixes.extend(
+            [(10.0, "tracking", 40.0), (11.0, "tracking", 41.0)]
+                .map(|(t, s, e)| kidnapped(t, s, e)),
+        );
+        fixes.extend((12..14).map(|t| kidnapped(f64::from(t), "converging", 30.0)));
+        fixes.extend((14..20).map(|t| kidnapped(f64::from(t), "tracking", 0.05)));
+        let s = summarize_robot(&r, &fixes);
+        assert_eq!(s.kidnap_recovery_m, Some(4.0));
+        assert_eq!(s.kidnap_detected, Some(true));
+        assert_eq!(s.kidnap_lost_reported, Some(false));
+        assert_eq!(s.kidnap_wrong_tracking, Some(2));
+        let table = robots_table(&[s], "icp");
+        assert!(
+            table.contains("4.0 m (noticed, not reported lost; 2 wrong `tracking` fixes)"),
+            "{table}"
+        );
+
+        // Tracking the wrong place all along, then jumping back without a word: not noticed.
+        let mut silent: Vec<FixRow> = (10..14)
+            .map(|t| kidnapped(f64::from(t), "tracking", 40.0))
+            .collect();
+        silent.extend((14..20).map(|t| kidnapped(f64::from(t), "tracking", 0.05)));
+        let s = summarize_robot(&r, &silent);
+        assert_eq!(
+            (s.kidnap_detected, s.kidnap_wrong_tracking),
+            (Some(false), Some(4))
+        );
+        // A `lost` after the recovery does not count as noticing the kidnapping.
+        silent.push(kidnapped(20.0, "lost", 50.0));
+        assert_eq!(summarize_robot(&r, &silent).kidnap_detected, Some(false));
+        // Not kidnapped: no kidnap figures.
+        assert_eq!(summarize_robot(&run("alpha"), &fixes).kidnap_detected, None);
     }
 }

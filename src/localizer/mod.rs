@@ -28,6 +28,7 @@ use crate::geometry::{Pose, StampNs, pose_from_xy_yaw, wrap_angle, yaw_of};
 use crate::mcl::estimate::Estimate;
 use crate::mcl::{MapNodes, MclError, OdometryDelta, ParticleFilter};
 use crate::net::descriptor::PlaceDescriptor;
+use crate::register::Method;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -416,7 +417,7 @@ impl Localizer {
             due => due?,
         };
         let tracked_before = self.scan_tracking().then(|| self.t_map_odom * t_odom_base);
-        let fix = self.update(stamp, scan, t_odom_base)?;
+        let fix = self.update(stamp, scan, t_odom_base, tracked_before)?;
         self.last_update = Some((fix.quality, fix.estimate));
         if let Some(t) = self.scan_tracker.as_mut() {
             let confirmed = fix.status == Status::Tracking && fix.source == FixSource::Fine;
@@ -492,11 +493,13 @@ impl Localizer {
     }
 
     /// One MCL update of a due scan: the coarse stage, the refinement, the tracker's step and its action.
+    /// `tracked` is the fused pose while scan tracking is armed: the refinement starts there.
     fn update(
         &mut self,
         stamp: StampNs,
         scan: &PointCloud,
         t_odom_base: Pose,
+        tracked: Option<Pose>,
     ) -> Result<Fix, SkipReason> {
         let (clean, _) = scan.without_non_finite();
         let was_tracking = matches!(
@@ -510,10 +513,13 @@ impl Localizer {
             && (was_tracking || coarse.fix.estimate.converged || !stage.config().only_when_tracking)
         {
             let t = Instant::now();
-            let from_fix = self
-                .predicted_from_fix(stage.config(), &coarse.increment)
-                .and_then(|guess| q.refine(&guess))
-                .filter(|o| o.accepted());
+            let from_fix = match tracked {
+                Some(pose) => self.refine_tracked(q, &pose),
+                None => self
+                    .predicted_from_fix(stage.config(), &coarse.increment)
+                    .and_then(|guess| q.refine(&guess)),
+            }
+            .filter(|o| o.accepted());
             if let Some(outcome) = from_fix.or_else(|| q.refine(&coarse.fix.fine_guess())) {
                 coarse.fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
                 apply_fine(&mut coarse.fix, outcome, &t_odom_base);
@@ -557,6 +563,25 @@ impl Localizer {
             }
         }
         Ok(fix)
+    }
+
+    /// An update's first registration while scan tracking is armed: ICP from the tracked pose against the node
+    /// nearest to it, judged by the map's ICP acceptance, whatever the configured method. The tracked pose is
+    /// centimetres off, so a global method's matching and RANSAC (and DLF's network) would only cost time; when
+    /// this one is rejected the configured method runs from the coarse estimate, as without tracking.
+    fn refine_tracked(&self, q: &mut fine::FineQuery<'_>, pose: &Pose) -> Option<FineOutcome> {
+        // The configured method `none` registers nothing.
+        self.fine.as_ref()?.config().method.method()?;
+        let node = self
+            .nodes
+            .nearest_node([pose.translation.x, pose.translation.y])
+            .0;
+        let guess = FineGuess {
+            coarse: *pose,
+            heading_yaw: None,
+            node,
+        };
+        Some(q.refine_with(Method::Icp, &guess))
     }
 
     /// The first registration start of a local method (ICP) while the tracker remembers the last accepted fine
