@@ -10,13 +10,15 @@
 #
 # Prints a Markdown table; WORK=DIR keeps the world and the reports there. TRACKING=1 turns on
 # [localizer.scan_tracking] (a fix for every scan once tracking); SPACING is the metres between scans (1: one per
-# metre, 0.125: 10 Hz at 1.25 m/s); SCANS defaults to 60 m of driving.
+# metre, 0.125: 10 Hz at 1.25 m/s); SCANS defaults to 60 m of driving; QUEUE is [ipc] scan_queue_depth (1: the
+# default, latest wins).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=target/release/mcl-dlf
 REPLAY=target/release/mcl-dlf-replay
 SPACING=${SPACING:-1}
 TRACKING=${TRACKING:-0}
+QUEUE=${QUEUE:-1}
 SCANS=${SCANS:-$(python3 -c "print(round(60 / $SPACING))")}
 WEIGHTS=${WEIGHTS:-models/minkunext-tiny-sim.safetensors}
 PORT=${PORT:-9477}
@@ -38,6 +40,7 @@ MAX=0; for n in "${COUNTS[@]}"; do [ "$n" -gt "$MAX" ] && MAX=$n; done
 cat >"$WORK/daemon.toml" <<TOML
 [ipc]
 max_robots = $((MAX + 1))
+scan_queue_depth = $QUEUE
 [metrics]
 listen = "127.0.0.1:$PORT"
 [localizer.fine]
@@ -46,8 +49,8 @@ method = "dlf+icp"
 enabled = $([ "$TRACKING" = 1 ] && echo true || echo false)
 TOML
 
-echo "| robots | scans sent | fixes | fixes/scan | fixes/scan once tracking | scans dropped | update mean ms | update p99 ms | tracking at end | median error tracking | load avg |"
-echo "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+echo "| robots | scans sent | fixes | fixes/scan | fixes/scan once tracking | scans dropped | of them while tracking | update mean ms | update p99 ms | tracking at end | median error tracking | load avg |"
+echo "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
 for n in "${COUNTS[@]}"; do
   rm -rf "$WORK/state" "$WORK/run-$n"
   mkdir -p "$WORK/run-$n"
@@ -71,7 +74,7 @@ for n in "${COUNTS[@]}"; do
 import json, re, sys, pathlib
 run, n, load = pathlib.Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 import csv
-sent = fixes = tracking = 0
+sent = fixes = tracking = dropped_tracking = 0
 after_scans = after_fixes = 0
 errors = []
 for i in range(1, n + 1):
@@ -80,6 +83,7 @@ for i in range(1, n + 1):
     except Exception:
         continue
     sent += s["scans_sent"]; fixes += s["fixes"]; tracking += s["final_status"] == "tracking"
+    dropped_tracking += s.get("drop_notices_tracking", 0)
     if s.get("median_error_tracking_m") is not None:
         errors.append(s["median_error_tracking_m"])
     # Fixes per scan from the robot's first tracking fix on (results.csv: one row per fix, by scan index).
@@ -110,6 +114,6 @@ for le, c in sorted(((float(k), v) for k, v in buckets.items() if k != "+Inf")):
 ratio = fixes / sent if sent else float("nan")
 after = after_fixes / after_scans if after_scans else float("nan")
 err = sorted(errors)[len(errors) // 2] if errors else float("nan")
-print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {after:.2f} | {int(dropped)} | {mean_ms:.0f} | {p99:.0f} | {tracking}/{n} | {err:.3f} m | {load} |")
+print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {after:.2f} | {int(dropped)} | {dropped_tracking} | {mean_ms:.0f} | {p99:.0f} | {tracking}/{n} | {err:.3f} m | {load} |")
 PY
 done

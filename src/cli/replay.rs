@@ -256,6 +256,8 @@ struct Summary {
     rejections: usize,
     /// `scan_dropped` answers: scans the daemon's full queue pushed out unprocessed.
     drop_notices: usize,
+    /// Of them, those answered while the robot's status was `tracking`.
+    drop_notices_tracking: usize,
     final_status: String,
     first_tracking_s: Option<f64>,
     final_error_m: Option<f64>,
@@ -660,6 +662,8 @@ fn write_results(
         if e.source == PoseSource::Rejection as u32 {
             if e.error == ErrorCode::ScanDropped as u32 {
                 summary.drop_notices += 1;
+                summary.drop_notices_tracking +=
+                    usize::from(e.status == WireStatus::Tracking as u32);
             } else {
                 summary.rejections += 1;
             }

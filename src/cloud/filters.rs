@@ -104,7 +104,8 @@ pub fn try_voxel_downsample(cloud: &PointCloud, voxel: f32) -> Result<PointCloud
     let origin = lo.coords.cast::<f64>() - Vector3::repeat(voxel as f64 * 0.5);
     let key_of = |p: &Point3<f32>| {
         let q = (p.coords.cast::<f64>() - origin) * inv;
-        (q.x.floor() as i64, q.y.floor() as i64, q.z.floor() as i64)
+        // q ≥ 0.5 from the min bound, so the cast's truncation is the floor (without a libm call).
+        (q.x as i64, q.y as i64, q.z as i64)
     };
     let keys: Vec<(i64, i64, i64)> = if cloud.len() < PAR_MIN_POINTS {
         cloud.points.iter().map(key_of).collect()

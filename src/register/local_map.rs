@@ -13,7 +13,8 @@
 
 use super::icp::NearestTarget;
 use nalgebra::{Isometry3, Point3, Vector3};
-use std::collections::{BTreeMap, HashMap, HashSet};
+use rustc_hash::{FxHashMap, FxHashSet};
+use std::collections::BTreeMap;
 
 /// Cells searched around a query's own cell.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -109,9 +110,9 @@ pub struct LocalMap {
     points: Vec<[f32; 3]>,
     normals: Vec<Vector3<f32>>,
     owner: Vec<usize>,
-    cells: HashMap<Key, Vec<u32>>,
+    cells: FxHashMap<Key, Vec<u32>>,
     /// Occupied dedup voxels.
-    voxels: HashSet<Key>,
+    voxels: FxHashSet<Key>,
     sources: BTreeMap<usize, Source>,
 }
 
@@ -127,10 +128,17 @@ impl std::fmt::Debug for LocalMap {
 
 fn key(p: &[f32; 3], inv: f32) -> Key {
     [
-        (p[0] * inv).floor() as i32,
-        (p[1] * inv).floor() as i32,
-        (p[2] * inv).floor() as i32,
+        floor_i32(p[0] * inv),
+        floor_i32(p[1] * inv),
+        floor_i32(p[2] * inv),
     ]
+}
+
+/// `x.floor() as i32` without the libm call (the baseline x86-64 target has no rounding instruction) for the
+/// coordinates that reach it (finite, |x| < 1e6 / cell).
+fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    t - i32::from((t as f32) > x)
 }
 
 fn usable(p: &[f32; 3], n: &Vector3<f32>) -> bool {
@@ -158,8 +166,8 @@ impl LocalMap {
             points: Vec::new(),
             normals: Vec::new(),
             owner: Vec::new(),
-            cells: HashMap::new(),
-            voxels: HashSet::new(),
+            cells: FxHashMap::default(),
+            voxels: FxHashSet::default(),
             sources: BTreeMap::new(),
         })
     }
@@ -261,7 +269,7 @@ impl LocalMap {
             return false;
         }
         let inv_dedup = 1.0 / self.dedup;
-        let freed: HashSet<Key> = self
+        let freed: FxHashSet<Key> = self
             .points
             .iter()
             .zip(&self.owner)

@@ -17,7 +17,8 @@ use super::handle::{ControlHandle, RunExit};
 use super::limits::{HeapTrim, ResidentMemory, ScanBudget};
 use super::ports::{self, ControlPort, Rejection, RejectionLog, RobotPorts, ScanLimits};
 use super::registry::Registry;
-use super::robot::{Command, Prior, Robot, RunQueue};
+use super::robot::{Command, Prior, Robot};
+use super::run_queue::RunQueue;
 use super::session::{Claim, Session, new_token};
 use super::shared_map::SharedMap;
 use super::state::{
@@ -50,7 +51,7 @@ struct State {
     node: Node<Svc>,
     pool: rayon::ThreadPool,
     /// The robots waiting for a worker round, served in turn.
-    run_queue: Arc<RunQueue>,
+    run_queue: Arc<RunQueue<Robot>>,
     /// The robots and their ports; the control handle shows the same robots.
     robots: Registry<RobotPorts>,
     rejections: RejectionLog,
@@ -85,6 +86,7 @@ impl Daemon {
         let wake = ports::open_wake(&node, &config.ipc)?;
         let control_port = ports::open_control(&node, &config.ipc)?;
         let pool = worker_pool(config.workers, config.worker_nice)?;
+        let run_queue = Arc::new(RunQueue::new(pool.current_num_threads()));
         let robots = Registry::new(config.ipc.max_robots);
         let control = Arc::new(ControlHandle::new(wake.waker, robots.view()));
         let robots_cfg = config.robots.clone();
@@ -97,7 +99,7 @@ impl Daemon {
             map,
             node,
             pool,
-            run_queue: Arc::new(RunQueue::default()),
+            run_queue,
             robots,
             rejections: RejectionLog::default(),
             requests_served: 0,

@@ -32,6 +32,7 @@ pub(crate) mod notify;
 pub(crate) mod ports;
 pub(crate) mod registry;
 pub(crate) mod robot;
+pub(crate) mod run_queue;
 pub(crate) mod session;
 pub(crate) mod shared_map;
 pub(crate) mod state;

@@ -6,6 +6,7 @@
 
 use super::Svc;
 use super::limits::{Reservation, ScanQueue};
+use super::run_queue::{Rounds, RunQueue};
 use super::shared_map::SharedMap;
 use super::state::LastState;
 use super::wire::{
@@ -118,56 +119,14 @@ struct Round {
     scan: Option<ScanJob>,
 }
 
-/// Something served in rounds by a [`RunQueue`]: one round of work, true when it needs another.
-pub trait Rounds: Send + Sync + 'static {
-    /// Runs one round.
-    fn round(&self) -> bool;
-}
-
-/// The robots waiting for a worker round, served in turn: a robot with more work after its round goes to the
-/// back, so a robot whose inbox never empties (odometry at 100 Hz, a scan per update) cannot keep a pool
-/// thread to itself. Each queued robot has one job on the pool; a job serves whichever robot is at the front.
-pub struct RunQueue<T: Rounds = Robot> {
-    queue: Mutex<VecDeque<Arc<T>>>,
-}
-
-impl<T: Rounds> Default for RunQueue<T> {
-    fn default() -> Self {
-        Self {
-            queue: Mutex::new(VecDeque::new()),
-        }
-    }
-}
-
-impl<T: Rounds> RunQueue<T> {
-    /// Queues `item` at the back and gives the pool one job for it.
-    pub fn push(self: &Arc<Self>, item: Arc<T>, pool: &rayon::ThreadPool) {
-        lock(&self.queue).push_back(item);
-        let me = Arc::clone(self);
-        pool.spawn(move || me.run_one());
-    }
-
-    fn run_one(self: Arc<Self>) {
-        let Some(item) = lock(&self.queue).pop_front() else {
-            return;
-        };
-        if item.round() {
-            lock(&self.queue).push_back(item);
-            // Inside the pool: the job goes to the same pool.
-            rayon::spawn(move || self.run_one());
-        }
-    }
-
-    /// True when nothing waits (tests).
-    #[cfg(test)]
-    fn is_empty(&self) -> bool {
-        lock(&self.queue).is_empty()
-    }
-}
-
 impl Rounds for Robot {
     fn round(&self) -> bool {
         self.work_once()
+    }
+    /// Light: no scan waits, or the robot is scan-tracked (its scans are registered against the local map, and
+    /// its updates refine from the tracked pose with ICP).
+    fn light(&self) -> bool {
+        self.scan_tracked.load(Ordering::Relaxed) || lock(&self.inbox).scans.is_empty()
     }
 }
 
@@ -228,8 +187,10 @@ pub struct Robot {
     localizer: Mutex<Localizer>,
     inbox: Mutex<Inbox>,
     scheduled: AtomicBool,
+    /// Whether scan tracking is armed, as of the worker's last round (the run queue's lane).
+    scan_tracked: AtomicBool,
     /// The daemon's run queue this robot takes turns on.
-    run_queue: Arc<RunQueue>,
+    run_queue: Arc<RunQueue<Robot>>,
     published: Mutex<Published>,
     /// Counters.
     pub counters: Counters,
@@ -259,13 +220,14 @@ impl Robot {
         config: LocalizerConfig,
         publisher: Publisher<Svc, PoseEstimate, ()>,
         update_latency: Histogram,
-        run_queue: Arc<RunQueue>,
+        run_queue: Arc<RunQueue<Robot>>,
     ) -> Self {
         Self {
             id,
             localizer: Mutex::new(new_localizer(map, config)),
             inbox: Mutex::new(Inbox::default()),
             scheduled: AtomicBool::new(false),
+            scan_tracked: AtomicBool::new(false),
             run_queue,
             published: Mutex::new(Published {
                 publisher,
@@ -649,6 +611,8 @@ impl Robot {
                 .scans_processed
                 .fetch_add(1, Ordering::Relaxed);
         }
+        self.scan_tracked
+            .store(loc.scan_tracking(), Ordering::Relaxed);
     }
 
     /// The localizer refused the pose hint (its fixes disagree with place recognition): back in global
@@ -709,71 +673,5 @@ impl Robot {
             pose: pose_to_wire(&p.last_pose),
             scans_processed: c.scans_processed.load(Ordering::Relaxed),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use std::sync::atomic::AtomicUsize;
-
-    /// A robot stand-in: `left` rounds of work (usize::MAX: a robot whose inbox never empties), and the order
-    /// in which rounds ran.
-    struct Fake {
-        id: usize,
-        left: AtomicUsize,
-        log: Arc<Mutex<Vec<usize>>>,
-    }
-
-    impl Rounds for Fake {
-        fn round(&self) -> bool {
-            lock(&self.log).push(self.id);
-            std::thread::sleep(std::time::Duration::from_millis(1));
-            let left = self.left.load(Ordering::Relaxed);
-            if left == usize::MAX {
-                return lock(&self.log).len() < 200;
-            }
-            self.left.store(left - 1, Ordering::Relaxed);
-            left > 1
-        }
-    }
-
-    #[test]
-    fn robots_take_turns_so_a_busy_one_cannot_starve_the_others() {
-        // One pool thread; robot 0 always has more work (as with 100 Hz odometry and back-to-back scans).
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap();
-        let queue = Arc::new(RunQueue::<Fake>::default());
-        let log = Arc::new(Mutex::new(Vec::new()));
-        let fakes: Vec<Arc<Fake>> = (0..4)
-            .map(|id| {
-                Arc::new(Fake {
-                    id,
-                    left: AtomicUsize::new(if id == 0 { usize::MAX } else { 5 }),
-                    log: log.clone(),
-                })
-            })
-            .collect();
-        for f in &fakes {
-            queue.push(f.clone(), &pool);
-        }
-        let t0 = std::time::Instant::now();
-        while !queue.is_empty() && t0.elapsed() < std::time::Duration::from_secs(20) {
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
-        let log = lock(&log).clone();
-        // Every other robot got all 5 of its rounds within the first 4 × 5 rounds: turns, not draining.
-        let first = &log[..20.min(log.len())];
-        for id in 1..4 {
-            assert_eq!(
-                first.iter().filter(|&&r| r == id).count(),
-                5,
-                "robot {id} in the first 20 rounds: {first:?}"
-            );
-        }
-        // And the order is round-robin from the start.
-        assert_eq!(&log[..8], &[0, 1, 2, 3, 0, 1, 2, 3]);
     }
 }
