@@ -126,7 +126,10 @@ impl Rounds for Robot {
     /// Light: no scan waits, or the robot is scan-tracked (its scans are registered against the local map, and
     /// its updates refine from the tracked pose with ICP).
     fn light(&self) -> bool {
-        self.scan_tracked.load(Ordering::Relaxed) || lock(&self.inbox).scans.is_empty()
+        self.tracked() || lock(&self.inbox).scans.is_empty()
+    }
+    fn tracked(&self) -> bool {
+        self.scan_tracked.load(Ordering::Relaxed)
     }
 }
 

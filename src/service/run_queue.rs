@@ -3,18 +3,24 @@
 //! global registration: 100–200 ms on two cores). Within a lane robots take turns: a robot with more work after
 //! its round goes to the back, so a robot whose inbox never empties cannot keep a pool thread to itself.
 //!
-//! At most `heavy_slots` heavy rounds run at once (one fewer than the pool's threads, at least one), so a thread
-//! is left for light rounds: sixteen robots starting at once all localize globally, and without the bound their
-//! updates held both threads while the robots already tracking at 10 Hz lost scans. A heavy round still runs
+//! While scan-tracked robots are served (one queued within the last [`RESERVE_FOR`]), at most one fewer heavy
+//! rounds than the pool's threads run at once (at least one), so a thread is left for their scans: sixteen
+//! robots starting at once all localize globally, and without the bound their updates held both threads while
+//! the robots already tracking at 10 Hz lost scans. Without tracked robots every thread takes heavy rounds (two
+//! robots in global localization still update side by side). A heavy round still runs
 //! after [`LIGHT_BURST`] light rounds in a row whenever a slot is free, so a stream of light work cannot starve
 //! it. Each queued robot has one job on the pool; a job that finds only heavy robots and no free slot parks, and
 //! the heavy round that frees a slot brings a parked job back.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 /// Light rounds served in a row, at most, while a heavy round waits for a free slot.
 pub(crate) const LIGHT_BURST: usize = 8;
+
+/// How long a queued scan-tracked robot keeps a thread reserved for light rounds (ten of its scans at 10 Hz).
+pub(crate) const RESERVE_FOR: Duration = Duration::from_secs(1);
 
 /// Something served in rounds by a [`RunQueue`].
 pub trait Rounds: Send + Sync + 'static {
@@ -22,6 +28,8 @@ pub trait Rounds: Send + Sync + 'static {
     fn round(&self) -> bool;
     /// Whether its next round is light (see the module documentation).
     fn light(&self) -> bool;
+    /// Whether it is scan-tracked: it keeps a thread reserved for light rounds.
+    fn tracked(&self) -> bool;
 }
 
 struct Lanes<T> {
@@ -32,12 +40,14 @@ struct Lanes<T> {
     light_streak: usize,
     /// Jobs that found no runnable robot and left the pool.
     parked: usize,
+    /// Until when a thread stays reserved for light rounds.
+    reserved_until: Option<Instant>,
 }
 
 /// See the module documentation.
 pub struct RunQueue<T: Rounds> {
     lanes: Mutex<Lanes<T>>,
-    heavy_slots: usize,
+    threads: usize,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -45,7 +55,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl<T: Rounds> RunQueue<T> {
-    /// A queue for a pool of `threads` threads: heavy rounds get `threads − 1` of them at once, at least one.
+    /// A queue for a pool of `threads` threads.
     pub fn new(threads: usize) -> Self {
         Self {
             lanes: Mutex::new(Lanes {
@@ -54,8 +64,18 @@ impl<T: Rounds> RunQueue<T> {
                 heavy_running: 0,
                 light_streak: 0,
                 parked: 0,
+                reserved_until: None,
             }),
-            heavy_slots: threads.saturating_sub(1).max(1),
+            threads: threads.max(1),
+        }
+    }
+
+    /// Heavy rounds allowed at once: one thread fewer while a reservation holds, at least one.
+    fn heavy_slots(&self, l: &Lanes<T>) -> usize {
+        if l.reserved_until.is_some_and(|t| Instant::now() < t) {
+            (self.threads - 1).max(1)
+        } else {
+            self.threads
         }
     }
 
@@ -67,8 +87,11 @@ impl<T: Rounds> RunQueue<T> {
     }
 
     fn enqueue(&self, item: Arc<T>) {
-        let light = item.light();
+        let (light, tracked) = (item.light(), item.tracked());
         let mut l = lock(&self.lanes);
+        if tracked {
+            l.reserved_until = Some(Instant::now() + RESERVE_FOR);
+        }
         if light {
             l.light.push_back(item);
         } else {
@@ -79,7 +102,7 @@ impl<T: Rounds> RunQueue<T> {
     /// The next robot to serve and whether its round is heavy; `None` parks the job.
     fn take(&self) -> Option<(Arc<T>, bool)> {
         let mut l = lock(&self.lanes);
-        let slot_free = l.heavy_running < self.heavy_slots;
+        let slot_free = l.heavy_running < self.heavy_slots(&l);
         let heavy_due = slot_free && !l.heavy.is_empty() && l.light_streak >= LIGHT_BURST;
         if !heavy_due && let Some(item) = l.light.pop_front() {
             if !l.heavy.is_empty() {
@@ -133,7 +156,6 @@ impl<T: Rounds> RunQueue<T> {
 mod tests {
     use super::*;
     use std::sync::atomic::{AtomicUsize, Ordering};
-    use std::time::{Duration, Instant};
 
     /// A robot stand-in: `left` rounds of work (usize::MAX: a robot whose inbox never empties, up to 200 rounds
     /// in all), each taking `ms`, light or heavy, and the order in which rounds started.
@@ -166,6 +188,9 @@ mod tests {
             left > 1
         }
         fn light(&self) -> bool {
+            self.light
+        }
+        fn tracked(&self) -> bool {
             self.light
         }
     }
@@ -239,14 +264,14 @@ mod tests {
 
     #[test]
     fn heavy_rounds_leave_a_thread_to_the_light_ones() {
-        // Two threads, four robots in global localization (heavy, 20 ms rounds) queued first, then two tracked
-        // robots (light, 1 ms rounds).
+        // Two threads, two tracked robots (light, 1 ms rounds) and four robots in global localization (heavy,
+        // 20 ms rounds).
         let b = Bench::new(2);
-        for id in 0..4 {
-            b.push(id, 5, false, 20);
-        }
         for id in 10..12 {
             b.push(id, 30, true, 1);
+        }
+        for id in 0..4 {
+            b.push(id, 5, false, 20);
         }
         let log = b.drain();
         assert_eq!(log.len(), 4 * 5 + 2 * 30, "{log:?}");
@@ -260,6 +285,17 @@ mod tests {
             heavy_before <= 10,
             "{heavy_before} heavy rounds first: {log:?}"
         );
+    }
+
+    #[test]
+    fn without_tracked_robots_heavy_rounds_use_every_thread() {
+        let b = Bench::new(2);
+        for id in 0..4 {
+            b.push(id, 3, false, 20);
+        }
+        let log = b.drain();
+        assert_eq!(log.len(), 12, "{log:?}");
+        assert_eq!(b.max_heavy.load(Ordering::SeqCst), 2);
     }
 
     #[test]
