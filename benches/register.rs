@@ -2,7 +2,7 @@
 //! of `benches/peers/register_peers.py` (Open3D point-to-plane ICP, Open3D correspondence RANSAC on **our**
 //! correspondences, small_gicp point-to-plane ICP, KISS-ICP) on the same clouds in the same run, plus the fine step
 //! without the network (matching + RANSAC + ICP) on ~5k-point clouds.
-//! `cargo bench --bench register [-- --repeat N] [--no-peer] [--fine-only] [--tracking]`; prints Markdown tables. Timings are medians of N runs
+//! `cargo bench --bench register [-- --repeat N] [--no-peer] [--fine-only] [--tracking] [--icp-only]`; prints Markdown tables. Timings are medians of N runs
 //! after one warm-up; never used in pass/fail tests.
 
 use mcl_dlf::cloud::filters::voxel_downsample;
@@ -162,6 +162,14 @@ fn main() {
         tracking_step(repeat);
         return;
     }
+    // The ICP rows alone, without peers (for profiling the kernel).
+    let icp_only = args.iter().any(|a| a == "--icp-only");
+    if icp_only {
+        println!(
+            "| pair | source pts | graph-walk early-stop ms | err | iterations | k-d tree (Open3D rule) ms | err |"
+        );
+        println!("|---|---:|---:|---|---:|---:|---|");
+    }
     let work = PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/target/register-bench"
@@ -231,6 +239,17 @@ fn main() {
         let (early_e, early_it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
             (err(&r.transform, &truth), r.iterations)
         });
+        if icp_only {
+            println!(
+                "| {name} | {} | {early_ms:.2} | {:.3} m / {:.2}° | {early_it} | {icp_ms:.2} | {:.3} m / {:.2}° |",
+                src.len(),
+                early_e.0,
+                early_e.1,
+                icp_e.0,
+                icp_e.1
+            );
+            continue;
+        }
         // The same ICP on the voxel-hash search of `register::local_map` (1 m cells: 27 of them are exact within
         // the 1 m threshold, 7 are the face neighbours), on the same points and normals.
         let normals = estimate_normals(&tgt, &cfg.icp.normals);
@@ -339,6 +358,9 @@ fn main() {
             "early_ms": early_ms, "early_err": [early_e.0, early_e.1], "early_it": early_it,
             "default_err": [def_e.0, def_e.1], "ransac": ransac_rows, "voxel": voxel_rows}),
         );
+    }
+    if icp_only {
+        return;
     }
     let manifest_path = work.join("manifest.json");
     if let Err(e) = std::fs::write(

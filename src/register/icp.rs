@@ -462,13 +462,19 @@ fn pass<T: NearestTarget>(
     pivot: &Vector3<f64>,
 ) -> Pass {
     let d2 = (p.max_correspondence_distance * p.max_correspondence_distance) as f32;
+    // The rotation as a matrix once per pass (a quaternion per point costs twice the multiplications).
+    let rot = t.rotation.to_rotation_matrix().into_inner();
+    let tr = t.translation.vector;
     let parts: Vec<Pass> = source
         .par_chunks(CHUNK)
         .zip(prev.par_chunks_mut(CHUNK))
         .map(|(chunk, prev)| {
             let mut acc = Pass::zero();
+            // The upper triangle of H, row by row, and g: the normal equations are symmetric.
+            let mut h = [0.0f64; 21];
+            let mut g = [0.0f64; 6];
             for (s, last) in chunk.iter().zip(prev.iter_mut()) {
-                let q = t * s;
+                let q = rot * s.coords + tr;
                 let qf = [q.x as f32, q.y as f32, q.z as f32];
                 let Some((j, dist2)) = target.find(&qf, last, walk) else {
                     continue;
@@ -478,7 +484,7 @@ fn pass<T: NearestTarget>(
                 }
                 let tp = target.point(j);
                 let n = target.normal(j).cast::<f64>();
-                let diff = q.coords - Vector3::new(tp[0] as f64, tp[1] as f64, tp[2] as f64);
+                let diff = q - Vector3::new(tp[0] as f64, tp[1] as f64, tp[2] as f64);
                 let r = n.dot(&diff);
                 let w = p.kernel.weight(r);
                 acc.count += 1;
@@ -488,10 +494,26 @@ fn pass<T: NearestTarget>(
                 }
                 acc.wrss += w * r * r;
                 acc.wsum += w;
-                let c = (q.coords - pivot).cross(&n);
-                let jac = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
-                acc.h += w * jac * jac.transpose();
-                acc.g += w * r * jac;
+                let c = (q - pivot).cross(&n);
+                let jac = [c.x, c.y, c.z, n.x, n.y, n.z];
+                let mut k = 0;
+                for a in 0..6 {
+                    let wa = w * jac[a];
+                    g[a] += wa * r;
+                    for &jb in &jac[a..] {
+                        h[k] += wa * jb;
+                        k += 1;
+                    }
+                }
+            }
+            let mut k = 0;
+            for a in 0..6 {
+                acc.g[a] = g[a];
+                for b in a..6 {
+                    acc.h[(a, b)] = h[k];
+                    acc.h[(b, a)] = h[k];
+                    k += 1;
+                }
             }
             acc
         })
