@@ -8,7 +8,7 @@
 use super::{FailureReason, RegistrationError, check_points};
 use crate::cloud::PointCloud;
 use crate::cloud::normals::{NormalParams, estimate_normals};
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use kiddo::{Eytzinger, FlatVec, KdTree, SquaredEuclidean};
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -192,10 +192,15 @@ impl CoarseIcp {
 pub struct IcpTarget {
     points: Vec<[f32; 3]>,
     normals: Vec<Vector3<f32>>,
-    tree: ImmutableKdTree<f32, 3>,
+    tree: TargetTree,
     /// Each point's [`GRAPH_K`] nearest other points, built on the first graph-walk pass (then shared).
     graph: std::sync::OnceLock<Vec<u32>>,
 }
+
+/// The target's k-d tree: kiddo's immutable layout with contiguous leaves of [`LEAF`] points.
+type TargetTree = KdTree<f32, u32, Eytzinger, FlatVec<f32, u32, 3, LEAF>, 3, LEAF>;
+/// Points per k-d tree leaf.
+const LEAF: usize = 16;
 
 /// Neighbours per target point in the graph-walk search.
 const GRAPH_K: usize = 8;
@@ -237,12 +242,11 @@ impl IcpTarget {
         if pts.len() < 3 {
             return Err(RegistrationError::failed(FailureReason::DegenerateSample));
         }
-        let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&pts).map_err(|e| {
-            RegistrationError::InvalidParameter {
+        let tree =
+            TargetTree::new_from_slice(&pts).map_err(|e| RegistrationError::InvalidParameter {
                 name: "ICP target",
                 reason: format!("k-d tree: {e:?}"),
-            }
-        })?;
+            })?;
         Ok(Self {
             points: pts,
             normals: nrm,
