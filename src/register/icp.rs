@@ -510,9 +510,9 @@ fn pass<T: NearestTarget>(
                     }
                 }
             }
+            acc.g = Vector6::from(g);
             let mut k = 0;
             for a in 0..6 {
-                acc.g[a] = g[a];
                 for b in a..6 {
                     acc.h[(a, b)] = h[k];
                     acc.h[(b, a)] = h[k];
