@@ -8,6 +8,8 @@
 //! per-robot state (the caller supplies the initial guess), and it never feeds the fine pose back anywhere.
 
 use crate::cloud::PointCloud;
+use crate::cloud::filters::try_voxel_downsample;
+use crate::cloud::normals::{NormalParams, estimate_normals};
 use crate::geometry::{Pose, pose_from_xyz_rpy, wrap_angle, yaw_of};
 use crate::map::Map;
 use crate::map::builder::preprocess_cloud;
@@ -533,6 +535,31 @@ struct NodeTargets {
     icp: Prepared<IcpTargets>,
     fpfh: Prepared<Features>,
     dlf: Prepared<Features>,
+    track: Prepared<TrackCloud>,
+}
+
+/// A node's cloud as scan tracking's local map takes it (node frame): one point per `voxel`, with normals.
+#[derive(Debug)]
+pub struct TrackCloud {
+    /// The voxel it was made with, metres.
+    pub voxel: f32,
+    /// Points.
+    pub points: Vec<nalgebra::Point3<f32>>,
+    /// Their unit normals (zero where none was found).
+    pub normals: Vec<nalgebra::Vector3<f32>>,
+}
+
+impl TrackCloud {
+    fn new(cloud: &PointCloud, voxel: f32, normals: &NormalParams) -> Result<Self, FineRejection> {
+        let cloud =
+            try_voxel_downsample(cloud, voxel).map_err(|e| FineRejection::Error(e.to_string()))?;
+        let est = estimate_normals(&cloud, normals);
+        Ok(Self {
+            voxel,
+            points: cloud.points,
+            normals: est.normals,
+        })
+    }
 }
 
 struct Cache {
@@ -818,6 +845,27 @@ impl FineStage {
         timing.total_ms = ms(t0);
         out.timing = timing;
         out
+    }
+
+    /// Node `node`'s cloud for scan tracking (downsampled to `voxel`, normals with `normals`), shared by every robot
+    /// of the map through the stage's node cache: robots driving the same road prepare each node once. A request
+    /// with another voxel than the cached one is computed and not kept.
+    pub fn tracking_cloud(
+        &self,
+        node: usize,
+        voxel: f32,
+        normals: &NormalParams,
+    ) -> Result<Arc<TrackCloud>, FineRejection> {
+        let entry = self.entry(node)?;
+        let cached = self.prepared(&entry.track, node, |c| TrackCloud::new(c, voxel, normals))?;
+        if cached.voxel == voxel {
+            return Ok(cached);
+        }
+        let cloud = self
+            .map
+            .node_cloud(node)
+            .map_err(|e| FineRejection::Error(e.to_string()))?;
+        TrackCloud::new(&cloud, voxel, normals).map(Arc::new)
     }
 
     /// The map pose of a node (identity for an index outside the map).
@@ -1390,6 +1438,54 @@ mod tests {
             .pop()
             .expect("outcome");
         assert!(matches!(o.rejection, Some(FineRejection::Error(_))));
+    }
+
+    #[test]
+    fn tracking_clouds_are_prepared_once_per_node_for_every_robot() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let cloud = scene();
+        let map = one_node_map(dir.path(), node(), &cloud);
+        let cfg = FineConfig {
+            method: FineMethod::Register(Method::Icp),
+            ..FineConfig::default()
+        };
+        let stage = FineStage::new(map, None, cfg).expect("stage");
+        let normals = NormalParams {
+            k: 20,
+            radius: Some(1.0),
+            viewpoint: nalgebra::Point3::origin(),
+        };
+        let a = stage.tracking_cloud(0, 0.5, &normals).expect("cloud");
+        let before = stage.cache_stats();
+        let b = stage.tracking_cloud(0, 0.5, &normals).expect("cloud");
+        assert!(
+            Arc::ptr_eq(&a, &b),
+            "a second robot gets the same prepared cloud"
+        );
+        assert_eq!(stage.cache_stats().hits, before.hits + 1);
+        // One point per 0.5 m voxel, each with a normal; fewer than the scene's points.
+        assert_eq!(a.points.len(), a.normals.len());
+        assert!(
+            a.points.len() < cloud.len() && a.points.len() > 100,
+            "{}",
+            a.points.len()
+        );
+        assert!(
+            a.normals
+                .iter()
+                .filter(|n| (n.norm() - 1.0).abs() < 1e-3)
+                .count()
+                > a.points.len() * 9 / 10
+        );
+        // Another voxel: computed for the asker, not cached in place of the first.
+        let c = stage.tracking_cloud(0, 0.25, &normals).expect("cloud");
+        assert_eq!(c.voxel, 0.25);
+        assert!(c.points.len() > a.points.len());
+        assert!(Arc::ptr_eq(
+            &a,
+            &stage.tracking_cloud(0, 0.5, &normals).expect("cloud")
+        ));
+        assert!(stage.tracking_cloud(7, 0.5, &normals).is_err(), "no node 7");
     }
 
     #[test]

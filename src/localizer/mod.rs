@@ -458,7 +458,7 @@ impl Localizer {
         }
         let guess = self.t_map_odom * t_odom_base;
         let tracked = tracker
-            .track(stage.map(), &self.nodes, &clean, &guess)
+            .track(stage, &self.nodes, &clean, &guess)
             .map_err(SkipReason::Tracking)?;
         self.t_map_odom = tracked.pose * t_odom_base.inverse();
         let mut covariance = [[0.0; 6]; 6];

@@ -10,9 +10,9 @@
 
 use crate::cloud::PointCloud;
 use crate::cloud::filters::try_voxel_downsample;
-use crate::cloud::normals::{NormalParams, estimate_normals};
+use crate::cloud::normals::NormalParams;
 use crate::geometry::Pose;
-use crate::map::Map;
+use crate::localizer::fine::FineStage;
 use crate::mcl::MapNodes;
 use crate::register::RegistrationError;
 use crate::register::icp::{IcpParams, IcpResult, RobustKernel};
@@ -206,13 +206,13 @@ impl ScanTracker {
     /// Registers `scan` (base frame) from the warm start `guess` (`T_map_base`) against the local map around it.
     pub(crate) fn track(
         &mut self,
-        map: &Map,
+        stage: &FineStage,
         nodes: &MapNodes,
         scan: &PointCloud,
         guess: &Pose,
     ) -> Result<Tracked, TrackRejection> {
         let outcome = self
-            .refresh(map, nodes, [guess.translation.x, guess.translation.y])
+            .refresh(stage, nodes, [guess.translation.x, guess.translation.y])
             .and_then(|()| self.register(scan, guess));
         self.note(outcome.is_ok());
         outcome
@@ -272,7 +272,12 @@ impl ScanTracker {
 
     /// Chooses the local map's nodes again when the estimate has moved `refresh_m` since the last choice: the
     /// `nodes` nearest to `at`; the clouds of new ones go in, the others out.
-    fn refresh(&mut self, map: &Map, nodes: &MapNodes, at: [f64; 2]) -> Result<(), TrackRejection> {
+    fn refresh(
+        &mut self,
+        stage: &FineStage,
+        nodes: &MapNodes,
+        at: [f64; 2],
+    ) -> Result<(), TrackRejection> {
         let moved = self
             .refreshed_at
             .is_none_or(|p| (p[0] - at[0]).hypot(p[1] - at[1]) >= self.config.refresh_m);
@@ -288,19 +293,17 @@ impl ScanTracker {
             if self.local.contains(n) {
                 continue;
             }
-            let cloud = map
-                .node_cloud(n)
+            // Prepared once per node for every robot (the fine stage's node cache).
+            let cloud = stage
+                .tracking_cloud(n, self.config.map_voxel, &MAP_NORMALS)
                 .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
-            let cloud = try_voxel_downsample(&cloud, self.config.map_voxel)
-                .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
-            let normals = estimate_normals(&cloud, &MAP_NORMALS);
-            let Some(node_pose) = map.nodes().get(n).map(|node| node.pose()) else {
+            let Some(node_pose) = stage.map().nodes().get(n).map(|node| node.pose()) else {
                 return Err(TrackRejection::NoLocalMap(format!(
                     "node {n} is not in the map"
                 )));
             };
             self.local
-                .insert(n, &node_pose, &cloud.points, &normals.normals)
+                .insert(n, &node_pose, &cloud.points, &cloud.normals)
                 .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
         }
         self.refreshed_at = Some(at);
