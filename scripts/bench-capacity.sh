@@ -19,6 +19,14 @@ REPLAY=target/release/mcl-dlf-replay
 SPACING=${SPACING:-1}
 TRACKING=${TRACKING:-0}
 QUEUE=${QUEUE:-1}
+# The world and its drives: WORLD=demo MAPPING=2025-01-15,2025-02-04,2025-02-19 QUERY=2025-04-29 DRIVES=4 runs the
+# demo's campus (its first query drive) instead of the tiny world.
+WORLD=${WORLD:-tiny}
+MAPPING=${MAPPING:-2025-01-15}
+QUERY=${QUERY:-2025-02-04}
+DRIVES=${DRIVES:-2}
+# Metres between the robots' starting points along the drive (0: all from its start).
+OFFSET_M=${OFFSET_M:-7}
 SCANS=${SCANS:-$(python3 -c "print(round(60 / $SPACING))")}
 WEIGHTS=${WEIGHTS:-models/minkunext-tiny-sim.safetensors}
 PORT=${PORT:-9477}
@@ -28,13 +36,13 @@ WORK=${WORK:-$(mktemp -d)}
 mkdir -p "$WORK"
 [ -x "$BIN" ] && [ -x "$REPLAY" ] || { echo "build first: cargo build --release" >&2; exit 2; }
 
-if [ ! -f "$WORK/world/.complete" ] || [ "$(cat "$WORK/world/.complete")" != "$SPACING" ]; then
-  "$BIN" simulate --world tiny --seed 1 --drives 2 --scan-spacing "$SPACING" --force --out "$WORK/world" >/dev/null
-  echo "$SPACING" >"$WORK/world/.complete"
+if [ ! -f "$WORK/world/.complete" ] || [ "$(cat "$WORK/world/.complete")" != "$WORLD $SPACING $DRIVES" ]; then
+  "$BIN" simulate --world "$WORLD" --seed 1 --drives "$DRIVES" --scan-spacing "$SPACING" --force --out "$WORK/world" >/dev/null
+  echo "$WORLD $SPACING $DRIVES" >"$WORK/world/.complete"
   rm -f "$WORK/map.safetensors"
 fi
 [ -f "$WORK/map.safetensors" ] ||
-  "$BIN" map build --dataset "$WORK/world" --sessions 2025-01-15 --descriptor scancontext \
+  "$BIN" map build --dataset "$WORK/world" --sessions "$MAPPING" --descriptor scancontext \
     --out "$WORK/map.safetensors" >/dev/null 2>&1
 MAX=0; for n in "${COUNTS[@]}"; do [ "$n" -gt "$MAX" ] && MAX=$n; done
 cat >"$WORK/daemon.toml" <<TOML
@@ -49,8 +57,8 @@ method = "dlf+icp"
 enabled = $([ "$TRACKING" = 1 ] && echo true || echo false)
 TOML
 
-echo "| robots | scans sent | fixes | fixes/scan | fixes/scan once tracking | scans dropped | of them while tracking | update mean ms | update p99 ms | tracking at end | median error tracking | load avg |"
-echo "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+echo "| robots | scans sent | fixes | fixes/scan | fixes/scan once tracking | scans dropped | of them while tracking | update mean ms | update p99 ms | tracking at end | median error tracking | median yaw error tracking | load avg |"
+echo "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
 for n in "${COUNTS[@]}"; do
   rm -rf "$WORK/state" "$WORK/run-$n"
   mkdir -p "$WORK/run-$n"
@@ -61,8 +69,8 @@ for n in "${COUNTS[@]}"; do
   pids=()
   for i in $(seq 1 "$n"); do
     # Staggered starts along the drive so the robots do not all ask for the same node at once.
-    "$REPLAY" --dataset "$WORK/world" --session 2025-02-04 --robot "cap$i" --rate 1 \
-      --start-scan $(python3 -c "print(round(($i * 7) % 40 / $SPACING))") --max-scans "$SCANS" --json --out "$WORK/run-$n/cap$i" \
+    "$REPLAY" --dataset "$WORK/world" --session "$QUERY" --robot "cap$i" --rate 1 \
+      --start-scan $(python3 -c "print(round(($i * $OFFSET_M) % 40 / $SPACING))") --max-scans "$SCANS" --json --out "$WORK/run-$n/cap$i" \
       >"$WORK/run-$n/cap$i.json" 2>"$WORK/run-$n/cap$i.log" &
     pids+=($!)
   done
@@ -77,6 +85,7 @@ import csv
 sent = fixes = tracking = dropped_tracking = 0
 after_scans = after_fixes = 0
 errors = []
+yaw_errors = []
 for i in range(1, n + 1):
     try:
         s = json.loads((run / f"cap{i}.json").read_text())
@@ -91,6 +100,7 @@ for i in range(1, n + 1):
         rows = list(csv.DictReader(open(run / f"cap{i}" / "results.csv")))
     except Exception:
         rows = []
+    yaw_errors += [abs(float(r["error_yaw_deg"])) for r in rows if r["status"] == "tracking"]
     first = next((int(r["scan_index"]) for r in rows if r["status"] == "tracking"), None)
     if first is not None:
         last = int(rows[-1]["scan_index"])
@@ -114,6 +124,7 @@ for le, c in sorted(((float(k), v) for k, v in buckets.items() if k != "+Inf")):
 ratio = fixes / sent if sent else float("nan")
 after = after_fixes / after_scans if after_scans else float("nan")
 err = sorted(errors)[len(errors) // 2] if errors else float("nan")
-print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {after:.2f} | {int(dropped)} | {dropped_tracking} | {mean_ms:.0f} | {p99:.0f} | {tracking}/{n} | {err:.3f} m | {load} |")
+yaw = sorted(yaw_errors)[len(yaw_errors) // 2] if yaw_errors else float("nan")
+print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {after:.2f} | {int(dropped)} | {dropped_tracking} | {mean_ms:.0f} | {p99:.0f} | {tracking}/{n} | {err:.3f} m | {yaw:.3f}° | {load} |")
 PY
 done
