@@ -143,6 +143,59 @@ fn row_f(v: &Value, k: &str) -> f64 {
     v[k].as_f64().unwrap_or(f64::NAN)
 }
 
+/// Nanoseconds per exact nearest-point query of `source` at `at` against `tgt`: kiddo's k-d tree (what the ICP
+/// used before), ours unbounded, and ours as a late ICP pass asks: within 1 m, seeded with the answer 2 cm and
+/// 0.1° away (the last pass's).
+fn nearest_query_ns(
+    tgt: &PointCloud,
+    target: &IcpTarget,
+    source: &[Point3<f32>],
+    at: &Isometry3<f64>,
+    repeat: usize,
+) -> Value {
+    let pts: Vec<[f32; 3]> = tgt.points.iter().map(|p| [p.x, p.y, p.z]).collect();
+    let Ok(kd) = kiddo::KdTree::<f32, u32, kiddo::Eytzinger, kiddo::FlatVec<f32, u32, 3, 16>, 3, 16>::new_from_slice(&pts)
+    else {
+        return Value::Null;
+    };
+    let q: Vec<[f32; 3]> = source
+        .iter()
+        .map(|p| {
+            let t = at * p.cast::<f64>();
+            [t.x as f32, t.y as f32, t.z as f32]
+        })
+        .collect();
+    let last = at
+        * Isometry3::new(
+            Vector3::new(0.02, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, 0.1f64.to_radians()),
+        );
+    let seeds: Vec<usize> = source
+        .iter()
+        .map(|p| {
+            let t = last * p.cast::<f64>();
+            target.nearest(&[t.x as f32, t.y as f32, t.z as f32]).0
+        })
+        .collect();
+    let ns = |f: &dyn Fn(&[f32; 3], usize) -> f32| {
+        let mut runs: Vec<f64> = (0..repeat.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                let s: f32 = q.iter().zip(&seeds).map(|(p, &s)| f(p, s)).sum();
+                std::hint::black_box(s);
+                t.elapsed().as_secs_f64() * 1e9 / q.len().max(1) as f64
+            })
+            .collect();
+        runs.sort_by(f64::total_cmp);
+        runs[runs.len() / 2]
+    };
+    json!({
+        "kiddo": ns(&|p, _| kd.query(p).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute().distance),
+        "ours": ns(&|p, _| target.nearest(p).1),
+        "seeded": ns(&|p, s| target.nearest_within(p, 1.0, s).map_or(0.0, |b| b.1)),
+    })
+}
+
 fn main() {
     let args: Vec<String> = std::env::args()
         .skip(1)
@@ -166,9 +219,9 @@ fn main() {
     let icp_only = args.iter().any(|a| a == "--icp-only");
     if icp_only {
         println!(
-            "| pair | source pts | graph-walk early-stop ms | err | iterations | k-d tree (Open3D rule) ms | err |"
+            "| pair | source pts | graph-walk early-stop ms | err | iterations | k-d tree early-stop ms | err | iterations | k-d tree (Open3D rule) ms | err | iterations |"
         );
-        println!("|---|---:|---:|---|---:|---:|---|");
+        println!("|---|---:|---:|---|---:|---:|---|---:|---:|---|---:|");
     }
     let work = PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -239,12 +292,26 @@ fn main() {
         let (early_e, early_it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
             (err(&r.transform, &truth), r.iterations)
         });
+        let nn_row = nearest_query_ns(&tgt, &icp_target, &src.points, &truth, repeat);
+        // The exact search every pass with the same stopping rule.
+        let icp_exact_early = IcpParams {
+            correspondence: CorrespondenceSearch::KdTree,
+            ..icp_early
+        };
+        let (xearly_ms, r) = median_ms(repeat, || {
+            point_to_plane(&src.points, &icp_target, &init, &icp_exact_early)
+        });
+        let (xearly_e, xearly_it) = r.as_ref().map_or(((f64::NAN, f64::NAN), 0), |r| {
+            (err(&r.transform, &truth), r.iterations)
+        });
         if icp_only {
             println!(
-                "| {name} | {} | {early_ms:.2} | {:.3} m / {:.2}° | {early_it} | {icp_ms:.2} | {:.3} m / {:.2}° |",
+                "| {name} | {} | {early_ms:.2} | {:.3} m / {:.2}° | {early_it} | {xearly_ms:.2} | {:.3} m / {:.2}° | {xearly_it} | {icp_ms:.2} | {:.3} m / {:.2}° | {icp_it} |",
                 src.len(),
                 early_e.0,
                 early_e.1,
+                xearly_e.0,
+                xearly_e.1,
                 icp_e.0,
                 icp_e.1
             );
@@ -356,7 +423,8 @@ fn main() {
             "icp_ms": icp_ms, "icp_err": [icp_e.0, icp_e.1], "icp_it": icp_it, "default_ms": def_ms,
             "walk_ms": walk_ms, "walk_err": [walk_e.0, walk_e.1], "graph_ms": graph_ms,
             "early_ms": early_ms, "early_err": [early_e.0, early_e.1], "early_it": early_it,
-            "default_err": [def_e.0, def_e.1], "ransac": ransac_rows, "voxel": voxel_rows}),
+            "xearly_ms": xearly_ms, "xearly_err": [xearly_e.0, xearly_e.1], "xearly_it": xearly_it,
+            "nn": nn_row, "default_err": [def_e.0, def_e.1], "ransac": ransac_rows, "voxel": voxel_rows}),
         );
     }
     if icp_only {
@@ -467,23 +535,47 @@ fn main() {
         );
     }
     println!(
-        "\nThe graph-walk ICP stopping on an update below 1e-3 m and 1e-3 rad (small_gicp's kind of rule), beside small_gicp:\n"
+        "\nOurs stopping on an update below 1e-3 m and 1e-3 rad (small_gicp's kind of rule), beside small_gicp's single-stage point-to-plane ICP on the same clouds (its `KdTree` and normals from 20 neighbours built before timing):\n"
     );
     println!(
-        "| pair | ours ms | err | iterations | small_gicp ms | small_gicp err | small_gicp / ours |"
+        "| pair | ours graph-walk ms | err | iterations | ours k-d tree every pass ms | err | iterations | small_gicp ms | small_gicp err | iterations | small_gicp / ours graph-walk | small_gicp / ours k-d tree |"
     );
-    println!("|---|---:|---|---:|---:|---|---:|");
+    println!("|---|---:|---|---:|---:|---|---:|---:|---|---:|---:|---:|");
     for o in &ours {
         let pair = o["pair"].as_str().unwrap_or("");
         let p = peer_of("icp", pair, None);
         println!(
-            "| {pair} | {:.1} | {} | {} | {:.1} | {} | {:.2} |",
+            "| {pair} | {:.1} | {} | {} | {:.1} | {} | {} | {:.1} | {} | {} | {:.2} | {:.2} |",
             row_f(o, "early_ms"),
             e2(&o["early_err"]),
             o["early_it"],
+            row_f(o, "xearly_ms"),
+            e2(&o["xearly_err"]),
+            o["xearly_it"],
             row_f(&p["small_gicp"], "ms"),
             e2(&p["small_gicp"]["err"]),
+            p["small_gicp"]["iterations"],
             row_f(&p["small_gicp"], "ms") / row_f(o, "early_ms"),
+            row_f(&p["small_gicp"], "ms") / row_f(o, "xearly_ms"),
+        );
+    }
+    println!(
+        "\nThe exact nearest-point query of the ICP passes, one thread, the source points at the true pose (ns per query, median of {repeat} rounds over all points):\n"
+    );
+    println!(
+        "| pair | queries | kiddo `KdTree` (Eytzinger, 16-point flat leaves) | ours, unbounded | ours within 1 m, seeded with the answer at the truth | kiddo / ours seeded |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|");
+    for o in &ours {
+        let nn = &o["nn"];
+        println!(
+            "| {} | {} | {:.0} | {:.0} | {:.0} | {:.2} |",
+            o["pair"].as_str().unwrap_or(""),
+            o["src_pts"],
+            row_f(nn, "kiddo"),
+            row_f(nn, "ours"),
+            row_f(nn, "seeded"),
+            row_f(nn, "kiddo") / row_f(nn, "seeded"),
         );
     }
     println!(

@@ -6,7 +6,10 @@ Prints one JSON object: versions, and per case the peer's median time (ms) and e
 
 - Open3D `registration_icp` point-to-plane (normals: KDTreeSearchParamHybrid with the manifest's radius / max_nn,
   estimated before timing), threshold and iteration limit from the manifest, relative fitness / RMSE 1e-6.
-- small_gicp `align(..., registration_type="PLANE_ICP")` on the same downsampled clouds (no further downsampling).
+- small_gicp `align(..., registration_type="PLANE_ICP")` on the same downsampled clouds: `PointCloud` from the
+  points as they are, its `KdTree` and `estimate_normals` (20 neighbours) built before timing. (Not
+  `preprocess_points`: it voxel-downsamples whatever resolution it is given, and with a negative one it left about
+  a fifth of the points, at 1 m spacing.)
 - KISS-ICP: two-frame odometry (target frame, then source frame); it takes no initial guess (constant-velocity
   model, identity for the second frame).
 - Open3D `registration_ransac_based_on_correspondence` on our exported correspondences, with its defaults
@@ -104,8 +107,12 @@ def main() -> None:
                 lambda: o3d.pipelines.registration.registration_icp(ps, pt, case["threshold"], init, est, crit), repeat
             )
             row = {"kind": "icp", "pair": case["pair"], "open3d": {"ms": ms, "err": error(r.transformation, truth)}}
-            sg_t, sg_tree = small_gicp.preprocess_points(tgt, downsampling_resolution=-1.0, num_neighbors=20, num_threads=THREADS)
-            sg_s, _ = small_gicp.preprocess_points(src, downsampling_resolution=-1.0, num_neighbors=20, num_threads=THREADS)
+            sg_t = small_gicp.PointCloud(tgt)
+            sg_tree = small_gicp.KdTree(sg_t, num_threads=THREADS)
+            small_gicp.estimate_normals(sg_t, sg_tree, num_neighbors=case["normal_nn"], num_threads=THREADS)
+            sg_s = small_gicp.PointCloud(src)
+            if sg_t.size() != len(tgt) or sg_s.size() != len(src):
+                raise SystemExit("small_gicp changed the clouds' sizes")
             ms, r = median_ms(
                 lambda: small_gicp.align(
                     sg_t, sg_s, sg_tree, init_T_target_source=init, registration_type="PLANE_ICP",
@@ -113,7 +120,7 @@ def main() -> None:
                 ),
                 repeat,
             )
-            row["small_gicp"] = {"ms": ms, "err": error(r.T_target_source, truth)}
+            row["small_gicp"] = {"ms": ms, "err": error(r.T_target_source, truth), "iterations": int(r.iterations)}
             try:
                 from kiss_icp.config import KISSConfig
                 from kiss_icp.kiss_icp import KissICP

@@ -5,10 +5,11 @@
 //!
 //! Works on clouds already downsampled by the caller; does not read files and does not choose initial guesses.
 
+use super::nn_tree::NnTree;
 use super::{FailureReason, RegistrationError, check_points};
 use crate::cloud::PointCloud;
 use crate::cloud::normals::{NormalParams, estimate_normals};
-use kiddo::{Eytzinger, FlatVec, KdTree, SquaredEuclidean};
+use kiddo::SquaredEuclidean;
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -188,19 +189,17 @@ impl CoarseIcp {
     }
 }
 
-/// A target prepared once for many ICP calls: points with a defined normal, their normals and a k-d tree.
+/// A target prepared once for many ICP calls: points with a defined normal, their normals and a k-d tree. Points
+/// and normals are indexed by the tree's slots (an unused slot has a zero normal and is never an answer).
 pub struct IcpTarget {
     points: Vec<[f32; 3]>,
+    /// Points that have a normal (the used slots).
+    count: usize,
     normals: Vec<Vector3<f32>>,
-    tree: TargetTree,
+    tree: NnTree,
     /// Each point's [`GRAPH_K`] nearest other points, built on the first graph-walk pass (then shared).
     graph: std::sync::OnceLock<Vec<u32>>,
 }
-
-/// The target's k-d tree: kiddo's immutable layout with contiguous leaves of [`LEAF`] points.
-type TargetTree = KdTree<f32, u32, Eytzinger, FlatVec<f32, u32, 3, LEAF>, 3, LEAF>;
-/// Points per k-d tree leaf.
-const LEAF: usize = 16;
 
 /// Neighbours per target point in the graph-walk search.
 const GRAPH_K: usize = 8;
@@ -208,7 +207,7 @@ const GRAPH_K: usize = 8;
 impl std::fmt::Debug for IcpTarget {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("IcpTarget")
-            .field("points", &self.points.len())
+            .field("points", &self.count)
             .finish()
     }
 }
@@ -242,14 +241,17 @@ impl IcpTarget {
         if pts.len() < 3 {
             return Err(RegistrationError::failed(FailureReason::DegenerateSample));
         }
-        let tree =
-            TargetTree::new_from_slice(&pts).map_err(|e| RegistrationError::InvalidParameter {
-                name: "ICP target",
-                reason: format!("k-d tree: {e:?}"),
-            })?;
+        let (tree, slots) = NnTree::build(&pts);
         Ok(Self {
-            points: pts,
-            normals: nrm,
+            points: slots
+                .iter()
+                .map(|s| s.map_or([f32::MAX; 3], |i| pts[i as usize]))
+                .collect(),
+            count: pts.len(),
+            normals: slots
+                .iter()
+                .map(|s| s.map_or(Vector3::zeros(), |i| nrm[i as usize]))
+                .collect(),
             tree,
             graph: std::sync::OnceLock::new(),
         })
@@ -261,23 +263,31 @@ impl IcpTarget {
         self.graph();
     }
 
-    /// The k-nearest-neighbour graph (row-major, [`GRAPH_K`] per point; short rows padded with the point itself).
+    /// The k-nearest-neighbour graph over the slots (row-major, [`GRAPH_K`] per slot; short rows and unused slots
+    /// padded with the slot itself).
     fn graph(&self) -> &[u32] {
         self.graph.get_or_init(|| {
+            let used: Vec<u32> = (0..self.points.len() as u32)
+                .filter(|&s| self.normals[s as usize] != Vector3::zeros())
+                .collect();
+            let coords: Vec<[f32; 3]> = used.iter().map(|&s| self.points[s as usize]).collect();
+            let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&coords).ok();
             self.points
                 .par_iter()
                 .enumerate()
                 .flat_map_iter(|(i, p)| {
-                    let near = self
-                        .tree
-                        .query(p)
-                        .nearest_n::<SquaredEuclidean<f32>>(
-                            std::num::NonZeroUsize::MIN.saturating_add(GRAPH_K),
-                        )
-                        .execute();
+                    let near = match (&tree, self.normals[i] != Vector3::zeros()) {
+                        (Some(tree), true) => tree
+                            .query(p)
+                            .nearest_n::<SquaredEuclidean<f32>>(
+                                std::num::NonZeroUsize::MIN.saturating_add(GRAPH_K),
+                            )
+                            .execute(),
+                        _ => Vec::new(),
+                    };
                     let mut row: Vec<u32> = near
                         .into_iter()
-                        .map(|n| n.item)
+                        .map(|n| used[n.item as usize])
                         .filter(|&j| j as usize != i)
                         .take(GRAPH_K)
                         .collect();
@@ -313,30 +323,44 @@ impl IcpTarget {
 
     /// Points that have a normal.
     pub fn len(&self) -> usize {
-        self.points.len()
+        self.count
     }
 
     /// True when empty (never, after a successful constructor).
     pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
+        self.count == 0
     }
 
-    /// Nearest target point to `q`: (index, squared distance).
+    /// Nearest target point to `q` within `max_distance` (metres), the search seeded with slot `seed` (a point
+    /// near the answer: an ICP pass's last correspondence): (slot, squared distance), `None` beyond the bound.
+    pub fn nearest_within(
+        &self,
+        q: &[f32; 3],
+        max_distance: f32,
+        seed: usize,
+    ) -> Option<(usize, f32)> {
+        self.tree
+            .nearest_within(q, max_distance * max_distance, Some(seed))
+    }
+
+    /// Nearest target point to `q`: (slot, squared distance).
     pub fn nearest(&self, q: &[f32; 3]) -> (usize, f32) {
-        let r = self
-            .tree
-            .query(q)
-            .nearest_one::<SquaredEuclidean<f32>>()
-            .execute();
-        (r.item as usize, r.distance)
+        self.tree
+            .nearest_within(q, f32::INFINITY, None)
+            .unwrap_or((0, f32::INFINITY))
     }
 }
+
+/// A source point's correspondence slot before it has one.
+pub(crate) const NO_MATCH: u32 = u32::MAX;
 
 /// A target that ICP can search: the nearest target point of a query, and each point's position and normal.
 pub(crate) trait NearestTarget: Sync {
     /// The nearest target point to `q` (index, squared distance): exact, or with `walk` a local search from
-    /// `*last` where the target has one; `*last` becomes the answer. `None`: nothing near enough to be found.
-    fn find(&self, q: &[f32; 3], last: &mut u32, walk: bool) -> Option<(usize, f32)>;
+    /// `*last` where the target has one; `*last` becomes the answer, or [`NO_MATCH`]. `None`: nothing near enough
+    /// to be found; an exact search may also answer `None` when nothing is nearer than `bound2` (squared). A
+    /// `*last` of [`NO_MATCH`] (the first pass, or none last time) asks for an exact search.
+    fn find(&self, q: &[f32; 3], last: &mut u32, walk: bool, bound2: f32) -> Option<(usize, f32)>;
     /// Position of point `i`.
     fn point(&self, i: usize) -> [f32; 3];
     /// Unit normal of point `i`.
@@ -344,14 +368,14 @@ pub(crate) trait NearestTarget: Sync {
 }
 
 impl NearestTarget for IcpTarget {
-    fn find(&self, q: &[f32; 3], last: &mut u32, walk: bool) -> Option<(usize, f32)> {
-        let (j, d2) = if walk {
-            self.walk(self.graph(), q, *last as usize)
-        } else {
-            self.nearest(q)
+    fn find(&self, q: &[f32; 3], last: &mut u32, walk: bool, bound2: f32) -> Option<(usize, f32)> {
+        let seed = (*last != NO_MATCH).then_some(*last as usize);
+        let found = match seed {
+            Some(start) if walk => Some(self.walk(self.graph(), q, start)),
+            _ => self.tree.nearest_within(q, bound2, seed),
         };
-        *last = j as u32;
-        Some((j, d2))
+        *last = found.map_or(NO_MATCH, |(j, _)| j as u32);
+        found
     }
     fn point(&self, i: usize) -> [f32; 3] {
         self.points[i]
@@ -480,7 +504,7 @@ fn pass<T: NearestTarget>(
             for (s, last) in chunk.iter().zip(prev.iter_mut()) {
                 let q = rot * s.coords + tr;
                 let qf = [q.x as f32, q.y as f32, q.z as f32];
-                let Some((j, dist2)) = target.find(&qf, last, walk) else {
+                let Some((j, dist2)) = target.find(&qf, last, walk, d2 * (1.0 + 1e-6)) else {
                     continue;
                 };
                 if dist2 > d2 {
@@ -568,7 +592,7 @@ pub(crate) fn solve<T: NearestTarget>(
     let n = src.len() as f64;
     let mut t = *init;
     let mut iterations = 0;
-    let mut prev = vec![0u32; src.len()];
+    let mut prev = vec![NO_MATCH; src.len()];
     let exact_every = match params.correspondence {
         CorrespondenceSearch::KdTree => 1,
         CorrespondenceSearch::GraphWalk { exact_every } => exact_every.max(1),
@@ -720,8 +744,11 @@ mod tests {
         let (p, n) = corner();
         let target = IcpTarget::with_normals(&p, &n).expect("target");
         let g = target.graph().to_vec();
-        assert_eq!(g.len(), target.len() * GRAPH_K);
+        assert_eq!(g.len(), target.points.len() * GRAPH_K);
         for (i, q) in target.points.iter().enumerate().step_by(7) {
+            if target.normals[i] == Vector3::zeros() {
+                continue;
+            }
             let off = [q[0] + 0.01, q[1] - 0.01, q[2] + 0.005];
             let (exact, d_exact) = target.nearest(&off);
             let (j, d) = target.walk(&g, &off, exact);

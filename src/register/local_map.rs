@@ -364,7 +364,13 @@ impl LocalMap {
 }
 
 impl NearestTarget for LocalMap {
-    fn find(&self, q: &[f32; 3], last: &mut u32, _walk: bool) -> Option<(usize, f32)> {
+    fn find(
+        &self,
+        q: &[f32; 3],
+        last: &mut u32,
+        _walk: bool,
+        _bound2: f32,
+    ) -> Option<(usize, f32)> {
         let found = self.nearest(q)?;
         *last = found.0 as u32;
         Some(found)

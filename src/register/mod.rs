@@ -17,6 +17,7 @@ pub mod icp;
 pub mod kabsch;
 pub mod local_map;
 pub mod matching;
+mod nn_tree;
 pub mod pipeline;
 pub mod ransac;
 
