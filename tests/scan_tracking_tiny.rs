@@ -26,6 +26,15 @@ fn world() -> &'static common::TinyWorld {
 }
 
 fn localizer(map: &Arc<Map>, tracking: bool, method: Method) -> Localizer {
+    localizer_with(map, tracking, method, None)
+}
+
+fn localizer_with(
+    map: &Arc<Map>,
+    tracking: bool,
+    method: Method,
+    min_fitness: Option<f64>,
+) -> Localizer {
     let (d, _) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
     let config = LocalizerConfig {
         scan_tracking: ScanTrackingConfig {
@@ -36,6 +45,7 @@ fn localizer(map: &Arc<Map>, tracking: bool, method: Method) -> Localizer {
     };
     let fine = FineConfig {
         method: FineMethod::Register(method),
+        min_fitness,
         ..FineConfig::default()
     };
     let stage = Arc::new(FineStage::new(map.clone(), None, fine).unwrap());
@@ -215,4 +225,79 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
     );
     let found = found_at.expect("never tracking again after the kidnapping");
     assert!(found <= 20.0, "tracking again only after {found:.1} m");
+}
+
+/// An update whose registrations are all rejected while the robot is tracked (here: a fine acceptance stricter than
+/// half the updates' fitness) publishes its scan's own tracked registration instead of the coarse pose, and
+/// tracking stays armed; without scan tracking the same updates publish the coarse pose.
+#[test]
+fn an_update_without_an_accepted_registration_publishes_the_tracked_one() {
+    let map = Arc::new(Map::open(&world().map).unwrap());
+    const N: usize = 160;
+    let fitness = |l: &mut Localizer| {
+        let w = world();
+        let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+        let odo = session.odometry.as_ref().unwrap();
+        let mut out = Vec::new();
+        for (i, o) in odo.iter().enumerate().take(N.min(session.len())) {
+            let stamp = i as i64 * SCAN_DT_NS;
+            l.on_odometry(stamp, o);
+            let gt = *session.ground_truth_at(i).unwrap();
+            if let Ok(fix) = l.on_scan(stamp, &session.read_scan(i).unwrap()) {
+                let fit = fix.fine.as_ref().map(|o| o.fitness);
+                out.push((
+                    fix.source,
+                    fix.update_index,
+                    fit,
+                    planar_error(&fix.pose, &gt),
+                ));
+            }
+        }
+        out
+    };
+    // Tracked, the updates' ICP fitness runs 0.50-0.84 on this drive, above 0.7 from about the 20th update to
+    // the 60th: tracking arms there, and the updates after it that fall below 0.7 are rejected.
+    const STRICT: Option<f64> = Some(0.7);
+    let mut on = localizer_with(&map, true, Method::Icp, STRICT);
+    let with = fitness(&mut on);
+    let armed = with
+        .iter()
+        .position(|f| f.0 == FixSource::Tracked)
+        .expect("scan tracking never armed");
+    // Updates (they carry a registration outcome) published as tracked fixes: the fallback.
+    let fallback: Vec<&(FixSource, usize, Option<f64>, f64)> = with[armed..]
+        .iter()
+        .filter(|f| f.2.is_some() && f.0 == FixSource::Tracked)
+        .collect();
+    eprintln!("armed at fix {armed}; fallback fixes {fallback:?}");
+    assert!(
+        !fallback.is_empty(),
+        "no update fell back to the tracked registration"
+    );
+    assert!(
+        fallback.iter().all(|f| f.2 < STRICT && f.3 < 0.10),
+        "{fallback:?}"
+    );
+    // At most `max_failures` - 1 (2) of them in a row: the next unconfirmed update disarms tracking.
+    let mut run = 0;
+    for f in with[armed..].iter().filter(|f| f.2.is_some()) {
+        run = if f.0 == FixSource::Tracked {
+            run + 1
+        } else {
+            0
+        };
+        assert!(run <= 2, "{run} fallback updates in a row");
+    }
+    // Without scan tracking the same updates publish the coarse estimate.
+    let mut off = localizer_with(&map, false, Method::Icp, STRICT);
+    let without = fitness(&mut off);
+    let coarse = without
+        .iter()
+        .filter(|f| f.2.is_some_and(|v| v < 0.7) && f.0 == FixSource::Coarse)
+        .count();
+    assert!(
+        coarse >= fallback.len(),
+        "{coarse} coarse fixes without tracking"
+    );
+    assert!(without.iter().all(|f| f.0 != FixSource::Tracked));
 }

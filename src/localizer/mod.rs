@@ -417,8 +417,15 @@ impl Localizer {
             due => due?,
         };
         let tracked_before = self.scan_tracking().then(|| self.t_map_odom * t_odom_base);
-        let fix = self.update(stamp, scan, t_odom_base, tracked_before)?;
+        let mut fix = self.update(stamp, scan, t_odom_base, tracked_before)?;
         self.last_update = Some((fix.quality, fix.estimate));
+        if let Some(before) = tracked_before
+            && fix.status == Status::Tracking
+            && fix.source != FixSource::Fine
+        {
+            self.track_unconfirmed_update(&mut fix, scan, &before, &t_odom_base);
+            return Ok(fix);
+        }
         if let Some(t) = self.scan_tracker.as_mut() {
             let confirmed = fix.status == Status::Tracking && fix.source == FixSource::Fine;
             if let Some(gap) = t.after_update(confirmed, &fix.pose, tracked_before.as_ref()) {
@@ -429,6 +436,44 @@ impl Localizer {
             }
         }
         Ok(fix)
+    }
+
+    /// An update while scan tracking is armed that the tracker left `tracking` but whose registrations were all
+    /// rejected (the ICP from the tracked pose against the nearest node, then the configured method): its scan is
+    /// registered against the local map as a scan between updates is, and an accepted registration is the fix
+    /// (`Tracked`) instead of the coarse pose; tracking stays armed for `max_failures` such updates in a row.
+    /// A rejected one disarms tracking and the coarse fix stands.
+    fn track_unconfirmed_update(
+        &mut self,
+        fix: &mut Fix,
+        scan: &PointCloud,
+        before: &Pose,
+        t_odom_base: &Pose,
+    ) {
+        let (Some(tracker), Some(stage)) = (self.scan_tracker.as_mut(), self.fine.as_ref()) else {
+            return;
+        };
+        let (clean, _) = scan.without_non_finite();
+        match tracker.track(stage, &self.nodes, &clean, before) {
+            Ok(tracked) if tracker.after_unconfirmed_update() => {
+                fix.pose = tracked.pose;
+                fix.source = FixSource::Tracked;
+                fix.t_map_odom = tracked.pose * t_odom_base.inverse();
+                self.t_map_odom = fix.t_map_odom;
+                for (i, row) in fix.covariance.iter_mut().enumerate() {
+                    for (j, v) in row.iter_mut().enumerate() {
+                        *v = tracked.covariance[(i, j)];
+                    }
+                }
+            }
+            outcome => {
+                tracing::debug!(
+                    tracked = outcome.is_ok(),
+                    "an update without an accepted registration: scan tracking disarmed"
+                );
+                tracker.after_update(false, &fix.pose, None);
+            }
+        }
     }
 
     /// One scan between updates while scan tracking is armed: registered against the local map from the fused

@@ -6,7 +6,9 @@
 //! an update that leaves the robot `tracking` with an accepted fine registration, and disarmed by any other
 //! update, by `max_failures` rejected registrations in a row, or by an update whose pose disagrees with the
 //! tracked one by more than `max_disagreement_m` (the robot is handed back to the MCL; a kidnapping is then
-//! found by the usual rules). This module holds the local map and the decision; the localizer feeds it.
+//! found by the usual rules). One exception: an update the tracker leaves `tracking` whose registrations were all
+//! rejected registers its own scan as tracking does, and an accepted one is that update's fix; tracking then stays
+//! armed for up to `max_failures` − 1 such updates in a row. This module holds the local map and the decision; the localizer feeds it.
 
 use crate::cloud::PointCloud;
 use crate::cloud::filters::try_voxel_downsample;
@@ -150,6 +152,8 @@ pub(crate) struct ScanTracker {
     local: LocalMap,
     refreshed_at: Option<[f64; 2]>,
     mode: Mode,
+    /// Updates in a row that left the track neither confirmed nor refuted.
+    unconfirmed: usize,
 }
 
 impl fmt::Debug for ScanTracker {
@@ -174,6 +178,7 @@ impl ScanTracker {
             local,
             refreshed_at: None,
             mode: Mode::Disarmed,
+            unconfirmed: 0,
         })
     }
 
@@ -195,12 +200,26 @@ impl ScanTracker {
             .filter(|_| self.armed())
             .map(|t| (t.translation.vector - pose.translation.vector).norm())
             .filter(|&d| d > self.config.max_disagreement_m);
+        self.unconfirmed = 0;
         self.mode = if confirmed && gap.is_none() {
             Mode::Armed { failures: 0 }
         } else {
             Mode::Disarmed
         };
         gap
+    }
+
+    /// After an update that neither confirmed the track (no registration accepted) nor refuted it (still
+    /// `tracking`, and the scan's own registration accepted): stays armed unless this is the `max_failures`-th
+    /// such update in a row. Returns whether it is still armed.
+    pub(crate) fn after_unconfirmed_update(&mut self) -> bool {
+        if let Mode::Armed { .. } = self.mode {
+            self.unconfirmed += 1;
+            if self.unconfirmed >= self.config.max_failures.max(1) {
+                self.mode = Mode::Disarmed;
+            }
+        }
+        self.armed()
     }
 
     /// Registers `scan` (base frame) from the warm start `guess` (`T_map_base`) against the local map around it.
@@ -352,6 +371,24 @@ mod tests {
         assert_eq!(t.after_update(true, &at(2.0), Some(&at(9.0))), None);
         assert!(t.armed());
         assert_eq!(t.after_update(false, &at(2.0), None), None);
+        assert!(!t.armed());
+    }
+
+    #[test]
+    fn updates_that_neither_confirm_nor_refute_keep_it_armed_for_max_failures_minus_one() {
+        let mut t = ScanTracker::new(ScanTrackingConfig::default()).expect("tracker");
+        let at = pose_from_xyz_rpy(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        assert!(!t.after_unconfirmed_update(), "disarmed stays disarmed");
+        t.after_update(true, &at, None);
+        assert!(t.after_unconfirmed_update());
+        assert!(t.after_unconfirmed_update());
+        // A confirming update starts the count again.
+        t.after_update(true, &at, None);
+        assert!(t.after_unconfirmed_update());
+        assert!(t.after_unconfirmed_update());
+        // Accepted scans between them do not: the third such update in a row disarms.
+        t.note(true);
+        assert!(!t.after_unconfirmed_update());
         assert!(!t.armed());
     }
 
