@@ -189,6 +189,11 @@ pub struct UpdateRecord {
     /// A fix of scan tracking between two updates (its `coarse` is the last update's estimate).
     #[serde(default)]
     pub tracked: bool,
+    /// The run's first method's localizer gave no fix for this scan, another method's did (scan tracking
+    /// between updates runs per localizer): `coarse`, `fine` and `status` are from the first method's
+    /// localizer that did, and the record counts only in the per-method figures ([`UpdateRecord::leads`]).
+    #[serde(default)]
+    pub secondary: bool,
     /// Localizer status after the update.
     pub status: Status,
     /// Indoor flag of the scan, when the drive has `segments.csv`.
@@ -210,6 +215,14 @@ pub struct UpdateRecord {
     /// Every evaluated fine method's result, in the order of the run's method list (empty without a fine stage).
     #[serde(default)]
     pub fine_methods: Vec<FineRecord>,
+}
+
+impl UpdateRecord {
+    /// Whether the record is the first method's (every record but a [`UpdateRecord::secondary`] one): the run's
+    /// coarse, fine and status figures count these.
+    pub fn leads(&self) -> bool {
+        !self.secondary
+    }
 }
 
 /// The fine methods an evaluation runs: one localizer per method, each the daemon's localizer with that
@@ -354,8 +367,9 @@ pub fn replay_session(
 
 /// Replays one query drive; with `fine`, through one localizer per method (exactly the daemon's localizer with
 /// that method: fine stage, support, tracking confirmation and relocalization included), else through a
-/// coarse-only one. Every localizer gets the same odometry and scans; a record per update of the first one,
-/// with every method's output in `fine_methods`. `tick` is called once per scan.
+/// coarse-only one. Every localizer gets the same odometry and scans; a record per scan that any of them gave a
+/// fix for (the first one's, else marked `secondary`), with every method's output in `fine_methods`. `tick` is
+/// called once per scan.
 pub fn replay_session_fine(
     session: &Session,
     nodes: Arc<MapNodes>,
@@ -404,15 +418,21 @@ pub fn replay_session_fine(
             .iter_mut()
             .map(|(_, l)| l.on_scan(stamp, &cloud))
             .collect();
-        let fix = match &fixes[0] {
-            Ok(f) => f,
-            Err(SkipReason::NotDue { .. }) => continue,
-            Err(r) => {
-                *run.skipped.entry(skip_name(r).into()).or_default() += 1;
-                continue;
-            }
+        if let Err(r) = &fixes[0]
+            && !matches!(r, SkipReason::NotDue { .. })
+        {
+            *run.skipped.entry(skip_name(r).into()).or_default() += 1;
+        }
+        // The first method's fix, else (scan tracking in another method's localizer) the first there is.
+        let Some((lead, fix)) = fixes
+            .iter()
+            .enumerate()
+            .find_map(|(k, f)| f.as_ref().ok().map(|f| (k, f)))
+        else {
+            continue;
         };
-        if fix.source != FixSource::Tracked {
+        let secondary = lead > 0;
+        if !secondary && fix.source != FixSource::Tracked {
             iteration += 1;
         }
         let truth = &session.ground_truth[i];
@@ -421,15 +441,21 @@ pub fn replay_session_fine(
         } else {
             Vec::new()
         };
-        run.records.push(record(
-            session,
-            &nodes,
-            run.records.len() + 1,
-            iteration,
-            i,
-            fix,
-            fine_methods,
-        ));
+        run.records.push(UpdateRecord {
+            secondary,
+            ..record(
+                session,
+                &nodes,
+                run.records.len() + 1,
+                iteration,
+                i,
+                fix,
+                fine_methods,
+            )
+        });
+        if secondary {
+            continue;
+        }
         if first_cycle && snap_at.contains(&iteration) {
             let est = &fix.estimate;
             run.snapshots
@@ -514,6 +540,7 @@ fn record(
         coarse,
         fine,
         tracked,
+        secondary: false,
         status: fix.status,
         indoor: session.segments.as_ref().and_then(|s| s.get(i).copied()),
         truth_to_map_m: nodes
@@ -564,6 +591,7 @@ pub(crate) mod tests {
             },
             fine: None,
             tracked: false,
+            secondary: false,
             status: Status::Tracking,
             indoor,
             truth_to_map_m: 0.5,

@@ -82,7 +82,11 @@ pub fn plot_trajectories(
     }
     for (k, name) in names.iter().enumerate() {
         let col = PALETTE[k % PALETTE.len()];
-        let rs = || records.iter().filter(move |r| r.session == *name);
+        let rs = || {
+            records
+                .iter()
+                .filter(move |r| r.session == *name && r.leads())
+        };
         c.draw_series(rs().map(|r| Circle::new((r.coarse.x, r.coarse.y), 3, col.filled())))
             .map_err(|x| e(x.to_string()))?
             .label(format!("{name}: MCL"))
@@ -118,15 +122,21 @@ pub const CDF_MAX_M: f64 = 20.0;
 pub fn cdf_series(records: &[UpdateRecord]) -> Vec<(String, Vec<f64>)> {
     let mut out = vec![(
         "MCL (coarse)".to_string(),
-        records.iter().map(|r| r.coarse.error_m).collect::<Vec<_>>(),
+        records
+            .iter()
+            .filter(|r| r.leads())
+            .map(|r| r.coarse.error_m)
+            .collect::<Vec<_>>(),
     )];
     let methods: Vec<String> = records
-        .first()
+        .iter()
+        .find(|r| r.leads())
         .map(|r| r.fine_methods.iter().map(|f| f.method.clone()).collect())
         .unwrap_or_default();
     if methods.is_empty() {
         let fine: Vec<f64> = records
             .iter()
+            .filter(|r| r.leads())
             .filter_map(|r| r.fine.map(|f| f.error_m))
             .collect();
         if !fine.is_empty() {

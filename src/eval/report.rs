@@ -8,7 +8,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 /// Column names of `results.csv`.
-pub const RESULTS_HEADER: &str = "session,update,iteration,scan_index,stamp_ns,gt_x,gt_y,gt_yaw,coarse_x,coarse_y,coarse_yaw,coarse_error_m,coarse_error_deg,fine_x,fine_y,fine_yaw,fine_error_m,fine_error_deg,status,indoor,truth_to_map_m,spread_m,n_eff,descriptor_ms,mcl_ms,fine_ms,match_distance,recognised";
+pub const RESULTS_HEADER: &str = "session,update,iteration,scan_index,stamp_ns,gt_x,gt_y,gt_yaw,coarse_x,coarse_y,coarse_yaw,coarse_error_m,coarse_error_deg,fine_x,fine_y,fine_yaw,fine_error_m,fine_error_deg,status,indoor,truth_to_map_m,spread_m,n_eff,descriptor_ms,mcl_ms,fine_ms,match_distance,recognised,tracked,secondary";
 
 fn status_name(s: crate::localizer::Status) -> &'static str {
     use crate::localizer::Status::*;
@@ -58,7 +58,7 @@ pub fn results_csv(records: &[UpdateRecord]) -> String {
         let f = r.fine;
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{},{},{},{},{},{},{},{:.3},{:.4},{:.2},{:.3},{:.3},{},{},{}",
+            "{},{},{},{},{},{:.4},{:.4},{:.5},{:.4},{:.4},{:.5},{:.4},{:.3},{},{},{},{},{},{},{},{:.3},{:.4},{:.2},{:.3},{:.3},{},{},{},{},{}",
             r.session,
             r.update,
             r.iteration,
@@ -87,6 +87,8 @@ pub fn results_csv(records: &[UpdateRecord]) -> String {
             opt(r.timing.fine_ms),
             opt(r.match_distance.map(f64::from)),
             u8::from(r.recognised),
+            u8::from(r.tracked),
+            u8::from(r.secondary),
         );
         s.pop();
         for m in &methods {
@@ -205,7 +207,7 @@ pub fn fine_tables_md(summary: &Summary, records: &[UpdateRecord]) -> String {
     for (drive, g) in drives {
         let rs: Vec<&UpdateRecord> = records
             .iter()
-            .filter(|r| drive == "**Overall**" || r.session == drive)
+            .filter(|r| r.leads() && (drive == "**Overall**" || r.session == drive))
             .collect();
         coarse_row(&mut s, drive, g, &rs);
         for m in &methods {

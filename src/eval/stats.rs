@@ -316,6 +316,11 @@ pub struct Summary {
     pub fine_methods: BTreeMap<String, MethodSummary>,
 }
 
+/// The first method's records of `v`; the secondary ones count only in the per-method figures.
+fn leads<'a>(v: &[&'a UpdateRecord]) -> Vec<&'a UpdateRecord> {
+    v.iter().copied().filter(|r| r.leads()).collect()
+}
+
 /// Summarises per-update records (any order; grouped by `session`).
 pub fn summarize(records: &[UpdateRecord]) -> Summary {
     let mut by: BTreeMap<String, Vec<&UpdateRecord>> = BTreeMap::new();
@@ -323,17 +328,18 @@ pub fn summarize(records: &[UpdateRecord]) -> Summary {
         by.entry(r.session.clone()).or_default().push(r);
     }
     let all: Vec<&UpdateRecord> = records.iter().collect();
+    let lead = leads(&all);
     Summary {
         sessions: by
             .iter()
-            .map(|(k, v)| (k.clone(), SessionSummary::of(v)))
+            .map(|(k, v)| (k.clone(), SessionSummary::of(&leads(v))))
             .collect(),
-        overall: SessionSummary::of(&all),
-        updates: records.len(),
+        overall: SessionSummary::of(&lead),
+        updates: lead.len(),
         timing_ms: TimingSummary {
-            descriptor: ErrorStats::of(records.iter().map(|r| r.timing.descriptor_ms)),
-            mcl: ErrorStats::of(records.iter().map(|r| r.timing.mcl_ms)),
-            fine: ErrorStats::of(records.iter().filter_map(|r| r.timing.fine_ms)),
+            descriptor: ErrorStats::of(lead.iter().map(|r| r.timing.descriptor_ms)),
+            mcl: ErrorStats::of(lead.iter().map(|r| r.timing.mcl_ms)),
+            fine: ErrorStats::of(lead.iter().filter_map(|r| r.timing.fine_ms)),
         },
         fine_methods: fine_method_names(records)
             .into_iter()
@@ -355,6 +361,52 @@ pub fn summarize(records: &[UpdateRecord]) -> Summary {
 mod tests {
     use super::*;
     use crate::eval::tests::record;
+
+    /// A method's own fix where the first method's localizer gave none (scan tracking runs per localizer)
+    /// counts in that method's figures only.
+    #[test]
+    fn secondary_records_count_only_for_their_methods() {
+        let fine = |method: &str, error_m: f64| super::super::FineRecord {
+            method: method.into(),
+            output: super::super::ScoredPose {
+                x: error_m,
+                y: 0.0,
+                yaw: 0.0,
+                error_m,
+                error_deg: 0.0,
+            },
+            accepted: false,
+            fine: None,
+            rejection: None,
+            fitness: 0.5,
+            rmse: 0.05,
+            inliers: 100,
+            ms: 1.0,
+            register_ms: 1.0,
+            status: crate::localizer::Status::Tracking,
+            coarse: None,
+        };
+        let mut a = record("d", 1.0, 1.0, None);
+        a.fine_methods = vec![fine("icp", 0.1), fine("fpfh+icp", 0.2)];
+        let mut b = record("d", 9.0, 1.0, None);
+        b.secondary = true;
+        b.tracked = true;
+        b.fine_methods = vec![fine("fpfh+icp", 0.4)];
+        let s = summarize(&[a, b]);
+        assert_eq!(s.updates, 1);
+        assert_eq!(s.overall.all.updates, 1);
+        let coarse = s.overall.all.coarse.expect("coarse");
+        assert_eq!(
+            coarse.position_m.median, 1.0,
+            "the secondary record's coarse is not counted"
+        );
+        assert_eq!(s.sessions["d"].all.updates, 1);
+        assert_eq!(s.fine_methods["icp"].overall.updates, 1);
+        let f = &s.fine_methods["fpfh+icp"].overall;
+        assert_eq!(f.updates, 2);
+        let out = f.output.expect("output");
+        assert!((out.position_m.mean - 0.3).abs() < 1e-12, "{out:?}");
+    }
 
     #[test]
     fn statistics_by_hand() {
