@@ -5,8 +5,8 @@
 
 use mcl_dlf::geometry::Pose;
 use mcl_dlf::localizer::{
-    FineConfig, FineMethod, FineStage, FixSource, Localizer, LocalizerConfig, ScanTrackingConfig,
-    SkipReason, Status,
+    FineConfig, FineMethod, FineStage, Fix, FixSource, Localizer, LocalizerConfig,
+    ScanTrackingConfig, SkipReason, Status,
 };
 use mcl_dlf::map::Map;
 use mcl_dlf::map::descriptor::build_descriptor;
@@ -62,8 +62,8 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Replays the first `n` scans; per scan: the fix's source and error, or `None` when no fix came.
-fn replay(l: &mut Localizer, n: usize) -> Vec<Option<(FixSource, Status, f64)>> {
+/// Replays the first `n` scans: per scan, the localizer's answer and the ground truth.
+fn replay_raw(l: &mut Localizer, n: usize) -> Vec<(Result<Fix, SkipReason>, Pose)> {
     let w = world();
     let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
     let odo = session.odometry.as_ref().unwrap();
@@ -72,13 +72,22 @@ fn replay(l: &mut Localizer, n: usize) -> Vec<Option<(FixSource, Status, f64)>> 
         let stamp = i as i64 * SCAN_DT_NS;
         l.on_odometry(stamp, o);
         let gt = *session.ground_truth_at(i).unwrap();
-        out.push(match l.on_scan(stamp, &session.read_scan(i).unwrap()) {
+        out.push((l.on_scan(stamp, &session.read_scan(i).unwrap()), gt));
+    }
+    out
+}
+
+/// Replays the first `n` scans; per scan: the fix's source and error, or `None` when no fix came.
+fn replay(l: &mut Localizer, n: usize) -> Vec<Option<(FixSource, Status, f64)>> {
+    replay_raw(l, n)
+        .into_iter()
+        .enumerate()
+        .map(|(i, (fix, gt))| match fix {
             Ok(fix) => Some((fix.source, fix.status, planar_error(&fix.pose, &gt))),
             Err(SkipReason::NotDue { .. } | SkipReason::Tracking(_)) => None,
             Err(e) => panic!("scan {i}: {e:?}"),
-        });
-    }
-    out
+        })
+        .collect()
 }
 
 #[test]
@@ -234,26 +243,16 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
 fn an_update_without_an_accepted_registration_publishes_the_tracked_one() {
     let map = Arc::new(Map::open(&world().map).unwrap());
     const N: usize = 160;
+    // Per fix: source, update index, the update's registration fitness (none between updates), error.
     let fitness = |l: &mut Localizer| {
-        let w = world();
-        let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
-        let odo = session.odometry.as_ref().unwrap();
-        let mut out = Vec::new();
-        for (i, o) in odo.iter().enumerate().take(N.min(session.len())) {
-            let stamp = i as i64 * SCAN_DT_NS;
-            l.on_odometry(stamp, o);
-            let gt = *session.ground_truth_at(i).unwrap();
-            if let Ok(fix) = l.on_scan(stamp, &session.read_scan(i).unwrap()) {
-                let fit = fix.fine.as_ref().map(|o| o.fitness);
-                out.push((
-                    fix.source,
-                    fix.update_index,
-                    fit,
-                    planar_error(&fix.pose, &gt),
-                ));
-            }
-        }
-        out
+        replay_raw(l, N)
+            .into_iter()
+            .filter_map(|(fix, gt)| fix.ok().map(|f| (f, gt)))
+            .map(|(f, gt)| {
+                let fit = f.fine.as_ref().map(|o| o.fitness);
+                (f.source, f.update_index, fit, planar_error(&f.pose, &gt))
+            })
+            .collect::<Vec<_>>()
     };
     // Tracked, the updates' ICP fitness runs 0.50-0.84 on this drive, above 0.7 from about the 20th update to
     // the 60th: tracking arms there, and the updates after it that fall below 0.7 are rejected.
