@@ -441,8 +441,8 @@ impl Localizer {
     /// An update while scan tracking is armed that the tracker left `tracking` but whose registrations were all
     /// rejected (the ICP from the tracked pose against the nearest node, then the configured method): its scan is
     /// registered against the local map as a scan between updates is, and an accepted registration is the fix
-    /// (`Tracked`) instead of the coarse pose; tracking stays armed for `max_failures` such updates in a row.
-    /// A rejected one disarms tracking and the coarse fix stands.
+    /// (`Tracked`) instead of the coarse pose; tracking stays armed for up to `max_failures` − 1 such updates in a
+    /// row. A rejected one disarms tracking and the coarse fix stands.
     fn track_unconfirmed_update(
         &mut self,
         fix: &mut Fix,
