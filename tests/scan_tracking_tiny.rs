@@ -8,8 +8,9 @@ use mcl_dlf::localizer::{
     FineConfig, FineMethod, FineStage, Fix, FixSource, Localizer, LocalizerConfig,
     ScanTrackingConfig, SkipReason, Status,
 };
-use mcl_dlf::map::Map;
 use mcl_dlf::map::descriptor::build_descriptor;
+use mcl_dlf::map::format::write_map;
+use mcl_dlf::map::{Map, MapData};
 use mcl_dlf::net::descriptor::DescriptorKind;
 use mcl_dlf::register::Method;
 use std::sync::{Arc, OnceLock};
@@ -35,12 +36,22 @@ fn localizer_with(
     method: Method,
     min_fitness: Option<f64>,
 ) -> Localizer {
+    let tracking = ScanTrackingConfig {
+        enabled: tracking,
+        ..ScanTrackingConfig::default()
+    };
+    localizer_tracking(map, tracking, method, min_fitness)
+}
+
+fn localizer_tracking(
+    map: &Arc<Map>,
+    scan_tracking: ScanTrackingConfig,
+    method: Method,
+    min_fitness: Option<f64>,
+) -> Localizer {
     let (d, _) = build_descriptor(DescriptorKind::Scancontext, None).unwrap();
     let config = LocalizerConfig {
-        scan_tracking: ScanTrackingConfig {
-            enabled: tracking,
-            ..ScanTrackingConfig::default()
-        },
+        scan_tracking,
         ..LocalizerConfig::default()
     };
     let fine = FineConfig {
@@ -299,4 +310,180 @@ fn an_update_without_an_accepted_registration_publishes_the_tracked_one() {
         "{coarse} coarse fixes without tracking"
     );
     assert!(without.iter().all(|f| f.0 != FixSource::Tracked));
+}
+
+/// The tiny world's map without its nodes within `radius` of the query drive's scans `hole`: a stretch of the
+/// drive that the map does not cover.
+fn map_with_hole(hole: std::ops::Range<usize>, radius: f64) -> Arc<Map> {
+    let w = world();
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let gone: Vec<[f64; 2]> = hole
+        .map(|i| {
+            let p = session.ground_truth_at(i).unwrap().translation;
+            [p.x, p.y]
+        })
+        .collect();
+    let full = Map::open(&w.map).unwrap().to_data();
+    let dim = full.descriptor_dim;
+    let mut out = MapData {
+        meta: full.meta.clone(),
+        nodes: Vec::new(),
+        descriptor_dim: dim,
+        descriptors: Vec::new(),
+        cloud_offsets: vec![0],
+        cloud_points: Vec::new(),
+    };
+    for (i, node) in full.nodes.iter().enumerate() {
+        if gone
+            .iter()
+            .any(|p| (p[0] - node.x).hypot(p[1] - node.y) <= radius)
+        {
+            continue;
+        }
+        out.nodes.push(*node);
+        out.descriptors
+            .extend_from_slice(&full.descriptors[i * dim..(i + 1) * dim]);
+        let (a, b) = (
+            full.cloud_offsets[i] as usize,
+            full.cloud_offsets[i + 1] as usize,
+        );
+        out.cloud_points
+            .extend_from_slice(&full.cloud_points[3 * a..3 * b]);
+        out.cloud_offsets.push(out.cloud_points.len() as u64 / 3);
+    }
+    eprintln!(
+        "hole: {} of {} nodes left",
+        out.nodes.len(),
+        full.nodes.len()
+    );
+    assert!(
+        out.nodes.len() + 20 < full.nodes.len(),
+        "the hole took too few nodes"
+    );
+    let path = w.map.with_file_name("tiny-hole.map.safetensors");
+    write_map(&path, &out).unwrap();
+    Arc::new(Map::open(&path).unwrap())
+}
+
+/// Off the map, scan tracking goes on against the robot's own recent scans (`off_map_odometry`): every scan
+/// through a stretch that the map does not cover gets a fix, `unconfirmed` there, on the truth, its covariance
+/// growing with the distance; after the stretch the track is anchored to the map again (`tracking`, tight
+/// covariance). Without the own scans the stretch gets the updates' dead-reckoned fixes only.
+#[test]
+fn off_the_map_scan_tracking_goes_on_against_the_robots_own_scans() {
+    const N: usize = 240;
+    let map = map_with_hole(80..110, 25.0);
+    let nodes = map.nodes_for_mcl().unwrap();
+    let run = |odometry: bool| {
+        let tracking = ScanTrackingConfig {
+            enabled: true,
+            off_map_odometry: odometry,
+            ..ScanTrackingConfig::default()
+        };
+        let mut l = localizer_tracking(&map, tracking, Method::Icp, None);
+        replay_raw(&mut l, N)
+    };
+    let with = run(true);
+    let off: Vec<usize> = (0..N)
+        .filter(|&i| {
+            let p = with[i].1.translation;
+            nodes.nearest_node([p.x, p.y]).1 > 5.0
+        })
+        .collect();
+    let armed = with
+        .iter()
+        .position(|(f, _)| f.as_ref().is_ok_and(|f| f.source == FixSource::Tracked))
+        .expect("scan tracking never armed");
+    let (first, last) = (off[0], off[off.len() - 1]);
+    // Per off-map scan: source, status, error, position sigma.
+    let through: Vec<Option<(FixSource, Status, f64, f64)>> = with[first..=last]
+        .iter()
+        .map(|(f, gt)| {
+            f.as_ref().ok().map(|f| {
+                let sigma = f.covariance[0][0].max(f.covariance[1][1]).sqrt();
+                (f.source, f.status, planar_error(&f.pose, gt), sigma)
+            })
+        })
+        .collect();
+    eprintln!(
+        "armed at {armed}; off the map: scans {first}..={last} ({} of them)",
+        off.len()
+    );
+    for (i, f) in through.iter().enumerate() {
+        match &with[first + i].0 {
+            Err(e) => eprintln!("  scan {}: {e:?}", first + i),
+            Ok(_) => eprintln!("  scan {}: {f:?}", first + i),
+        }
+    }
+    assert!(
+        armed < first && off.len() >= 20,
+        "armed {armed}, off {off:?}"
+    );
+    let fixes: Vec<&(FixSource, Status, f64, f64)> = through.iter().flatten().collect();
+    assert!(
+        fixes.len() as f64 >= 0.95 * through.len() as f64,
+        "{} fixes for {} scans off the map",
+        fixes.len(),
+        through.len()
+    );
+    assert!(
+        fixes.iter().all(|f| f.2 < 0.3),
+        "an off-map fix more than 0.3 m off"
+    );
+    assert!(median(fixes.iter().map(|f| f.2).collect()) < 0.10);
+    // Registered against the own scans: tracked, the covariance wider than the map's 2 cm floor and growing with
+    // the travel since the map last anchored a fix (2 cm per metre by default).
+    let own: Vec<f64> = fixes
+        .iter()
+        .filter(|f| f.0 == FixSource::Tracked && f.3 > 0.03)
+        .map(|f| f.3)
+        .collect();
+    assert!(own.len() >= 10, "{} fixes against the own scans", own.len());
+    let widest = own.iter().cloned().fold(0.0, f64::max);
+    assert!(widest > 0.15, "widest position sigma {widest}");
+    let unconfirmed = fixes.iter().filter(|f| f.1 == Status::Unconfirmed).count();
+    assert!(unconfirmed >= 10, "{unconfirmed} unconfirmed");
+    // Anchored to the map again: tracked fixes with `tracking`, a tight covariance, on the truth.
+    let after: Vec<(FixSource, Status, f64, f64)> = with[last + 10..]
+        .iter()
+        .filter_map(|(f, gt)| {
+            f.as_ref().ok().map(|f| {
+                (
+                    f.source,
+                    f.status,
+                    planar_error(&f.pose, gt),
+                    f.covariance[0][0].sqrt(),
+                )
+            })
+        })
+        .collect();
+    let anchored = after
+        .iter()
+        .filter(|f| f.0 == FixSource::Tracked && f.1 == Status::Tracking && f.3 < 0.05 && f.2 < 0.1)
+        .count();
+    assert!(
+        anchored * 2 >= with.len() - last - 10,
+        "{anchored} anchored tracked fixes after the stretch: {after:?}"
+    );
+    // Without the own scans, the scans that were registered against them get a fix at every other scan (the
+    // updates, dead-reckoned) at most.
+    let own_scans: Vec<usize> = (first..=last)
+        .filter(|&i| {
+            with[i]
+                .0
+                .as_ref()
+                .is_ok_and(|f| f.source == FixSource::Tracked && f.covariance[0][0].sqrt() > 0.03)
+        })
+        .collect();
+    let without = run(false);
+    let plain = own_scans.iter().filter(|&&i| without[i].0.is_ok()).count();
+    eprintln!(
+        "without the own scans: {plain} fixes for the {} scans registered against them",
+        own_scans.len()
+    );
+    assert!(
+        (plain as f64) < 0.6 * own_scans.len() as f64,
+        "{plain} fixes for {} scans",
+        own_scans.len()
+    );
 }

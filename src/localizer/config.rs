@@ -330,6 +330,11 @@ fn validate_scan_tracking(t: &super::ScanTrackingConfig, section: &str) -> Resul
     let n = t.max_failures;
     check(&k("max_failures"), n, n >= 1, "an integer >= 1")?;
     positive(&k("max_disagreement_m"), t.max_disagreement_m)?;
+    let n = t.keyframes;
+    check(&k("keyframes"), n, n <= 1000, "0 to 1000")?;
+    positive(&k("keyframe_m"), t.keyframe_m)?;
+    share(&k("odometry_min_fitness"), t.odometry_min_fitness)?;
+    non_negative(&k("drift_per_m"), t.drift_per_m)?;
     Ok(())
 }
 

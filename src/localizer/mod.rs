@@ -19,7 +19,7 @@ pub use config::{ConfigError, LocalizerConfig};
 pub use fine::{FineConfig, FineGuess, FineMethod, FineOutcome, FineRejection, FineStage};
 pub use gate::OdometryIssue;
 pub(crate) use gate::{Admitted, OdometryGate, OdometryLimits};
-pub use scan_track::{ScanTrackingConfig, TrackRejection, Tracked};
+pub use scan_track::{Anchor, ScanTrackingConfig, TrackRejection, Tracked};
 pub use tracker::Recognition;
 pub(crate) use tracker::{Action as TrackerAction, Evidence, Tracker, TrackerRules};
 
@@ -419,9 +419,18 @@ impl Localizer {
         let tracked_before = self.scan_tracking().then(|| self.t_map_odom * t_odom_base);
         let mut fix = self.update(stamp, scan, t_odom_base, tracked_before)?;
         self.last_update = Some((fix.quality, fix.estimate));
+        // An update's fine pose farther from the tracked one than a scan's registration may move it (a far node's
+        // registration off in height, say) is not taken as the track's confirmation: its scan is registered as
+        // the track's, as when no registration was accepted.
+        let continued = fix.source == FixSource::Fine
+            && tracked_before.as_ref().is_some_and(|before| {
+                self.scan_tracker
+                    .as_ref()
+                    .is_some_and(|t| t.continues(&fix.pose, before))
+            });
         if let Some(before) = tracked_before
-            && fix.status == Status::Tracking
-            && fix.source != FixSource::Fine
+            && matches!(fix.status, Status::Tracking | Status::Unconfirmed)
+            && !continued
         {
             self.track_unconfirmed_update(&mut fix, scan, &before, &t_odom_base);
             return Ok(fix);
@@ -439,10 +448,14 @@ impl Localizer {
     }
 
     /// An update while scan tracking is armed that the tracker left `tracking` but whose registrations were all
-    /// rejected (the ICP from the tracked pose against the nearest node, then the configured method): its scan is
+    /// rejected (the ICP from the tracked pose against the nearest node, then the configured method), or whose
+    /// accepted one lies more than `max_correction_m` from the tracked pose: its scan is
     /// registered against the local map as a scan between updates is, and an accepted registration is the fix
     /// (`Tracked`) instead of the coarse pose; tracking stays armed for up to `max_failures` − 1 such updates in a
-    /// row. A rejected one disarms tracking and the coarse fix stands.
+    /// row. Off the map, where the tracker holds the track `unconfirmed` on dead reckoning (an `unconfirmed`
+    /// update on the map is contradicted and disarms), the registration (against the map's clouds, or the robot's
+    /// own scans) is the fix instead of the dead-reckoned one, and such updates do not count: the tracker's hold
+    /// bounds them. A rejected one disarms tracking and the coarse (or held) fix stands.
     fn track_unconfirmed_update(
         &mut self,
         fix: &mut Fix,
@@ -454,17 +467,19 @@ impl Localizer {
             return;
         };
         let (clean, _) = scan.without_non_finite();
-        match tracker.track(stage, &self.nodes, &clean, before) {
-            Ok(tracked) if tracker.after_unconfirmed_update() => {
+        let outcome = tracker.track(stage, &self.nodes, &clean, before);
+        let keep = match (&outcome, fix.status) {
+            (Ok(_), Status::Unconfirmed) => self.tracker.held_off_map(),
+            (Ok(_), _) => tracker.after_unconfirmed_update(),
+            (Err(_), _) => false,
+        };
+        match outcome {
+            Ok(tracked) if keep => {
                 fix.pose = tracked.pose;
                 fix.source = FixSource::Tracked;
                 fix.t_map_odom = tracked.pose * t_odom_base.inverse();
                 self.t_map_odom = fix.t_map_odom;
-                for (i, row) in fix.covariance.iter_mut().enumerate() {
-                    for (j, v) in row.iter_mut().enumerate() {
-                        *v = tracked.covariance[(i, j)];
-                    }
-                }
+                fix.covariance = covariance_rows(&tracked.covariance);
             }
             outcome => {
                 tracing::debug!(
@@ -506,12 +521,7 @@ impl Localizer {
             .track(stage, &self.nodes, &clean, &guess)
             .map_err(SkipReason::Tracking)?;
         self.t_map_odom = tracked.pose * t_odom_base.inverse();
-        let mut covariance = [[0.0; 6]; 6];
-        for (i, row) in covariance.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = tracked.covariance[(i, j)];
-            }
-        }
+        let covariance = covariance_rows(&tracked.covariance);
         Ok(Fix {
             stamp_ns: stamp,
             pose: tracked.pose,
@@ -917,6 +927,11 @@ fn covariance_6x6(est: &Estimate) -> [[f64; 6]; 6] {
     c[3][3] = 0.1;
     c[4][4] = 0.1;
     c
+}
+
+/// A 6×6 covariance as the fix's rows.
+fn covariance_rows(m: &nalgebra::Matrix6<f64>) -> [[f64; 6]; 6] {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
 }
 
 #[cfg(test)]

@@ -9,17 +9,25 @@
 //! found by the usual rules). One exception: an update the tracker leaves `tracking` whose registrations were all
 //! rejected registers its own scan as tracking does, and an accepted one is that update's fix; tracking then stays
 //! armed for up to `max_failures` − 1 such updates in a row. This module holds the local map and the decision; the localizer feeds it.
+//!
+//! Off the map (the estimate farther than [`OFF_MAP_M`] from every node) a scan that the map's clouds reject is
+//! registered against the robot's own recent scans instead: LiDAR odometry over a sliding window of keyframes, one
+//! per `keyframe_m` of travel, each placed at its accepted registration. Such a fix is [`Anchor::OwnScans`]; its
+//! covariance grows with the travel since the last fix anchored to the map (`drift_per_m`), and the first scan
+//! that the map accepts again re-attaches the track. A kidnapping on the map never reaches this fallback.
 
 use crate::cloud::PointCloud;
 use crate::cloud::filters::try_voxel_downsample;
-use crate::cloud::normals::NormalParams;
+use crate::cloud::normals::{NormalParams, estimate_normals};
 use crate::geometry::Pose;
 use crate::localizer::fine::FineStage;
+use crate::localizer::tracker::OFF_MAP_M;
 use crate::mcl::MapNodes;
 use crate::register::RegistrationError;
 use crate::register::icp::{IcpParams, IcpResult, RobustKernel};
 use crate::register::local_map::{LocalMap, LocalMapError, Neighbourhood};
 use nalgebra::{Matrix6, Point3};
+use std::collections::VecDeque;
 use std::fmt;
 
 /// `[localizer.scan_tracking]`.
@@ -54,6 +62,20 @@ pub struct ScanTrackingConfig {
     pub max_failures: usize,
     /// An MCL update whose pose is farther than this from the tracked pose disarms tracking, metres.
     pub max_disagreement_m: f64,
+    /// Off the map, register a scan that the map rejects against the robot's own recent scans (LiDAR odometry),
+    /// so that tracking goes on through a stretch the mapping drives did not cover.
+    pub off_map_odometry: bool,
+    /// Own scans kept for that: the last ones accepted, one per `keyframe_m` of travel.
+    pub keyframes: usize,
+    /// See `keyframes`, metres.
+    pub keyframe_m: f64,
+    /// A registration against the own scans is accepted when this share of the scan's points has a
+    /// correspondence, at least (a scan against its own predecessors scores far above one against months-old
+    /// map clouds).
+    pub odometry_min_fitness: f64,
+    /// Position standard deviation that a fix against the own scans adds per metre driven since the last fix
+    /// anchored to the map (LiDAR odometry's drift), metres per metre; its yaw adds a twentieth of it in radians.
+    pub drift_per_m: f64,
 }
 
 impl Default for ScanTrackingConfig {
@@ -72,6 +94,11 @@ impl Default for ScanTrackingConfig {
             max_correction_m: 0.5,
             max_failures: 3,
             max_disagreement_m: 1.0,
+            off_map_odometry: true,
+            keyframes: 10,
+            keyframe_m: 1.0,
+            odometry_min_fitness: 0.6,
+            drift_per_m: 0.02,
         }
     }
 }
@@ -80,6 +107,14 @@ impl Default for ScanTrackingConfig {
 const MAP_NORMALS: NormalParams = NormalParams {
     k: 20,
     radius: Some(1.0),
+    viewpoint: Point3::new(0.0, 0.0, 0.0),
+};
+
+/// Normals of the own keyframes (one point per `scan_voxel`, sparser than the map's clouds): 12 neighbours within
+/// 1.5 m, turned toward the sensor.
+const OWN_NORMALS: NormalParams = NormalParams {
+    k: 12,
+    radius: Some(1.5),
     viewpoint: Point3::new(0.0, 0.0, 0.0),
 };
 
@@ -122,6 +157,18 @@ impl fmt::Display for TrackRejection {
     }
 }
 
+/// What an accepted scan registration was registered against.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Anchor {
+    /// The clouds of the map nodes around the estimate.
+    Map,
+    /// The robot's own recent scans, off the map (LiDAR odometry).
+    OwnScans {
+        /// Metres driven since the last fix anchored to the map.
+        since_map_m: f64,
+    },
+}
+
 /// An accepted scan registration.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Tracked {
@@ -133,8 +180,27 @@ pub struct Tracked {
     pub result: IcpResult,
     /// Points of the scan registered, and of the local map.
     pub scan_points: usize,
-    /// Points of the local map.
+    /// Points of the local map (or of the own scans, off the map).
     pub map_points: usize,
+    /// What it was registered against.
+    pub anchor: Anchor,
+}
+
+/// One of the robot's own scans: downsampled, in the base frame, at its accepted registration `T_map_base`.
+struct Keyframe {
+    id: usize,
+    pose: Pose,
+    cloud: PointCloud,
+}
+
+/// The robot's own recent scans and the local map made of them (filled only when a scan needs it).
+struct OwnScans {
+    keyframes: VecDeque<Keyframe>,
+    local: LocalMap,
+    next_id: usize,
+    /// Travel since the last fix anchored to the map, metres, and the last fix's pose.
+    since_map_m: f64,
+    last: Option<Pose>,
 }
 
 /// Whether tracking runs, and why not.
@@ -154,6 +220,7 @@ pub(crate) struct ScanTracker {
     mode: Mode,
     /// Updates in a row that left the track neither confirmed nor refuted.
     unconfirmed: usize,
+    own: OwnScans,
 }
 
 impl fmt::Debug for ScanTracker {
@@ -173,13 +240,32 @@ impl ScanTracker {
             config.map_voxel,
             config.neighbourhood,
         )?;
+        let own = OwnScans {
+            keyframes: VecDeque::new(),
+            local: LocalMap::new(
+                config.max_correspondence_m as f32,
+                config.map_voxel,
+                config.neighbourhood,
+            )?,
+            next_id: 0,
+            since_map_m: 0.0,
+            last: None,
+        };
         Ok(Self {
             config,
             local,
             refreshed_at: None,
             mode: Mode::Disarmed,
             unconfirmed: 0,
+            own,
         })
+    }
+
+    /// Whether an update's fine pose continues the track: within `max_correction_m` of the tracked pose, as a
+    /// registration between updates must be.
+    pub(crate) fn continues(&self, fine: &Pose, tracked: &Pose) -> bool {
+        (fine.translation.vector - tracked.translation.vector).norm()
+            <= self.config.max_correction_m
     }
 
     /// Whether the next scan between updates is registered.
@@ -201,11 +287,11 @@ impl ScanTracker {
             .map(|t| (t.translation.vector - pose.translation.vector).norm())
             .filter(|&d| d > self.config.max_disagreement_m);
         self.unconfirmed = 0;
-        self.mode = if confirmed && gap.is_none() {
-            Mode::Armed { failures: 0 }
+        if confirmed && gap.is_none() {
+            self.mode = Mode::Armed { failures: 0 };
         } else {
-            Mode::Disarmed
-        };
+            self.disarm();
+        }
         gap
     }
 
@@ -216,13 +302,14 @@ impl ScanTracker {
         if let Mode::Armed { .. } = self.mode {
             self.unconfirmed += 1;
             if self.unconfirmed >= self.config.max_failures.max(1) {
-                self.mode = Mode::Disarmed;
+                self.disarm();
             }
         }
         self.armed()
     }
 
-    /// Registers `scan` (base frame) from the warm start `guess` (`T_map_base`) against the local map around it.
+    /// Registers `scan` (base frame) from the warm start `guess` (`T_map_base`) against the local map around it;
+    /// off the map, one that the map rejects against the robot's own recent scans.
     pub(crate) fn track(
         &mut self,
         stage: &FineStage,
@@ -230,11 +317,82 @@ impl ScanTracker {
         scan: &PointCloud,
         guess: &Pose,
     ) -> Result<Tracked, TrackRejection> {
-        let outcome = self
+        let cloud = try_voxel_downsample(scan, self.config.scan_voxel)
+            .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+        let on_map = self
             .refresh(stage, nodes, [guess.translation.x, guess.translation.y])
-            .and_then(|()| self.register(scan, guess));
+            .and_then(|()| self.register(&cloud, guess, Anchor::Map));
+        let outcome = match on_map {
+            Err(_) if self.config.off_map_odometry && off_map(nodes, guess) => {
+                self.register_own(&cloud, guess)
+            }
+            outcome => outcome,
+        };
+        if let Ok(tracked) = &outcome {
+            self.remember(cloud, tracked);
+        }
         self.note(outcome.is_ok());
         outcome
+    }
+
+    /// Registers against the own scans, inserting into their local map the keyframes it does not hold yet.
+    fn register_own(
+        &mut self,
+        cloud: &PointCloud,
+        guess: &Pose,
+    ) -> Result<Tracked, TrackRejection> {
+        let own = &mut self.own;
+        for k in &own.keyframes {
+            if own.local.contains(k.id) {
+                continue;
+            }
+            let normals = estimate_normals(&k.cloud, &OWN_NORMALS);
+            own.local
+                .insert(k.id, &k.pose, &k.cloud.points, &normals.normals)
+                .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+        }
+        if own.local.is_empty() {
+            return Err(TrackRejection::NoLocalMap(
+                "off the map, and no own scan kept yet".into(),
+            ));
+        }
+        let since_map_m = own.since_map_m
+            + own.last.map_or(0.0, |p| {
+                (p.translation.vector - guess.translation.vector).norm()
+            });
+        self.register(cloud, guess, Anchor::OwnScans { since_map_m })
+    }
+
+    /// After an accepted registration: the travel since the map last anchored a fix, and a keyframe when the
+    /// robot has moved `keyframe_m` since the last one (the oldest beyond `keyframes` go).
+    fn remember(&mut self, cloud: PointCloud, tracked: &Tracked) {
+        let own = &mut self.own;
+        own.since_map_m = match tracked.anchor {
+            Anchor::Map => 0.0,
+            Anchor::OwnScans { since_map_m } => since_map_m,
+        };
+        own.last = Some(tracked.pose);
+        if !self.config.off_map_odometry || self.config.keyframes == 0 {
+            return;
+        }
+        let due = own.keyframes.back().is_none_or(|k| {
+            (k.pose.translation.vector - tracked.pose.translation.vector).norm()
+                >= self.config.keyframe_m
+        });
+        if !due {
+            return;
+        }
+        own.keyframes.push_back(Keyframe {
+            id: own.next_id,
+            pose: tracked.pose,
+            cloud,
+        });
+        own.next_id += 1;
+        while own.keyframes.len() > self.config.keyframes {
+            if let Some(old) = own.keyframes.pop_front() {
+                own.local.remove(old.id);
+            }
+        }
     }
 
     /// Counts a registration's outcome: `max_failures` rejections in a row disarm.
@@ -245,16 +403,30 @@ impl ScanTracker {
             } else {
                 *failures += 1;
                 if *failures >= self.config.max_failures {
-                    self.mode = Mode::Disarmed;
+                    self.disarm();
                 }
             }
         }
     }
 
-    /// ICP of the scan against the local map from `guess`, and the acceptance tests.
-    fn register(&self, scan: &PointCloud, guess: &Pose) -> Result<Tracked, TrackRejection> {
-        let cloud = try_voxel_downsample(scan, self.config.scan_voxel)
-            .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+    /// Disarmed: the own scans go too (the next track may start anywhere, a kidnapped robot's among them).
+    fn disarm(&mut self) {
+        self.mode = Mode::Disarmed;
+        let own = &mut self.own;
+        own.keyframes.clear();
+        own.local.clear();
+        own.since_map_m = 0.0;
+        own.last = None;
+    }
+
+    /// ICP of the (downsampled) scan from `guess` against the local map of the map's clouds or, for
+    /// [`Anchor::OwnScans`], of the own scans, and the acceptance tests.
+    fn register(
+        &self,
+        cloud: &PointCloud,
+        guess: &Pose,
+        anchor: Anchor,
+    ) -> Result<Tracked, TrackRejection> {
         let params = IcpParams {
             max_correspondence_distance: self.config.max_correspondence_m,
             max_iterations: self.config.max_iterations,
@@ -262,11 +434,14 @@ impl ScanTracker {
             min_update: 1e-4,
             ..IcpParams::default()
         };
-        let result = self
-            .local
+        let (target, min_fitness) = match anchor {
+            Anchor::Map => (&self.local, self.config.min_fitness),
+            Anchor::OwnScans { .. } => (&self.own.local, self.config.odometry_min_fitness),
+        };
+        let result = target
             .align(&cloud.points, guess, &params)
             .map_err(|e: RegistrationError| TrackRejection::Failed(e.to_string()))?;
-        if result.fitness < self.config.min_fitness {
+        if result.fitness < min_fitness {
             return Err(TrackRejection::LowFitness {
                 fitness: result.fitness,
             });
@@ -276,16 +451,25 @@ impl ScanTracker {
             return Err(TrackRejection::Correction { metres });
         }
         let mut covariance = result.covariance(MIN_RESIDUAL_VARIANCE);
+        let drift = match anchor {
+            Anchor::Map => 0.0,
+            Anchor::OwnScans { since_map_m } => self.config.drift_per_m * since_map_m,
+        };
         for i in 0..6 {
-            let floor = if i < 3 { MIN_SIGMA_M } else { MIN_SIGMA_RAD };
+            let floor = if i < 3 {
+                MIN_SIGMA_M.hypot(drift)
+            } else {
+                MIN_SIGMA_RAD.hypot(drift / 20.0)
+            };
             covariance[(i, i)] += floor * floor;
         }
         Ok(Tracked {
             pose: result.transform,
             covariance,
             scan_points: cloud.len(),
-            map_points: self.local.len(),
+            map_points: target.len(),
             result,
+            anchor,
         })
     }
 
@@ -333,6 +517,11 @@ impl ScanTracker {
         }
         Ok(())
     }
+}
+
+/// Whether `at` is off the map: farther than [`OFF_MAP_M`] from every node.
+fn off_map(nodes: &MapNodes, at: &Pose) -> bool {
+    nodes.nearest_node([at.translation.x, at.translation.y]).1 > OFF_MAP_M
 }
 
 #[cfg(test)]

@@ -253,6 +253,8 @@ pub struct Tracker {
     fine: Option<FixMemory>,
     /// Consecutive updates of a tracked robot held off the map (dead-reckoned from its last fix).
     held_off_map: usize,
+    /// Whether the last step held a tracked robot off the map ([`Tracker::hold_track`]).
+    held_last: bool,
 }
 
 /// The status-defining part of a step, before relocalization and the hint check.
@@ -277,6 +279,7 @@ impl Tracker {
             not_converged: 0,
             fine: None,
             held_off_map: 0,
+            held_last: false,
         }
     }
 
@@ -364,6 +367,12 @@ impl Tracker {
             State::Relocalizing { tracked, .. } => tracked,
             _ => None,
         }
+    }
+
+    /// Whether the last step held a tracked robot off the map on dead reckoning (it reports `unconfirmed`: the map
+    /// there can neither support nor contradict the track).
+    pub fn held_off_map(&self) -> bool {
+        self.held_last
     }
 
     /// The last fix moved by `increment` (this update's odometry), while it is recent enough to recall.
@@ -548,7 +557,9 @@ impl Tracker {
         if let State::VerifyingHint { .. } = self.state {
             return self.step_hint(e, b);
         }
-        if let Some(step) = self.hold_track(e, &b) {
+        let held = self.hold_track(e, &b);
+        self.held_last = held.is_some();
+        if let Some(step) = held {
             return step;
         }
         if !e.off_map || e.fine_pose.is_some() {

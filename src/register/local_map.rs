@@ -262,6 +262,16 @@ impl LocalMap {
         true
     }
 
+    /// Removes every source.
+    pub fn clear(&mut self) {
+        self.points.clear();
+        self.normals.clear();
+        self.owner.clear();
+        self.cells.clear();
+        self.voxels.clear();
+        self.sources.clear();
+    }
+
     /// Removes source `id` (nothing when it is not in), then refills the dedup voxels it held from the sources
     /// that stay, in id order. Returns whether it was in.
     pub fn remove(&mut self, id: usize) -> bool {
