@@ -374,16 +374,17 @@ fn off_the_map_scan_tracking_goes_on_against_the_robots_own_scans() {
     const N: usize = 240;
     let map = map_with_hole(80..110, 25.0);
     let nodes = map.nodes_for_mcl().unwrap();
-    let run = |odometry: bool| {
+    let run = |odometry: bool, max_odometry_m: f64| {
         let tracking = ScanTrackingConfig {
             enabled: true,
             off_map_odometry: odometry,
+            max_odometry_m,
             ..ScanTrackingConfig::default()
         };
         let mut l = localizer_tracking(&map, tracking, Method::Icp, None);
         replay_raw(&mut l, N)
     };
-    let with = run(true);
+    let with = run(true, 250.0);
     let off: Vec<usize> = (0..N)
         .filter(|&i| {
             let p = with[i].1.translation;
@@ -475,7 +476,7 @@ fn off_the_map_scan_tracking_goes_on_against_the_robots_own_scans() {
                 .is_ok_and(|f| f.source == FixSource::Tracked && f.covariance[0][0].sqrt() > 0.03)
         })
         .collect();
-    let without = run(false);
+    let without = run(false, 250.0);
     let plain = own_scans.iter().filter(|&&i| without[i].0.is_ok()).count();
     eprintln!(
         "without the own scans: {plain} fixes for the {} scans registered against them",
@@ -486,4 +487,20 @@ fn off_the_map_scan_tracking_goes_on_against_the_robots_own_scans() {
         "{plain} fixes for {} scans",
         own_scans.len()
     );
+    // With `max_odometry_m` = 3 the own scans carry the track 3 m at most: no tracked fix wider than 2 cm +
+    // 3 × 2 cm, and fewer of those scans get a tracked fix.
+    let short = run(true, 3.0);
+    let sigmas: Vec<f64> = own_scans
+        .iter()
+        .filter_map(|&i| short[i].0.as_ref().ok())
+        .filter(|f| f.source == FixSource::Tracked)
+        .map(|f| f.covariance[0][0].sqrt())
+        .collect();
+    let widest = sigmas.iter().cloned().fold(0.0, f64::max);
+    eprintln!(
+        "max_odometry_m 3: {} tracked fixes for those scans, widest sigma {widest:.3} m",
+        sigmas.len()
+    );
+    assert!(widest < 0.09, "{sigmas:?}");
+    assert!(sigmas.len() < own_scans.len(), "{sigmas:?}");
 }

@@ -335,6 +335,7 @@ fn validate_scan_tracking(t: &super::ScanTrackingConfig, section: &str) -> Resul
     positive(&k("keyframe_m"), t.keyframe_m)?;
     share(&k("odometry_min_fitness"), t.odometry_min_fitness)?;
     non_negative(&k("drift_per_m"), t.drift_per_m)?;
+    positive(&k("max_odometry_m"), t.max_odometry_m)?;
     Ok(())
 }
 

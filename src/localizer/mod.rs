@@ -475,6 +475,7 @@ impl Localizer {
         };
         match outcome {
             Ok(tracked) if keep => {
+                self.tracker.held_at(tracked.pose);
                 fix.pose = tracked.pose;
                 fix.source = FixSource::Tracked;
                 fix.t_map_odom = tracked.pose * t_odom_base.inverse();

@@ -76,6 +76,10 @@ pub struct ScanTrackingConfig {
     /// Position standard deviation that a fix against the own scans adds per metre driven since the last fix
     /// anchored to the map (LiDAR odometry's drift), metres per metre; its yaw adds a twentieth of it in radians.
     pub drift_per_m: f64,
+    /// Travel off the map after which the own scans are no longer registered against (at `drift_per_m`, the
+    /// position's standard deviation has grown to `drift_per_m · max_odometry_m`): tracking then disarms, and
+    /// the tracker's dead-reckoning hold and its rules for a robot that does not come back apply, metres.
+    pub max_odometry_m: f64,
 }
 
 impl Default for ScanTrackingConfig {
@@ -99,6 +103,7 @@ impl Default for ScanTrackingConfig {
             keyframe_m: 1.0,
             odometry_min_fitness: 0.6,
             drift_per_m: 0.02,
+            max_odometry_m: 250.0,
         }
     }
 }
@@ -142,6 +147,11 @@ pub enum TrackRejection {
     Failed(String),
     /// The local map could not be built (no node cloud near the estimate).
     NoLocalMap(String),
+    /// Off the map for longer than `max_odometry_m` since the map last anchored a fix.
+    OdometryTooLong {
+        /// Metres driven since then.
+        metres: f64,
+    },
 }
 
 impl fmt::Display for TrackRejection {
@@ -153,6 +163,10 @@ impl fmt::Display for TrackRejection {
             }
             Self::Failed(e) => write!(f, "tracking registration failed: {e}"),
             Self::NoLocalMap(why) => write!(f, "no local map: {why}"),
+            Self::OdometryTooLong { metres } => write!(
+                f,
+                "{metres:.0} m off the map on LiDAR odometry, beyond max_odometry_m"
+            ),
         }
     }
 }
@@ -342,6 +356,15 @@ impl ScanTracker {
         guess: &Pose,
     ) -> Result<Tracked, TrackRejection> {
         let own = &mut self.own;
+        let since_map_m = own.since_map_m
+            + own.last.map_or(0.0, |p| {
+                (p.translation.vector - guess.translation.vector).norm()
+            });
+        if since_map_m > self.config.max_odometry_m {
+            return Err(TrackRejection::OdometryTooLong {
+                metres: since_map_m,
+            });
+        }
         for k in &own.keyframes {
             if own.local.contains(k.id) {
                 continue;
@@ -356,10 +379,6 @@ impl ScanTracker {
                 "off the map, and no own scan kept yet".into(),
             ));
         }
-        let since_map_m = own.since_map_m
-            + own.last.map_or(0.0, |p| {
-                (p.translation.vector - guess.translation.vector).norm()
-            });
         self.register(cloud, guess, Anchor::OwnScans { since_map_m })
     }
 

@@ -375,6 +375,20 @@ impl Tracker {
         self.held_last
     }
 
+    /// After a held update whose scan was registered all the same (scan tracking's LiDAR odometry against the
+    /// robot's own scans, or the map's clouds from the tracked pose): the held fix moves to that registration, and
+    /// the update does not count against the hold's bound ([`TRACK_OFF_MAP_UPDATES`] is for dead reckoning;
+    /// scan tracking bounds its own odometry). Nothing when the last step did not hold.
+    pub fn held_at(&mut self, pose: Pose) {
+        if !self.held_last {
+            return;
+        }
+        if let Some(m) = self.fine.as_mut() {
+            m.pose = pose;
+        }
+        self.held_off_map = self.held_off_map.saturating_sub(1);
+    }
+
     /// The last fix moved by `increment` (this update's odometry), while it is recent enough to recall.
     fn recalled(&self, increment: &Pose) -> Option<FixMemory> {
         let m = self.fine?;
@@ -937,6 +951,33 @@ mod tests {
         for _ in 0..TRACK_OFF_MAP_UPDATES {
             assert_eq!(t.step(&off).status, Unconfirmed);
         }
+    }
+
+    #[test]
+    fn a_held_update_registered_all_the_same_moves_the_held_fix_and_does_not_count() {
+        let off = Evidence {
+            converged: false,
+            recognition: Recognition::Nowhere,
+            ..off_map_unchecked()
+        };
+        let mut t = Tracker::new(RULES);
+        t.step(&fine_at(0.0, true));
+        t.step(&fine_at(1.0, true));
+        // Not held yet: nothing moves.
+        t.held_at(at(50.0));
+        assert!((t.held_prediction(&step_1m()).expect("held").translation.x - 2.0).abs() < 1e-9);
+        // Twice the dead-reckoning bound, every held update registered (LiDAR odometry 0.1 m beside the odometry's
+        // dead reckoning): still held, and the held fix is the registration's, moved by the next increment.
+        for k in 0..2 * TRACK_OFF_MAP_UPDATES {
+            assert_eq!(t.step(&off).status, Unconfirmed, "update {k}");
+            t.held_at(pose_from_xy_yaw((k + 2) as f64, 0.1, 0.0));
+        }
+        let p = t.held_prediction(&step_1m()).expect("still held");
+        let x = (2 * TRACK_OFF_MAP_UPDATES + 2) as f64;
+        assert!((p.translation.x - x).abs() < 1e-9 && (p.translation.y - 0.1).abs() < 1e-9);
+        // Without the registrations the bound applies again.
+        let lost_at = (0..TRACK_OFF_MAP_UPDATES + 10).position(|_| t.step(&off).status == Lost);
+        assert_eq!(lost_at, Some(TRACK_OFF_MAP_UPDATES + 4));
     }
 
     #[test]
