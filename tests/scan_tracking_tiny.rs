@@ -200,13 +200,14 @@ fn a_kidnapping_in_tracking_mode_is_reported_and_recovered_from_within_20_m() {
         );
         if !kidnapped {
             tracked_before |= fix.source == FixSource::Tracked && err < 0.5;
-            if let (FixSource::Fine, Some(o)) = (fix.source, &fix.fine) {
+            // An update's registration (a confirmed one while armed publishes its scan's tracked registration).
+            if let Some(o) = fix.fine.as_ref().filter(|o| o.accepted()) {
                 methods_before.push((armed, o.method));
             }
             continue;
         }
         // A tracked fix after the kidnapping is never confidently wrong for long: tracking is handed back.
-        if fix.source != FixSource::Tracked {
+        if fix.source != FixSource::Tracked || fix.fine.is_some() {
             updates_after += 1;
         }
         if fix.status == Status::Lost && lost_at.is_none() {
@@ -274,11 +275,12 @@ fn an_update_without_an_accepted_registration_publishes_the_tracked_one() {
         .iter()
         .position(|f| f.0 == FixSource::Tracked)
         .expect("scan tracking never armed");
-    // Updates (they carry a registration outcome) published as tracked fixes: the fallback.
-    let fallback: Vec<&(FixSource, usize, Option<f64>, f64)> = with[armed..]
-        .iter()
-        .filter(|f| f.2.is_some() && f.0 == FixSource::Tracked)
-        .collect();
+    // Updates whose registration was rejected (they carry its outcome) published as tracked fixes: the fallback.
+    let fell_back = |f: &(FixSource, usize, Option<f64>, f64)| {
+        f.2.is_some_and(|v| v < 0.7) && f.0 == FixSource::Tracked
+    };
+    let fallback: Vec<&(FixSource, usize, Option<f64>, f64)> =
+        with[armed..].iter().filter(|f| fell_back(f)).collect();
     eprintln!("armed at fix {armed}; fallback fixes {fallback:?}");
     assert!(
         !fallback.is_empty(),
@@ -291,11 +293,7 @@ fn an_update_without_an_accepted_registration_publishes_the_tracked_one() {
     // At most `max_failures` - 1 (2) of them in a row: the next unconfirmed update disarms tracking.
     let mut run = 0;
     for f in with[armed..].iter().filter(|f| f.2.is_some()) {
-        run = if f.0 == FixSource::Tracked {
-            run + 1
-        } else {
-            0
-        };
+        run = if fell_back(f) { run + 1 } else { 0 };
         assert!(run <= 2, "{run} fallback updates in a row");
     }
     // Without scan tracking the same updates publish the coarse estimate.

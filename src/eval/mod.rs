@@ -149,7 +149,10 @@ impl FineRecord {
         Self {
             method: method.to_string(),
             output: ScoredPose::score(&fix.pose, truth),
-            accepted: fix.source == FixSource::Fine,
+            // A confirmed update of a scan-tracked robot publishes its scan's tracked registration; its fine
+            // registration was accepted all the same.
+            accepted: fix.source == FixSource::Fine
+                || (fix.source == FixSource::Tracked && o.is_some_and(|o| o.accepted())),
             fine: o.and_then(|o| o.pose).map(|p| ScoredPose::score(&p, truth)),
             rejection: o
                 .and_then(|o| o.rejection.as_ref())

@@ -435,16 +435,41 @@ impl Localizer {
             self.track_unconfirmed_update(&mut fix, scan, &before, &t_odom_base);
             return Ok(fix);
         }
-        if let Some(t) = self.scan_tracker.as_mut() {
-            let confirmed = fix.status == Status::Tracking && fix.source == FixSource::Fine;
-            if let Some(gap) = t.after_update(confirmed, &fix.pose, tracked_before.as_ref()) {
-                tracing::debug!(
-                    metres = gap,
-                    "scan tracking disagrees with the update: handed back to the MCL"
-                );
-            }
+        let confirmed = fix.status == Status::Tracking && fix.source == FixSource::Fine;
+        if let Some(t) = self.scan_tracker.as_mut()
+            && let Some(gap) = t.after_update(confirmed, &fix.pose, tracked_before.as_ref())
+        {
+            tracing::debug!(
+                metres = gap,
+                "scan tracking disagrees with the update: handed back to the MCL"
+            );
+        }
+        if let Some(before) = tracked_before.filter(|_| confirmed && self.scan_tracking()) {
+            self.track_confirmed_update(&mut fix, scan, &before, &t_odom_base);
         }
         Ok(fix)
+    }
+
+    /// An update that confirmed an armed track (tracking, its fine pose within `max_correction_m` of the tracked
+    /// one): the update is the monitor, and its scan is registered from the tracked pose as a scan between
+    /// updates is; an accepted registration is the fix (`Tracked`), so that the published poses of a tracked robot
+    /// are one registration chain against the local map (a fine registration against one node, at times a far
+    /// one off the map, is centimetres to decimetres off it in height). A rejected one leaves the fine fix.
+    fn track_confirmed_update(
+        &mut self,
+        fix: &mut Fix,
+        scan: &PointCloud,
+        before: &Pose,
+        t_odom_base: &Pose,
+    ) {
+        let (Some(tracker), Some(stage)) = (self.scan_tracker.as_mut(), self.fine.as_ref()) else {
+            return;
+        };
+        let (clean, _) = scan.without_non_finite();
+        if let Ok(tracked) = tracker.track(stage, &self.nodes, &clean, before) {
+            publish_tracked(fix, &tracked, t_odom_base);
+            self.t_map_odom = fix.t_map_odom;
+        }
     }
 
     /// An update while scan tracking is armed that the tracker left `tracking` but whose registrations were all
@@ -476,11 +501,8 @@ impl Localizer {
         match outcome {
             Ok(tracked) if keep => {
                 self.tracker.held_at(tracked.pose);
-                fix.pose = tracked.pose;
-                fix.source = FixSource::Tracked;
-                fix.t_map_odom = tracked.pose * t_odom_base.inverse();
+                publish_tracked(fix, &tracked, t_odom_base);
                 self.t_map_odom = fix.t_map_odom;
-                fix.covariance = covariance_rows(&tracked.covariance);
             }
             outcome => {
                 tracing::debug!(
@@ -928,6 +950,14 @@ fn covariance_6x6(est: &Estimate) -> [[f64; 6]; 6] {
     c[3][3] = 0.1;
     c[4][4] = 0.1;
     c
+}
+
+/// An update's fix becomes its scan's tracked registration: pose, `T_map_odom`, covariance, source.
+fn publish_tracked(fix: &mut Fix, tracked: &Tracked, t_odom_base: &Pose) {
+    fix.pose = tracked.pose;
+    fix.source = FixSource::Tracked;
+    fix.t_map_odom = tracked.pose * t_odom_base.inverse();
+    fix.covariance = covariance_rows(&tracked.covariance);
 }
 
 /// A 6×6 covariance as the fix's rows.
