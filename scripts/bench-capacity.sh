@@ -8,10 +8,10 @@
 #   cargo build --release && scripts/bench-capacity.sh 1 4 8 12 16
 #   TRACKING=1 SPACING=0.125 scripts/bench-capacity.sh 1 4 8    # scan tracking on, scans at 10 Hz
 #
-# Prints a Markdown table; WORK=DIR keeps the world and the reports there. TRACKING=1 turns on
-# [localizer.scan_tracking] (a fix for every scan once tracking); SPACING is the metres between scans (1: one per
-# metre, 0.125: 10 Hz at 1.25 m/s); SCANS defaults to 60 m of driving; QUEUE is [ipc] scan_queue_depth (1: the
-# default, latest wins).
+# Prints a Markdown table, then scripts/onmap.py's table of each robot of the last count on and off the map;
+# WORK=DIR keeps the world and the reports there. TRACKING=1 turns on [localizer.scan_tracking] (a fix for every
+# scan once tracking); SPACING is the metres between scans (1: one per metre, 0.125: 10 Hz at 1.25 m/s); SCANS
+# defaults to 60 m of driving; QUEUE is [ipc] scan_queue_depth (1: the default, latest wins).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=target/release/mcl-dlf
@@ -128,3 +128,9 @@ yaw = sorted(yaw_errors)[len(yaw_errors) // 2] if yaw_errors else float("nan")
 print(f"| {n} | {sent} | {fixes} | {ratio:.2f} | {after:.2f} | {int(dropped)} | {dropped_tracking} | {mean_ms:.0f} | {p99:.0f} | {tracking}/{n} | {err:.3f} m | {yaw:.3f}° | {load} |")
 PY
 done
+
+# On and off the map, scan by scan from the ground truth (within 5 m of a mapping drive's pose), for every robot of
+# the last count: the fixes per scan from its first tracking fix, and the errors.
+last=${COUNTS[${#COUNTS[@]}-1]}
+echo
+python3 scripts/onmap.py "$WORK/world" "$QUERY" "$MAPPING" "$WORK/run-$last"/cap*/results.csv || true
