@@ -205,6 +205,8 @@ struct Coarse {
     candidates: Vec<(usize, f32)>,
     /// The odometry increment since the previous update.
     increment: Pose,
+    /// The fix is the tracker's held pose off the map (dead reckoning), not the particles' estimate.
+    held: bool,
 }
 
 /// Travel below which consecutive coarse positions or an odometry increment do not define a heading, metres.
@@ -598,7 +600,15 @@ impl Localizer {
                     .and_then(|guess| q.refine(&guess)),
             }
             .filter(|o| o.accepted());
-            if let Some(outcome) = from_fix.or_else(|| q.refine(&coarse.fix.fine_guess())) {
+            // Off the map with scan tracking armed, the configured method from the held pose is not run: there
+            // its start is the tracked pose the ICP above just tried, the nearest node is more than 5 m away, and
+            // a global method's 100-400 ms would only drop the scans that scan tracking registers meanwhile.
+            let skip = coarse.held && tracked.is_some();
+            if let Some(outcome) = from_fix.or_else(|| {
+                (!skip)
+                    .then(|| q.refine(&coarse.fix.fine_guess()))
+                    .flatten()
+            }) {
                 coarse.fix.timing.fine_ms = t.elapsed().as_secs_f64() * 1e3;
                 apply_fine(&mut coarse.fix, outcome, &t_odom_base);
                 self.t_map_odom = coarse.fix.t_map_odom;
@@ -779,6 +789,7 @@ impl Localizer {
             fix,
             candidates: stats.candidates,
             increment,
+            held: held.is_some(),
         })
     }
 
