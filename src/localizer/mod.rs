@@ -446,32 +446,7 @@ impl Localizer {
                 "scan tracking disagrees with the update: handed back to the MCL"
             );
         }
-        if let Some(before) = tracked_before.filter(|_| confirmed && self.scan_tracking()) {
-            self.track_confirmed_update(&mut fix, scan, &before, &t_odom_base);
-        }
         Ok(fix)
-    }
-
-    /// An update that confirmed an armed track (tracking, its fine pose within `max_correction_m` of the tracked
-    /// one): the update is the monitor, and its scan is registered from the tracked pose as a scan between
-    /// updates is; an accepted registration is the fix (`Tracked`), so that the published poses of a tracked robot
-    /// are one registration chain against the local map (a fine registration against one node, at times a far
-    /// one off the map, is centimetres to decimetres off it in height). A rejected one leaves the fine fix.
-    fn track_confirmed_update(
-        &mut self,
-        fix: &mut Fix,
-        scan: &PointCloud,
-        before: &Pose,
-        t_odom_base: &Pose,
-    ) {
-        let (Some(tracker), Some(stage)) = (self.scan_tracker.as_mut(), self.fine.as_ref()) else {
-            return;
-        };
-        let (clean, _) = scan.without_non_finite();
-        if let Ok(tracked) = tracker.track(stage, &self.nodes, &clean, before) {
-            publish_tracked(fix, &tracked, t_odom_base);
-            self.t_map_odom = fix.t_map_odom;
-        }
     }
 
     /// An update while scan tracking is armed that the tracker left `tracking` but whose registrations were all
