@@ -3,6 +3,7 @@
 //! the tracked fixes stay on the ground truth, and a kidnapping in tracking mode is still reported and recovered
 //! from within 20 m.
 
+use mcl_dlf::cloud::PointCloud;
 use mcl_dlf::geometry::Pose;
 use mcl_dlf::localizer::{
     FineConfig, FineMethod, FineStage, Fix, FixSource, Localizer, LocalizerConfig,
@@ -13,6 +14,7 @@ use mcl_dlf::map::format::write_map;
 use mcl_dlf::map::{Map, MapData};
 use mcl_dlf::net::descriptor::DescriptorKind;
 use mcl_dlf::register::Method;
+use nalgebra::Point3;
 use std::sync::{Arc, OnceLock};
 
 mod common;
@@ -312,7 +314,7 @@ fn an_update_without_an_accepted_registration_publishes_the_tracked_one() {
 
 /// The tiny world's map without its nodes within `radius` of the query drive's scans `hole`: a stretch of the
 /// drive that the map does not cover.
-fn map_with_hole(hole: std::ops::Range<usize>, radius: f64) -> Arc<Map> {
+fn map_with_hole(name: &str, hole: std::ops::Range<usize>, radius: f64) -> Arc<Map> {
     let w = world();
     let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
     let gone: Vec<[f64; 2]> = hole
@@ -358,7 +360,7 @@ fn map_with_hole(hole: std::ops::Range<usize>, radius: f64) -> Arc<Map> {
         out.nodes.len() + 20 < full.nodes.len(),
         "the hole took too few nodes"
     );
-    let path = w.map.with_file_name("tiny-hole.map.safetensors");
+    let path = w.map.with_file_name(format!("tiny-{name}.map.safetensors"));
     write_map(&path, &out).unwrap();
     Arc::new(Map::open(&path).unwrap())
 }
@@ -370,7 +372,7 @@ fn map_with_hole(hole: std::ops::Range<usize>, radius: f64) -> Arc<Map> {
 #[test]
 fn off_the_map_scan_tracking_goes_on_against_the_robots_own_scans() {
     const N: usize = 240;
-    let map = map_with_hole(80..110, 25.0);
+    let map = map_with_hole("hole", 80..110, 25.0);
     let nodes = map.nodes_for_mcl().unwrap();
     let run = |odometry: bool, max_odometry_m: f64| {
         let tracking = ScanTrackingConfig {
@@ -501,4 +503,98 @@ fn off_the_map_scan_tracking_goes_on_against_the_robots_own_scans() {
     );
     assert!(widest < 0.09, "{sigmas:?}");
     assert!(sigmas.len() < own_scans.len(), "{sigmas:?}");
+}
+
+/// A scan of a blocked sensor: `n` points on a half sphere 0.4 m in front of it (a person standing at the robot).
+fn blocked_scan(n: usize) -> PointCloud {
+    let points = (0..n)
+        .map(|k| {
+            let a = std::f32::consts::PI * (k as f32 / n as f32 - 0.5);
+            let b = 0.7 * ((k * 7919 % n) as f32 / n as f32 - 0.5);
+            Point3::new(
+                0.4 * a.cos() * b.cos(),
+                0.4 * a.sin() * b.cos(),
+                0.4 * b.sin(),
+            )
+        })
+        .collect();
+    PointCloud::from_points(points)
+}
+
+#[test]
+fn a_track_lost_off_the_map_goes_on_from_the_held_pose() {
+    // Off the map (the hole of the test above), the sensor is blocked for four scans: their registrations against
+    // the own scans are rejected and tracking disarms. The next update is held on dead reckoning, and a new chain
+    // of own scans starts there, so the scans after it get tracked fixes again, not only the updates' ones.
+    const N: usize = 200;
+    let map = map_with_hole("hole-blocked", 80..110, 25.0);
+    let nodes = map.nodes_for_mcl().unwrap();
+    let tracking = ScanTrackingConfig {
+        enabled: true,
+        ..ScanTrackingConfig::default()
+    };
+    let mut l = localizer_tracking(&map, tracking, Method::Icp, None);
+    let w = world();
+    let session = mcl_dlf::dataset::open(&w.data.join(QUERY)).unwrap();
+    let odo = session.odometry.as_ref().unwrap();
+    let mut out = Vec::new();
+    let mut blocked = None;
+    for (i, o) in odo.iter().enumerate().take(N.min(session.len())) {
+        let stamp = i as i64 * SCAN_DT_NS;
+        l.on_odometry(stamp, o);
+        let gt = *session.ground_truth_at(i).unwrap();
+        let off = nodes.nearest_node([gt.translation.x, gt.translation.y]).1 > 5.0;
+        // Blocked from the 40th scan off the map on (where the map's far clouds no longer accept the updates'
+        // registrations), for four scans.
+        let off_so_far = out.iter().filter(|(_, _, off)| *off).count();
+        let scan = if off && (40..44).contains(&off_so_far) {
+            blocked.get_or_insert(i);
+            blocked_scan(8000)
+        } else {
+            session.read_scan(i).unwrap()
+        };
+        out.push((l.on_scan(stamp, &scan), gt, off));
+    }
+    let from = blocked.expect("the drive never left the map") + 4;
+    let last = out.iter().rposition(|(_, _, off)| *off).unwrap();
+    for (i, (f, gt, off)) in out.iter().enumerate().take(last + 1).skip(from - 6) {
+        match f {
+            Ok(f) => eprintln!(
+                "  scan {i} off {off}: {:?} {:?} {:.3} m",
+                f.source,
+                f.status,
+                planar_error(&f.pose, gt)
+            ),
+            Err(e) => eprintln!("  scan {i} off {off}: {e:?}"),
+        }
+    }
+    // Tracking was disarmed by the blocked scans: some scan after them had no fix.
+    assert!(
+        out[from - 4..from + 2].iter().any(|(f, _, _)| f.is_err()),
+        "the blocked scans did not disarm tracking"
+    );
+    // From two updates after the block to the end of the hole: a fix for every scan, tracked ones among them,
+    // all within 0.3 m of the truth.
+    let after = &out[from + 4..=last];
+    assert!(after.len() >= 10, "{} scans after the block", after.len());
+    let fixes: Vec<&Fix> = after
+        .iter()
+        .filter_map(|(f, _, _)| f.as_ref().ok())
+        .collect();
+    assert!(
+        fixes.len() as f64 >= 0.9 * after.len() as f64,
+        "{} fixes for {} scans",
+        fixes.len(),
+        after.len()
+    );
+    let tracked = fixes
+        .iter()
+        .filter(|f| f.source == FixSource::Tracked)
+        .count();
+    assert!(tracked * 3 >= after.len(), "{tracked} tracked fixes");
+    for (f, gt, _) in after {
+        if let Ok(f) = f {
+            assert!(planar_error(&f.pose, gt) < 0.3, "{f:?}");
+        }
+    }
 }

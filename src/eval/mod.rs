@@ -149,8 +149,9 @@ impl FineRecord {
         Self {
             method: method.to_string(),
             output: ScoredPose::score(&fix.pose, truth),
-            // A confirmed update of a scan-tracked robot publishes its scan's tracked registration; its fine
-            // registration was accepted all the same.
+            // An update whose accepted fine pose disagreed with the scan-tracked pose (farther than
+            // max_correction_m) publishes its scan's tracked registration; its fine registration was accepted
+            // all the same.
             accepted: fix.source == FixSource::Fine
                 || (fix.source == FixSource::Tracked && o.is_some_and(|o| o.accepted())),
             fine: o.and_then(|o| o.pose).map(|p| ScoredPose::score(&p, truth)),

@@ -291,7 +291,24 @@ impl Localizer {
 
     fn disarm_scan_tracking(&mut self) {
         if let Some(t) = self.scan_tracker.as_mut() {
-            t.after_update(false, &Pose::identity(), None);
+            t.forget();
+        }
+    }
+
+    /// Off the map, an update that the tracker holds on dead reckoning while scan tracking is disarmed starts a
+    /// new chain of the robot's own scans at the held pose ([`scan_track::ScanTracker::seed_off_map`]): the scans
+    /// until the next update are then LiDAR odometry from it, not dead reckoning.
+    fn seed_scan_tracking(&mut self, fix: &Fix, scan: &PointCloud) {
+        if fix.status != Status::Unconfirmed || !self.tracker.held_off_map() {
+            return;
+        }
+        let Some(tracker) = self.scan_tracker.as_mut().filter(|t| !t.armed()) else {
+            return;
+        };
+        let (clean, _) = scan.without_non_finite();
+        match tracker.seed_off_map(&self.nodes, &clean, &fix.pose) {
+            Ok(()) => tracing::debug!("off the map: scan tracking goes on from the held pose"),
+            Err(why) => tracing::debug!(%why, "off the map: scan tracking not started again"),
         }
     }
 
@@ -435,6 +452,7 @@ impl Localizer {
             && !continued
         {
             self.track_unconfirmed_update(&mut fix, scan, &before, &t_odom_base);
+            self.seed_scan_tracking(&fix, scan);
             return Ok(fix);
         }
         let confirmed = fix.status == Status::Tracking && fix.source == FixSource::Fine;
@@ -446,6 +464,7 @@ impl Localizer {
                 "scan tracking disagrees with the update: handed back to the MCL"
             );
         }
+        self.seed_scan_tracking(&fix, scan);
         Ok(fix)
     }
 

@@ -14,7 +14,9 @@
 //! registered against the robot's own recent scans instead: LiDAR odometry over a sliding window of keyframes, one
 //! per `keyframe_m` of travel, each placed at its accepted registration. Such a fix is [`Anchor::OwnScans`]; its
 //! covariance grows with the travel since the last fix anchored to the map (`drift_per_m`), and the first scan
-//! that the map accepts again re-attaches the track. A kidnapping on the map never reaches this fallback.
+//! that the map accepts again re-attaches the track. A kidnapping on the map never reaches this fallback. Where
+//! tracking was disarmed off the map, an update held on dead reckoning starts a new chain of own scans from the
+//! held pose ([`ScanTracker::seed_off_map`]), within `max_odometry_m` of the last fix anchored to the map.
 
 use crate::cloud::PointCloud;
 use crate::cloud::filters::try_voxel_downsample;
@@ -125,6 +127,9 @@ const OWN_NORMALS: NormalParams = NormalParams {
 
 /// Smallest standard deviations a tracked fix claims (the map nodes' own error, and what ICP's Hessian leaves out:
 /// correlated residuals): position, metres, and angles, radians.
+/// Points (after the scan voxel) that a scan must keep to start a chain of own scans: a blocked or blinded
+/// sensor's scan keeps a handful, a scene's thousands.
+const MIN_SEED_POINTS: usize = 100;
 const MIN_SIGMA_M: f64 = 0.02;
 const MIN_SIGMA_RAD: f64 = 0.002;
 /// Residual variance floor of the Hessian covariance (1 cm point-to-plane), m².
@@ -303,10 +308,70 @@ impl ScanTracker {
         self.unconfirmed = 0;
         if confirmed && gap.is_none() {
             self.mode = Mode::Armed { failures: 0 };
+            self.own.anchored(pose, tracked);
         } else {
             self.disarm();
         }
         gap
+    }
+
+    /// Back to nothing known (a reset, a pose hint, a new odometry stream): disarmed, and the travel since the
+    /// map last anchored a fix is forgotten, so no chain of own scans can start again before the map anchors one.
+    pub(crate) fn forget(&mut self) {
+        self.disarm();
+        self.own.since_map_m = 0.0;
+        self.own.last = None;
+    }
+
+    /// Off the map with tracking disarmed, an update that the tracker holds on dead reckoning at `pose`
+    /// (`T_map_base`): a new chain of own scans starts there with `scan` (base frame) its first keyframe, and
+    /// tracking is armed, so the scans that follow are LiDAR odometry from the held pose instead of dead
+    /// reckoning. Refused on the map, when `off_map_odometry` is off, when no fix was anchored to the map since
+    /// the last [`Self::forget`], and when the travel since then (the last chain's, then the straight line to
+    /// `pose`) is beyond `max_odometry_m`.
+    pub(crate) fn seed_off_map(
+        &mut self,
+        nodes: &MapNodes,
+        scan: &PointCloud,
+        pose: &Pose,
+    ) -> Result<(), TrackRejection> {
+        if !self.config.off_map_odometry || self.config.keyframes == 0 || !off_map(nodes, pose) {
+            return Err(TrackRejection::NoLocalMap(
+                "a chain of own scans starts only off the map".into(),
+            ));
+        }
+        let Some(last) = self.own.last else {
+            return Err(TrackRejection::NoLocalMap(
+                "no fix anchored to the map since the track started".into(),
+            ));
+        };
+        let since_map_m =
+            self.own.since_map_m + (last.translation.vector - pose.translation.vector).norm();
+        if since_map_m > self.config.max_odometry_m {
+            return Err(TrackRejection::OdometryTooLong {
+                metres: since_map_m,
+            });
+        }
+        let cloud = try_voxel_downsample(scan, self.config.scan_voxel)
+            .map_err(|e| TrackRejection::NoLocalMap(e.to_string()))?;
+        if cloud.len() < MIN_SEED_POINTS {
+            return Err(TrackRejection::NoLocalMap(format!(
+                "a scan of {} voxels cannot start a chain of own scans",
+                cloud.len()
+            )));
+        }
+        self.disarm();
+        let own = &mut self.own;
+        own.since_map_m = since_map_m;
+        own.last = Some(*pose);
+        own.keyframes.push_back(Keyframe {
+            id: own.next_id,
+            pose: *pose,
+            cloud,
+        });
+        own.next_id += 1;
+        self.mode = Mode::Armed { failures: 0 };
+        Ok(())
     }
 
     /// After an update that neither confirmed the track (no registration accepted) nor refuted it (still
@@ -428,14 +493,14 @@ impl ScanTracker {
         }
     }
 
-    /// Disarmed: the own scans go too (the next track may start anywhere, a kidnapped robot's among them).
+    /// Disarmed: the own scans go too (the next track may start anywhere, a kidnapped robot's among them). The
+    /// travel since the map last anchored a fix stays, for [`Self::seed_off_map`]; [`Self::forget`] drops it.
     fn disarm(&mut self) {
         self.mode = Mode::Disarmed;
+        self.unconfirmed = 0;
         let own = &mut self.own;
         own.keyframes.clear();
         own.local.clear();
-        own.since_map_m = 0.0;
-        own.last = None;
     }
 
     /// ICP of the (downsampled) scan from `guess` against the local map of the map's clouds or, for
@@ -538,6 +603,25 @@ impl ScanTracker {
     }
 }
 
+impl OwnScans {
+    /// A confirming update anchored the track to the map at `pose`, where the track had the robot at `tracked`:
+    /// the own scans move with that correction (they drifted with the track), and the travel since the map
+    /// starts again.
+    fn anchored(&mut self, pose: &Pose, tracked: Option<&Pose>) {
+        if let Some(before) = tracked
+            && !self.keyframes.is_empty()
+        {
+            let correction = pose * before.inverse();
+            for k in &mut self.keyframes {
+                k.pose = correction * k.pose;
+            }
+            self.local.clear();
+        }
+        self.since_map_m = 0.0;
+        self.last = Some(*pose);
+    }
+}
+
 /// Whether `at` is off the map: farther than [`OFF_MAP_M`] from every node.
 fn off_map(nodes: &MapNodes, at: &Pose) -> bool {
     nodes.nearest_node([at.translation.x, at.translation.y]).1 > OFF_MAP_M
@@ -598,6 +682,92 @@ mod tests {
         t.note(true);
         assert!(!t.after_unconfirmed_update());
         assert!(!t.armed());
+    }
+
+    /// Nodes along x from 0 to 20 m, one per metre.
+    fn nodes_along_x() -> MapNodes {
+        let xy: Vec<[f64; 2]> = (0..=20).map(|i| [i as f64, 0.0]).collect();
+        let desc = crate::mcl::search::DescriptorMatrix::new(vec![1.0; xy.len() * 2], 2);
+        MapNodes::new(xy, desc).expect("nodes")
+    }
+
+    fn scan() -> PointCloud {
+        PointCloud::from_points(
+            (0..400)
+                .map(|k| Point3::new((k % 20) as f32, (k / 20) as f32, 0.0))
+                .collect(),
+        )
+    }
+
+    #[test]
+    fn a_chain_of_own_scans_starts_again_off_the_map_within_max_odometry_m_of_the_last_map_fix() {
+        let config = ScanTrackingConfig {
+            max_odometry_m: 30.0,
+            ..ScanTrackingConfig::default()
+        };
+        let mut t = ScanTracker::new(config).expect("tracker");
+        let nodes = nodes_along_x();
+        let at = |x: f64, y: f64| pose_from_xyz_rpy(x, y, 0.0, 0.0, 0.0, 0.0);
+        // Nothing anchored to the map yet: no chain, wherever.
+        assert!(t.seed_off_map(&nodes, &scan(), &at(10.0, 12.0)).is_err());
+        // Anchored by a confirming update at (20, 0), then disarmed.
+        t.after_update(true, &at(20.0, 0.0), None);
+        t.after_update(false, &at(20.0, 0.0), None);
+        assert!(!t.armed());
+        // On the map (4 m from a node): refused.
+        assert!(t.seed_off_map(&nodes, &scan(), &at(10.0, 4.0)).is_err());
+        assert!(!t.armed());
+        // A blinded sensor's scan (a handful of voxels): refused.
+        let blind = PointCloud::from_points(vec![Point3::new(0.3, 0.0, 0.0); 50]);
+        assert!(t.seed_off_map(&nodes, &blind, &at(20.0, 24.0)).is_err());
+        assert!(!t.armed());
+        // Off the map, 24 m from the last map fix: armed, the one keyframe at the held pose, the travel counted.
+        t.seed_off_map(&nodes, &scan(), &at(20.0, 24.0))
+            .expect("seeded");
+        assert!(t.armed());
+        assert_eq!(t.own.keyframes.len(), 1);
+        assert_eq!(t.own.keyframes[0].pose, at(20.0, 24.0));
+        assert!((t.own.since_map_m - 24.0).abs() < 1e-9);
+        // Disarmed again 8 m farther on: 32 m in all is beyond max_odometry_m.
+        t.after_update(false, &at(0.0, 0.0), None);
+        assert!(matches!(
+            t.seed_off_map(&nodes, &scan(), &at(20.0, 32.0)),
+            Err(TrackRejection::OdometryTooLong { metres }) if (metres - 32.0).abs() < 1e-9
+        ));
+        // A confirming update anchors the travel again; forgetting drops it.
+        t.after_update(true, &at(20.0, 0.0), None);
+        t.forget();
+        assert!(!t.armed());
+        assert!(t.seed_off_map(&nodes, &scan(), &at(20.0, 10.0)).is_err());
+        // Off: never.
+        let mut off = ScanTracker::new(ScanTrackingConfig {
+            off_map_odometry: false,
+            ..config
+        })
+        .expect("tracker");
+        off.after_update(true, &at(20.0, 0.0), None);
+        off.after_update(false, &at(20.0, 0.0), None);
+        assert!(off.seed_off_map(&nodes, &scan(), &at(20.0, 10.0)).is_err());
+    }
+
+    #[test]
+    fn a_confirming_update_moves_the_own_scans_with_its_correction() {
+        let mut t = ScanTracker::new(ScanTrackingConfig::default()).expect("tracker");
+        let nodes = nodes_along_x();
+        let at = |x: f64, y: f64| pose_from_xyz_rpy(x, y, 0.0, 0.0, 0.0, 0.0);
+        t.after_update(true, &at(20.0, 0.0), None);
+        t.after_update(false, &at(20.0, 0.0), None);
+        t.seed_off_map(&nodes, &scan(), &at(20.0, 10.0))
+            .expect("seeded");
+        // The map puts the robot 0.3 m farther along y than the track had it: the keyframe moves by as much,
+        // and the travel since the map is zero again.
+        t.after_update(true, &at(20.0, 12.3), Some(&at(20.0, 12.0)));
+        let k = t.own.keyframes[0].pose.translation.vector;
+        assert!(
+            (k - at(20.0, 10.3).translation.vector).norm() < 1e-9,
+            "{k:?}"
+        );
+        assert_eq!(t.own.since_map_m, 0.0);
     }
 
     #[test]
