@@ -591,8 +591,24 @@ impl FineQuery<'_> {
 
     /// Refines with `m`.
     pub fn refine_with(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
-        self.stage.refine_one(m, &mut self.q, guess)
+        self.stage
+            .refine_one(m, &mut self.q, guess, YawFan::Configured)
     }
+
+    /// Refines with `m`, ICP from the guess's own pose only (no yaw hypotheses): for a start known to be right
+    /// in yaw, such as a tracked pose.
+    pub fn refine_from(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
+        self.stage.refine_one(m, &mut self.q, guess, YawFan::None)
+    }
+}
+
+/// Which ICP starts a registration tries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum YawFan {
+    /// The guess's yaw, then `icp_yaw_hypotheses` more ([`icp_start_yaws`]).
+    Configured,
+    /// The guess's yaw only.
+    None,
 }
 
 /// The fine stage, shared by every robot of a map.
@@ -822,7 +838,13 @@ impl FineStage {
         }
     }
 
-    fn refine_one(&self, m: Method, q: &mut Query<'_>, guess: &FineGuess) -> FineOutcome {
+    fn refine_one(
+        &self,
+        m: Method,
+        q: &mut Query<'_>,
+        guess: &FineGuess,
+        fan: YawFan,
+    ) -> FineOutcome {
         let t0 = Instant::now();
         let mut timing = FineTiming::default();
         let mut out = FineOutcome {
@@ -838,7 +860,7 @@ impl FineStage {
             rejection: None,
             timing,
         };
-        match self.register(m, q, guess, &mut timing, &mut out.icp_starts) {
+        match self.register(m, q, guess, fan, &mut timing, &mut out.icp_starts) {
             Ok(r) => self.judge(&mut out, &r, guess),
             Err(e) => out.rejection = Some(e),
         }
@@ -943,12 +965,17 @@ impl FineStage {
         &self,
         polish: &Polish<'_>,
         guess: &FineGuess,
+        fan: YawFan,
         timing: &mut FineTiming,
         tried: &mut usize,
     ) -> Result<Registration, FineRejection> {
         let mut best: Option<((bool, f64), Registration)> = None;
         let mut first_error = None;
-        for start in self.icp_starts(guess) {
+        let mut starts = self.icp_starts(guess);
+        if fan == YawFan::None {
+            starts.truncate(1);
+        }
+        for start in starts {
             *tried += 1;
             let r = match register_icp(polish, &start) {
                 Ok(r) => r,
@@ -981,6 +1008,7 @@ impl FineStage {
         m: Method,
         q: &mut Query<'_>,
         guess: &FineGuess,
+        fan: YawFan,
         timing: &mut FineTiming,
         icp_starts: &mut usize,
     ) -> Result<Registration, FineRejection> {
@@ -1026,7 +1054,7 @@ impl FineStage {
         let (slot, target_slot) = match m {
             Method::Icp => {
                 let p = polish.ok_or_else(|| FineRejection::Error("no ICP inputs".into()))?;
-                return self.register_icp_starts(&p, guess, timing, icp_starts);
+                return self.register_icp_starts(&p, guess, fan, timing, icp_starts);
             }
             Method::Fpfh | Method::FpfhIcp => (&mut q.fpfh, &entry.fpfh),
             Method::Dlf | Method::DlfIcp => (&mut q.dlf, &entry.dlf),

@@ -583,6 +583,13 @@ impl Localizer {
         let mut coarse = self.coarse_update(stamp, &clean, t_odom_base)?;
         let stage = self.fine.clone();
         let mut query = stage.as_ref().map(|s| s.query(&clean));
+        // Off the map with scan tracking armed, the update's global registrations are not run: the configured
+        // method from the held pose (its start is the tracked pose the ICP below tries first, the nearest node
+        // more than 5 m away), and the relocalization candidate (a place-recognition match elsewhere on the map,
+        // which an off-map scan only resembles). Their 100-400 ms would drop the scans that scan tracking
+        // registers meanwhile; a kidnapped robot's scans stop registering against its own, tracking disarms, and
+        // the next updates verify candidates again.
+        let off_map_tracked = coarse.held && tracked.is_some();
         if let (Some(stage), Some(q)) = (&stage, query.as_mut())
             && (was_tracking || coarse.fix.estimate.converged || !stage.config().only_when_tracking)
         {
@@ -594,12 +601,8 @@ impl Localizer {
                     .and_then(|guess| q.refine(&guess)),
             }
             .filter(|o| o.accepted());
-            // Off the map with scan tracking armed, the configured method from the held pose is not run: there
-            // its start is the tracked pose the ICP above just tried, the nearest node is more than 5 m away, and
-            // a global method's 100-400 ms would only drop the scans that scan tracking registers meanwhile.
-            let skip = coarse.held && tracked.is_some();
             if let Some(outcome) = from_fix.or_else(|| {
-                (!skip)
+                (!off_map_tracked)
                     .then(|| q.refine(&coarse.fix.fine_guess()))
                     .flatten()
             }) {
@@ -610,7 +613,8 @@ impl Localizer {
         }
         let mut evidence = self.evidence(&coarse);
         let mut relocated = None;
-        if self.tracker.wants_candidate(&evidence)
+        if !off_map_tracked
+            && self.tracker.wants_candidate(&evidence)
             && let (Some(stage), Some(q)) = (&stage, query.as_mut())
         {
             relocated = self.verify_candidate(stage, q, &coarse);
@@ -663,7 +667,9 @@ impl Localizer {
             heading_yaw: None,
             node,
         };
-        Some(q.refine_with(Method::Icp, &guess))
+        // From the tracked pose only: its yaw is right to a fraction of a degree, and ICP from the yaw
+        // hypotheses (4 more starts, 40-60 ms where the first fails, as it does off the map) cannot rescue it.
+        Some(q.refine_from(Method::Icp, &guess))
     }
 
     /// The first registration start of a local method (ICP) while the tracker remembers the last accepted fine
