@@ -598,3 +598,69 @@ fn a_track_lost_off_the_map_goes_on_from_the_held_pose() {
         }
     }
 }
+
+#[test]
+fn a_robot_carried_from_off_the_map_onto_it_is_found_there() {
+    // Tracked on its own scans in the hole, the robot is carried to scan RESUME, on the map, 40 m away, while its
+    // odometry runs on from where it was. Its scans stop registering against its own and tracking disarms. No
+    // chain of own scans starts again from the held pose: the update that disarmed it had skipped the
+    // relocalization candidate, and the next ones verify it, which is where the robot now is. So no fix after the
+    // kidnapping claims a registration at the old place (an own-scan chain there did, 35-42 m off), and the robot
+    // is found there once the tracker's hold off the map gives out.
+    let map = map_with_hole("hole-carried", 80..110, 25.0);
+    let nodes = map.nodes_for_mcl().unwrap();
+    let session = mcl_dlf::dataset::open(&world().data.join(QUERY)).unwrap();
+    let odo = session.odometry.as_ref().unwrap();
+    let tracking = ScanTrackingConfig {
+        enabled: true,
+        ..ScanTrackingConfig::default()
+    };
+    let mut l = localizer_tracking(&map, tracking, Method::Icp, None);
+    const KIDNAP_AT: usize = 96;
+    const RESUME: usize = 190;
+    let rebase = odo[KIDNAP_AT - 1] * odo[RESUME].inverse();
+    let gt = |i: usize| *session.ground_truth_at(i).unwrap();
+    let off = |p: &Pose| nodes.nearest_node([p.translation.x, p.translation.y]).1 > 5.0;
+    assert!(off(&gt(KIDNAP_AT - 1)) && !off(&gt(RESUME)));
+    let (mut travel, mut found_at, mut own_before) = (0.0, None, 0);
+    let mut wrongly_tracked = Vec::new();
+    let mut stamp = 0i64;
+    for i in (0..KIDNAP_AT).chain(RESUME..session.len().min(RESUME + 80)) {
+        let kidnapped = i >= RESUME;
+        stamp += SCAN_DT_NS;
+        if kidnapped && i > RESUME {
+            travel += planar_error(&gt(i), &gt(i - 1));
+        }
+        l.on_odometry(stamp, &if kidnapped { rebase * odo[i] } else { odo[i] });
+        let Ok(fix) = l.on_scan(stamp, &session.read_scan(i).unwrap()) else {
+            continue;
+        };
+        let err = planar_error(&fix.pose, &gt(i));
+        if !kidnapped {
+            own_before += usize::from(
+                fix.source == FixSource::Tracked && fix.covariance[0][0].sqrt() > 0.03 && err < 0.3,
+            );
+            continue;
+        }
+        eprintln!(
+            "scan {i}: {:?} {:?} error {err:.2} m, travel after kidnapping {travel:.1} m",
+            fix.status, fix.source
+        );
+        if fix.source == FixSource::Tracked && err > 1.0 {
+            wrongly_tracked.push(i);
+        }
+        if found_at.is_none() && fix.status == Status::Tracking && err < 0.5 {
+            found_at = Some(travel);
+        }
+    }
+    assert!(
+        own_before >= 5,
+        "{own_before} fixes against the own scans before"
+    );
+    assert!(
+        wrongly_tracked.is_empty(),
+        "tracked fixes more than 1 m off after the kidnapping: scans {wrongly_tracked:?}"
+    );
+    let found = found_at.expect("never tracking at the new place");
+    assert!(found <= 40.0, "tracking there only after {found:.1} m");
+}

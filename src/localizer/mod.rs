@@ -196,6 +196,8 @@ pub struct Localizer {
     scan_tracker: Option<scan_track::ScanTracker>,
     /// The last update's quality figures and filter estimate, which a tracked fix carries on.
     last_update: Option<(Quality, Estimate)>,
+    /// Whether the last update's relocalization candidate (a place match away from the estimate) was verified.
+    candidate_verified: bool,
 }
 
 /// What the coarse stage of one update produced.
@@ -253,6 +255,7 @@ impl Localizer {
             support_distance,
             scan_tracker: None,
             last_update: None,
+            candidate_verified: false,
         }
     }
 
@@ -298,8 +301,14 @@ impl Localizer {
     /// Off the map, an update that the tracker holds on dead reckoning while scan tracking is disarmed starts a
     /// new chain of the robot's own scans at the held pose ([`scan_track::ScanTracker::seed_off_map`]): the scans
     /// until the next update are then LiDAR odometry from it, not dead reckoning.
+    /// Only from an update that verified the relocalization candidate (which armed tracking off the map skips),
+    /// and not where that candidate was accepted: its scan matches a place on the map, as a robot carried there
+    /// would, and a chain from the held pose would carry the old track on while the candidates' votes never came.
     fn seed_scan_tracking(&mut self, fix: &Fix, scan: &PointCloud) {
-        if fix.status != Status::Unconfirmed || !self.tracker.held_off_map() {
+        if fix.status != Status::Unconfirmed
+            || !self.tracker.held_off_map()
+            || self.candidate_verified
+        {
             return;
         }
         let Some(tracker) = self.scan_tracker.as_mut().filter(|t| !t.armed()) else {
@@ -452,7 +461,6 @@ impl Localizer {
             && !continued
         {
             self.track_unconfirmed_update(&mut fix, scan, &before, &t_odom_base);
-            self.seed_scan_tracking(&fix, scan);
             return Ok(fix);
         }
         let confirmed = fix.status == Status::Tracking && fix.source == FixSource::Fine;
@@ -575,6 +583,7 @@ impl Localizer {
         t_odom_base: Pose,
         tracked: Option<Pose>,
     ) -> Result<Fix, SkipReason> {
+        self.candidate_verified = false;
         let (clean, _) = scan.without_non_finite();
         let was_tracking = matches!(
             self.tracker.status(),
@@ -620,6 +629,7 @@ impl Localizer {
             relocated = self.verify_candidate(stage, q, &coarse);
             evidence.candidate = relocated.as_ref().and_then(|o| o.pose);
         }
+        self.candidate_verified = evidence.candidate.is_some();
         let step = self.tracker.step(&evidence);
         let mut fix = coarse.fix;
         fix.status = step.status;
