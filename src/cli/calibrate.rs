@@ -6,7 +6,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mcl_dlf::localizer::calibrate::{CalibrationOptions, calibrate_map};
 use mcl_dlf::localizer::{FineConfig, FineStage};
-use mcl_dlf::map::acceptance::{Criterion, FineCalibration};
+use mcl_dlf::map::acceptance::{Criterion, FineCalibration, TRACK_WRONG_QUANTILE};
 use mcl_dlf::map::format::{map_bytes, write_map};
 use mcl_dlf::map::{Map, MapData};
 use mcl_dlf::net::MinkUNeXtDescriptor;
@@ -175,6 +175,14 @@ pub fn describe(c: &FineCalibration) -> String {
             m.wrong.len(),
             q(false),
         );
+        if let Some(t) = m.track_min_fitness() {
+            s += &format!(
+                "  {:<9} track_min_fitness {t:.3} (from a tracked pose, within the track gate: the {:.0} % \
+                 quantile of the wrong ones)\n",
+                "",
+                100.0 * TRACK_WRONG_QUANTILE
+            );
+        }
     }
     s
 }

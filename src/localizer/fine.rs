@@ -150,6 +150,9 @@ impl From<LocalLayer> for String {
 pub const DEFAULT_MIN_FITNESS: f64 = 0.5;
 /// Fewest last-stage inliers accepted when neither the config nor the map sets more.
 pub const DEFAULT_MIN_INLIERS: usize = 20;
+/// ICP fitness accepted from a tracked robot's predicted pose, within the track gate, when neither the config
+/// nor the map sets one (scan tracking's default).
+pub const DEFAULT_TRACK_MIN_FITNESS: f64 = 0.3;
 
 /// Where a fine acceptance threshold came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -174,6 +177,11 @@ pub struct Acceptance {
     pub min_inliers: usize,
     /// Where `min_inliers` came from.
     pub inliers_source: ThresholdSource,
+    /// Least ICP fitness of a registration from a tracked robot's predicted pose that stays within the track
+    /// gate (at most `min_fitness`).
+    pub track_min_fitness: f64,
+    /// Where `track_min_fitness` came from.
+    pub track_source: ThresholdSource,
 }
 
 impl Acceptance {
@@ -198,11 +206,21 @@ impl Acceptance {
                 }
                 _ => (DEFAULT_MIN_INLIERS, ThresholdSource::Default),
             };
+        let wrong_quantile = cal
+            .filter(|_| method.uses_icp())
+            .and_then(|c| c.track_min_fitness());
+        let (track, track_source) = match (config.track_min_fitness, wrong_quantile) {
+            (Some(f), _) => (f, ThresholdSource::Config),
+            (None, Some(f)) => (f, ThresholdSource::Map),
+            _ => (DEFAULT_TRACK_MIN_FITNESS, ThresholdSource::Default),
+        };
         Self {
             min_fitness,
             fitness_source,
             min_inliers,
             inliers_source,
+            track_min_fitness: track.min(min_fitness),
+            track_source,
         }
     }
 
@@ -257,6 +275,17 @@ pub struct FineConfig {
     pub min_inliers: Option<usize>,
     /// A fine pose farther than this from the coarse one is rejected, metres.
     pub max_correction_m: f64,
+    /// Least ICP fitness of a registration from a tracked robot's predicted pose (its last accepted fix moved
+    /// by odometry, or its scan-tracked pose) that lands within `track_gate_m` and `track_gate_deg` of it.
+    /// Unset (the default): the 90 % quantile of the map's wrong ICP registrations, else 0.3; never above the
+    /// place threshold `min_fitness`. A changed season scores lower at the right place than the map's own drives
+    /// (June scans against a winter map: 0.35-0.45 where the map's threshold is 0.56), and the track is the
+    /// evidence that the place threshold, measured on look-alikes with nothing known, cannot use.
+    pub track_min_fitness: Option<f64>,
+    /// The track gate's distance: how far such a registration may move the predicted pose, metres.
+    pub track_gate_m: f64,
+    /// The track gate's yaw: how far such a registration may turn the predicted pose, degrees.
+    pub track_gate_deg: f64,
     /// Refine only updates whose status is `tracking` (default: every update after initialisation).
     pub only_when_tracking: bool,
     /// Map nodes whose prepared targets are cached.
@@ -285,6 +314,9 @@ impl Default for FineConfig {
             min_fitness: None,
             min_inliers: None,
             max_correction_m: 5.0,
+            track_min_fitness: None,
+            track_gate_m: 0.3,
+            track_gate_deg: 3.0,
             only_when_tracking: false,
             cache_nodes: 64,
             max_match_points: 0,
@@ -337,6 +369,23 @@ impl FineConfig {
             && !(0.0..=1.0).contains(&f)
         {
             return bad("min_fitness", format!("{f} is not in [0, 1]"));
+        }
+        if let Some(f) = self.track_min_fitness
+            && !(0.0..=1.0).contains(&f)
+        {
+            return bad("track_min_fitness", format!("{f} is not in [0, 1]"));
+        }
+        if !(self.track_gate_m.is_finite() && self.track_gate_m >= 0.0) {
+            return bad(
+                "track_gate_m",
+                format!("{} is not a distance ≥ 0", self.track_gate_m),
+            );
+        }
+        if !(0.0..=180.0).contains(&self.track_gate_deg) {
+            return bad(
+                "track_gate_deg",
+                format!("{} is not in [0, 180]", self.track_gate_deg),
+            );
         }
         if self.max_correction_m.is_nan() || self.max_correction_m <= 0.0 {
             return bad(
@@ -591,24 +640,25 @@ impl FineQuery<'_> {
 
     /// Refines with `m`.
     pub fn refine_with(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
-        self.stage
-            .refine_one(m, &mut self.q, guess, YawFan::Configured)
+        self.stage.refine_one(m, &mut self.q, guess, Start::Place)
     }
 
-    /// Refines with `m`, ICP from the guess's own pose only (no yaw hypotheses): for a start known to be right
-    /// in yaw, such as a tracked pose.
-    pub fn refine_from(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
-        self.stage.refine_one(m, &mut self.q, guess, YawFan::None)
+    /// Refines with `m` from a tracked robot's predicted pose (`guess.coarse`): ICP from that pose only (no yaw
+    /// hypotheses: its yaw is right to a fraction of a degree), accepted also at the track threshold
+    /// ([`Acceptance::track_min_fitness`]) when it lands within the track gate of the start.
+    pub fn refine_track(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
+        self.stage.refine_one(m, &mut self.q, guess, Start::Track)
     }
 }
 
-/// Which ICP starts a registration tries.
+/// What a registration's guess is, which decides the ICP starts and the acceptance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum YawFan {
-    /// The guess's yaw, then `icp_yaw_hypotheses` more ([`icp_start_yaws`]).
-    Configured,
-    /// The guess's yaw only.
-    None,
+enum Start {
+    /// A place with nothing else known (a coarse estimate, a candidate): the guess's yaw, then
+    /// `icp_yaw_hypotheses` more ([`icp_start_yaws`]), judged by the place thresholds.
+    Place,
+    /// A tracked robot's predicted pose: its yaw only, and the track threshold within the track gate.
+    Track,
 }
 
 /// The fine stage, shared by every robot of a map.
@@ -696,6 +746,7 @@ fn log_acceptance(map: &Map, m: Method, a: &Acceptance) {
             method = m.name(),
             min_fitness = a.min_fitness,
             min_inliers = a.min_inliers,
+            track_min_fitness = a.track_min_fitness,
             ?source,
             "fine-stage acceptance thresholds"
         ),
@@ -843,7 +894,7 @@ impl FineStage {
         m: Method,
         q: &mut Query<'_>,
         guess: &FineGuess,
-        fan: YawFan,
+        start: Start,
     ) -> FineOutcome {
         let t0 = Instant::now();
         let mut timing = FineTiming::default();
@@ -860,8 +911,8 @@ impl FineStage {
             rejection: None,
             timing,
         };
-        match self.register(m, q, guess, fan, &mut timing, &mut out.icp_starts) {
-            Ok(r) => self.judge(&mut out, &r, guess),
+        match self.register(m, q, guess, start, &mut timing, &mut out.icp_starts) {
+            Ok(r) => self.judge(&mut out, &r, guess, start),
             Err(e) => out.rejection = Some(e),
         }
         timing.total_ms = ms(t0);
@@ -899,7 +950,7 @@ impl FineStage {
     }
 
     /// Accepts or rejects a registration and fills the outcome.
-    fn judge(&self, out: &mut FineOutcome, r: &Registration, guess: &FineGuess) {
+    fn judge(&self, out: &mut FineOutcome, r: &Registration, guess: &FineGuess, start: Start) {
         let node_pose = self.node_pose(guess.node);
         let pose = node_pose * r.transform;
         out.t_node_query = Some(r.transform);
@@ -908,21 +959,36 @@ impl FineStage {
         out.rmse = r.rmse;
         out.inliers = r.inliers;
         out.correspondences = r.correspondences;
-        out.rejection = self.rejection(out.method, r, guess);
+        out.rejection = self.rejection(out.method, r, guess, start);
     }
 
     /// Why a registration would not be accepted; `None` when it would.
-    fn rejection(&self, m: Method, r: &Registration, guess: &FineGuess) -> Option<FineRejection> {
+    fn rejection(
+        &self,
+        m: Method,
+        r: &Registration,
+        guess: &FineGuess,
+        start: Start,
+    ) -> Option<FineRejection> {
         let pose = self.node_pose(guess.node) * r.transform;
         let c = &self.config;
         let a = self.acceptance(m);
         let dist = (pose.translation.vector - guess.coarse.translation.vector)
             .xy()
             .norm();
-        if m.uses_icp() && r.fitness < a.min_fitness {
+        let turn = wrap_angle(yaw_of(&pose) - yaw_of(&guess.coarse)).abs();
+        let in_gate = start == Start::Track
+            && dist <= c.track_gate_m
+            && turn <= c.track_gate_deg.to_radians();
+        let need = if in_gate {
+            a.track_min_fitness
+        } else {
+            a.min_fitness
+        };
+        if m.uses_icp() && r.fitness < need {
             Some(FineRejection::LowFitness {
                 got: r.fitness,
-                need: a.min_fitness,
+                need,
             })
         } else if r.inliers < a.min_inliers {
             Some(FineRejection::TooFewInliers {
@@ -965,19 +1031,19 @@ impl FineStage {
         &self,
         polish: &Polish<'_>,
         guess: &FineGuess,
-        fan: YawFan,
+        start: Start,
         timing: &mut FineTiming,
         tried: &mut usize,
     ) -> Result<Registration, FineRejection> {
         let mut best: Option<((bool, f64), Registration)> = None;
         let mut first_error = None;
         let mut starts = self.icp_starts(guess);
-        if fan == YawFan::None {
+        if start == Start::Track {
             starts.truncate(1);
         }
-        for start in starts {
+        for t_node_query in starts {
             *tried += 1;
-            let r = match register_icp(polish, &start) {
+            let r = match register_icp(polish, &t_node_query) {
                 Ok(r) => r,
                 Err(e) => {
                     first_error.get_or_insert(e);
@@ -985,7 +1051,7 @@ impl FineStage {
                 }
             };
             timing.icp_ms += r.timings.icp_ms;
-            let plausible = match self.rejection(Method::Icp, &r, guess) {
+            let plausible = match self.rejection(Method::Icp, &r, guess, start) {
                 None => return Ok(r),
                 Some(FineRejection::LowFitness { .. }) => true,
                 Some(_) => false,
@@ -1008,7 +1074,7 @@ impl FineStage {
         m: Method,
         q: &mut Query<'_>,
         guess: &FineGuess,
-        fan: YawFan,
+        start: Start,
         timing: &mut FineTiming,
         icp_starts: &mut usize,
     ) -> Result<Registration, FineRejection> {
@@ -1054,7 +1120,7 @@ impl FineStage {
         let (slot, target_slot) = match m {
             Method::Icp => {
                 let p = polish.ok_or_else(|| FineRejection::Error("no ICP inputs".into()))?;
-                return self.register_icp_starts(&p, guess, fan, timing, icp_starts);
+                return self.register_icp_starts(&p, guess, start, timing, icp_starts);
             }
             Method::Fpfh | Method::FpfhIcp => (&mut q.fpfh, &entry.fpfh),
             Method::Dlf | Method::DlfIcp => (&mut q.dlf, &entry.dlf),
@@ -1394,6 +1460,161 @@ mod tests {
         );
         let (m, d) = error(&multi);
         assert!(m < 0.02 && d < 0.2, "{m} m / {d}°");
+    }
+
+    /// The scene as the map saw it before it changed: its half with y > 2 m (a wall, a pillar and the box) was
+    /// not there, so that a query of the whole scene finds correspondences for about half its points.
+    fn scene_before_the_change() -> PointCloud {
+        PointCloud::from_points(scene().points.into_iter().filter(|p| p.y < 2.0).collect())
+    }
+
+    #[test]
+    fn a_track_accepts_a_changed_scene_within_its_gate_that_a_place_refuses() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let node = node();
+        let map = one_node_map(dir.path(), node, &scene_before_the_change());
+        let t_node_query = pose_from_xyz_rpy(0.6, -0.4, 0.0, 0.0, 0.0, 5f64.to_radians());
+        let query = scene().transformed(&t_node_query.inverse());
+        let truth = node.pose() * t_node_query;
+        let off = |dx: f64, dyaw_deg: f64| FineGuess {
+            coarse: pose_from_xyz_rpy(
+                truth.translation.x + dx,
+                truth.translation.y,
+                0.0,
+                0.0,
+                0.0,
+                yaw_of(&truth) + dyaw_deg.to_radians(),
+            ),
+            heading_yaw: None,
+            node: 0,
+        };
+        let error_m = |o: &FineOutcome| {
+            (o.pose.expect("pose").inverse() * truth)
+                .translation
+                .vector
+                .norm()
+        };
+        // The fitness at the right pose, measured: the changed half of the scene has no correspondence.
+        let probe = FineStage::new(
+            map.clone(),
+            None,
+            FineConfig {
+                method: FineMethod::Register(Method::Icp),
+                min_fitness: Some(0.0),
+                ..FineConfig::default()
+            },
+        )
+        .expect("stage");
+        let f = probe
+            .query(&query)
+            .refine_track(Method::Icp, &off(0.1, 1.0))
+            .fitness;
+        assert!((0.3..0.7).contains(&f), "fitness at the right pose {f}");
+        // A place threshold above it, a track threshold below it.
+        let cfg = FineConfig {
+            method: FineMethod::Register(Method::Icp),
+            min_fitness: Some(f + 0.1),
+            track_min_fitness: Some(f - 0.1),
+            ..FineConfig::default()
+        };
+        let stage = FineStage::new(map.clone(), None, cfg).expect("stage");
+        let mut q = stage.query(&query);
+        let place = q.refine_with(Method::Icp, &off(0.1, 1.0));
+        assert!(
+            matches!(place.rejection, Some(FineRejection::LowFitness { .. })),
+            "{:?}",
+            place.rejection
+        );
+        let track = q.refine_track(Method::Icp, &off(0.1, 1.0));
+        assert!(track.accepted(), "{:?}", track.rejection);
+        assert_eq!(track.icp_starts, 1);
+        assert!(error_m(&track) < 0.02, "{} m", error_m(&track));
+        // A prediction 0.8 m off: ICP converges to the same right pose, but moves it beyond the 0.3 m gate, so
+        // the place threshold decides, and refuses it.
+        let far = q.refine_track(Method::Icp, &off(0.8, 0.0));
+        assert!(error_m(&far) < 0.05, "{} m", error_m(&far));
+        assert!(
+            matches!(far.rejection, Some(FineRejection::LowFitness { need, .. }) if need > f),
+            "{:?}",
+            far.rejection
+        );
+        // And a prediction turned 6°, beyond the 3° gate: ICP turns it back to the right pose, and the place
+        // threshold refuses it.
+        let turned = q.refine_track(Method::Icp, &off(0.0, 6.0));
+        assert!(error_m(&turned) < 0.05, "{} m", error_m(&turned));
+        assert!(!turned.accepted(), "turned 6° back, accepted as a track");
+    }
+
+    #[test]
+    fn the_track_threshold_comes_from_the_maps_wrong_registrations_and_never_exceeds_the_place_one()
+    {
+        let right = [0.8, 0.85, 0.9, 0.7];
+        let wrong: Vec<f32> = (0..100).map(|i| 0.1 + i as f32 * 0.004).collect();
+        let cal = crate::map::acceptance::icp_example(&right, &wrong);
+        let icp = FineConfig {
+            method: FineMethod::Register(Method::Icp),
+            ..FineConfig::default()
+        };
+        let a = Acceptance::resolve(Method::Icp, &icp, Some(&cal));
+        assert_eq!(a.track_source, ThresholdSource::Map);
+        // The 90 % quantile of 0.100, 0.104, … 0.496 (nearest rank: the 90th of 100).
+        assert!(
+            (a.track_min_fitness - 0.456).abs() < 1e-3,
+            "{}",
+            a.track_min_fitness
+        );
+        assert!(a.min_fitness > 0.49 && a.track_min_fitness < a.min_fitness);
+        // No calibration: the default; a config value wins; never above the place threshold.
+        let none = Acceptance::resolve(Method::Icp, &icp, None);
+        assert_eq!(
+            (none.track_min_fitness, none.track_source),
+            (DEFAULT_TRACK_MIN_FITNESS, ThresholdSource::Default)
+        );
+        let set = FineConfig {
+            track_min_fitness: Some(0.2),
+            ..icp
+        };
+        let a = Acceptance::resolve(Method::Icp, &set, Some(&cal));
+        assert_eq!(
+            (a.track_min_fitness, a.track_source),
+            (0.2, ThresholdSource::Config)
+        );
+        let low_place = FineConfig {
+            min_fitness: Some(0.25),
+            ..icp
+        };
+        assert_eq!(
+            Acceptance::resolve(Method::Icp, &low_place, Some(&cal)).track_min_fitness,
+            0.25
+        );
+        for (bad, key) in [
+            (
+                FineConfig {
+                    track_min_fitness: Some(1.5),
+                    ..icp
+                },
+                "track_min_fitness",
+            ),
+            (
+                FineConfig {
+                    track_gate_m: -1.0,
+                    ..icp
+                },
+                "track_gate_m",
+            ),
+            (
+                FineConfig {
+                    track_gate_deg: f64::NAN,
+                    ..icp
+                },
+                "track_gate_deg",
+            ),
+        ] {
+            assert!(
+                matches!(bad.validate(), Err(FineError::InvalidConfig { name, .. }) if name == key),
+                "{key}"
+            );
+        }
     }
 
     #[test]

@@ -211,6 +211,16 @@ struct Coarse {
     held: bool,
 }
 
+/// How the registration from the last accepted fix, moved by odometry, is run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum FixStart {
+    /// A tracked robot's prediction: `m` from that pose only, with the track gate's threshold
+    /// ([`fine::FineQuery::refine_track`]).
+    Track(Method),
+    /// A pose hint under verification: the configured method, judged as a place is.
+    Hint,
+}
+
 /// Travel below which consecutive coarse positions or an odometry increment do not define a heading, metres.
 const MIN_HEADING_TRAVEL_M: f64 = 0.3;
 
@@ -607,7 +617,10 @@ impl Localizer {
                 Some(pose) => self.refine_tracked(q, &pose),
                 None => self
                     .predicted_from_fix(stage.config(), &coarse.increment)
-                    .and_then(|guess| q.refine(&guess)),
+                    .and_then(|(guess, start)| match start {
+                        FixStart::Track(m) => Some(q.refine_track(m, &guess)),
+                        FixStart::Hint => q.refine(&guess),
+                    }),
             }
             .filter(|o| o.accepted());
             if let Some(outcome) = from_fix.or_else(|| {
@@ -679,12 +692,17 @@ impl Localizer {
         };
         // From the tracked pose only: its yaw is right to a fraction of a degree, and ICP from the yaw
         // hypotheses (4 more starts, 40-60 ms where the first fails, as it does off the map) cannot rescue it.
-        Some(q.refine_from(Method::Icp, &guess))
+        Some(q.refine_track(Method::Icp, &guess))
     }
 
     /// The first registration start of a local method (ICP) while the tracker remembers the last accepted fine
-    /// fix: that fix moved by this update's odometry `increment`, against the node nearest to it.
-    fn predicted_from_fix(&self, config: &FineConfig, increment: &Pose) -> Option<FineGuess> {
+    /// fix: that fix moved by this update's odometry `increment`, against the node nearest to it; with how it
+    /// is registered.
+    fn predicted_from_fix(
+        &self,
+        config: &FineConfig,
+        increment: &Pose,
+    ) -> Option<(FineGuess, FixStart)> {
         // Global methods (dlf, fpfh) need no start, and a second registration would double their cost; while a
         // hint is verified they register against the node at the hint's prediction first (the particles may have
         // drifted to a look-alike), and against the estimate's only when that fails.
@@ -696,11 +714,17 @@ impl Localizer {
             .nodes
             .nearest_node([predicted.translation.x, predicted.translation.y])
             .0;
-        Some(FineGuess {
+        let guess = FineGuess {
             coarse: predicted,
             heading_yaw: None,
             node,
-        })
+        };
+        // A hint is not yet a track: it is registered as a place is (the configured method and thresholds).
+        let start = match config.method.method() {
+            Some(m) if !self.tracker.verifying_hint() => FixStart::Track(m),
+            _ => FixStart::Hint,
+        };
+        Some((guess, start))
     }
 
     /// The checks before an update: odometry received, enough travel, enough finite points; gives `T_odom_base`.
@@ -1056,7 +1080,9 @@ mod tests {
             hint_agrees: true,
             off_map: false,
         });
-        let guess = l.predicted_from_fix(&icp, &increment).unwrap();
+        let (guess, start) = l.predicted_from_fix(&icp, &increment).unwrap();
+        // A track: ICP from the prediction alone, with the track gate's threshold.
+        assert_eq!(start, FixStart::Track(crate::register::Method::Icp));
         let want = fix * increment;
         assert!((guess.coarse.translation.vector - want.translation.vector).norm() < 1e-12);
         assert!((yaw_of(&guess.coarse) - 0.3).abs() < 1e-12);
@@ -1070,6 +1096,12 @@ mod tests {
         );
         l.reset_global();
         assert_eq!(l.predicted_from_fix(&icp, &increment), None);
+        // A pose hint is not a track: registered from its prediction as a place is.
+        l.set_pose_hint(&fix, 1.0, 0.1);
+        let (_, start) = l
+            .predicted_from_fix(&icp, &increment)
+            .expect("the hint's prediction");
+        assert_eq!(start, FixStart::Hint);
     }
 
     #[test]

@@ -12,6 +12,11 @@
 //! This module is the pure part: the stored scores and the threshold rule. The registrations run in
 //! `localizer::calibrate`, a layer above the map.
 
+/// The quantile of a map's wrong ICP registrations that a registration from a tracked robot's prediction,
+/// within the track gate, must reach: at most a tenth of the look-alike registrations pass it on fitness alone,
+/// so a wrong track (one false accept, at most 1 % of updates) is refused again within an update or two.
+pub const TRACK_WRONG_QUANTILE: f64 = 0.9;
+
 /// One registration's scores.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -159,6 +164,17 @@ impl MethodCalibration {
             right,
             wrong,
         }
+    }
+
+    /// The least fitness a registration from a tracked robot's prediction, within the track gate, must reach
+    /// (criterion `fitness` only): the [`TRACK_WRONG_QUANTILE`] quantile of the wrong registrations, at most
+    /// `min_fitness`.
+    pub fn track_min_fitness(&self) -> Option<f64> {
+        if self.criterion != Criterion::Fitness {
+            return None;
+        }
+        let q = self.quantile(false, TRACK_WRONG_QUANTILE)?;
+        Some(self.min_fitness.map_or(q, |t| q.min(t)))
     }
 
     /// Quantile `q` of the right (`right = true`) or wrong registrations' criterion values (nearest rank).
