@@ -217,8 +217,9 @@ enum FixStart {
     /// A tracked robot's prediction: `m` from that pose only, with the track gate's threshold
     /// ([`fine::FineQuery::refine_track`]).
     Track(Method),
-    /// A pose hint under verification: the configured method, judged as a place is.
-    Hint,
+    /// A pose hint under verification, or a fix not yet confirmed as a track: the configured method, judged as
+    /// a place is.
+    Place,
 }
 
 /// Travel below which consecutive coarse positions or an odometry increment do not define a heading, metres.
@@ -619,7 +620,7 @@ impl Localizer {
                     .predicted_from_fix(stage.config(), &coarse.increment)
                     .and_then(|(guess, start)| match start {
                         FixStart::Track(m) => Some(q.refine_track(m, &guess)),
-                        FixStart::Hint => q.refine(&guess),
+                        FixStart::Place => q.refine(&guess),
                     }),
             }
             .filter(|o| o.accepted());
@@ -719,10 +720,12 @@ impl Localizer {
             heading_yaw: None,
             node,
         };
-        // A hint is not yet a track: it is registered as a place is (the configured method and thresholds).
+        // Only a confirmed track's prediction gets the track gate: a hint, or a single accepted fix while
+        // converging (a false accept at most 1 % of the time), is registered as a place is (the configured
+        // method and thresholds).
         let start = match config.method.method() {
-            Some(m) if !self.tracker.verifying_hint() => FixStart::Track(m),
-            _ => FixStart::Hint,
+            Some(m) if self.tracker.holds_track() => FixStart::Track(m),
+            _ => FixStart::Place,
         };
         Some((guess, start))
     }
@@ -1070,8 +1073,8 @@ mod tests {
         assert_eq!(l.predicted_from_fix(&icp, &increment), None, "no fix yet");
         // The tracker accepted a fine fix at (2, 0) facing 0.1 rad.
         let fix = pose_from_xyz_rpy(2.0, 0.0, 0.0, 0.0, 0.0, 0.1);
-        l.tracker.step(&Evidence {
-            converged: true,
+        let evidence = |converged| Evidence {
+            converged,
             fine_pose: Some(fix),
             fine_rejected: false,
             recognition: Recognition::Here,
@@ -1079,9 +1082,16 @@ mod tests {
             candidate: None,
             hint_agrees: true,
             off_map: false,
-        });
+        };
+        // While converging, a single accepted fix is registered from as a place is.
+        l.tracker.step(&evidence(false));
+        assert_eq!(l.status(), Status::Converging);
+        let (_, start) = l.predicted_from_fix(&icp, &increment).unwrap();
+        assert_eq!(start, FixStart::Place);
+        // Tracking: ICP from the prediction alone, with the track gate's threshold.
+        l.tracker.step(&evidence(true));
+        assert_eq!(l.status(), Status::Tracking);
         let (guess, start) = l.predicted_from_fix(&icp, &increment).unwrap();
-        // A track: ICP from the prediction alone, with the track gate's threshold.
         assert_eq!(start, FixStart::Track(crate::register::Method::Icp));
         let want = fix * increment;
         assert!((guess.coarse.translation.vector - want.translation.vector).norm() < 1e-12);
@@ -1101,7 +1111,7 @@ mod tests {
         let (_, start) = l
             .predicted_from_fix(&icp, &increment)
             .expect("the hint's prediction");
-        assert_eq!(start, FixStart::Hint);
+        assert_eq!(start, FixStart::Place);
     }
 
     #[test]

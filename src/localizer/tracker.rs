@@ -369,6 +369,12 @@ impl Tracker {
         }
     }
 
+    /// Whether the robot holds a confirmed track (`tracking`, or relocalizing from one): its recalled fix is a
+    /// track's prediction, not a single accepted registration.
+    pub fn holds_track(&self) -> bool {
+        self.tracked().is_some()
+    }
+
     /// Whether the last step held a tracked robot off the map on dead reckoning (it reports `unconfirmed`: the map
     /// there can neither support nor contradict the track).
     pub fn held_off_map(&self) -> bool {
