@@ -56,9 +56,11 @@ fn localizer_tracking(
         scan_tracking,
         ..LocalizerConfig::default()
     };
+    // A test that sets the place threshold sets the track gate's to it as well: no lower fitness passes.
     let fine = FineConfig {
         method: FineMethod::Register(method),
         min_fitness,
+        track_min_fitness: min_fitness,
         ..FineConfig::default()
     };
     let stage = Arc::new(FineStage::new(map.clone(), None, fine).unwrap());

@@ -649,6 +649,12 @@ impl FineQuery<'_> {
     pub fn refine_track(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
         self.stage.refine_one(m, &mut self.q, guess, Start::Track)
     }
+
+    /// Refines with `m`, ICP from the guess's own pose only (no yaw hypotheses), judged as a place is: for a
+    /// start known to be right in yaw whose node is too far for the track gate (off the map).
+    pub fn refine_from(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
+        self.stage.refine_one(m, &mut self.q, guess, Start::Pose)
+    }
 }
 
 /// What a registration's guess is, which decides the ICP starts and the acceptance.
@@ -659,6 +665,8 @@ enum Start {
     Place,
     /// A tracked robot's predicted pose: its yaw only, and the track threshold within the track gate.
     Track,
+    /// A pose right in yaw, not a track's: its yaw only, judged by the place thresholds.
+    Pose,
 }
 
 /// The fine stage, shared by every robot of a map.
@@ -1038,7 +1046,7 @@ impl FineStage {
         let mut best: Option<((bool, f64), Registration)> = None;
         let mut first_error = None;
         let mut starts = self.icp_starts(guess);
-        if start == Start::Track {
+        if start != Start::Place {
             starts.truncate(1);
         }
         for t_node_query in starts {

@@ -682,10 +682,9 @@ impl Localizer {
     fn refine_tracked(&self, q: &mut fine::FineQuery<'_>, pose: &Pose) -> Option<FineOutcome> {
         // The configured method `none` registers nothing.
         self.fine.as_ref()?.config().method.method()?;
-        let node = self
+        let (node, distance) = self
             .nodes
-            .nearest_node([pose.translation.x, pose.translation.y])
-            .0;
+            .nearest_node([pose.translation.x, pose.translation.y]);
         let guess = FineGuess {
             coarse: *pose,
             heading_yaw: None,
@@ -693,7 +692,13 @@ impl Localizer {
         };
         // From the tracked pose only: its yaw is right to a fraction of a degree, and ICP from the yaw
         // hypotheses (4 more starts, 40-60 ms where the first fails, as it does off the map) cannot rescue it.
-        Some(q.refine_track(Method::Icp, &guess))
+        // Off the map the node is more than 5 m away and overlaps the scan in part: a low fitness there is no
+        // changed scene at the right place, and the track gate does not apply (scan tracking holds the pose).
+        Some(if distance > tracker::OFF_MAP_M {
+            q.refine_from(Method::Icp, &guess)
+        } else {
+            q.refine_track(Method::Icp, &guess)
+        })
     }
 
     /// The first registration start of a local method (ICP) while the tracker remembers the last accepted fine
@@ -711,20 +716,22 @@ impl Localizer {
             return None;
         }
         let predicted = self.tracker.predicted_pose(increment)?;
-        let node = self
+        let (node, distance) = self
             .nodes
-            .nearest_node([predicted.translation.x, predicted.translation.y])
-            .0;
+            .nearest_node([predicted.translation.x, predicted.translation.y]);
         let guess = FineGuess {
             coarse: predicted,
             heading_yaw: None,
             node,
         };
-        // Only a confirmed track's prediction gets the track gate: a hint, or a single accepted fix while
-        // converging (a false accept at most 1 % of the time), is registered as a place is (the configured
-        // method and thresholds).
+        // Only a confirmed track's prediction on the map gets the track gate: a hint, a single accepted fix
+        // while converging (a false accept at most 1 % of the time), or a prediction off the map (the node
+        // more than 5 m away, overlapping the scan in part) is registered as a place is (the configured method
+        // and thresholds).
         let start = match config.method.method() {
-            Some(m) if self.tracker.holds_track() => FixStart::Track(m),
+            Some(m) if self.tracker.holds_track() && distance <= tracker::OFF_MAP_M => {
+                FixStart::Track(m)
+            }
             _ => FixStart::Place,
         };
         Some((guess, start))
