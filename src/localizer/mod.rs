@@ -1100,6 +1100,10 @@ mod tests {
         assert_eq!(l.status(), Status::Tracking);
         let (guess, start) = l.predicted_from_fix(&icp, &increment).unwrap();
         assert_eq!(start, FixStart::Track(crate::register::Method::Icp));
+        // Off the map (20 m beside the nodes) the same track's prediction is registered as a place is.
+        let sideways = pose_from_xyz_rpy(0.0, 20.0, 0.0, 0.0, 0.0, 0.0);
+        let (_, start) = l.predicted_from_fix(&icp, &sideways).unwrap();
+        assert_eq!(start, FixStart::Place);
         let want = fix * increment;
         assert!((guess.coarse.translation.vector - want.translation.vector).norm() < 1e-12);
         assert!((yaw_of(&guess.coarse) - 0.3).abs() < 1e-12);
