@@ -286,6 +286,14 @@ pub struct FineConfig {
     pub track_gate_m: f64,
     /// The track gate's yaw: how far such a registration may turn the predicted pose, degrees.
     pub track_gate_deg: f64,
+    /// The global method (no initial guess: `fpfh`, `fpfh+icp`, `dlf`, `dlf+icp`) that also verifies a
+    /// relocalization candidate of a robot without a track when the configured method is local (`icp`) and ICP
+    /// from the candidate node's pose was rejected; `none`: ICP only. Place recognition finds the right place to
+    /// within its radius (10 m), from where ICP does not converge.
+    pub search_method: FineMethod,
+    /// How far from the candidate node the search method's pose may lie, metres: place recognition's radius (a
+    /// match within 10 m is the right place), where `max_correction_m` bounds a correction of the estimate.
+    pub search_max_correction_m: f64,
     /// Refine only updates whose status is `tracking` (default: every update after initialisation).
     pub only_when_tracking: bool,
     /// Map nodes whose prepared targets are cached.
@@ -317,6 +325,8 @@ impl Default for FineConfig {
             track_min_fitness: None,
             track_gate_m: 0.3,
             track_gate_deg: 3.0,
+            search_method: FineMethod::Register(Method::FpfhIcp),
+            search_max_correction_m: 10.0,
             only_when_tracking: false,
             cache_nodes: 64,
             max_match_points: 0,
@@ -385,6 +395,21 @@ impl FineConfig {
             return bad(
                 "track_gate_deg",
                 format!("{} is not in [0, 180]", self.track_gate_deg),
+            );
+        }
+        if self.search_method.method().is_some_and(|m| !m.is_global()) {
+            return bad(
+                "search_method",
+                format!(
+                    "{} needs an initial guess; give fpfh, fpfh+icp, dlf, dlf+icp or none",
+                    self.search_method
+                ),
+            );
+        }
+        if self.search_max_correction_m.is_nan() || self.search_max_correction_m <= 0.0 {
+            return bad(
+                "search_max_correction_m",
+                format!("{} is not positive", self.search_max_correction_m),
             );
         }
         if self.max_correction_m.is_nan() || self.max_correction_m <= 0.0 {
@@ -650,6 +675,12 @@ impl FineQuery<'_> {
         self.stage.refine_one(m, &mut self.q, guess, Start::Track)
     }
 
+    /// Refines with the global method `m` (no initial guess) against a place-recognition candidate node, which
+    /// may lie up to [`FineConfig::search_max_correction_m`] from the robot.
+    pub fn refine_search(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
+        self.stage.refine_one(m, &mut self.q, guess, Start::Search)
+    }
+
     /// Refines with `m`, ICP from the guess's own pose only (no yaw hypotheses), judged as a place is: for a
     /// start known to be right in yaw whose node is too far for the track gate (off the map).
     pub fn refine_from(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
@@ -667,6 +698,9 @@ enum Start {
     Track,
     /// A pose right in yaw, not a track's: its yaw only, judged by the place thresholds.
     Pose,
+    /// A place-recognition candidate for a global method: judged by the place thresholds, with
+    /// `search_max_correction_m` as the distance bound.
+    Search,
 }
 
 /// The fine stage, shared by every robot of a map.
@@ -795,6 +829,13 @@ impl FineStage {
         let acceptance = Method::ALL.map(|m| Acceptance::resolve(m, &config, calibration));
         if let Some(m) = config.method.method() {
             log_acceptance(&map, m, &acceptance[method_index(m)]);
+            if let Some(s) = config
+                .search_method
+                .method()
+                .filter(|s| !m.is_global() && (!s.needs_network() || local.is_some()))
+            {
+                log_acceptance(&map, s, &acceptance[method_index(s)]);
+            }
         }
         Ok(Self {
             map,
@@ -836,6 +877,17 @@ impl FineStage {
     /// The settings.
     pub fn config(&self) -> &FineConfig {
         &self.config
+    }
+
+    /// The global method that verifies candidates after a local method's rejection
+    /// ([`FineConfig::search_method`]): `None` when the configured method is global itself, when none is set,
+    /// or when it needs a network the stage lacks.
+    pub fn search_method(&self) -> Option<Method> {
+        let configured = self.config.method.method()?;
+        self.config
+            .search_method
+            .method()
+            .filter(|m| !configured.is_global() && (!m.needs_network() || self.has_network()))
     }
 
     /// The acceptance thresholds `m` runs with (config, else the map's calibration, else the defaults).
@@ -993,6 +1045,11 @@ impl FineStage {
         } else {
             a.min_fitness
         };
+        let max_m = if start == Start::Search {
+            c.search_max_correction_m
+        } else {
+            c.max_correction_m
+        };
         if m.uses_icp() && r.fitness < need {
             Some(FineRejection::LowFitness {
                 got: r.fitness,
@@ -1003,10 +1060,10 @@ impl FineStage {
                 got: r.inliers,
                 need: a.min_inliers,
             })
-        } else if dist > c.max_correction_m {
+        } else if dist > max_m {
             Some(FineRejection::TooFarFromCoarse {
                 distance_m: dist,
-                max_m: c.max_correction_m,
+                max_m,
             })
         } else {
             None
@@ -1046,7 +1103,7 @@ impl FineStage {
         let mut best: Option<((bool, f64), Registration)> = None;
         let mut first_error = None;
         let mut starts = self.icp_starts(guess);
-        if start != Start::Place {
+        if matches!(start, Start::Track | Start::Pose) {
             starts.truncate(1);
         }
         for t_node_query in starts {
@@ -1623,6 +1680,97 @@ mod tests {
                 "{key}"
             );
         }
+    }
+
+    #[test]
+    fn a_candidate_metres_from_its_node_is_verified_by_the_search_method_where_icp_fails() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let node = node();
+        let map = one_node_map(dir.path(), node, &scene());
+        // The robot stands 7 m along the room from the node, turned by 30°: what place recognition's best match
+        // is from the truth at a drive's start.
+        let t_node_query = pose_from_xyz_rpy(7.0, 1.5, 0.0, 0.0, 0.0, 30f64.to_radians());
+        let query = scene().transformed(&t_node_query.inverse());
+        let truth = node.pose() * t_node_query;
+        let guess = FineGuess {
+            coarse: node.pose(),
+            heading_yaw: None,
+            node: 0,
+        };
+        let icp = FineConfig {
+            method: FineMethod::Register(Method::Icp),
+            min_fitness: Some(0.5),
+            ..FineConfig::default()
+        };
+        let stage = FineStage::new(map.clone(), None, icp).expect("stage");
+        assert_eq!(stage.search_method(), Some(Method::FpfhIcp));
+        let mut q = stage.query(&query);
+        let local = q.refine(&guess).expect("icp");
+        let off = |o: &FineOutcome| {
+            o.pose.map_or(f64::INFINITY, |p| {
+                (p.inverse() * truth).translation.vector.norm()
+            })
+        };
+        assert!(
+            !local.accepted(),
+            "ICP accepted from 7 m off ({} m from the truth): the test proves nothing",
+            off(&local)
+        );
+        // As a correction of an estimate, 7 m is beyond max_correction_m (5 m); as a search, within 10 m.
+        let as_estimate = q.refine_with(Method::FpfhIcp, &guess);
+        assert!(
+            matches!(
+                as_estimate.rejection,
+                Some(FineRejection::TooFarFromCoarse { .. })
+            ),
+            "{:?}",
+            as_estimate.rejection
+        );
+        let global = q.refine_search(Method::FpfhIcp, &guess);
+        assert!(global.accepted(), "{:?}", global.rejection);
+        assert!(off(&global) < 0.05, "{} m", off(&global));
+        // Not for a global configured method, not with `none`, and a local search method is refused.
+        let dlf = FineStage::new(
+            map.clone(),
+            None,
+            FineConfig {
+                method: FineMethod::Register(Method::Fpfh),
+                ..icp
+            },
+        )
+        .expect("stage");
+        assert_eq!(dlf.search_method(), None);
+        let none = FineStage::new(
+            map.clone(),
+            None,
+            FineConfig {
+                search_method: FineMethod::None,
+                ..icp
+            },
+        )
+        .expect("stage");
+        assert_eq!(none.search_method(), None);
+        let needs_net = FineStage::new(
+            map,
+            None,
+            FineConfig {
+                search_method: FineMethod::Register(Method::DlfIcp),
+                ..icp
+            },
+        )
+        .expect("stage");
+        assert_eq!(needs_net.search_method(), None, "no network: no dlf search");
+        assert!(matches!(
+            FineConfig {
+                search_method: FineMethod::Register(Method::Icp),
+                ..icp
+            }
+            .validate(),
+            Err(FineError::InvalidConfig {
+                name: "search_method",
+                ..
+            })
+        ));
     }
 
     #[test]

@@ -946,7 +946,14 @@ impl Localizer {
                 heading_yaw: Some(wrap_angle(yaw_of(&coarse) + std::f64::consts::PI)),
                 node: j,
             };
-            q.refine(&guess).filter(|o| o.accepted())
+            q.refine(&guess).filter(|o| o.accepted()).or_else(|| {
+                // A robot without a track: the candidate is the right place to within place recognition's
+                // radius, often metres from the node, where ICP does not converge; a global method needs no guess.
+                let m = stage
+                    .search_method()
+                    .filter(|_| !self.tracker.holds_track())?;
+                Some(q.refine_search(m, &guess)).filter(|o| o.accepted())
+            })
         });
         tracing::debug!(
             candidate = ?candidate,
