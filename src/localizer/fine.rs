@@ -348,6 +348,15 @@ impl FineConfig {
         p
     }
 
+    /// The search method these settings run with, given whether a network is available (see
+    /// [`FineStage::search_method`]).
+    fn search_with(&self, has_network: bool) -> Option<Method> {
+        let configured = self.method.method()?;
+        self.search_method
+            .method()
+            .filter(|m| !configured.is_global() && (!m.needs_network() || has_network))
+    }
+
     /// Checks the ranges of the settings; the error names the key.
     pub fn validate(&self) -> Result<(), FineError> {
         let bad =
@@ -829,11 +838,7 @@ impl FineStage {
         let acceptance = Method::ALL.map(|m| Acceptance::resolve(m, &config, calibration));
         if let Some(m) = config.method.method() {
             log_acceptance(&map, m, &acceptance[method_index(m)]);
-            if let Some(s) = config
-                .search_method
-                .method()
-                .filter(|s| !m.is_global() && (!s.needs_network() || local.is_some()))
-            {
+            if let Some(s) = config.search_with(local.is_some()) {
                 log_acceptance(&map, s, &acceptance[method_index(s)]);
             }
         }
@@ -883,11 +888,7 @@ impl FineStage {
     /// ([`FineConfig::search_method`]): `None` when the configured method is global itself, when none is set,
     /// or when it needs a network the stage lacks.
     pub fn search_method(&self) -> Option<Method> {
-        let configured = self.config.method.method()?;
-        self.config
-            .search_method
-            .method()
-            .filter(|m| !configured.is_global() && (!m.needs_network() || self.has_network()))
+        self.config.search_with(self.has_network())
     }
 
     /// The acceptance thresholds `m` runs with (config, else the map's calibration, else the defaults).

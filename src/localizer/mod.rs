@@ -217,8 +217,8 @@ enum FixStart {
     /// A tracked robot's prediction: `m` from that pose only, with the track gate's threshold
     /// ([`fine::FineQuery::refine_track`]).
     Track(Method),
-    /// A pose hint under verification, or a fix not yet confirmed as a track: the configured method, judged as
-    /// a place is.
+    /// A pose hint under verification, a fix not yet confirmed as a track, or a prediction off the map: the
+    /// configured method, judged as a place is.
     Place,
 }
 
