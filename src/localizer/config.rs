@@ -81,11 +81,19 @@ pub struct LocalizerConfig {
     /// also register the scan against the best place-recognition candidate away from the estimate (any fine
     /// method; ICP starts from the candidate node's pose, with its yaw and the reverse, and the yaw hypotheses
     /// around them). After `relocalize_after` such registrations, accepted
-    /// and agreeing with each other through odometry, the particles are re-seeded at the verified place (a
-    /// tracked robot reports `lost` for that fix: its old track is dropped). A kidnapped robot is found again
+    /// and agreeing with each other through odometry, the particles of a tracked robot are re-seeded at the
+    /// verified place (it reports `lost` for that fix: its old track is dropped); a robot without a track is
+    /// re-seeded at its first (see `candidate_places`). A kidnapped robot is found again
     /// within a few updates instead of waiting out `lost_after_unsupported` and a global search that an
     /// aliased map can send to the wrong place.
     pub relocalize_after: usize,
+    /// Distinct places among the `mcl.b_closest` best descriptor matches that a robot without a track verifies
+    /// at an update (each at least `support_radius_m` from the estimate and from one another, best match first;
+    /// the first accepted one counts). A tracked robot verifies the best one only. At a drive's start the right
+    /// place is often not the best match but among the next few (a look-alike stretch of road ranks first), and
+    /// a robot without a track has no pose to lose: its first verified candidate re-seeds the particles, which
+    /// `relocalize_after` asks of a tracked robot's consistent votes only.
+    pub candidate_places: usize,
     /// Re-initialise globally after this many consecutive updates in which the robot was not tracked and the
     /// fine registration at the estimate ran and was rejected (0: never). A particle cloud that converged on a
     /// look-alike place (after a re-initialisation off the map, say) is otherwise never left: the observation
@@ -171,6 +179,7 @@ impl Default for LocalizerConfig {
             reinit_when_lost: true,
             confirm_tracking_after: 2,
             relocalize_after: 2,
+            candidate_places: 3,
             reinit_after_rejections: 6,
             fix_memory_updates: 30,
             relocalize_sigma_xy: 1.0,
@@ -288,6 +297,8 @@ impl LocalizerConfig {
         non_negative(&k("support_radius_m"), self.support_radius_m)?;
         let n = self.support_candidates;
         check(&k("support_candidates"), n, n >= 1, "an integer >= 1")?;
+        let n = self.candidate_places;
+        check(&k("candidate_places"), n, n >= 1, "an integer >= 1")?;
         if let Some(d) = self.support_max_distance {
             positive(&k("support_max_distance"), d)?;
         }
@@ -406,9 +417,10 @@ mod tests {
     #[test]
     fn out_of_range_values_name_the_key_and_the_range() {
         assert_eq!(LocalizerConfig::default().validate("localizer"), Ok(()));
-        let cases: [(&str, &str); 7] = [
+        let cases: [(&str, &str); 8] = [
             ("max_speed = -1.0\n", "localizer.max_speed"),
             ("lost_after_updates = 0\n", "localizer.lost_after_updates"),
+            ("candidate_places = 0\n", "localizer.candidate_places"),
             ("[mcl]\nb_closest = 0\n", "localizer.mcl.b_closest"),
             (
                 "[mcl]\nconverged_weight = 1.5\n",

@@ -923,8 +923,9 @@ impl Localizer {
         }
     }
 
-    /// Registers the scan against the best place-recognition candidate away from the estimate (outside
-    /// `support_radius_m`); the outcome when accepted.
+    /// Registers the scan against the best place-recognition candidates away from the estimate (outside
+    /// `support_radius_m`): the best one for a tracked robot, up to `candidate_places` distinct places for one
+    /// without a track; the first accepted outcome.
     fn verify_candidate(
         &self,
         stage: &FineStage,
@@ -932,12 +933,21 @@ impl Localizer {
         c: &Coarse,
     ) -> Option<FineOutcome> {
         let est = &c.fix.estimate;
-        let r2 = self.config.support_radius_m.powi(2);
-        let candidate = c.candidates.iter().map(|&(j, _)| j).find(|&j| {
-            let [x, y] = self.nodes.position(j);
-            (x - est.x).powi(2) + (y - est.y).powi(2) > r2
-        });
-        let verified = candidate.and_then(|j| {
+        let untracked = !self.tracker.holds_track();
+        let places = if untracked {
+            self.config.candidate_places
+        } else {
+            1
+        };
+        let candidates = distinct_places(
+            c.candidates
+                .iter()
+                .map(|&(j, _)| (j, self.nodes.position(j))),
+            [est.x, est.y],
+            self.config.support_radius_m,
+            places,
+        );
+        let verified = candidates.iter().find_map(|&j| {
             // The robot's heading at a candidate is unknown: a local method (ICP) also starts from the node's
             // reverse yaw, for a drive the other way along the mapping drive; global methods ignore guesses.
             let coarse = stage.node_pose(j);
@@ -949,19 +959,39 @@ impl Localizer {
             q.refine(&guess).filter(|o| o.accepted()).or_else(|| {
                 // A robot without a track: the candidate is the right place to within place recognition's
                 // radius, often metres from the node, where ICP does not converge; a global method needs no guess.
-                let m = stage
-                    .search_method()
-                    .filter(|_| !self.tracker.holds_track())?;
+                let m = stage.search_method().filter(|_| untracked)?;
                 Some(q.refine_search(m, &guess)).filter(|o| o.accepted())
             })
         });
         tracing::debug!(
-            candidate = ?candidate,
+            candidates = ?candidates,
             verified = verified.is_some(),
-            "unsupported update: relocalization candidate checked"
+            "unsupported update: relocalization candidates checked"
         );
         verified
     }
+}
+
+/// Up to `places` nodes of `matches` (best first, with their positions), each farther than `radius` from
+/// `estimate` and from every node already taken: the best match of each distinct place.
+fn distinct_places(
+    matches: impl Iterator<Item = (usize, [f64; 2])>,
+    estimate: [f64; 2],
+    radius: f64,
+    places: usize,
+) -> Vec<usize> {
+    let far =
+        |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) > radius * radius;
+    let mut taken: Vec<(usize, [f64; 2])> = Vec::with_capacity(places);
+    for (j, at) in matches {
+        if taken.len() >= places {
+            break;
+        }
+        if far(at, estimate) && taken.iter().all(|&(_, t)| far(at, t)) {
+            taken.push((j, at));
+        }
+    }
+    taken.into_iter().map(|(j, _)| j).collect()
 }
 
 /// Records a fine outcome in a fix: when accepted, the fix's pose becomes the fine pose, its source `Fine`, its
@@ -1286,5 +1316,30 @@ mod heading_tests {
         // Too little travel: no heading.
         assert_eq!(heading_yaw([0.0, 0.0], [0.1, 0.0], &inc), None);
         assert_eq!(heading_yaw([0.0, 0.0], [1.0, 0.0], &Pose::identity()), None);
+    }
+
+    #[test]
+    fn candidates_are_the_best_match_of_each_distinct_place_away_from_the_estimate() {
+        // Best first: node 0 is at the estimate; 1 and 2 are one place 40 m away, 3 is 4 m from that place,
+        // 4 another place, 5 a third one and 6 a fourth.
+        let matches = [
+            (0, [1.0, 0.0]),
+            (1, [40.0, 0.0]),
+            (2, [41.0, 0.0]),
+            (3, [44.0, 0.0]),
+            (4, [0.0, 30.0]),
+            (5, [-50.0, 0.0]),
+            (6, [0.0, -60.0]),
+        ];
+        let take = |places| distinct_places(matches.into_iter(), [0.0, 0.0], 10.0, places);
+        assert_eq!(take(1), vec![1]);
+        assert_eq!(take(3), vec![1, 4, 5]);
+        assert_eq!(take(10), vec![1, 4, 5, 6]);
+        // With a radius of 3 m, node 3 (4 m from node 1) is a place of its own, and node 0 is still too close
+        // to the estimate.
+        assert_eq!(
+            distinct_places(matches.into_iter(), [0.0, 0.0], 3.0, 3),
+            vec![1, 3, 4]
+        );
     }
 }

@@ -54,7 +54,8 @@ pub struct TrackerRules {
     pub lost_after_unsupported: usize,
     /// Consecutive consistent accepted fine fixes that count as convergence (0: only the particles decide).
     pub confirm_tracking_after: usize,
-    /// Consistent verified candidates that relocalize the robot (0: no relocalization).
+    /// Consistent verified candidates that relocalize a tracked robot (0: no relocalization for any robot; one
+    /// without a track relocalizes at its first).
     pub relocalize_after: usize,
     /// Re-initialise globally when the robot becomes lost.
     pub reinit_when_lost: bool,
@@ -604,7 +605,15 @@ impl Tracker {
                 } if poses_agree(&(prev * e.increment), &p) => votes + 1,
                 _ => 1,
             };
-            if votes >= self.rules.relocalize_after {
+            // A tracked robot's votes must agree `relocalize_after` times: one look-alike registration does not
+            // replace its track. A robot without a track has no pose to keep, and a verified candidate passed the
+            // same acceptance as a fine fix at its estimate, which it would output at once.
+            let needed = if self.holds_track() {
+                self.rules.relocalize_after
+            } else {
+                1
+            };
+            if votes >= needed {
                 // A tracked robot lost its track (kidnapped); one still searching has found a place to confirm.
                 let was_tracked = b.status == Status::Tracking;
                 self.forget();
@@ -1358,11 +1367,20 @@ mod tests {
         // The third unsupported update loses the track before a second vote.
         let s = t.step(&unsupported(Some(100.0)));
         assert_eq!((s.status, s.action), (Lost, Action::ReinitGlobal));
-        // A robot not tracked yet relocalizes into `converging`.
+        // A robot not tracked yet has no track for one look-alike to replace: its first verified candidate
+        // re-seeds it, into `converging`, and so does each later one while it is still not tracked. The robot that
+        // lost its track above is not tracked either.
+        let s = t.step(&unsupported(Some(130.0)));
+        assert_eq!(
+            (s.status, s.action),
+            (Converging, Action::Reseed(at(130.0)))
+        );
         let mut t = Tracker::new(RULES);
-        t.step(&unsupported(Some(10.0)));
-        let s = t.step(&unsupported(Some(11.0)));
-        assert_eq!((s.status, s.action), (Converging, Action::Reseed(at(11.0))));
+        let s = t.step(&unsupported(Some(10.0)));
+        assert_eq!((s.status, s.action), (Converging, Action::Reseed(at(10.0))));
+        let s = t.step(&unsupported(Some(40.0)));
+        assert_eq!((s.status, s.action), (Converging, Action::Reseed(at(40.0))));
+        assert_eq!(t.state(), &State::Converging { rejections: 0 });
         // No relocalization is looked for while the track is supported, or without a fine stage.
         let mut t = Tracker::new(RULES);
         t.step(&fine_at(0.0, true));
