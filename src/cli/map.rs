@@ -53,7 +53,9 @@ pub struct BuildArgs {
     /// on these evenly spaced beams (`LOWER,UPPER,COUNT`, degrees above the sensor's horizontal plane), in the
     /// map and in every query (the map stores the pattern), so that both fill the descriptor's cells alike. Give
     /// the robots' beams that the mapping sensor also covers: `-15,1,9` for a VLP-16 (16 beams over ±15°) on an
-    /// HDL-64E map (+2° to -24.3°), `-15,15,16` on a map of a sensor covering ±15°. Default: every point.
+    /// HDL-64E map (+2° to -24.3°), `-15,15,16` on a map of a sensor covering ±15°. The fine stage, too,
+    /// registers only a query's points on them, and the map's acceptance thresholds are calibrated so (its
+    /// mapping scans cropped to the pattern against the full node clouds). Default: every point.
     #[arg(
         long,
         value_delimiter = ',',

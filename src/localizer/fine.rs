@@ -13,7 +13,9 @@ use crate::cloud::normals::{NormalParams, estimate_normals};
 use crate::geometry::{Pose, pose_from_xyz_rpy, wrap_angle, yaw_of};
 use crate::map::Map;
 use crate::map::builder::preprocess_cloud;
+use crate::map::descriptor::beam_pattern_of;
 use crate::net::MinkUNeXtDescriptor;
+use crate::net::scancontext::BeamPattern;
 use crate::register::pipeline::fpfh_features;
 use crate::register::{
     FailureReason, Features, IcpSource, IcpTargets, Method, PipelineConfig, Polish, Registration,
@@ -718,6 +720,8 @@ pub struct FineStage {
     local: Option<Arc<MinkUNeXtDescriptor>>,
     config: FineConfig,
     pipeline: PipelineConfig,
+    /// The map's beam pattern ([`beam_pattern_of`]): only a query's points on these beams are registered.
+    beams: Option<BeamPattern>,
     /// The thresholds of each method, in [`Method::ALL`] order.
     acceptance: [Acceptance; 5],
     cache: Mutex<Cache>,
@@ -836,6 +840,15 @@ impl FineStage {
         }
         let calibration = map.meta().fine_calibration.as_ref();
         let acceptance = Method::ALL.map(|m| Acceptance::resolve(m, &config, calibration));
+        let beams = beam_pattern_of(map.meta().descriptor_kind, &map.meta().weights_id);
+        if let Some(b) = beams {
+            tracing::info!(
+                lower_deg = b.lower_deg,
+                upper_deg = b.upper_deg,
+                beams = b.count,
+                "fine stage: the map was built for a beam pattern; queries register their points on it only"
+            );
+        }
         if let Some(m) = config.method.method() {
             log_acceptance(&map, m, &acceptance[method_index(m)]);
             if let Some(s) = config.search_with(local.is_some()) {
@@ -846,6 +859,7 @@ impl FineStage {
             map,
             local,
             pipeline: config.pipeline(),
+            beams,
             acceptance,
             config,
             cache: Mutex::new(Cache {
@@ -1151,7 +1165,11 @@ impl FineStage {
         }
         if q.cloud.is_none() {
             let t = Instant::now();
-            q.cloud = Some(preprocess_cloud(q.scan, &self.map.meta().preprocess));
+            let preprocess = &self.map.meta().preprocess;
+            q.cloud = Some(match &self.beams {
+                Some(b) => preprocess_cloud(&b.select(q.scan), preprocess),
+                None => preprocess_cloud(q.scan, preprocess),
+            });
             timing.preprocess_ms += ms(t);
         }
         let cloud = q

@@ -108,6 +108,16 @@ pub fn descriptor_for_map(
     }
 }
 
+/// The beam pattern a map was built for (`map build --sc-beams`: the query sensor's beams that the mapping sensor
+/// covers), read from its descriptor id; `None` for any other map. The fine stage registers only a query's points
+/// on these beams, as the map's calibration did, so that a sparser or taller sensor is compared on what both see.
+pub fn beam_pattern_of(kind: DescriptorKind, map_weights_id: &str) -> Option<BeamPattern> {
+    match kind {
+        DescriptorKind::Scancontext => scancontext_config_of(map_weights_id).ok()?.beams,
+        _ => None,
+    }
+}
+
 /// Scan Context made yaw-invariant for Euclidean retrieval: for each ring, the magnitudes of the first
 /// `harmonics` discrete Fourier coefficients of its sector heights (a circular shift of the sectors, i.e. a
 /// sensor yaw, changes only their phases). The filter's B-nearest search is Euclidean over the descriptor matrix;
@@ -265,6 +275,13 @@ mod tests {
         assert_eq!(scancontext_config_of(&id).unwrap(), cropped);
         let (_, queried) = descriptor_for_map(DescriptorKind::Scancontext, None, &id).unwrap();
         assert_eq!(queried, id, "queries are binned as the map was");
+        // The fine stage's view of it: the pattern of a Scan Context map that has one, else none.
+        assert_eq!(
+            beam_pattern_of(DescriptorKind::Scancontext, &id),
+            cropped.beams
+        );
+        assert_eq!(beam_pattern_of(DescriptorKind::Scancontext, &plain), None);
+        assert_eq!(beam_pattern_of(DescriptorKind::Minkunext, &id), None);
         for bad in [
             format!("{plain}-beamsxto1x9z0.95"),
             format!("{plain}-beams-15to1x9"),

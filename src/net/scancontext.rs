@@ -66,6 +66,17 @@ impl BeamPattern {
         (self.upper_deg - self.lower_deg) / (self.count.max(2) - 1) as f32
     }
 
+    /// The points of `cloud` (scan frame) that lie on the beams, with their intensities and rings.
+    pub fn select(&self, cloud: &PointCloud) -> PointCloud {
+        let kept: Vec<usize> = (0..cloud.points.len())
+            .filter(|&i| {
+                let p = cloud.points[i];
+                self.keeps(p.x.hypot(p.y), p.z)
+            })
+            .collect();
+        cloud.select(&kept)
+    }
+
     /// Whether a point (scan frame) lies on one of the beams.
     pub fn keeps(&self, range: f32, z: f32) -> bool {
         let step = self.step_deg();
@@ -511,6 +522,15 @@ mod tests {
             (sc().matrix(&c).unwrap()[ring * 60] - height(2.0)).abs() < 1e-5,
             "all points without a pattern"
         );
+        // The same points selected as a cloud (what the fine stage registers), intensities alongside.
+        let mut tagged = c.clone();
+        tagged.intensity = Some(vec![1.0, 2.0, 3.0, 4.0, 5.0]);
+        let kept = with_beams(-15.0, 15.0, 16, 1.0)
+            .beams
+            .unwrap()
+            .select(&tagged);
+        assert_eq!(kept.points, vec![c.points[0], c.points[2]]);
+        assert_eq!(kept.intensity, Some(vec![1.0, 3.0]));
         // No point on a beam is the same error as nothing within reach.
         let between = PointCloud::from_points(vec![Point3::new(10.0, 0.0, on(2.0))]);
         assert!(matches!(
