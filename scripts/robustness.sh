@@ -10,7 +10,7 @@
 # Settings by environment: WORLD (tiny), SEEDS ("11 12"), SENSORS ("vlp16 hdl32e hdl64e os1-128"), SPACINGS ("1 2"),
 # MIXED ("hdl64e:vlp16 os1-128:vlp16": map sensor:query sensor, at the first seed and spacing; the map's Scan
 # Context keeps the points on the query sensor's beams that the map sensor covers, `map build --sc-beams`),
-# FINE (icp),
+# FINE (icp), CALIBRATE (icp,fpfh+icp: the methods each map calibrates, FINE's and the default search method's),
 # MAX_SCANS (all), BIN (target/release/mcl-dlf, built when missing). Existing worlds and maps under OUT are reused.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,6 +21,7 @@ SENSORS=${SENSORS:-vlp16 hdl32e hdl64e os1-128}
 SPACINGS=${SPACINGS:-1 2}
 MIXED=${MIXED:-hdl64e:vlp16 os1-128:vlp16}
 FINE=${FINE:-icp}
+CALIBRATE=${CALIBRATE:-icp,fpfh+icp}
 MAPPING=2025-01-15,2025-02-04,2025-02-19
 BIN=${BIN:-target/release/mcl-dlf}
 [[ -x $BIN ]] || cargo build --release --quiet
@@ -41,7 +42,7 @@ map_of() { # data folder [LOWER,UPPER,COUNT beam pattern] -> map file (built and
         crop=("--sc-beams=$2")
     fi
     [[ -f $m ]] || "$BIN" map build --dataset "$1" --sessions "$MAPPING" --descriptor scancontext \
-        --calibrate "$FINE" "${crop[@]}" --out "$m" >/dev/null
+        --calibrate "$CALIBRATE" "${crop[@]}" --out "$m" >/dev/null
     echo "$m"
 }
 

@@ -1295,28 +1295,6 @@ mod tests {
         l.reset_global();
         assert_eq!(l.status(), Status::Initializing);
     }
-}
-
-#[cfg(test)]
-mod heading_tests {
-    use super::*;
-    use crate::geometry::pose_from_xyz_rpy;
-
-    #[test]
-    fn heading_yaw_from_coarse_travel_and_odometry() {
-        // The robot at yaw 30° drives 1 m forward while turning by 10°: map travel along 30°.
-        let a = 30f64.to_radians();
-        let inc = pose_from_xyz_rpy(1.0, 0.0, 0.0, 0.0, 0.0, 10f64.to_radians());
-        let h = heading_yaw([2.0, 3.0], [2.0 + a.cos(), 3.0 + a.sin()], &inc).expect("heading");
-        assert!((h - 40f64.to_radians()).abs() < 1e-9, "{}", h.to_degrees());
-        // Driving backwards along the same map direction: the robot faces the other way.
-        let back = pose_from_xyz_rpy(-1.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-        let h = heading_yaw([2.0, 3.0], [2.0 + a.cos(), 3.0 + a.sin()], &back).expect("heading");
-        assert!((wrap_angle(h - a - std::f64::consts::PI)).abs() < 1e-9);
-        // Too little travel: no heading.
-        assert_eq!(heading_yaw([0.0, 0.0], [0.1, 0.0], &inc), None);
-        assert_eq!(heading_yaw([0.0, 0.0], [1.0, 0.0], &Pose::identity()), None);
-    }
 
     #[test]
     fn candidates_are_the_best_match_of_each_distinct_place_away_from_the_estimate() {
@@ -1341,5 +1319,27 @@ mod heading_tests {
             distinct_places(matches.into_iter(), [0.0, 0.0], 3.0, 3),
             vec![1, 3, 4]
         );
+    }
+}
+
+#[cfg(test)]
+mod heading_tests {
+    use super::*;
+    use crate::geometry::pose_from_xyz_rpy;
+
+    #[test]
+    fn heading_yaw_from_coarse_travel_and_odometry() {
+        // The robot at yaw 30° drives 1 m forward while turning by 10°: map travel along 30°.
+        let a = 30f64.to_radians();
+        let inc = pose_from_xyz_rpy(1.0, 0.0, 0.0, 0.0, 0.0, 10f64.to_radians());
+        let h = heading_yaw([2.0, 3.0], [2.0 + a.cos(), 3.0 + a.sin()], &inc).expect("heading");
+        assert!((h - 40f64.to_radians()).abs() < 1e-9, "{}", h.to_degrees());
+        // Driving backwards along the same map direction: the robot faces the other way.
+        let back = pose_from_xyz_rpy(-1.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let h = heading_yaw([2.0, 3.0], [2.0 + a.cos(), 3.0 + a.sin()], &back).expect("heading");
+        assert!((wrap_angle(h - a - std::f64::consts::PI)).abs() < 1e-9);
+        // Too little travel: no heading.
+        assert_eq!(heading_yaw([0.0, 0.0], [0.1, 0.0], &inc), None);
+        assert_eq!(heading_yaw([0.0, 0.0], [1.0, 0.0], &Pose::identity()), None);
     }
 }
