@@ -687,9 +687,34 @@ impl FineQuery<'_> {
     }
 
     /// Refines with the global method `m` (no initial guess) against a place-recognition candidate node, which
-    /// may lie up to [`FineConfig::search_max_correction_m`] from the robot.
+    /// may lie up to [`FineConfig::search_max_correction_m`] from the robot. A rejected pose is checked again
+    /// at the map node nearest to it, when that is another node within 5 m: ICP from the pose only, judged as a
+    /// place. The candidate node may lie metres from the robot and its cloud overlap the scan only in part (the
+    /// right pose 8 m from the node scored 0.56 against `fpfh+icp`'s 0.635 on `s12-vlp16-d1`); the nearest
+    /// node is what ICP's calibration measured (guesses a metre off, against the nearest node), so a wrong pose
+    /// passes there no more often than a wrong place does.
     pub fn refine_search(&mut self, m: Method, guess: &FineGuess) -> FineOutcome {
-        self.stage.refine_one(m, &mut self.q, guess, Start::Search)
+        let found = self.stage.refine_one(m, &mut self.q, guess, Start::Search);
+        let Some(pose) = found.pose.filter(|_| !found.accepted()) else {
+            return found;
+        };
+        let map = &self.stage.map;
+        let (x, y) = (pose.translation.x, pose.translation.y);
+        let node = map.nearest_node(x, y);
+        let near = map
+            .nodes()
+            .get(node)
+            .is_some_and(|n| (n.x - x).hypot(n.y - y) <= RECHECK_NODE_M);
+        if node == found.node || !near {
+            return found;
+        }
+        let at_nearest = FineGuess {
+            coarse: pose,
+            heading_yaw: None,
+            node,
+        };
+        let recheck = self.refine_from(Method::Icp, &at_nearest);
+        if recheck.accepted() { recheck } else { found }
     }
 
     /// Refines with `m`, ICP from the guess's own pose only (no yaw hypotheses), judged as a place is: for a
@@ -698,6 +723,10 @@ impl FineQuery<'_> {
         self.stage.refine_one(m, &mut self.q, guess, Start::Pose)
     }
 }
+
+/// How far a rejected search's pose may lie from the node nearest to it for the re-check there, metres (the
+/// tracker's off-map distance: farther, no node's cloud covers the scan).
+const RECHECK_NODE_M: f64 = super::tracker::OFF_MAP_M;
 
 /// What a registration's guess is, which decides the ICP starts and the acceptance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -1355,7 +1384,18 @@ mod tests {
         node: MapNode,
         cloud: &PointCloud,
     ) -> Arc<Map> {
-        let (cm, _) = encode_cloud(cloud);
+        nodes_map(dir, &[(node, cloud.clone())])
+    }
+
+    /// A map of these nodes, each with its cloud (in its own frame), one drive.
+    fn nodes_map(dir: &std::path::Path, nodes: &[(MapNode, PointCloud)]) -> Arc<Map> {
+        let mut cloud_points = Vec::new();
+        let mut cloud_offsets = vec![0];
+        for (_, cloud) in nodes {
+            let (cm, _) = encode_cloud(cloud);
+            cloud_points.extend(cm);
+            cloud_offsets.push((cloud_points.len() / 3) as u64);
+        }
         let data = MapData {
             meta: MapMeta {
                 weights_id: "test".into(),
@@ -1368,13 +1408,13 @@ mod tests {
                 drives: vec!["d".into()],
                 fine_calibration: None,
             },
-            nodes: vec![node],
+            nodes: nodes.iter().map(|(n, _)| *n).collect(),
             descriptor_dim: 2,
-            descriptors: vec![0.0, 1.0],
-            cloud_offsets: vec![0, (cm.len() / 3) as u64],
-            cloud_points: cm,
+            descriptors: nodes.iter().flat_map(|_| [0.0, 1.0]).collect(),
+            cloud_offsets,
+            cloud_points,
         };
-        let path = dir.join("one.map.safetensors");
+        let path = dir.join("nodes.map.safetensors");
         write_map(&path, &data).expect("write map");
         Arc::new(Map::open(&path).expect("open map"))
     }
@@ -1699,6 +1739,95 @@ mod tests {
                 "{key}"
             );
         }
+    }
+
+    #[test]
+    fn a_search_pose_that_its_candidate_node_only_partly_covers_is_accepted_at_the_node_nearest_to_it()
+     {
+        // Two nodes of a drive 6 m apart: the second keeps the whole room, the first only its part with y < 3
+        // (what a scan 6 m back sees of it). The robot stands 0.4 m from the second; place recognition's
+        // candidate is the first.
+        let dir = tempfile::tempdir().expect("tmp");
+        let shift = |x: f64| pose_from_xyz_rpy(x, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let room = scene();
+        let near_end: Vec<usize> = (0..room.points.len())
+            .filter(|&i| room.points[i].y < 3.0)
+            .collect();
+        let at = |x: f64| MapNode {
+            x,
+            y: 0.0,
+            z: 0.0,
+            yaw: 0.0,
+            ..node()
+        };
+        let map = nodes_map(
+            dir.path(),
+            &[
+                (at(-6.0), room.select(&near_end).transformed(&shift(6.0))),
+                (at(0.0), room.clone()),
+            ],
+        );
+        let t_map_query = pose_from_xyz_rpy(0.3, 0.25, 0.0, 0.0, 0.0, 4f64.to_radians());
+        let query = room.transformed(&t_map_query.inverse());
+        let guess = FineGuess {
+            coarse: at(-6.0).pose(),
+            heading_yaw: None,
+            node: 0,
+        };
+        let stage_with = |min_fitness| {
+            let cfg = FineConfig {
+                method: FineMethod::Register(Method::Icp),
+                min_fitness: Some(min_fitness),
+                ..FineConfig::default()
+            };
+            FineStage::new(map.clone(), None, cfg).expect("stage")
+        };
+        let off = |o: &FineOutcome| {
+            o.pose.map_or(f64::INFINITY, |p| {
+                (p.inverse() * t_map_query).translation.vector.norm()
+            })
+        };
+        // The fitness the search reaches against the candidate node (accepted at any), and ICP's from its pose
+        // at the nearest node.
+        let probe = stage_with(0.0);
+        let mut q = probe.query(&query);
+        let at_candidate = q.refine_search(Method::FpfhIcp, &guess);
+        assert_eq!(at_candidate.node, 0, "{:?}", at_candidate.rejection);
+        assert!(
+            off(&at_candidate) < 0.1,
+            "the search finds the pose: {} m",
+            off(&at_candidate)
+        );
+        let from_pose = FineGuess {
+            coarse: at_candidate.pose.expect("a pose"),
+            heading_yaw: None,
+            node: 1,
+        };
+        let at_nearest = q.refine_from(Method::Icp, &from_pose);
+        assert!(
+            at_nearest.fitness > at_candidate.fitness + 0.15,
+            "the nearest node covers the scan better: {} against {}",
+            at_nearest.fitness,
+            at_candidate.fitness
+        );
+        // With a threshold between the two the search is refused at its candidate, and accepted at the nearest
+        // node by the re-check, to centimetres.
+        let stage = stage_with((at_candidate.fitness + at_nearest.fitness) / 2.0);
+        let searched = stage.query(&query).refine_search(Method::FpfhIcp, &guess);
+        assert!(searched.accepted(), "{:?}", searched.rejection);
+        assert_eq!((searched.method, searched.node), (Method::Icp, 1));
+        assert!(off(&searched) < 0.05, "{} m", off(&searched));
+        // A search accepted at its candidate is the outcome itself: the node nearest to the robot's pose.
+        let direct = stage.query(&query).refine_search(
+            Method::FpfhIcp,
+            &FineGuess {
+                node: 1,
+                coarse: at(0.0).pose(),
+                ..guess
+            },
+        );
+        assert!(direct.accepted(), "{:?}", direct.rejection);
+        assert_eq!((direct.method, direct.node), (Method::FpfhIcp, 1));
     }
 
     #[test]
