@@ -234,7 +234,7 @@ impl UpdateRecord {
 #[derive(Debug, Clone)]
 pub struct FineEval {
     /// The fine stage (its settings, cache and network); methods other than its own get a stage of their own on
-    /// the same map and network ([`FineStage::with_method`]).
+    /// the same map, network and cache of prepared targets ([`FineStage::with_method`]).
     pub stage: Arc<FineStage>,
     /// Methods, in report order; the first one's localizer fills the records' coarse, fine and status.
     pub methods: Vec<Method>,

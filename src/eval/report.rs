@@ -167,7 +167,9 @@ pub fn fine_tables_md(summary: &Summary, records: &[UpdateRecord]) -> String {
          pose at every update (the fine pose when accepted, else the coarse one), median / mean; on the map: \
          ground truth within 5 m of a node; off-map tracking: share of off-map updates published as tracking. \
          Secondary: \"tracking\" (updates published as tracking) and \"accepted only\" (accepted fine poses). \
-         MCL is the first method's coarse filter.\n\n",
+         MCL is the first method's coarse filter. Fine ms: one update's fine stage; the methods share one cache \
+         of prepared node targets, so a node's ICP targets and local features are computed by the first method \
+         that needs them (in the order listed), and a later method's column leaves that cost out.\n\n",
     );
     s.push_str("| Drive | Method | Updates | Accepted | Position m | Yaw deg | On-map position m | Off-map tracking | Tracking position m | Tracking yaw deg | Accepted-only position m | Fine ms | Match+RANSAC+ICP ms |\n");
     s.push_str("|---|---|---:|---:|---|---|---|---:|---|---|---|---:|---:|\n");

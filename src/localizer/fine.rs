@@ -753,7 +753,14 @@ pub struct FineStage {
     beams: Option<BeamPattern>,
     /// The thresholds of each method, in [`Method::ALL`] order.
     acceptance: [Acceptance; 5],
-    cache: Mutex<Cache>,
+    /// Shared by the stages [`FineStage::with_method`] makes: the prepared targets depend on the map, the
+    /// network and the preprocessing, not on the method that asks for them.
+    cache: Arc<NodeCache>,
+}
+
+/// The bounded cache of prepared node targets and its counters.
+struct NodeCache {
+    nodes: Mutex<Cache>,
     hits: AtomicU64,
     misses: AtomicU64,
     evictions: AtomicU64,
@@ -891,24 +898,29 @@ impl FineStage {
             beams,
             acceptance,
             config,
-            cache: Mutex::new(Cache {
-                nodes: HashMap::new(),
-                clock: 0,
+            cache: Arc::new(NodeCache {
+                nodes: Mutex::new(Cache {
+                    nodes: HashMap::new(),
+                    clock: 0,
+                }),
+                hits: AtomicU64::new(0),
+                misses: AtomicU64::new(0),
+                evictions: AtomicU64::new(0),
             }),
-            hits: AtomicU64::new(0),
-            misses: AtomicU64::new(0),
-            evictions: AtomicU64::new(0),
         })
     }
 
-    /// A stage on the same map and network with another method (its own cache of prepared targets): what an
-    /// evaluation of several methods gives each method's localizer.
+    /// A stage on the same map and network with another method, sharing this one's cache of prepared targets
+    /// (its counters count both): what an evaluation of several methods gives each method's localizer, so that
+    /// a node's ICP targets and local features are computed once for all of them.
     pub fn with_method(&self, method: FineMethod) -> Result<Self, FineError> {
         let config = FineConfig {
             method,
             ..self.config
         };
-        Self::new(self.map.clone(), self.local.clone(), config)
+        let mut stage = Self::new(self.map.clone(), self.local.clone(), config)?;
+        stage.cache = self.cache.clone();
+        Ok(stage)
     }
 
     /// A stage on the same map and network that accepts no ICP result, so that `icp` tries every yaw start and
@@ -951,11 +963,12 @@ impl FineStage {
 
     /// The cache counters.
     pub fn cache_stats(&self) -> CacheStats {
-        let nodes = self.cache.lock().map_or(0, |c| c.nodes.len());
+        let c = &self.cache;
+        let nodes = c.nodes.lock().map_or(0, |c| c.nodes.len());
         CacheStats {
-            hits: self.hits.load(Ordering::Relaxed),
-            misses: self.misses.load(Ordering::Relaxed),
-            evictions: self.evictions.load(Ordering::Relaxed),
+            hits: c.hits.load(Ordering::Relaxed),
+            misses: c.misses.load(Ordering::Relaxed),
+            evictions: c.evictions.load(Ordering::Relaxed),
             nodes,
         }
     }
@@ -1279,6 +1292,7 @@ impl FineStage {
         }
         let mut c = self
             .cache
+            .nodes
             .lock()
             .map_err(|_| FineRejection::Error("fine cache poisoned".into()))?;
         c.clock += 1;
@@ -1292,7 +1306,7 @@ impl FineStage {
                 break;
             };
             c.nodes.remove(&oldest);
-            self.evictions.fetch_add(1, Ordering::Relaxed);
+            self.cache.evictions.fetch_add(1, Ordering::Relaxed);
         }
         let e = Arc::new(NodeTargets::default());
         c.nodes.insert(node, (e.clone(), now));
@@ -1307,10 +1321,10 @@ impl FineStage {
         make: impl FnOnce(&PointCloud) -> Result<T, FineRejection>,
     ) -> Result<Arc<T>, FineRejection> {
         if let Some(r) = slot.get() {
-            self.hits.fetch_add(1, Ordering::Relaxed);
+            self.cache.hits.fetch_add(1, Ordering::Relaxed);
             return r.clone();
         }
-        self.misses.fetch_add(1, Ordering::Relaxed);
+        self.cache.misses.fetch_add(1, Ordering::Relaxed);
         // Computed outside the slot's lock: robots run on a rayon pool and `make` runs rayon work (the network),
         // so blocking in `get_or_init` while another worker initialises the same node would deadlock the pool
         // (the waiting thread cannot run the jobs the initialising one waits for). Two robots may compute the same
@@ -2041,6 +2055,37 @@ mod tests {
         assert!(stage.tracking_cloud(7, 0.5, &normals).is_err(), "no node 7");
     }
 
+    #[test]
+    fn a_stage_for_another_method_uses_the_targets_this_one_prepared() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let cloud = scene();
+        let map = one_node_map(dir.path(), node(), &cloud);
+        let cfg = FineConfig {
+            method: FineMethod::Register(Method::Icp),
+            ..FineConfig::default()
+        };
+        let icp = FineStage::new(map, None, cfg).expect("stage");
+        // The robot stands on the node.
+        let guess = FineGuess {
+            coarse: node().pose(),
+            heading_yaw: None,
+            node: 0,
+        };
+        assert!(icp.refine(&cloud, &guess).is_some_and(|o| o.accepted()));
+        let prepared = icp.cache_stats();
+        assert_eq!((prepared.hits, prepared.misses), (0, 1), "{prepared:?}");
+        // fpfh+icp refines with ICP last: its stage finds node 0's ICP targets prepared.
+        let both = icp
+            .with_method(FineMethod::Register(Method::FpfhIcp))
+            .expect("stage");
+        assert!(both.refine(&cloud, &guess).is_some_and(|o| o.accepted()));
+        let after = icp.cache_stats();
+        assert_eq!(after, both.cache_stats(), "one cache, one set of counters");
+        assert!(after.hits >= 1, "{after:?}");
+        assert_eq!(after.nodes, 1, "{after:?}");
+        // Its FPFH features were new: one more miss, and no ICP target computed twice.
+        assert_eq!(after.misses, prepared.misses + 1, "{after:?}");
+    }
     #[test]
     fn the_stage_is_shareable_between_robots() {
         fn shareable<T: Send + Sync>() {}
