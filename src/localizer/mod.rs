@@ -724,12 +724,16 @@ impl Localizer {
             heading_yaw: None,
             node,
         };
-        // Only a confirmed track's prediction on the map gets the track gate: a hint, a single accepted fix
-        // while converging (a false accept at most 1 % of the time), or a prediction off the map (the node
-        // more than 5 m away, overlapping the scan in part) is registered as a place is (the configured method
-        // and thresholds).
+        // The prediction of an accepted fix on the map gets the track gate, also a single one while converging:
+        // that fix passed the place threshold (a false accept at most 1 % of the time), and a registration that
+        // stays within the gate of it moved by odometry is the same evidence a track's is. The place threshold
+        // is measured on the map's own sensor: a query from another sensor scores lower at the right place (a
+        // VLP-16 against an HDL-64E map: 0.53-0.76 where the map's threshold is 0.72), and with every update held
+        // to it a robot that found its place lost it again at the next one. A hint (a claim from outside, not
+        // yet verified) and a prediction off the map (the node more than 5 m away, overlapping the scan in part)
+        // are registered as a place is (the configured method and thresholds).
         let start = match config.method.method() {
-            Some(m) if self.tracker.holds_track() && distance <= tracker::OFF_MAP_M => {
+            Some(m) if !self.tracker.verifying_hint() && distance <= tracker::OFF_MAP_M => {
                 FixStart::Track(m)
             }
             _ => FixStart::Place,
@@ -1127,11 +1131,11 @@ mod tests {
             hint_agrees: true,
             off_map: false,
         };
-        // While converging, a single accepted fix is registered from as a place is.
+        // While converging, a single accepted fix's prediction already gets the track gate.
         l.tracker.step(&evidence(false));
         assert_eq!(l.status(), Status::Converging);
         let (_, start) = l.predicted_from_fix(&icp, &increment).unwrap();
-        assert_eq!(start, FixStart::Place);
+        assert_eq!(start, FixStart::Track(crate::register::Method::Icp));
         // Tracking: ICP from the prediction alone, with the track gate's threshold.
         l.tracker.step(&evidence(true));
         assert_eq!(l.status(), Status::Tracking);

@@ -370,8 +370,8 @@ impl Tracker {
         }
     }
 
-    /// Whether the robot holds a confirmed track (`tracking`, or relocalizing from one): its recalled fix is a
-    /// track's prediction, not a single accepted registration.
+    /// Whether the robot holds a confirmed track (`tracking`, or relocalizing from one), not only a recent
+    /// accepted fix (which a converging robot may have).
     pub fn holds_track(&self) -> bool {
         self.tracked().is_some()
     }
