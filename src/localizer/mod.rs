@@ -960,12 +960,28 @@ impl Localizer {
                 heading_yaw: Some(wrap_angle(yaw_of(&coarse) + std::f64::consts::PI)),
                 node: j,
             };
-            q.refine(&guess).filter(|o| o.accepted()).or_else(|| {
-                // A robot without a track: the candidate is the right place to within place recognition's
-                // radius, often metres from the node, where ICP does not converge; a global method needs no guess.
-                let m = stage.search_method().filter(|_| untracked)?;
-                Some(q.refine_search(m, &guess)).filter(|o| o.accepted())
-            })
+            let log = |o: &FineOutcome| {
+                tracing::debug!(
+                    node = j,
+                    method = o.method.name(),
+                    fitness = o.fitness,
+                    pose = ?o.pose.map(|p| [p.translation.x, p.translation.y, yaw_of(&p)]),
+                    rejection = ?o.rejection,
+                    "relocalization candidate registered"
+                );
+            };
+            q.refine(&guess)
+                .inspect(log)
+                .filter(|o| o.accepted())
+                .or_else(|| {
+                    // A robot without a track: the candidate is the right place to within place recognition's
+                    // radius, often metres from the node, where ICP does not converge; a global method needs no
+                    // guess.
+                    let m = stage.search_method().filter(|_| untracked)?;
+                    Some(q.refine_search(m, &guess))
+                        .inspect(log)
+                        .filter(|o| o.accepted())
+                })
         });
         tracing::debug!(
             candidates = ?candidates,
