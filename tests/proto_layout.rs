@@ -96,10 +96,14 @@ fn python_ctypes_mirror_matches_rust_layouts() {
     let python = String::from_utf8(py.stdout).unwrap().trim().to_string();
     let code = "import json, sys; sys.path.insert(0, sys.argv[1]); from mcl_dlf import proto; \
                 print('\\n'.join(proto.layout_lines())); print('names ' + json.dumps(proto.TYPE_NAMES, sort_keys=True)); \
-                print('version ' + str(proto.PROTOCOL_VERSION))";
+                print('version ' + str(proto.PROTOCOL_VERSION)); \
+                [print('prefix ' + r + ' ' + proto.normalized_root(r) + ' ' + proto.shm_prefix(proto.normalized_root(r))) \
+                 for r in sys.argv[2:]]";
+    let roots = ["/run/mcl-dlf/iceoryx2", "//tmp/./a/../b-c_d.e//", "/"];
     let out = Command::new(&python)
         .args(["-c", code])
         .arg(Path::new(ROOT).join("clients/python"))
+        .args(roots)
         .output()
         .unwrap();
     assert!(
@@ -125,6 +129,15 @@ fn python_ctypes_mirror_matches_rust_layouts() {
         assert_eq!(names.get(ty).map(String::as_str), Some(name), "{ty}");
     }
     assert!(text.contains(&format!("version {}", mcl_dlf_proto::PROTOCOL_VERSION)));
+    // The shared-memory prefix a client derives from the daemon's resource folder: the same in both.
+    for root in roots {
+        let normalized = mcl_dlf_proto::normalized_root(root).unwrap();
+        let want = format!(
+            "prefix {root} {normalized} {}",
+            mcl_dlf_proto::shm_prefix(&normalized)
+        );
+        assert!(text.lines().any(|l| l == want), "{want:?} not in\n{text}");
+    }
 }
 
 /// Every error code has its value in the C header and its name at that index of the Python mirror's list.

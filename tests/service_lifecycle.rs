@@ -344,6 +344,12 @@ fn the_systemd_unit_passes_systemd_analyze_verify() {
     let unit = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/systemd/mcl-dlf.service");
     let text = std::fs::read_to_string(&unit).unwrap();
     assert!(text.contains("Type=notify") && text.contains("WatchdogSec="));
+    // iceoryx2's folder is inside the unit's own runtime directory, which only its group may enter.
+    assert!(
+        text.contains("Environment=MCL_DLF_IPC_ROOT=/run/mcl-dlf/iceoryx2")
+            && text.contains("RuntimeDirectory=mcl-dlf\n")
+            && text.contains("RuntimeDirectoryMode=0750")
+    );
     // verify checks that ExecStart's binary exists: point it at the one just built, change nothing else.
     let dir = tempfile::tempdir().unwrap();
     let copy = dir.path().join("mcl-dlf.service");

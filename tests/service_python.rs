@@ -66,6 +66,9 @@ fn the_python_client_localizes_a_robot_over_ipc() {
         String::from_utf8_lossy(&dumped.stderr)
     );
 
+    // The daemon and the client meet in a folder of their own, named as the systemd unit names it: by
+    // MCL_DLF_IPC_ROOT in both environments (the Python client derives the shared-memory prefix itself).
+    let ipc_root = work.path().join("run/iceoryx2");
     let config = work.path().join("daemon.toml");
     std::fs::write(&config, "workers = 2\n[ipc]\nhousekeeping_s = 0.5\n").unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
@@ -77,6 +80,7 @@ fn the_python_client_localizes_a_robot_over_ipc() {
         .arg("--state-dir")
         .arg(work.path().join("state"))
         .env("RUST_LOG", "info")
+        .env(mcl_dlf_proto::IPC_ROOT_ENV, &ipc_root)
         .stderr(Stdio::piped())
         .spawn()
         .expect("daemon starts");
@@ -98,12 +102,21 @@ fn the_python_client_localizes_a_robot_over_ipc() {
         assert!(t0.elapsed() < Duration::from_secs(60), "daemon not ready");
         std::thread::sleep(Duration::from_millis(50));
     }
+    assert!(
+        log.lock().unwrap().iter().any(|l| l.contains(&format!(
+            "resources under {}/ (named by MCL_DLF_IPC_ROOT",
+            ipc_root.display()
+        ))),
+        "{:?}",
+        log.lock().unwrap()
+    );
 
     let out = Command::new(&python)
         .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
         .arg(root.join("tests/python/test_service_client.py"))
         .env("PYTHONPATH", root.join("clients/python"))
         .env("MCL_DLF_DUMP", &dump)
+        .env(mcl_dlf_proto::IPC_ROOT_ENV, &ipc_root)
         .output()
         .unwrap();
     let text = format!(

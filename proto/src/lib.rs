@@ -14,6 +14,11 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+mod ipc_root;
+pub use ipc_root::{
+    IPC_ROOT_ENV, IpcRootError, MAX_IPC_ROOT_LEN, ipc_config, normalized_root, shm_prefix,
+};
+
 /// Version of this protocol; carried in every header and checked by the daemon.
 pub const PROTOCOL_VERSION: u32 = 4;
 /// Capacity of a [`RobotId`] in bytes (NUL-padded; at most `ROBOT_ID_LEN - 1` significant bytes).

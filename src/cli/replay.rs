@@ -786,7 +786,7 @@ fn wait_accounted(
 
 /// Connects and registers, retrying for up to `wait_s` seconds while the daemon is not there yet.
 fn connect(robot: &str, wait_s: f64) -> anyhow::Result<Client> {
-    let env = mcl_dlf::service::ipc_env::IpcConfig::get();
+    let env = mcl_dlf::service::ipc_env::IpcConfig::for_client()?;
     tracing::debug!("{env}");
     let t = Instant::now();
     loop {

@@ -194,6 +194,11 @@ pub struct IpcConfig {
     /// How long a robot's session stays with a client that has gone silent, seconds: until then a register
     /// without the session's token is refused (`session_held`), afterwards it takes the robot over.
     pub session_lease_s: f64,
+    /// iceoryx2's resource folder (nodes, services, sockets), an absolute path; its shared memory gets a prefix
+    /// of its own (`mcl_dlf_proto::shm_prefix`). Clients name the same folder in `MCL_DLF_IPC_ROOT`. Unset: the
+    /// daemon's own `MCL_DLF_IPC_ROOT`, else iceoryx2's own config (`/tmp/iceoryx2/` by default). Read at start;
+    /// a reload keeps the folder in use.
+    pub root_path: Option<String>,
 }
 
 impl Default for IpcConfig {
@@ -209,6 +214,7 @@ impl Default for IpcConfig {
             allocator_arenas: 2,
             housekeeping_s: 1.0,
             session_lease_s: 10.0,
+            root_path: None,
         }
     }
 }
@@ -326,6 +332,12 @@ impl ServiceConfig {
     /// Checks value ranges; the error names the key and the allowed range.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let ipc = &self.ipc;
+        if let Some(root) = &ipc.root_path {
+            mcl_dlf_proto::normalized_root(root).map_err(|e| ConfigError::Invalid {
+                key: "ipc.root_path".into(),
+                reason: e.to_string(),
+            })?;
+        }
         check(
             "ipc.max_points",
             ipc.max_points,
@@ -593,6 +605,16 @@ mod tests {
                 "0 to 1",
             ),
             ("[localizer.fine]\nvoxel = -0.3\n", "voxel", "positive"),
+            (
+                "[ipc]\nroot_path = \"run/mcl-dlf\"\n",
+                "ipc.root_path",
+                "not an absolute path",
+            ),
+            (
+                "[ipc]\nroot_path = \"/run/my folder\"\n",
+                "ipc.root_path",
+                "letters, digits",
+            ),
         ] {
             let e = load(text).unwrap_err();
             assert!(e.contains(key) && e.contains(range), "{text:?}: {e}");

@@ -82,7 +82,7 @@ impl Daemon {
     /// Creates the node (cleaning up resources of dead nodes first), the wake-up event, the control server, the
     /// compute pool and the configured robots, and resumes the robots of the state file.
     pub fn new(config: ServiceConfig, map: SharedMap) -> Result<Self, ServiceError> {
-        let node = ports::open_node()?;
+        let node = ports::open_node(&config.ipc)?;
         let wake = ports::open_wake(&node, &config.ipc)?;
         let control_port = ports::open_control(&node, &config.ipc)?;
         let pool = worker_pool(config.workers, config.worker_nice)?;
@@ -603,6 +603,13 @@ impl State {
                     "{key} {old} -> {new} takes effect at the next start, not on reload"
                 );
             }
+        }
+        if self.config.ipc.root_path != reload.config.ipc.root_path {
+            tracing::warn!(
+                "ipc.root_path {:?} -> {:?} takes effect at the next start, not on reload",
+                self.config.ipc.root_path,
+                reload.config.ipc.root_path
+            );
         }
         let old_id = std::mem::take(&mut self.map.map_id);
         self.map = reload.map;

@@ -2,12 +2,13 @@
 //! - [`install_logger`]: iceoryx2's log messages go through `tracing` (so the log has colour codes only when
 //!   stderr is a terminal), and its "No config file was loaded" warning, which reads as if `--config` were
 //!   ignored, is replaced by [`IpcConfig`]'s line naming the iceoryx2 config in use;
+//! - [`IpcConfig::resolve`]: iceoryx2's config with the resource folder that our config or a client's
+//!   environment names (`mcl_dlf_proto::ipc_config`);
 //! - [`root_problem`]: why a node cannot be created when iceoryx2's folder belongs to another user.
 //!
 //! Nothing here opens a port or a service.
 
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
 /// Forwards iceoryx2's messages to `tracing` (target `iceoryx2`), one level lower than iceoryx2's own (its
 /// `info` is our `debug`), without the default-config warning.
@@ -42,13 +43,16 @@ pub fn install_logger() {
 }
 
 /// The iceoryx2 configuration in use: the file iceoryx2 loaded (the first of its search list that exists), or
-/// none (built-in defaults), and the root folder of its resources.
+/// none (built-in defaults), and the root folder of its resources with the key that named it, if ours did.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct IpcConfig {
     /// The config file, when one of [`IpcConfig::search_list`] exists.
     pub file: Option<PathBuf>,
     /// Where iceoryx2 keeps its nodes, services and shared memory descriptors.
     pub root: PathBuf,
+    /// What named [`IpcConfig::root`] when it is not iceoryx2's own config: `ipc.root_path` (the daemon) or
+    /// `MCL_DLF_IPC_ROOT` (a client); with the prefix of its shared-memory objects.
+    pub named_by: Option<(&'static str, String)>,
 }
 
 impl IpcConfig {
@@ -63,17 +67,27 @@ impl IpcConfig {
         v
     }
 
-    /// Loads iceoryx2's global config once (quietly) and says which one it is.
-    pub fn get() -> &'static IpcConfig {
-        static CONFIG: OnceLock<IpcConfig> = OnceLock::new();
-        CONFIG.get_or_init(|| {
-            install_logger();
-            let c = iceoryx2::config::Config::global_config();
-            IpcConfig {
-                file: Self::search_list().into_iter().find(|p| p.is_file()),
-                root: PathBuf::from(c.global.root_path().to_string()),
-            }
-        })
+    /// iceoryx2's global config (loaded once, quietly) with the resource folder `root` where one is named (by
+    /// `key`), and what it is in words.
+    pub fn resolve(
+        root: Option<&str>,
+        key: &'static str,
+    ) -> Result<(IpcConfig, iceoryx2::config::Config), mcl_dlf_proto::IpcRootError> {
+        install_logger();
+        let config = mcl_dlf_proto::ipc_config(iceoryx2::config::Config::global_config(), root)?;
+        let named = root.is_some_and(|r| !r.is_empty());
+        let env = IpcConfig {
+            file: Self::search_list().into_iter().find(|p| p.is_file()),
+            root: PathBuf::from(config.global.root_path().to_string()),
+            named_by: named.then(|| (key, config.global.prefix.to_string())),
+        };
+        Ok((env, config))
+    }
+
+    /// A client's: the folder `MCL_DLF_IPC_ROOT` names, or iceoryx2's own config.
+    pub fn for_client() -> Result<IpcConfig, mcl_dlf_proto::IpcRootError> {
+        let root = std::env::var(mcl_dlf_proto::IPC_ROOT_ENV).ok();
+        Ok(Self::resolve(root.as_deref(), mcl_dlf_proto::IPC_ROOT_ENV)?.0)
     }
 }
 
@@ -91,7 +105,11 @@ impl std::fmt::Display for IpcConfig {
                     .join(", ")
             )?,
         }
-        write!(f, "; resources under {}", self.root.display())
+        write!(f, "; resources under {}", self.root.display())?;
+        if let Some((key, prefix)) = &self.named_by {
+            write!(f, " (named by {key}; shared memory /dev/shm/{prefix}*)")?;
+        }
+        Ok(())
     }
 }
 
@@ -187,6 +205,7 @@ mod tests {
         let c = IpcConfig {
             file: None,
             root: PathBuf::from("/tmp/iceoryx2/"),
+            named_by: None,
         };
         let t = c.to_string();
         assert!(t.contains("built-in defaults") && t.contains("/etc/iceoryx2/iceoryx2.toml"));
@@ -194,10 +213,20 @@ mod tests {
         let c = IpcConfig {
             file: Some(PathBuf::from("/etc/iceoryx2/iceoryx2.toml")),
             root: PathBuf::from("/x"),
+            named_by: None,
         };
         assert_eq!(
             c.to_string(),
             "iceoryx2 config /etc/iceoryx2/iceoryx2.toml; resources under /x"
+        );
+        let (c, raw) = IpcConfig::resolve(Some("/run/mcl-dlf/iceoryx2"), "ipc.root_path").unwrap();
+        assert_eq!(raw.global.root_path().to_string(), "/run/mcl-dlf/iceoryx2/");
+        assert!(
+            c.to_string().ends_with(&format!(
+                "resources under /run/mcl-dlf/iceoryx2/ (named by ipc.root_path; shared memory /dev/shm/{}*)",
+                mcl_dlf_proto::shm_prefix("/run/mcl-dlf/iceoryx2/")
+            )),
+            "{c}"
         );
     }
 }

@@ -142,6 +142,9 @@ pub enum ServiceError {
     /// iceoryx2's resource folder belongs to another user.
     #[error(transparent)]
     IpcRoot(#[from] ipc_env::RootProblem),
+    /// iceoryx2 does not accept the resource folder that `ipc.root_path` or `MCL_DLF_IPC_ROOT` names.
+    #[error("ipc.root_path or MCL_DLF_IPC_ROOT: {0}")]
+    IpcRootPath(#[from] mcl_dlf_proto::IpcRootError),
     /// A robot could not be added to the registry (registered already, or the registry is full).
     #[error("robot {robot}: {reason}")]
     Registry {

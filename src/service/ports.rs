@@ -44,12 +44,21 @@ fn service_name(name: &str) -> Result<ServiceName, ServiceError> {
     ServiceName::new(name).map_err(|e| ServiceError::ipc(format!("service name {name:?}"), e))
 }
 
-/// Creates the daemon's node, cleaning up the resources of dead nodes first.
-pub(crate) fn open_node() -> Result<Node<Svc>, ServiceError> {
+/// Creates the daemon's node in the resource folder that `[ipc] root_path` names (else `MCL_DLF_IPC_ROOT`, else
+/// iceoryx2's own config), cleaning up the resources of dead nodes first.
+pub(crate) fn open_node(ipc: &IpcConfig) -> Result<Node<Svc>, ServiceError> {
     let node_name =
         NodeName::new("mcl-dlf-daemon").map_err(|e| ServiceError::ipc("node name", e))?;
-    let env = super::ipc_env::IpcConfig::get();
+    let (root, key) = match &ipc.root_path {
+        Some(root) => (Some(root.clone()), "ipc.root_path"),
+        None => (
+            std::env::var(mcl_dlf_proto::IPC_ROOT_ENV).ok(),
+            mcl_dlf_proto::IPC_ROOT_ENV,
+        ),
+    };
+    let (env, config) = super::ipc_env::IpcConfig::resolve(root.as_deref(), key)?;
     let node = NodeBuilder::new()
+        .config(&config)
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()

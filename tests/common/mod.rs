@@ -104,8 +104,11 @@ pub fn scancontext_map(data: &Path) -> mcl_dlf::map::MapData {
 }
 
 /// The tiny world of the service tests (seed 1, two drives, scans 1 m apart), generated once per target folder
-/// and kept there: the daemon tests run the CLI on it and never write into it.
+/// and kept there: the daemon tests run the CLI on it and never write into it. The tests of one binary that ask
+/// for it at once wait for the first to write it (test binaries run one after another).
 pub fn service_world() -> PathBuf {
+    static WRITING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_writer = WRITING.lock().unwrap_or_else(|e| e.into_inner());
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("service-e2e-tiny-s1");
     let marker = dir.join(".complete");
     if marker.is_file() {

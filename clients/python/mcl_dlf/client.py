@@ -7,6 +7,7 @@ contiguous float32 array of shape (n, 4): x, y, z, intensity). Every message is 
 """
 
 import ctypes
+import os
 import time
 
 import iceoryx2 as iox2
@@ -41,6 +42,19 @@ def pose_from_xy_yaw(x, y, yaw):
     return _pose(x, y, 0.0, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
 
+def ipc_config(root=None):
+    """iceoryx2's global config with the daemon's resource folder and its shared-memory prefix set, as
+    `mcl_dlf_proto::ipc_config` does (`root` None: from `MCL_DLF_IPC_ROOT`; unset or empty: unchanged)."""
+    if root is None:
+        root = os.environ.get(proto.IPC_ROOT_ENV, "")
+    config = iox2.config.global_config()
+    if root:
+        normalized = proto.normalized_root(root)
+        config.global_cfg.root_path = iox2.Path.new(normalized)
+        config.global_cfg.prefix = iox2.FileName.new(proto.shm_prefix(normalized))
+    return config
+
+
 class Client:
     """One robot's connection to the daemon."""
 
@@ -57,11 +71,16 @@ class Client:
         self.timeout_s = 5.0
 
     @classmethod
-    def connect(cls, robot):
-        """Connects as `robot` (checks the id; does not register). Raises if the daemon is not running."""
+    def connect(cls, robot, root=None):
+        """Connects as `robot` (checks the id; does not register). Raises if the daemon is not running.
+
+        `root` is the daemon's iceoryx2 resource folder (its `[ipc] root_path`); None takes it from the
+        `MCL_DLF_IPC_ROOT` environment variable, and without that iceoryx2's own config decides, as for the daemon.
+        """
         proto.RobotId.of(robot)
         node = (
             iox2.NodeBuilder.new()
+            .config(ipc_config(root))
             .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
             .create(iox2.ServiceType.Ipc)
         )

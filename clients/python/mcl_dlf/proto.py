@@ -35,6 +35,41 @@ ERROR_CODES = [
 REQUEST_REGISTER, REQUEST_UNREGISTER, REQUEST_RESET_GLOBAL, REQUEST_SET_POSE_HINT, REQUEST_STATUS = 1, 2, 3, 4, 5
 
 
+# The environment variable naming the daemon's iceoryx2 resource folder (its `[ipc] root_path`); unset or empty,
+# iceoryx2's own config decides. Mirrors `mcl_dlf_proto::ipc_root`.
+IPC_ROOT_ENV = "MCL_DLF_IPC_ROOT"
+MAX_IPC_ROOT_LEN = 160
+
+
+def normalized_root(root: str) -> str:
+    """The folder as iceoryx2 stores it: normalised, one trailing `/` (ValueError when it cannot be used)."""
+    if not root.startswith("/"):
+        raise ValueError(f"the iceoryx2 resource folder {root!r} is not an absolute path")
+    parts = []
+    for part in root.split("/"):
+        if part in ("", "."):
+            continue
+        if part == "..":
+            if parts:
+                parts.pop()
+        else:
+            parts.append(part)
+    s = ("/" + "/".join(parts) + "/").replace("//", "/")
+    if len(s) > MAX_IPC_ROOT_LEN:
+        raise ValueError(f"the iceoryx2 resource folder has {len(s)} bytes, at most {MAX_IPC_ROOT_LEN} allowed")
+    if not all(c.isascii() and (c.isalnum() or c in "._-/") for c in s):
+        raise ValueError(f"iceoryx2 does not accept {root!r} as a folder (letters, digits and . _ - / only)")
+    return s
+
+
+def shm_prefix(normalized: str) -> str:
+    """The shared-memory prefix of a normalised folder: `iox2_` and its 32-bit FNV-1a hash in hex."""
+    h = 0x811C9DC5
+    for b in normalized.encode():
+        h = ((h ^ b) * 0x01000193) & 0xFFFFFFFF
+    return f"iox2_{h:08x}_"
+
+
 def robot_service_name(robot_id: str, topic: str) -> str:
     """`mcl-dlf/robot/<id>/{scan,odom,pose}`."""
     if topic not in ("scan", "odom", "pose"):

@@ -27,9 +27,10 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use mcl_dlf_proto::{
-    CONTROL_SERVICE, ControlRequest, ControlResponse, ErrorCode, Header, LidarPoint, Odometry,
-    PoseEstimate, RequestKind, RobotId, RobotIdError, RobotStatus, ScanHeader, Topic, WAKE_CONTROL,
-    WAKE_EVENT_SERVICE, WAKE_ODOMETRY, WAKE_SCAN, WirePose, robot_service_name,
+    CONTROL_SERVICE, ControlRequest, ControlResponse, ErrorCode, Header, IPC_ROOT_ENV,
+    IpcRootError, LidarPoint, Odometry, PoseEstimate, RequestKind, RobotId, RobotIdError,
+    RobotStatus, ScanHeader, Topic, WAKE_CONTROL, WAKE_EVENT_SERVICE, WAKE_ODOMETRY, WAKE_SCAN,
+    WirePose, robot_service_name,
 };
 use std::time::{Duration, Instant};
 use thiserror::Error;
@@ -63,6 +64,10 @@ pub enum ClientError {
     /// No answer to a control request in time.
     #[error("no answer from the daemon within {0:?}")]
     Timeout(Duration),
+    /// The daemon's resource folder (the argument of [`Client::connect_at`], or `MCL_DLF_IPC_ROOT`) is not
+    /// usable.
+    #[error("iceoryx2 resource folder: {0}")]
+    IpcRoot(#[from] IpcRootError),
     /// An iceoryx2 call failed.
     #[error("iceoryx2: {what}: {reason}")]
     Ipc {
@@ -110,10 +115,20 @@ pub struct Client {
 }
 
 impl Client {
-    /// Connects to the running daemon as `robot` (checks the id; does not register it).
+    /// Connects to the running daemon as `robot` (checks the id; does not register it). The daemon's
+    /// resource folder (its `[ipc] root_path`) is taken from the `MCL_DLF_IPC_ROOT` environment variable;
+    /// unset, iceoryx2's own config decides, as it does for the daemon.
     pub fn connect(robot: &str) -> Result<Self, ClientError> {
+        let root = std::env::var(IPC_ROOT_ENV).ok();
+        Self::connect_at(robot, root.as_deref())
+    }
+
+    /// Connects to the daemon whose `[ipc] root_path` is `root` (`None`: iceoryx2's own config).
+    pub fn connect_at(robot: &str, root: Option<&str>) -> Result<Self, ClientError> {
         let robot = RobotId::new(robot)?;
+        let config = mcl_dlf_proto::ipc_config(Config::global_config(), root)?;
         let node = NodeBuilder::new()
+            .config(&config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ClientService>()
             .map_err(|e| ipc_err("creating the node", e))?;
@@ -121,7 +136,12 @@ impl Client {
             .service_builder(&service_name(WAKE_EVENT_SERVICE)?)
             .event()
             .open()
-            .map_err(|e| ClientError::DaemonUnreachable(format!("{WAKE_EVENT_SERVICE}: {e:?}")))?;
+            .map_err(|e| {
+                ClientError::DaemonUnreachable(format!(
+                    "{WAKE_EVENT_SERVICE} (iceoryx2 resources under {}): {e:?}",
+                    config.global.root_path()
+                ))
+            })?;
         let wake = wake
             .notifier_builder()
             .create()
@@ -130,7 +150,12 @@ impl Client {
             .service_builder(&service_name(CONTROL_SERVICE)?)
             .request_response::<ControlRequest, ControlResponse>()
             .open()
-            .map_err(|e| ClientError::DaemonUnreachable(format!("{CONTROL_SERVICE}: {e:?}")))?;
+            .map_err(|e| {
+                ClientError::DaemonUnreachable(format!(
+                    "{CONTROL_SERVICE} (iceoryx2 resources under {}): {e:?}",
+                    config.global.root_path()
+                ))
+            })?;
         let control = control
             .client_builder()
             .create()
