@@ -45,6 +45,8 @@ fn c_header_matches_rust_layouts() {
             );
         }
     }
+    src +=
+        "printf(\"prefix iox2_%08x_\\n\", mcl_dlf_shm_prefix_hash(\"/run/mcl-dlf/iceoryx2/\"));\n";
     src += "return 0;\n}\n";
     let c = dir.path().join("layout.c");
     std::fs::write(&c, src).unwrap();
@@ -61,7 +63,19 @@ fn c_header_matches_rust_layouts() {
     assert!(status.success(), "the C header compiles");
     let out = Command::new(&exe).output().unwrap();
     assert!(out.status.success());
-    let c_lines = lines(&String::from_utf8(out.stdout).unwrap());
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.lines().any(|l| l
+            == format!(
+                "prefix {}",
+                mcl_dlf_proto::shm_prefix("/run/mcl-dlf/iceoryx2/")
+            )),
+        "the C shared-memory prefix differs:\n{text}"
+    );
+    let c_lines: BTreeSet<String> = lines(&text)
+        .into_iter()
+        .filter(|l| !l.starts_with("prefix "))
+        .collect();
     let rust = rust_lines();
     assert_eq!(
         c_lines.symmetric_difference(&rust).collect::<Vec<_>>(),

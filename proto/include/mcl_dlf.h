@@ -25,6 +25,20 @@
 #define MCL_DLF_WAKE_SCAN 2u
 #define MCL_DLF_WAKE_ODOMETRY 3u
 
+/* The daemon's iceoryx2 resource folder (its [ipc] root_path), as clients take it from their environment. A peer
+ * that uses a named folder sets it as iceoryx2's root path, normalised with one trailing '/', and the
+ * shared-memory prefix "iox2_%08x_" of mcl_dlf_shm_prefix_hash(that folder). Unset: iceoryx2's own config. */
+#define MCL_DLF_IPC_ROOT_ENV "MCL_DLF_IPC_ROOT"
+
+/* 32-bit FNV-1a of the normalised folder (mcl_dlf_proto::shm_prefix). */
+static inline uint32_t mcl_dlf_shm_prefix_hash(const char *normalized_root) {
+    uint32_t h = 2166136261u;
+    for (const unsigned char *p = (const unsigned char *)normalized_root; *p; ++p) {
+        h = (h ^ *p) * 16777619u;
+    }
+    return h;
+}
+
 #define MCL_DLF_TYPE_NAME_LIDAR_POINT "mcl_dlf::LidarPoint::v1"
 #define MCL_DLF_TYPE_NAME_SCAN_HEADER "mcl_dlf::ScanHeader::v2"
 #define MCL_DLF_TYPE_NAME_ODOMETRY "mcl_dlf::Odometry::v2"
