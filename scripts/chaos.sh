@@ -148,8 +148,10 @@ for p in "${clients[@]}"; do kill "$p" 2>/dev/null || true; done
 for p in "${clients[@]}"; do wait "$p" 2>/dev/null || true; done
 kill -TERM "$daemon" 2>/dev/null || true
 wait "$daemon" 2>/dev/null || true
-# Shared-memory files of this run still there once every process of it has ended: stale segments.
-stale=$(find /dev/shm -maxdepth 1 -name 'iox2_*' -newer "$WORK/run/.start" 2>/dev/null | wc -l)
+# Shared-memory files of this run still there once every process of it has ended: stale segments. Not iceoryx2's
+# node-id counter (*.global_mgmt), which it keeps for every later node by design (one per shared-memory prefix:
+# with MCL_DLF_IPC_ROOT naming a folder, this run may be the first to make its prefix's).
+stale=$(find /dev/shm -maxdepth 1 -name 'iox2_*' ! -name '*.global_mgmt' -newer "$WORK/run/.start" 2>/dev/null | wc -l)
 
 python3 - "$WORK/run" "$HANG_S" "$WORK" "$stale" "$MAP_SESSIONS" <<'PY'
 import glob, json, math, os, re, sys

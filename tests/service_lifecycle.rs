@@ -1,7 +1,8 @@
 //! The daemon's process lifecycle with real processes on the tiny world, served from a map file: systemd
 //! notifications (READY, WATCHDOG, RELOADING, STOPPING) on a test socket, SIGHUP reload keeping the robot,
 //! the metrics endpoint, SIGTERM → exit 0 with the state file written, and a restart that resumes the robot from
-//! its saved pose (its track goes on: `unconfirmed` at once, then `tracking` on the rest of the drive). Also: a corrupt map file at
+//! its saved pose (its track goes on: `unconfirmed` at once; the replay that follows is a new client, whose
+//! odometry is another stream, so the pose becomes a prior, `converging`, then `tracking` on the rest of the drive). Also: a corrupt map file at
 //! start exits non-zero with a clear message and writes nothing, and the shipped systemd unit passes
 //! `systemd-analyze verify`.
 //!
@@ -98,7 +99,8 @@ impl Daemon {
     }
 }
 
-/// Streams `count` scans from `start` as robot r1; returns the summary and the first fix's status.
+/// Streams `count` scans from `start` as robot r1; returns the summary and the first fix's status (the
+/// `status` column of `results.csv`).
 fn replay(world: &Path, out: &Path, start: usize, count: usize) -> (serde_json::Value, String) {
     let out_run = Command::new(common::replay_binary())
         .arg("--dataset")
@@ -133,7 +135,7 @@ fn replay(world: &Path, out: &Path, start: usize, count: usize) -> (serde_json::
     let first = csv
         .lines()
         .nth(1)
-        .and_then(|l| l.split(',').nth(2))
+        .and_then(|l| l.split(',').nth(3))
         .unwrap_or("")
         .to_string();
     (summary, first)
@@ -301,8 +303,10 @@ fn sigterm_saves_poses_sighup_keeps_robots_and_a_restart_resumes_them() {
     let r1 = r1_status(&mut Client::connect("r1").unwrap());
     assert_eq!(r1.status, WireStatus::Unconfirmed as u32, "{r1:?}");
     assert!((r1.pose.position[0] - x).abs() < 1e-6 && (r1.pose.position[1] - y).abs() < 1e-6);
+    // The replay is a new client (no saved token): its odometry does not continue the last one's, so the saved
+    // pose becomes a prior to verify (`converging`), not a track to go on with, and the filter confirms it.
     let (s2, first) = replay(&world, &work.path().join("run2"), 60, 30);
-    assert_ne!(first, "initializing", "{s2}");
+    assert_eq!(first, "converging", "{s2}");
     assert_eq!(s2["final_status"], "tracking", "{s2}\n{}", d.text());
     assert!(s2["final_error_m"].as_f64().unwrap() < 3.0, "{s2}");
     assert!(!d.text().contains("panicked"), "{}", d.text());

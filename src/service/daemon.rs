@@ -302,8 +302,19 @@ impl control::Registry for State {
         let claim = p.session.claim(token, Instant::now(), lease, new_token);
         if let Claim::Granted(_) = claim {
             // A new client: its seq and stamps start afresh, on both sides of the robot's odometry gate.
+            let last = p.robot.last_state();
             p.restart_streams(limits);
             p.robot.command(Command::NewOdometryStream);
+            if matches!(last.status, Status::Tracking | Status::Unconfirmed) {
+                // Its odometry does not continue the last client's: the robot may have moved between the two
+                // streams (a turn turns the whole track), so its last pose is a prior to verify, as after a
+                // longer stop, not a track to go on with.
+                p.robot.command(Command::Hint {
+                    pose: last.pose,
+                    sigma_xy: self.config.resume.sigma_xy,
+                    sigma_yaw: self.config.resume.sigma_yaw,
+                });
+            }
             p.robot.schedule(&self.pool);
         }
         claim

@@ -33,7 +33,8 @@ pub enum Command {
     /// Back to global localization.
     ResetGlobal,
     /// A new client took the robot over: its odometry is a new stream (its first message is the new reference;
-    /// the filter keeps its estimate).
+    /// the filter keeps its estimate). The daemon follows it with a [`Command::Hint`] at the last pose when the
+    /// robot was tracked: the two streams are not continuous.
     NewOdometryStream,
     /// Start from a pose hint in the map.
     Hint {
@@ -378,7 +379,7 @@ impl Robot {
     /// the localizer as its odometry reference, and the fused pose continues with that `T_map_odom`: when the
     /// same client streams on (its saved session token), the travel between the save and its first message after
     /// the restart moves the filter instead of being lost. A new client's odometry is a new stream (a takeover
-    /// restarts the reference, [`Command::NewOdometryStream`]). Without it, the next odometry message anchors the
+    /// restarts the reference, [`Command::NewOdometryStream`], and makes the pose a prior). Without it, the next odometry message anchors the
     /// fused pose at `pose`.
     pub fn resume(&self, pose: Pose, stamp_ns: StampNs, t_map_odom: Option<Pose>, prior: Prior) {
         self.command(match prior {
