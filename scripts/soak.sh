@@ -5,7 +5,8 @@
 # memory (and its anonymous part), its iceoryx2 shared memory, its open file descriptors, and from its metrics
 # endpoint the fixes per scan and the update latency p50 / p99 of that interval and of the trailing WINDOW
 # samples (a p99 of one minute is the 3rd-slowest of ~300 updates: too few to compare). It holds when the
-# anonymous resident memory and the trailing p99 grow less than 5 % from the second sample to the last. To tell a
+# anonymous resident memory and the p99, each over the trailing WINDOW samples (memory: their mean), grow less than
+# 5 % from the second sample to the last. ANALYSE_ONLY=1 WORK=DIR re-reads an earlier run's DIR/soak.csv. To tell a
 # daemon whose work grows from a busy machine it also records the daemon's CPU time per update, the machine's stolen
 # time and the fine stage's cache misses.
 #
@@ -28,6 +29,78 @@ ARENAS=${ARENAS:-2}
 WORK=${WORK:-$(mktemp -d)}
 mkdir -p "$WORK"
 [ -x "$BIN" ] && [ -x "$REPLAY" ] || { echo "build first: cargo build --release" >&2; exit 2; }
+
+# The report of WORK/soak.csv (WORK/soak.md, WORK/soak.svg); its status is the run's.
+report() {
+python3 - "$WORK" "$WINDOW" <<'PY'
+import csv, math, os, sys
+work, window = sys.argv[1], int(sys.argv[2])
+rows = list(csv.DictReader(open(os.path.join(work, "soak.csv"))))
+cols = [c for c in ["rss_mib", "anon_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "p50_window_ms",
+                    "p99_window_ms", "fixes_per_scan", "cpu_ms_per_update", "steal_pct",
+                    "cache_miss_pct", "busy_pct", "major_faults", "probe_ms"] if rows and c in rows[0]]
+vals = {c: [float(r[c]) for r in rows] for c in cols}
+minutes = [float(r["minute"]) for r in rows]
+# Memory over the same trailing window as the p99: the mean of each sample and the WINDOW - 1 before it (one
+# sample of a sawtooth, as the allocator's, is no measure of growth).
+if "anon_mib" in vals:
+    a = vals["anon_mib"]
+    vals["anon_window_mib"] = [sum(a[max(0, i - window + 1):i + 1]) / len(a[max(0, i - window + 1):i + 1])
+                               for i in range(len(a))]
+growth = lambda c: (vals[c][-1] / vals[c][1] - 1.0) if len(rows) > 2 and vals[c][1] > 0 else float("nan")
+g_rss, g_anon, g_p99 = growth("rss_mib"), growth("anon_mib"), growth("p99_window_ms")
+g_anon_w = growth("anon_window_mib")
+holds = len(rows) > 2 and g_anon_w < 0.05 and g_p99 < 0.05
+out = ["| minute | " + " | ".join(cols) + " |", "|" + "---:|" * (len(cols) + 1)]
+out += ["| " + " | ".join([r["minute"]] + [r[c] for c in cols]) + " |" for r in rows]
+out.append("")
+out.append(f"From the second sample to the last, over the trailing {window} samples: anonymous resident memory "
+           f"{g_anon_w:+.1%}, p99 latency {g_p99:+.1%}; at single samples: anonymous memory {g_anon:+.1%}, all "
+           f"resident memory {g_rss:+.1%}: "
+           f"{'holds' if holds else 'does NOT hold'} (bound: < +5 % each).")
+open(os.path.join(work, "soak.md"), "w").write("\n".join(out) + "\n")
+print("\n".join(out))
+
+# The plot: one panel per figure over the minutes, as plain SVG (no plotting package needed).
+W, H, PAD = 900, 150, 50
+panels = [("resident memory (and its anonymous part), MiB", [c for c in ["rss_mib", "anon_mib"] if c in vals]),
+          ("iceoryx2 shared memory, MiB", ["shm_mib"]),
+          ("open file descriptors", ["fds"]),
+          ("update latency p50 / p99 over the trailing samples, ms", ["p50_window_ms", "p99_window_ms"]),
+          ("update latency p50 / p99 of each interval, ms", ["p50_ms", "p99_ms"]),
+          ("fixes per scan", ["fixes_per_scan"]),
+          ("daemon CPU ms per update, machine steal %", [c for c in ["cpu_ms_per_update", "steal_pct"] if c in vals]),
+          ("fine-stage cache misses, % of lookups; machine busy %", [c for c in ["cache_miss_pct", "busy_pct"] if c in vals]),
+          ("daemon major page faults per interval", [c for c in ["major_faults"] if c in vals]),
+          ("machine speed probe (fixed computation), ms", [c for c in ["probe_ms"] if c in vals])]
+colors = ["#1f77b4", "#d62728"]
+svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H * len(panels) + 30}" '
+       f'font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/>',
+       f'<text x="{W / 2}" y="18" text-anchor="middle" font-size="14">Soak run: {os.path.basename(work)} '
+       f'({len(rows)} samples)</text>']
+x_max = max(minutes) if minutes else 1
+for k, (title, series) in enumerate(panels):
+    top = 30 + k * H
+    ys = [v for c in series for v in vals[c] if math.isfinite(v)] or [0.0]
+    lo, hi = 0.0, max(ys) * 1.1 or 1.0
+    sx = lambda m: PAD + (W - 2 * PAD) * (m / x_max if x_max else 0)
+    sy = lambda v: top + H - 25 - (H - 45) * (v - lo) / (hi - lo)
+    svg.append(f'<text x="{PAD}" y="{top + 12}">{title}</text>')
+    svg.append(f'<line x1="{PAD}" y1="{sy(lo)}" x2="{W - PAD}" y2="{sy(lo)}" stroke="#888"/>')
+    svg.append(f'<line x1="{PAD}" y1="{sy(lo)}" x2="{PAD}" y2="{sy(hi)}" stroke="#888"/>')
+    svg.append(f'<text x="{PAD - 5}" y="{sy(hi) + 4}" text-anchor="end">{hi:.3g}</text>')
+    svg.append(f'<text x="{PAD - 5}" y="{sy(lo) + 4}" text-anchor="end">0</text>')
+    svg.append(f'<text x="{W - PAD}" y="{sy(lo) + 15}" text-anchor="end">minute {x_max:.0f}</text>')
+    for j, c in enumerate(series):
+        pts = " ".join(f"{sx(m):.1f},{sy(v):.1f}" for m, v in zip(minutes, vals[c]) if math.isfinite(v))
+        svg.append(f'<polyline fill="none" stroke="{colors[j]}" stroke-width="2" points="{pts}"/>')
+        svg.append(f'<text x="{W - PAD - 80 * (len(series) - j)}" y="{top + 12}" fill="{colors[j]}">{c}</text>')
+svg.append("</svg>")
+open(os.path.join(work, "soak.svg"), "w").write("\n".join(svg) + "\n")
+sys.exit(0 if holds else 1)
+PY
+}
+[ "${ANALYSE_ONLY:-0}" = 1 ] && { report; exit $?; }
 
 if [ ! -f "$WORK/world/.complete" ]; then
   "$BIN" simulate --world tiny --seed 1 --drives 2 --scan-spacing 1 --force --out "$WORK/world" >/dev/null
@@ -207,62 +280,4 @@ for p in "${pids[@]}"; do wait "$p" 2>/dev/null || true; done
 kill -TERM "$daemon" 2>/dev/null || true
 wait "$daemon" 2>/dev/null || true
 
-python3 - "$WORK" <<'PY'
-import csv, math, os, sys
-work = sys.argv[1]
-rows = list(csv.DictReader(open(os.path.join(work, "soak.csv"))))
-cols = [c for c in ["rss_mib", "anon_mib", "shm_mib", "fds", "p50_ms", "p99_ms", "p50_window_ms",
-                    "p99_window_ms", "fixes_per_scan", "cpu_ms_per_update", "steal_pct",
-                    "cache_miss_pct", "busy_pct", "major_faults", "probe_ms"] if rows and c in rows[0]]
-vals = {c: [float(r[c]) for r in rows] for c in cols}
-minutes = [float(r["minute"]) for r in rows]
-growth = lambda c: (vals[c][-1] / vals[c][1] - 1.0) if len(rows) > 2 and vals[c][1] > 0 else float("nan")
-g_rss, g_anon, g_p99 = growth("rss_mib"), growth("anon_mib"), growth("p99_window_ms")
-holds = len(rows) > 2 and g_anon < 0.05 and g_p99 < 0.05
-out = ["| minute | " + " | ".join(cols) + " |", "|" + "---:|" * (len(cols) + 1)]
-out += ["| " + " | ".join([r["minute"]] + [r[c] for c in cols]) + " |" for r in rows]
-out.append("")
-out.append(f"From the second sample to the last: anonymous resident memory {g_anon:+.1%} (all resident memory "
-           f"{g_rss:+.1%}), p99 latency over the trailing samples {g_p99:+.1%}: "
-           f"{'holds' if holds else 'does NOT hold'} (bound: < +5 % each).")
-open(os.path.join(work, "soak.md"), "w").write("\n".join(out) + "\n")
-print("\n".join(out))
-
-# The plot: one panel per figure over the minutes, as plain SVG (no plotting package needed).
-W, H, PAD = 900, 150, 50
-panels = [("resident memory (and its anonymous part), MiB", [c for c in ["rss_mib", "anon_mib"] if c in vals]),
-          ("iceoryx2 shared memory, MiB", ["shm_mib"]),
-          ("open file descriptors", ["fds"]),
-          ("update latency p50 / p99 over the trailing samples, ms", ["p50_window_ms", "p99_window_ms"]),
-          ("update latency p50 / p99 of each interval, ms", ["p50_ms", "p99_ms"]),
-          ("fixes per scan", ["fixes_per_scan"]),
-          ("daemon CPU ms per update, machine steal %", [c for c in ["cpu_ms_per_update", "steal_pct"] if c in vals]),
-          ("fine-stage cache misses, % of lookups; machine busy %", [c for c in ["cache_miss_pct", "busy_pct"] if c in vals]),
-          ("daemon major page faults per interval", [c for c in ["major_faults"] if c in vals]),
-          ("machine speed probe (fixed computation), ms", [c for c in ["probe_ms"] if c in vals])]
-colors = ["#1f77b4", "#d62728"]
-svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H * len(panels) + 30}" '
-       f'font-family="sans-serif" font-size="12"><rect width="100%" height="100%" fill="white"/>',
-       f'<text x="{W / 2}" y="18" text-anchor="middle" font-size="14">Soak run: {os.path.basename(work)} '
-       f'({len(rows)} samples)</text>']
-x_max = max(minutes) if minutes else 1
-for k, (title, series) in enumerate(panels):
-    top = 30 + k * H
-    ys = [v for c in series for v in vals[c] if math.isfinite(v)] or [0.0]
-    lo, hi = 0.0, max(ys) * 1.1 or 1.0
-    sx = lambda m: PAD + (W - 2 * PAD) * (m / x_max if x_max else 0)
-    sy = lambda v: top + H - 25 - (H - 45) * (v - lo) / (hi - lo)
-    svg.append(f'<text x="{PAD}" y="{top + 12}">{title}</text>')
-    svg.append(f'<line x1="{PAD}" y1="{sy(lo)}" x2="{W - PAD}" y2="{sy(lo)}" stroke="#888"/>')
-    svg.append(f'<line x1="{PAD}" y1="{sy(lo)}" x2="{PAD}" y2="{sy(hi)}" stroke="#888"/>')
-    svg.append(f'<text x="{PAD - 5}" y="{sy(hi) + 4}" text-anchor="end">{hi:.3g}</text>')
-    svg.append(f'<text x="{PAD - 5}" y="{sy(lo) + 4}" text-anchor="end">0</text>')
-    svg.append(f'<text x="{W - PAD}" y="{sy(lo) + 15}" text-anchor="end">minute {x_max:.0f}</text>')
-    for j, c in enumerate(series):
-        pts = " ".join(f"{sx(m):.1f},{sy(v):.1f}" for m, v in zip(minutes, vals[c]) if math.isfinite(v))
-        svg.append(f'<polyline fill="none" stroke="{colors[j]}" stroke-width="2" points="{pts}"/>')
-        svg.append(f'<text x="{W - PAD - 80 * (len(series) - j)}" y="{top + 12}" fill="{colors[j]}">{c}</text>')
-svg.append("</svg>")
-open(os.path.join(work, "soak.svg"), "w").write("\n".join(svg) + "\n")
-sys.exit(0 if holds else 1)
-PY
+report
