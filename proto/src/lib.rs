@@ -15,8 +15,13 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 mod ipc_root;
+mod scan_codec;
 pub use ipc_root::{
     IPC_ROOT_ENV, IpcRootError, MAX_IPC_ROOT_LEN, ipc_config, normalized_root, shm_prefix,
+};
+pub use scan_codec::{
+    CodecError, PointEncoding, SCAN_CODEC_HEADER_LEN, SCAN_CODEC_MAGIC, SCAN_CODEC_VERSION,
+    decode_points, encode_points,
 };
 
 /// Version of this protocol; carried in every header and checked by the daemon.
