@@ -35,8 +35,12 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// The localization daemon: one resident map, many robots over iceoryx2 shared memory.
     Serve(cli::serve::ServeArgs),
-    /// Stream a recorded drive into the running daemon over iceoryx2 and score the poses it publishes.
+    /// Stream a recorded drive into the running daemon (iceoryx2, or zenoh from another host) and score its poses.
     Replay(cli::replay::ReplayArgs),
+    /// A zenoh router for a fleet that spans hosts (robots and daemons connect to it).
+    Router(cli::router::RouterArgs),
+    /// The fleet's state over zenoh: each robot's status as the daemon that holds it publishes it.
+    Watch(cli::watch::WatchArgs),
     /// The whole system on its embedded default: simulated campus → map → daemon → two robots over IPC → tables.
     Demo(cli::demo::DemoArgs),
 }
@@ -63,6 +67,8 @@ fn main() -> ExitCode {
         Command::Eval(args) => cli::eval::run(args),
         Command::Serve(args) => cli::serve::run(args),
         Command::Demo(args) => cli::demo::run(args),
+        Command::Router(args) => cli::router::run(args),
+        Command::Watch(args) => cli::watch::run(args),
         Command::Replay(args) => return cli::replay::main_with(args),
     };
     match result {

@@ -1,6 +1,8 @@
 //! The Python client (`clients/python`, on the PyPI iceoryx2 bindings) against the real daemon: the tiny world's
 //! map drive served as a map file, 50 scans of the other drive dumped by `mcl-dlf-replay --dump`, and
-//! `tests/python/test_service_client.py` run by pytest in the venv of `scripts/pyenv-client.sh` (pinned versions).
+//! `tests/python/test_service_client.py` (iceoryx2) and `tests/python/test_remote_client.py` (zenoh, PyPI
+//! eclipse-zenoh, to the daemon's `[zenoh]` listener on the loopback) run by pytest in the venv of
+//! `scripts/pyenv-client.sh` (pinned versions).
 //! Skipped with a printed reason only when `python3` is absent. Wall time: about 25 s (plus the venv once).
 
 use std::io::{BufRead, BufReader};
@@ -12,7 +14,7 @@ use std::time::{Duration, Instant};
 mod common;
 
 #[test]
-fn the_python_client_localizes_a_robot_over_ipc() {
+fn the_python_client_localizes_a_robot_over_ipc_and_over_zenoh() {
     if Command::new("python3").arg("--version").output().is_err() {
         println!("SKIPPED: python3 is not installed");
         return;
@@ -70,7 +72,21 @@ fn the_python_client_localizes_a_robot_over_ipc() {
     // MCL_DLF_IPC_ROOT in both environments (the Python client derives the shared-memory prefix itself).
     let ipc_root = work.path().join("run/iceoryx2");
     let config = work.path().join("daemon.toml");
-    std::fs::write(&config, "workers = 2\n[ipc]\nhousekeeping_s = 0.5\n").unwrap();
+    // Also over zenoh, listening on a free port of the loopback (tests/python/test_remote_client.py).
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    std::fs::write(
+        &config,
+        format!(
+            "workers = 2\n[ipc]\nhousekeeping_s = 0.5\n[zenoh]\nenabled = true\nlisten = [\"{endpoint}\"]\n\
+             prefix = \"py-fleet\"\n"
+        ),
+    )
+    .unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_mcl-dlf"))
         .arg("serve")
         .arg("--config")
@@ -114,8 +130,10 @@ fn the_python_client_localizes_a_robot_over_ipc() {
     let out = Command::new(&python)
         .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
         .arg(root.join("tests/python/test_service_client.py"))
+        .arg(root.join("tests/python/test_remote_client.py"))
         .env("PYTHONPATH", root.join("clients/python"))
         .env("MCL_DLF_DUMP", &dump)
+        .env("MCL_DLF_ZENOH", &endpoint)
         .env(mcl_dlf_proto::IPC_ROOT_ENV, &ipc_root)
         .output()
         .unwrap();
@@ -130,6 +148,6 @@ fn the_python_client_localizes_a_robot_over_ipc() {
         "pytest failed:\n{text}\n--- daemon log ---\n{}",
         log.lock().unwrap().join("\n")
     );
-    assert!(text.contains("2 passed"), "{text}");
+    assert!(text.contains("4 passed"), "{text}");
     assert!(daemon.child().try_wait().unwrap().is_none(), "daemon died");
 }

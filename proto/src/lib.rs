@@ -14,8 +14,11 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub mod fleet_keys;
+mod frame;
 mod ipc_root;
 mod scan_codec;
+pub use frame::{FrameError, Plain, from_bytes, split_message, to_bytes};
 pub use ipc_root::{
     IPC_ROOT_ENV, IpcRootError, MAX_IPC_ROOT_LEN, ipc_config, normalized_root, shm_prefix,
 };
@@ -871,6 +874,13 @@ pub struct TypeLayout {
     pub align: usize,
     /// Top-level fields in declaration order with their byte offsets.
     pub fields: Vec<(&'static str, usize)>,
+    /// The size of each field of `fields`, in the same order.
+    pub field_sizes: Vec<usize>,
+}
+
+/// The size of the field that `_field` projects to (the layout macro's way to size a field without a value).
+fn field_size<T, F>(_field: fn(&T) -> &F) -> usize {
+    core::mem::size_of::<F>()
 }
 
 macro_rules! layout {
@@ -880,6 +890,7 @@ macro_rules! layout {
             size: core::mem::size_of::<$t>(),
             align: core::mem::align_of::<$t>(),
             fields: vec![$((stringify!($f), core::mem::offset_of!($t, $f))),*],
+            field_sizes: vec![$(field_size(|t: &$t| &t.$f)),*],
         }
     };
 }

@@ -9,9 +9,11 @@ pub mod inspect;
 pub mod map;
 pub mod register;
 pub mod replay;
+pub mod router;
 pub mod serve;
 pub mod simulate;
 pub mod train;
+pub mod watch;
 pub mod weights;
 
 /// Creates the folder an output file goes into (`out/scan.png` in a fresh clone has no `out/` yet).

@@ -88,6 +88,70 @@ pub struct ReplayArgs {
     /// may not know the robot); the session token keeps it the same robot. 0: never.
     #[arg(long, default_value_t = 2.0)]
     reconnect_s: f64,
+    /// How to reach the daemon: `iceoryx2` (on this host) or `zenoh` (from another host, with --connect).
+    #[arg(long, value_enum, default_value_t = TransportArg::Iceoryx2)]
+    transport: TransportArg,
+    /// With --transport zenoh: the endpoint of a zenoh router or of a daemon that listens, e.g.
+    /// `tcp/10.0.0.1:7447` (repeat for several).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// With --transport zenoh: the fleet's key prefix (the daemons' `[zenoh] prefix`).
+    #[arg(long, default_value = "mcl-dlf")]
+    prefix: String,
+    /// With --transport zenoh: how scans are sent: `f32` (lossless, 16 B a point), `f16` (8 B), or
+    /// `quantized` (8 B, 5 mm steps).
+    #[arg(long, value_enum, default_value_t = EncodingArg::Quantized)]
+    encoding: EncodingArg,
+    /// With --transport zenoh: do not LZ4-compress the scans' points.
+    #[arg(long)]
+    no_lz4: bool,
+}
+
+/// `--transport`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum TransportArg {
+    /// iceoryx2 shared memory, on the daemon's host.
+    Iceoryx2,
+    /// zenoh, from any host that reaches the fleet.
+    Zenoh,
+}
+
+/// `--encoding`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum EncodingArg {
+    F32,
+    F16,
+    Quantized,
+}
+
+impl ReplayArgs {
+    /// The zenoh options of the arguments (checked), or `None` for iceoryx2.
+    fn zenoh(&self) -> anyhow::Result<Option<mcl_dlf_client::ZenohOptions>> {
+        use mcl_dlf::service::fleet::config::{check_endpoint, check_prefix};
+        if self.transport == TransportArg::Iceoryx2 {
+            if !self.connect.is_empty() {
+                anyhow::bail!("--connect is for --transport zenoh");
+            }
+            return Ok(None);
+        }
+        if self.connect.is_empty() {
+            anyhow::bail!("--transport zenoh needs --connect tcp/<host>:<port>");
+        }
+        for e in &self.connect {
+            check_endpoint(e).map_err(|r| anyhow::anyhow!("--connect {r}"))?;
+        }
+        check_prefix(&self.prefix).map_err(|r| anyhow::anyhow!("--prefix {r}"))?;
+        Ok(Some(mcl_dlf_client::ZenohOptions {
+            connect: self.connect.clone(),
+            prefix: self.prefix.clone(),
+            encoding: match self.encoding {
+                EncodingArg::F32 => mcl_dlf_proto::PointEncoding::F32,
+                EncodingArg::F16 => mcl_dlf_proto::PointEncoding::F16,
+                EncodingArg::Quantized => mcl_dlf_proto::PointEncoding::Quantized { step_m: 0.005 },
+            },
+            lz4: !self.no_lz4,
+        }))
+    }
 }
 
 /// The stream: (stamp as sent, order within a stamp: odometry first, event).
@@ -279,6 +343,9 @@ struct Summary {
     /// where it ran and was rejected.
     fine_accepted: FineFigures,
     fine_rejected: FineFigures,
+    /// Scan published → its fix received, milliseconds (the transport both ways and the daemon's update; with
+    /// `--rate max` the client polls every 2 ms).
+    fix_latency_ms: Option<Spread>,
     wall_s: f64,
 }
 
@@ -483,7 +550,7 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     if args.dump {
         return dump(&args.out, &drive.session, &drive.events);
     }
-    let mut client = connect(&args.robot, args.wait_daemon_s)?;
+    let mut client = connect(&args.robot, args.wait_daemon_s, args.zenoh()?.as_ref())?;
     if args.reset {
         client.reset_global()?;
     }
@@ -534,6 +601,36 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// When each scan went out, and how long its fix took to come back.
+#[derive(Default)]
+struct Latency {
+    sent: HashMap<i64, Instant>,
+    ms: Vec<f64>,
+}
+
+impl Latency {
+    fn sent(&mut self, stamp_ns: i64) {
+        self.sent.insert(stamp_ns, Instant::now());
+    }
+
+    /// Receives what arrived into `poses`, timing the fixes of scans sent.
+    fn receive(
+        &mut self,
+        client: &mut Client,
+        poses: &mut Vec<PoseEstimate>,
+    ) -> anyhow::Result<()> {
+        let fresh = client.receive_poses()?;
+        let now = Instant::now();
+        for e in fresh.iter().filter(|e| is_fix(e)) {
+            if let Some(at) = self.sent.remove(&e.stamp_ns) {
+                self.ms.push(now.duration_since(at).as_secs_f64() * 1e3);
+            }
+        }
+        poses.extend(fresh);
+        Ok(())
+    }
+}
+
 /// Streams the drive (paced by `speed`, or lock-step without), collecting the daemon's answers, then waits
 /// `--settle-s` for the last ones. Counts what was sent into `summary`.
 fn stream(
@@ -546,6 +643,7 @@ fn stream(
     // The daemon's scan counters for this robot before this run (lock-step counts from here).
     let base_accounted = client.robot_status().map_or(0, |r| accounted(&r));
     let mut poses: Vec<PoseEstimate> = Vec::new();
+    let mut latency = Latency::default();
     let t_wall = Instant::now();
     let t0 = drive.t0();
     for (stamp, _, ev) in &drive.events {
@@ -562,17 +660,19 @@ fn stream(
             }
             Event::Scan(i) => {
                 send_scan(client, &drive.session, *i, *stamp)?;
+                latency.sent(*stamp);
                 summary.scans_sent += 1;
                 if speed.is_none() {
                     let done = base_accounted + summary.scans_sent as u64;
                     let timeout = Duration::from_secs_f64(args.answer_timeout_s.max(0.0));
-                    if !wait_accounted(client, done, timeout, &mut poses)? {
+                    if !wait_accounted(client, done, timeout, &mut poses, &mut latency)? {
                         summary.lockstep_timeouts += 1;
                     }
                 }
             }
         }
-        let fresh = client.receive_poses()?;
+        let before = poses.len();
+        latency.receive(client, &mut poses)?;
         if args.reconnect_s > 0.0
             && client.keep_registered(Duration::from_secs_f64(args.reconnect_s.min(3600.0)))?
         {
@@ -583,17 +683,17 @@ fn stream(
             );
         }
         if args.progress
-            && let Some(e) = fresh.iter().rev().find(|e| is_fix(e))
+            && let Some(e) = poses[before..].iter().rev().find(|e| is_fix(e))
         {
             println!("{}", progress_line(drive, e, summary.scans_sent));
         }
-        poses.extend(fresh);
     }
     let settle = Instant::now();
     while settle.elapsed().as_secs_f64() < args.settle_s {
         std::thread::sleep(Duration::from_millis(20));
-        poses.extend(client.receive_poses()?);
+        latency.receive(client, &mut poses)?;
     }
+    summary.fix_latency_ms = Spread::of(latency.ms);
     Ok(poses)
 }
 
@@ -769,12 +869,13 @@ fn wait_accounted(
     done: u64,
     timeout: Duration,
     poses: &mut Vec<PoseEstimate>,
+    latency: &mut Latency,
 ) -> anyhow::Result<bool> {
     let t0 = Instant::now();
     loop {
-        poses.extend(client.receive_poses()?);
+        latency.receive(client, poses)?;
         if client.robot_status().is_ok_and(|r| accounted(&r) >= done) {
-            poses.extend(client.receive_poses()?);
+            latency.receive(client, poses)?;
             return Ok(true);
         }
         if t0.elapsed() >= timeout {
@@ -784,13 +885,22 @@ fn wait_accounted(
     }
 }
 
-/// Connects and registers, retrying for up to `wait_s` seconds while the daemon is not there yet.
-fn connect(robot: &str, wait_s: f64) -> anyhow::Result<Client> {
+/// Connects (over iceoryx2, or over zenoh with `remote`) and registers, retrying for up to `wait_s` seconds
+/// while the daemon is not there yet.
+fn connect(
+    robot: &str,
+    wait_s: f64,
+    remote: Option<&mcl_dlf_client::ZenohOptions>,
+) -> anyhow::Result<Client> {
     let env = mcl_dlf::service::ipc_env::IpcConfig::for_client()?;
     tracing::debug!("{env}");
     let t = Instant::now();
     loop {
-        let attempt = Client::connect(robot).and_then(|mut c| c.register().map(|_| c));
+        let client = match remote {
+            Some(options) => Client::connect_zenoh(robot, options),
+            None => Client::connect(robot),
+        };
+        let attempt = client.and_then(|mut c| c.register().map(|_| c));
         match attempt {
             Ok(c) => return Ok(c),
             Err(mcl_dlf_client::ClientError::Ipc { .. })
@@ -922,6 +1032,12 @@ fn print_table(s: &Summary, out: &Path) {
         println!(
             "  fine         {} accepted (fitness median {:.2}), {} rejected",
             s.fine_accepted.fixes, fit.median, s.fine_rejected.fixes
+        );
+    }
+    if let Some(l) = &s.fix_latency_ms {
+        println!(
+            "  latency      scan → fix median {:.1} ms, mean {:.1} ms, max {:.1} ms",
+            l.median, l.mean, l.max
         );
     }
     println!("  report       {}", out.display());

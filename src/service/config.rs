@@ -33,6 +33,8 @@ pub struct ServiceConfig {
     pub resume: ResumeConfig,
     /// The optional Prometheus endpoint.
     pub metrics: MetricsConfig,
+    /// The optional zenoh transport: robots on other hosts, and the daemons of one fleet.
+    pub zenoh: super::fleet::config::ZenohConfig,
 }
 
 /// How saved poses are used at start.
@@ -110,6 +112,7 @@ impl Default for ServiceConfig {
             localizer: LocalizerConfig::default(),
             resume: ResumeConfig::default(),
             metrics: MetricsConfig::default(),
+            zenoh: Default::default(),
         }
     }
 }
@@ -425,6 +428,9 @@ impl ServiceConfig {
                 key: "metrics.listen".into(),
                 reason,
             })?;
+        self.zenoh
+            .validate()
+            .map_err(|(key, reason)| ConfigError::Invalid { key, reason })?;
         let n = self.robots.len();
         check(
             "robots",

@@ -13,9 +13,13 @@
 
 use super::config::{ConfigError, RobotConfig, ServiceConfig};
 use super::control;
+use super::fleet::decode::decode_request;
+use super::fleet::link::{self, FleetLink, max_scan_bytes};
+use super::fleet::ownership::{Action, Decision, Fleet};
 use super::handle::{ControlHandle, RunExit};
 use super::limits::{HeapTrim, ResidentMemory, ScanBudget};
-use super::ports::{self, ControlPort, Rejection, RejectionLog, RobotPorts, ScanLimits};
+use super::outputs::PoseOutputs;
+use super::ports::{self, ControlPort, Inputs, Rejection, RejectionLog, RobotPorts, ScanLimits};
 use super::registry::Registry;
 use super::robot::{Command, Prior, Robot};
 use super::run_queue::RunQueue;
@@ -26,7 +30,7 @@ use super::state::{
     write_state,
 };
 use super::{ServiceError, Svc};
-use crate::geometry::pose_from_xy_yaw;
+use crate::geometry::{Pose, pose_from_xy_yaw};
 use crate::localizer::Status;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -43,6 +47,18 @@ use std::time::{Duration, Instant};
 
 /// How often the allocator's free pages are handed back to the system.
 const HEAP_TRIM_EVERY: Duration = Duration::from_secs(60);
+/// How often the fleet's orphans are looked at (when the daemon has zenoh).
+const FLEET_TICK: Duration = Duration::from_millis(100);
+
+mod fleet_ops;
+
+/// The daemon's part in a fleet: its zenoh session and its view of who owns which robot.
+struct FleetState {
+    link: FleetLink,
+    view: Fleet,
+    /// When the robots' statuses last went out.
+    statuses_at: Instant,
+}
 
 /// Everything the event loop mutates, apart from the control server.
 struct State {
@@ -68,6 +84,8 @@ struct State {
     resident: ResidentMemory,
     /// The allocator's free pages handed back every minute.
     heap_trim: HeapTrim,
+    /// The zenoh transport and the fleet, when `[zenoh] enabled`.
+    fleet: Option<FleetState>,
 }
 
 /// The daemon: construct with [`Daemon::new`], then [`Daemon::run`] on the thread that should be the IPC thread.
@@ -85,6 +103,7 @@ impl Daemon {
         let node = ports::open_node(&config.ipc)?;
         let wake = ports::open_wake(&node, &config.ipc)?;
         let control_port = ports::open_control(&node, &config.ipc)?;
+        let fleet = open_fleet(&config, &wake.service)?;
         let pool = worker_pool(config.workers, config.worker_nice)?;
         let run_queue = Arc::new(RunQueue::new(pool.current_num_threads()));
         let robots = Registry::new(config.ipc.max_robots);
@@ -109,6 +128,7 @@ impl Daemon {
             scan_budget,
             resident,
             heap_trim: HeapTrim::new(HEAP_TRIM_EVERY, Instant::now()),
+            fleet,
         };
         for r in &robots_cfg {
             state.add_configured(r)?;
@@ -172,6 +192,14 @@ impl Daemon {
         let tick_guard = waitset
             .attach_interval(tick)
             .map_err(|e| ServiceError::ipc("attaching the housekeeping tick", e))?;
+        let fleet_guard = match self.state.fleet {
+            Some(_) => Some(
+                waitset
+                    .attach_interval(FLEET_TICK)
+                    .map_err(|e| ServiceError::ipc("attaching the fleet tick", e))?,
+            ),
+            None => None,
+        };
         let (listener, port, state) = (&self.listener, &self.control_port, &mut self.state);
         // Messages sent before the loop started have already notified; drain them once.
         state.drain(port);
@@ -190,6 +218,8 @@ impl Daemon {
                         }
                     } else if id.has_event_from(&tick_guard) {
                         state.housekeeping();
+                    } else if fleet_guard.as_ref().is_some_and(|g| id.has_event_from(g)) {
+                        state.fleet_tick();
                     }
                     state.apply_reload();
                     state.drain(port);
@@ -212,6 +242,34 @@ impl Daemon {
             }
         }
     }
+}
+
+/// Opens the zenoh session of `[zenoh]`, when enabled, waking the IPC thread through the wake-up event.
+fn open_fleet(
+    config: &ServiceConfig,
+    wake: &event::PortFactory<Svc>,
+) -> Result<Option<FleetState>, ServiceError> {
+    let z = &config.zenoh;
+    if !z.enabled {
+        return Ok(None);
+    }
+    let notifier = wake
+        .notifier_builder()
+        .create()
+        .map_err(|e| ServiceError::ipc("wake-up notifier of the zenoh transport", e))?;
+    let wake: link::Wake = Arc::new(move || {
+        if let Err(e) = notifier.notify() {
+            tracing::debug!("waking the IPC thread from zenoh failed: {e:?}");
+        }
+    });
+    let link = FleetLink::open(z, wake)?;
+    let settle = Duration::from_secs_f64(z.takeover_settle_s);
+    let view = Fleet::new(link.me().clone(), settle, z.takeover);
+    Ok(Some(FleetState {
+        link,
+        view,
+        statuses_at: Instant::now(),
+    }))
 }
 
 /// The compute pool: `workers` threads (0: one per core), each `nice` steps nicer than the IPC thread.
@@ -289,7 +347,7 @@ impl control::Registry for State {
     fn register(&mut self, id: RobotId) -> Result<NonZeroU64, String> {
         let token = new_token();
         let session = Session::held(token, Instant::now());
-        State::register(self, id, session).map_err(|e| e.to_string())?;
+        State::register(self, id, session, false).map_err(|e| e.to_string())?;
         Ok(token)
     }
 
@@ -382,9 +440,12 @@ impl control::Registry for State {
 impl State {
     /// Each robot's last pose, as the state file keeps it.
     fn saved_state(&self) -> SavedState {
+        // A remote robot's state lives in the fleet (its owner's status samples), not in one daemon's file: a
+        // daemon that restarts must not take it back from the daemon that took it over.
         let robots = self
             .robots
             .iter()
+            .filter(|(_, p)| !p.is_remote())
             .map(|(id, p)| {
                 let token = p.session.token();
                 saved_robot(id, p.robot.last_state(), self.resumed.get(id), token)
@@ -413,31 +474,61 @@ impl State {
         self.checkpoint = (Instant::now(), fails);
     }
 
-    /// Creates a robot's services, ports and worker for the holder of `session`, and adds it to the registry.
-    fn register(&mut self, id: RobotId, session: Session) -> Result<(), ServiceError> {
+    /// Creates a robot's services, ports and worker for the holder of `session`, and adds it to the registry:
+    /// on this host's iceoryx2, or (`remote`) on zenoh, owned by this daemon.
+    fn register(
+        &mut self,
+        id: RobotId,
+        session: Session,
+        remote: bool,
+    ) -> Result<(), ServiceError> {
         if self.robots.contains(&id) || self.robots.is_full() {
             return Err(ServiceError::Registry {
                 robot: id.as_str().to_string(),
                 reason: "registered already, or the registry is full".into(),
             });
         }
-        let (inputs, publisher) = ports::open_robot(&self.node, &id, &self.config.ipc)?;
+        let ipc = &self.config.ipc;
+        let (inputs, local) = match (&self.fleet, remote) {
+            (Some(f), true) => {
+                let max_bytes = max_scan_bytes(ipc.max_points);
+                let inputs = f.link.remote_inputs(&id, max_bytes, ipc.odometry_buffer)?;
+                (Inputs::Remote(inputs), None)
+            }
+            (None, true) => {
+                return Err(ServiceError::Unsupported(
+                    "a remote robot without [zenoh] enabled".into(),
+                ));
+            }
+            (_, false) => {
+                let (inputs, publisher) = ports::open_robot(&self.node, &id, ipc)?;
+                (Inputs::Local(inputs), Some(publisher))
+            }
+        };
+        let (remote_pose, status) = match &self.fleet {
+            Some(f) => {
+                let out = f.link.outputs(&id)?;
+                (Some(out.pose), Some(out.status))
+            }
+            None => (None, None),
+        };
         let robot = Arc::new(Robot::new(
             id,
             &self.map,
             self.config.localizer,
-            publisher,
+            PoseOutputs::new(local, remote_pose),
             self.control.metrics().update_latency(id.as_str()),
             self.run_queue.clone(),
         ));
         let limits = self.config.localizer.odometry_limits();
-        let ports = RobotPorts::new(robot, session, inputs, limits);
+        let ports = RobotPorts::new(robot, session, inputs, status, limits);
         let added = self.robots.add(id, ports);
         added.map_err(|e| ServiceError::Registry {
             robot: id.as_str().to_string(),
             reason: e.to_string(),
         })?;
-        tracing::info!(robot = id.as_str(), "robot registered");
+        let over = if remote { "zenoh" } else { "iceoryx2" };
+        tracing::info!(robot = id.as_str(), "robot registered (over {over})");
         Ok(())
     }
 
@@ -451,7 +542,7 @@ impl State {
             },
         })?;
         // Nobody holds its session yet: the first client to register it does.
-        self.register(id, Session::Open)?;
+        self.register(id, Session::Open, false)?;
         if let Some([x, y, yaw]) = r.initial_pose
             && let Some(ports) = self.robots.get(&id)
         {
@@ -468,6 +559,7 @@ impl State {
     /// Handles everything pending, without blocking: control requests first, then every robot's inputs.
     fn drain(&mut self, port: &ControlPort) {
         port.drain(self);
+        self.drain_fleet();
         let limits = ScanLimits {
             max_points: self.config.ipc.max_points,
             queue_depth: self.config.ipc.scan_queue_depth,
@@ -535,7 +627,7 @@ impl State {
                 tracing::warn!(robot = name, "state file: too many robots, not resumed");
                 return;
             }
-            if let Err(e) = self.register(step.id, session) {
+            if let Err(e) = self.register(step.id, session, false) {
                 tracing::warn!(robot = name, "state file: registering failed: {e}");
                 return;
             }
@@ -634,7 +726,7 @@ impl State {
             if let Ok(id) = RobotId::new(&r.id)
                 && !self.robots.contains(&id)
                 && !self.robots.is_full()
-                && let Err(e) = self.register(id, Session::Open)
+                && let Err(e) = self.register(id, Session::Open, false)
             {
                 tracing::warn!(
                     robot = r.id.as_str(),

@@ -4,6 +4,7 @@
 //! - `shared_map`: loading the map and descriptor once (`shared_map::load_map_and_descriptor`).
 //! - `wire`: wire ↔ library conversions and the input checks (pure).
 //! - `robot`: one robot's localizer, inbox and worker on the compute pool.
+//! - `outputs`: where a robot's poses go (iceoryx2, zenoh or both).
 //! - `registry`: the one robot registry (the IPC thread's ports by robot, and the same robots for other threads).
 //! - `session`: who may speak for a robot (per-robot session tokens with a lease; pure).
 //! - `control`: the control protocol, a pure function of the request and a robot registry.
@@ -12,6 +13,7 @@
 //! - `handle`: the control plane's handle on the IPC thread (stop, reload, heartbeat, status line).
 //! - `daemon`: the IPC thread, as wiring: a WaitSet on the wake-up event and the housekeeping tick.
 //! - [`supervisor`]: the process: tokio control plane (signals, reload, systemd notify/watchdog, metrics).
+//! - [`fleet`]: robots on other hosts over zenoh, and the daemons of one fleet (`[zenoh]`).
 //! - `notify`: systemd notifications; `metrics`: Prometheus.
 //! - [`ipc_env`]: iceoryx2's log routed through tracing, the iceoryx2 config in use, and why its folder is
 //!   unusable.
@@ -22,6 +24,7 @@
 pub mod config;
 pub(crate) mod control;
 pub(crate) mod daemon;
+pub mod fleet;
 #[doc(hidden)]
 pub mod fuzzing;
 pub(crate) mod handle;
@@ -29,6 +32,7 @@ pub mod ipc_env;
 pub(crate) mod limits;
 pub(crate) mod metrics;
 pub(crate) mod notify;
+pub(crate) mod outputs;
 pub(crate) mod ports;
 pub(crate) mod registry;
 pub(crate) mod robot;
@@ -153,6 +157,9 @@ pub enum ServiceError {
         /// Why.
         reason: String,
     },
+    /// The zenoh transport could not be set up (`[zenoh]`).
+    #[error(transparent)]
+    Fleet(#[from] fleet::FleetError),
     /// The compute pool could not be built.
     #[error("worker pool: {0}")]
     Pool(String),

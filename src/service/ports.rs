@@ -7,6 +7,8 @@
 
 use super::config::IpcConfig;
 use super::control;
+use super::fleet::decode::{decode_odometry, decode_scan};
+use super::fleet::link::{Arrived, RemoteInputs, StatusPublisher};
 use super::limits::{ScanBudget, queued_bytes};
 use super::registry::Entry;
 use super::robot::{Robot, ScanJob};
@@ -37,6 +39,7 @@ const POSE_BUFFER: usize = 1024;
 const MAX_POSE_SUBSCRIBERS: usize = 8;
 
 type ScanSubscriber = Subscriber<Svc, [LidarPoint], ScanHeader>;
+type ScanSample = iceoryx2::sample::Sample<Svc, [LidarPoint], ScanHeader>;
 type OdomSubscriber = Subscriber<Svc, Odometry, ()>;
 type ControlServer = Server<Svc, ControlRequest, (), ControlResponse, ()>;
 
@@ -176,6 +179,43 @@ pub(crate) struct RobotInputs {
     _pose_service: publish_subscribe::PortFactory<Svc, PoseEstimate, ()>,
 }
 
+/// Where a robot's inputs come from: its iceoryx2 subscribers on this host, or its zenoh mailboxes.
+pub(crate) enum Inputs {
+    /// A robot on this host.
+    Local(RobotInputs),
+    /// A robot on another host, owned by this daemon.
+    Remote(RemoteInputs),
+}
+
+impl Inputs {
+    /// Whether the robot is a remote one.
+    pub(crate) fn is_remote(&self) -> bool {
+        matches!(self, Inputs::Remote(_))
+    }
+}
+
+/// A scan as taken from its port: shared memory borrowed from iceoryx2, or the points decoded from zenoh.
+enum ScanIn {
+    Shared(ScanSample),
+    Copied(ScanHeader, Vec<LidarPoint>),
+}
+
+impl ScanIn {
+    fn header(&self) -> ScanHeader {
+        match self {
+            ScanIn::Shared(s) => *s.user_header(),
+            ScanIn::Copied(h, _) => *h,
+        }
+    }
+
+    fn points(&self) -> &[LidarPoint] {
+        match self {
+            ScanIn::Shared(s) => s.payload(),
+            ScanIn::Copied(_, p) => p,
+        }
+    }
+}
+
 /// Opens a robot's scan, odometry and pose services; returns its inputs and its pose publisher.
 pub(crate) fn open_robot(
     node: &Node<Svc>,
@@ -257,7 +297,9 @@ pub(crate) struct RobotPorts {
     pub(crate) robot: Arc<Robot>,
     /// Who may speak for the robot: every input must carry this session's token.
     pub(crate) session: Session,
-    inputs: RobotInputs,
+    inputs: Inputs,
+    /// Its status on zenoh, when the daemon has zenoh.
+    pub(crate) status: Option<StatusPublisher>,
     scan_cursor: StreamCursor,
     /// The odometry gate of the IPC side: the localizer's rules, applied before anything is fused or published.
     odom_gate: OdometryGate,
@@ -276,15 +318,62 @@ impl RobotPorts {
     pub(crate) fn new(
         robot: Arc<Robot>,
         session: Session,
-        inputs: RobotInputs,
+        inputs: Inputs,
+        status: Option<StatusPublisher>,
         limits: OdometryLimits,
     ) -> Self {
         Self {
             robot,
             session,
             inputs,
+            status,
             scan_cursor: StreamCursor::default(),
             odom_gate: OdometryGate::new(limits),
+        }
+    }
+
+    /// Whether the robot is on another host (its inputs come over zenoh).
+    pub(crate) fn is_remote(&self) -> bool {
+        self.inputs.is_remote()
+    }
+
+    /// The next odometry message, or the error code of one that could not be read; `None` when none waits.
+    fn next_odometry(&mut self) -> Option<Result<Odometry, ErrorCode>> {
+        match &mut self.inputs {
+            Inputs::Local(i) => match i.odom.receive() {
+                Ok(Some(sample)) => Some(Ok(*sample.payload())),
+                Ok(None) => None,
+                Err(e) => {
+                    let id = self.robot.id().as_str();
+                    tracing::warn!(robot = id, "receiving odometry failed: {e:?}");
+                    None
+                }
+            },
+            Inputs::Remote(r) => match r.odometry.pop()? {
+                Arrived::Bytes(b) => Some(decode_odometry(&b)),
+                Arrived::Oversized => Some(Err(ErrorCode::MalformedMessage)),
+            },
+        }
+    }
+
+    /// The next scan, or the error code of one that could not be read; `None` when none waits.
+    fn next_scan(&mut self, max_points: usize) -> Option<Result<ScanIn, ErrorCode>> {
+        match &mut self.inputs {
+            Inputs::Local(i) => match i.scan.receive() {
+                Ok(Some(s)) => Some(Ok(ScanIn::Shared(s))),
+                Ok(None) => None,
+                Err(e) => {
+                    let id = self.robot.id().as_str();
+                    tracing::warn!(robot = id, "receiving a scan failed: {e:?}");
+                    None
+                }
+            },
+            Inputs::Remote(r) => match r.scans.pop()? {
+                Arrived::Bytes(b) => {
+                    Some(decode_scan(&b, max_points).map(|(h, p)| ScanIn::Copied(h, p)))
+                }
+                Arrived::Oversized => Some(Err(ErrorCode::TooManyPoints)),
+            },
         }
     }
 
@@ -311,13 +400,13 @@ impl RobotPorts {
     fn drain_odometry(&mut self, now: Instant, rejected: &mut Vec<Rejection>) -> bool {
         let id = *self.robot.id();
         let mut work = false;
-        loop {
-            let msg = match self.inputs.odom.receive() {
-                Ok(Some(sample)) => *sample.payload(),
-                Ok(None) => return work,
-                Err(e) => {
-                    tracing::warn!(robot = id.as_str(), "receiving odometry failed: {e:?}");
-                    return work;
+        while let Some(next) = self.next_odometry() {
+            let msg = match next {
+                Ok(msg) => msg,
+                Err(code) => {
+                    self.robot.reject(code, false, 0, 0);
+                    rejected.push((code, "odometry"));
+                    continue;
                 }
             };
             let (stamp, seq) = (msg.header.stamp_ns, msg.header.seq);
@@ -334,6 +423,7 @@ impl RobotPorts {
                 }
             }
         }
+        work
     }
 
     fn drain_scans(
@@ -344,20 +434,20 @@ impl RobotPorts {
     ) -> bool {
         let id = *self.robot.id();
         let mut work = false;
-        loop {
-            let sample = match self.inputs.scan.receive() {
-                Ok(Some(s)) => s,
-                Ok(None) => return work,
-                Err(e) => {
-                    tracing::warn!(robot = id.as_str(), "receiving a scan failed: {e:?}");
-                    return work;
+        while let Some(next) = self.next_scan(limits.max_points) {
+            let scan = match next {
+                Ok(scan) => scan,
+                Err(code) => {
+                    self.robot.reject(code, true, 0, 0);
+                    rejected.push((code, "scan"));
+                    continue;
                 }
             };
-            let header = *sample.user_header();
+            let header = scan.header();
             let (seq, stamp_ns) = (header.header.seq, header.header.stamp_ns);
             let checked = check_scan(
                 &header,
-                sample.payload(),
+                scan.points(),
                 &id,
                 &self.session,
                 &self.scan_cursor,
@@ -366,27 +456,28 @@ impl RobotPorts {
             self.session.check(header.header.session_token, now);
             let memory = checked.and_then(|sensor| {
                 // Accounted before the points are copied, so that the bound holds for the copy too.
-                let bytes = queued_bytes(sample.payload().len());
+                let bytes = queued_bytes(scan.points().len());
                 let memory = limits.budget.try_reserve(bytes);
                 memory.map(|m| (sensor, m)).ok_or(ErrorCode::MemoryLimit)
             });
             match memory {
                 Ok((sensor, memory)) => {
                     self.scan_cursor.advance(seq, stamp_ns);
-                    let cloud = scan_to_cloud(sample.payload(), &sensor);
-                    drop(sample);
+                    let cloud = scan_to_cloud(scan.points(), &sensor);
+                    drop(scan);
                     let job = ScanJob::new(cloud, stamp_ns, seq, memory);
                     let dropped = self.robot.on_scan(job, limits.queue_depth);
                     rejected.extend((0..dropped).map(|_| (ErrorCode::ScanDropped, "scan")));
                     work = true;
                 }
                 Err(code) => {
-                    drop(sample);
+                    drop(scan);
                     self.robot.reject(code, true, stamp_ns, seq);
                     rejected.push((code, "scan"));
                 }
             }
         }
+        work
     }
 }
 

@@ -4,8 +4,8 @@
 //! The IPC thread only takes short locks here (inbox, published state); the localizer lock is held by the worker
 //! alone, so a slow update never stalls odometry handling or other robots. This module must not read IPC ports.
 
-use super::Svc;
 use super::limits::{Reservation, ScanQueue};
+use super::outputs::PoseOutputs;
 use super::run_queue::{Rounds, RunQueue};
 use super::shared_map::SharedMap;
 use super::state::LastState;
@@ -15,7 +15,6 @@ use super::wire::{
 use crate::cloud::PointCloud;
 use crate::geometry::{Pose, StampNs};
 use crate::localizer::{Fix, Localizer, LocalizerConfig, OdometryEvent, SkipReason, Status};
-use iceoryx2::port::publisher::Publisher;
 use mcl_dlf_proto::{
     ErrorCode, PROTOCOL_VERSION, PoseEstimate, PoseSource, RobotId, RobotStatus, WireQuality,
 };
@@ -169,7 +168,7 @@ pub struct Counters {
 /// What the published estimates are built from; guarded together with the publisher so estimates go out in
 /// seq order.
 struct Published {
-    publisher: Publisher<Svc, PoseEstimate, ()>,
+    publisher: PoseOutputs,
     seq: u64,
     t_map_odom: Pose,
     status: Status,
@@ -222,7 +221,7 @@ impl Robot {
         id: RobotId,
         map: &SharedMap,
         config: LocalizerConfig,
-        publisher: Publisher<Svc, PoseEstimate, ()>,
+        publisher: PoseOutputs,
         update_latency: Histogram,
         run_queue: Arc<RunQueue<Robot>>,
     ) -> Self {
@@ -286,13 +285,13 @@ impl Robot {
             covariance: p.covariance,
             quality: p.quality,
         };
-        match p.publisher.send_copy(est) {
-            Ok(_) => {
+        match p.publisher.send(est) {
+            Ok(()) => {
                 self.counters
                     .poses_published
                     .fetch_add(1, Ordering::Relaxed);
             }
-            Err(e) => tracing::warn!(robot = self.id.as_str(), "publishing a pose failed: {e:?}"),
+            Err(e) => tracing::warn!(robot = self.id.as_str(), "publishing a pose failed: {e}"),
         }
     }
 

@@ -31,10 +31,12 @@ def load_dump(folder):
     return events, scans
 
 
-def replay(folder, robot, rate=4.0, settle_s=2.0):
-    """Streams the dump at `rate` × real time; returns (poses, scans) with every PoseEstimate received."""
+def replay(folder, robot, rate=4.0, settle_s=2.0, client=None):
+    """Streams the dump at `rate` × real time; returns (client, poses, scans) with every PoseEstimate received.
+    `client`: a connected client of either transport (`client.Client`, `remote.RemoteClient`); None: `Client`
+    over iceoryx2."""
     events, scans = load_dump(folder)
-    c = Client.connect(robot)
+    c = Client.connect(robot) if client is None else client
     c.register()
     poses = []
     t0_wall, t0 = time.monotonic(), events[0][0]

@@ -1,4 +1,5 @@
-//! Client of the mcl-dlf localization daemon over iceoryx2 shared memory.
+//! Client of the mcl-dlf localization daemon: over iceoryx2 shared memory on the daemon's host, or over zenoh
+//! from another host (feature `zenoh`), behind the same API.
 //!
 //! ```no_run
 //! use mcl_dlf_client::Client;
@@ -17,26 +18,26 @@
 //! # Ok(()) }
 //! ```
 //!
-//! Every message is followed by a notification on the daemon's wake-up event (`mcl-dlf/wake`), which is what the
-//! daemon's WaitSet waits on. This crate knows the protocol only (`mcl-dlf-proto`); it must not depend on the
-//! daemon's internals. The `replay` feature adds the `mcl-dlf-replay` binary.
+//! Over iceoryx2, every message is followed by a notification on the daemon's wake-up event (`mcl-dlf/wake`),
+//! which is what the daemon's WaitSet waits on. Over zenoh ([`Client::connect_zenoh`]), the messages are their
+//! bytes on the fleet's keys and control requests are queries. This crate knows the protocol only
+//! (`mcl-dlf-proto`); it must not depend on the daemon's internals.
 
-use iceoryx2::port::client::Client as RrClient;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::*;
+mod ipc;
+#[cfg(feature = "zenoh")]
+mod remote;
+
+pub use ipc::ClientService;
+#[cfg(feature = "zenoh")]
+pub use remote::ZenohOptions;
+
 use mcl_dlf_proto::{
-    CONTROL_SERVICE, ControlRequest, ControlResponse, ErrorCode, Header, IPC_ROOT_ENV,
-    IpcRootError, LidarPoint, Odometry, PoseEstimate, RequestKind, RobotId, RobotIdError,
-    RobotStatus, ScanHeader, Topic, WAKE_CONTROL, WAKE_EVENT_SERVICE, WAKE_ODOMETRY, WAKE_SCAN,
-    WirePose, robot_service_name,
+    CodecError, ControlRequest, ControlResponse, ErrorCode, Header, IPC_ROOT_ENV, IpcRootError,
+    LidarPoint, Odometry, PoseEstimate, RequestKind, RobotId, RobotIdError, RobotStatus,
+    ScanHeader, WirePose,
 };
 use std::time::{Duration, Instant};
 use thiserror::Error;
-
-/// The iceoryx2 service flavour of the client (single-threaded ports).
-pub type ClientService = ipc::Service;
 
 /// Initial slice capacity of the scan publisher, points (it grows by powers of two when a scan is larger).
 const INITIAL_SCAN_CAPACITY: usize = 131_072;
@@ -76,32 +77,44 @@ pub enum ClientError {
         /// The iceoryx2 error.
         reason: String,
     },
+    /// A zenoh call failed.
+    #[error("zenoh: {what}: {reason}")]
+    Zenoh {
+        /// What was being done.
+        what: String,
+        /// zenoh's error.
+        reason: String,
+    },
+    /// A scan's points could not be encoded for the network.
+    #[error("encoding a scan: {0}")]
+    Encode(#[from] CodecError),
+    /// This build of the client has no zenoh transport.
+    #[error("this client was built without the zenoh feature")]
+    NoZenoh,
 }
 
-fn ipc_err(what: impl Into<String>, e: impl std::fmt::Debug) -> ClientError {
-    ClientError::Ipc {
-        what: what.into(),
-        reason: format!("{e:?}"),
-    }
+/// How the client reaches the daemon.
+enum Transport {
+    Ipc(Box<ipc::IpcTransport>),
+    #[cfg(feature = "zenoh")]
+    Zenoh(Box<remote::ZenohTransport>),
 }
 
-fn service_name(name: &str) -> Result<ServiceName, ClientError> {
-    ServiceName::new(name).map_err(|e| ipc_err(format!("service name {name:?}"), e))
-}
-
-struct RobotPorts {
-    scan: Publisher<ClientService, [LidarPoint], ScanHeader>,
-    odom: Publisher<ClientService, Odometry, ()>,
-    pose: Subscriber<ClientService, PoseEstimate, ()>,
+/// Calls the same method on whichever transport the client has.
+macro_rules! on_transport {
+    ($t:expr, $x:ident => $body:expr) => {
+        match $t {
+            Transport::Ipc($x) => $body,
+            #[cfg(feature = "zenoh")]
+            Transport::Zenoh($x) => $body,
+        }
+    };
 }
 
 /// A connection to the daemon for one robot.
 pub struct Client {
-    node: Node<ClientService>,
+    transport: Transport,
     robot: RobotId,
-    control: RrClient<ClientService, ControlRequest, (), ControlResponse, ()>,
-    wake: Notifier<ClientService>,
-    ports: Option<RobotPorts>,
     scan_seq: u64,
     odom_seq: u64,
     request_id: u64,
@@ -126,46 +139,27 @@ impl Client {
     /// Connects to the daemon whose `[ipc] root_path` is `root` (`None`: iceoryx2's own config).
     pub fn connect_at(robot: &str, root: Option<&str>) -> Result<Self, ClientError> {
         let robot = RobotId::new(robot)?;
-        let config = mcl_dlf_proto::ipc_config(Config::global_config(), root)?;
-        let node = NodeBuilder::new()
-            .config(&config)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ClientService>()
-            .map_err(|e| ipc_err("creating the node", e))?;
-        let wake = node
-            .service_builder(&service_name(WAKE_EVENT_SERVICE)?)
-            .event()
-            .open()
-            .map_err(|e| {
-                ClientError::DaemonUnreachable(format!(
-                    "{WAKE_EVENT_SERVICE} (iceoryx2 resources under {}): {e:?}",
-                    config.global.root_path()
-                ))
-            })?;
-        let wake = wake
-            .notifier_builder()
-            .create()
-            .map_err(|e| ipc_err("wake-up notifier", e))?;
-        let control = node
-            .service_builder(&service_name(CONTROL_SERVICE)?)
-            .request_response::<ControlRequest, ControlResponse>()
-            .open()
-            .map_err(|e| {
-                ClientError::DaemonUnreachable(format!(
-                    "{CONTROL_SERVICE} (iceoryx2 resources under {}): {e:?}",
-                    config.global.root_path()
-                ))
-            })?;
-        let control = control
-            .client_builder()
-            .create()
-            .map_err(|e| ipc_err("control client", e))?;
-        Ok(Self {
-            node,
+        Ok(Self::with(
+            Transport::Ipc(Box::new(ipc::IpcTransport::connect(root)?)),
             robot,
-            control,
-            wake,
-            ports: None,
+        ))
+    }
+
+    /// Connects to the fleet over zenoh as `robot` (checks the id; does not register it): the daemon that owns
+    /// the robot answers, whichever it is.
+    #[cfg(feature = "zenoh")]
+    pub fn connect_zenoh(robot: &str, options: &ZenohOptions) -> Result<Self, ClientError> {
+        let robot = RobotId::new(robot)?;
+        Ok(Self::with(
+            Transport::Zenoh(Box::new(remote::ZenohTransport::connect(options)?)),
+            robot,
+        ))
+    }
+
+    fn with(transport: Transport, robot: RobotId) -> Self {
+        Self {
+            transport,
+            robot,
             scan_seq: 0,
             odom_seq: 0,
             request_id: 0,
@@ -173,19 +167,17 @@ impl Client {
             last_pose_at: Instant::now(),
             last_register_at: Instant::now(),
             timeout: Duration::from_secs(5),
-        })
+        }
+    }
+
+    /// Whether this client speaks to the daemon over zenoh.
+    pub fn is_remote(&self) -> bool {
+        !matches!(self.transport, Transport::Ipc(_))
     }
 
     /// The robot this client speaks for.
     pub fn robot(&self) -> &RobotId {
         &self.robot
-    }
-
-    fn notify(&self, id: usize) -> Result<(), ClientError> {
-        self.wake
-            .notify_with_custom_event_id(EventId::new(id))
-            .map(|_| ())
-            .map_err(|e| ipc_err("notifying the daemon", e))
     }
 
     /// The session token of this client's registration (0 before [`Client::register`] succeeded).
@@ -204,22 +196,17 @@ impl Client {
 
     /// Sends a control request exactly as given (any bytes) and waits for its answer.
     pub fn request_raw(&mut self, req: ControlRequest) -> Result<ControlResponse, ClientError> {
-        let pending = self
-            .control
-            .send_copy(req)
-            .map_err(|e| ipc_err("sending a control request", e))?;
-        self.notify(WAKE_CONTROL)?;
-        let t0 = Instant::now();
-        loop {
-            match pending.receive() {
-                Ok(Some(r)) => return Ok(*r.payload()),
-                Ok(None) => {}
-                Err(e) => return Err(ipc_err("receiving a control response", e)),
-            }
-            if t0.elapsed() > self.timeout {
-                return Err(ClientError::Timeout(self.timeout));
-            }
-            std::thread::sleep(Duration::from_micros(500));
+        let timeout = self.timeout;
+        on_transport!(&self.transport, t => t.request(req, timeout))
+    }
+
+    /// Over zenoh: sends `bytes` as a control request exactly as given (a truncated one, one of another
+    /// version) and returns the first answer's bytes.
+    #[cfg(feature = "zenoh")]
+    pub fn request_bytes(&mut self, bytes: Vec<u8>) -> Result<Vec<u8>, ClientError> {
+        match &self.transport {
+            Transport::Zenoh(t) => t.request_bytes(bytes, self.timeout),
+            Transport::Ipc(_) => Err(ClientError::NoZenoh),
         }
     }
 
@@ -286,7 +273,7 @@ impl Client {
 
     /// Unregisters the robot; its services close.
     pub fn unregister(&mut self) -> Result<ControlResponse, ClientError> {
-        self.ports = None;
+        on_transport!(&mut self.transport, t => t.close_ports());
         self.checked(
             ControlRequest::new(RequestKind::Unregister, self.robot, 0),
             &[],
@@ -345,62 +332,8 @@ impl Client {
     /// Opens the robot's services (done by [`Client::register`]; call it directly for a robot configured in the
     /// daemon).
     pub fn open_ports(&mut self) -> Result<(), ClientError> {
-        if self.ports.is_some() {
-            return Ok(());
-        }
-        let not_registered = |_| ClientError::NotRegistered(self.robot.as_str().to_string());
-        let scan = self
-            .node
-            .service_builder(&service_name(&robot_service_name(
-                &self.robot,
-                Topic::Scan,
-            ))?)
-            .publish_subscribe::<[LidarPoint]>()
-            .user_header::<ScanHeader>()
-            .open()
-            .map_err(|e| not_registered(format!("{e:?}")))?;
-        let odom = self
-            .node
-            .service_builder(&service_name(&robot_service_name(
-                &self.robot,
-                Topic::Odom,
-            ))?)
-            .publish_subscribe::<Odometry>()
-            .open()
-            .map_err(|e| not_registered(format!("{e:?}")))?;
-        let pose = self
-            .node
-            .service_builder(&service_name(&robot_service_name(
-                &self.robot,
-                Topic::Pose,
-            ))?)
-            .publish_subscribe::<PoseEstimate>()
-            .open()
-            .map_err(|e| not_registered(format!("{e:?}")))?;
-        let ports = RobotPorts {
-            scan: scan
-                .publisher_builder()
-                .initial_max_slice_len(INITIAL_SCAN_CAPACITY)
-                .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                .create()
-                .map_err(|e| ipc_err("scan publisher", e))?,
-            odom: odom
-                .publisher_builder()
-                .create()
-                .map_err(|e| ipc_err("odometry publisher", e))?,
-            pose: pose
-                .subscriber_builder()
-                .create()
-                .map_err(|e| ipc_err("pose subscriber", e))?,
-        };
-        self.ports = Some(ports);
-        Ok(())
-    }
-
-    fn ports(&self) -> Result<&RobotPorts, ClientError> {
-        self.ports
-            .as_ref()
-            .ok_or_else(|| ClientError::NotRegistered(self.robot.as_str().to_string()))
+        let robot = self.robot;
+        on_transport!(&mut self.transport, t => t.open_ports(&robot))
     }
 
     /// Publishes a scan of `n` points taken at `stamp_ns`; `fill(i)` writes point `i` straight into the loaned
@@ -421,22 +354,26 @@ impl Client {
         Ok(self.scan_seq)
     }
 
-    /// Publishes a scan with a header exactly as given (tests send malformed ones this way).
+    /// Publishes a scan with a header exactly as given (tests send malformed ones this way). Over iceoryx2 the
+    /// points are written straight into the loaned shared-memory sample; over zenoh they are encoded as the
+    /// [`ZenohOptions`] say.
     pub fn publish_scan_with_header(
         &mut self,
         header: ScanHeader,
         n: usize,
         fill: impl FnMut(usize) -> LidarPoint,
     ) -> Result<(), ClientError> {
-        let ports = self.ports()?;
-        let mut sample = ports
-            .scan
-            .loan_slice_uninit(n)
-            .map_err(|e| ipc_err(format!("loaning a scan of {n} points"), e))?;
-        *sample.user_header_mut() = header;
-        let sample = sample.write_from_fn(fill);
-        sample.send().map_err(|e| ipc_err("sending a scan", e))?;
-        self.notify(WAKE_SCAN)
+        let robot = self.robot;
+        on_transport!(&self.transport, t => t.publish_scan(&robot, header, n, fill))
+    }
+
+    /// Over zenoh: publishes `bytes` on the robot's scan key exactly as given (a cut-off or garbled scan).
+    #[cfg(feature = "zenoh")]
+    pub fn publish_scan_bytes(&mut self, bytes: Vec<u8>) -> Result<(), ClientError> {
+        match &self.transport {
+            Transport::Zenoh(t) => t.publish_scan_bytes(&self.robot, bytes),
+            Transport::Ipc(_) => Err(ClientError::NoZenoh),
+        }
     }
 
     /// Publishes `T_odom_base` at `stamp_ns`; returns the message's seq.
@@ -451,25 +388,15 @@ impl Client {
 
     /// Publishes an odometry message exactly as given (with twist or covariance, or malformed for tests).
     pub fn publish_odometry_msg(&mut self, msg: &Odometry) -> Result<(), ClientError> {
-        let ports = self.ports()?;
-        ports
-            .odom
-            .send_copy(*msg)
-            .map_err(|e| ipc_err("sending odometry", e))?;
-        self.notify(WAKE_ODOMETRY)
+        let robot = self.robot;
+        on_transport!(&self.transport, t => t.publish_odometry(&robot, msg))
     }
 
     /// Every pose estimate received since the last call, oldest first.
     pub fn receive_poses(&mut self) -> Result<Vec<PoseEstimate>, ClientError> {
-        let ports = self.ports()?;
         let mut out = Vec::new();
-        loop {
-            match ports.pose.receive() {
-                Ok(Some(s)) => out.push(*s.payload()),
-                Ok(None) => break,
-                Err(e) => return Err(ipc_err("receiving poses", e)),
-            }
-        }
+        let robot = self.robot;
+        on_transport!(&self.transport, t => t.receive_poses(&robot, &mut out))?;
         if !out.is_empty() {
             self.last_pose_at = Instant::now();
         }
