@@ -1,6 +1,6 @@
 //! `mcl-dlf demo --quick` end to end, as a new user runs it: the tiny world, a map, the daemon as a child process,
 //! two replay clients over iceoryx2 (one kidnapped mid-drive), the offline comparison and the report.
-//! Wall time: about 90 s on 2 busy cores (dev profile).
+//! Wall time: about 150 s on 2 cores (test profile), most of it building the map and the online replay.
 
 use std::path::Path;
 use std::process::Command;

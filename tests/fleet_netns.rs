@@ -18,8 +18,8 @@
 
 use mcl_dlf_client::{Client, ClientError, ZenohOptions};
 use mcl_dlf_proto::{
-    ControlRequest, ErrorCode, Header, LidarPoint, PROTOCOL_VERSION, PointEncoding, PoseSource,
-    RequestKind, RobotId, ScanHeader, WirePose, from_bytes, to_bytes,
+    ControlRequest, ErrorCode, Header, LidarPoint, PROTOCOL_VERSION, PointEncoding, RequestKind,
+    RobotId, ScanHeader, WirePose, from_bytes, to_bytes,
 };
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
@@ -568,31 +568,18 @@ fn robot_host_bad_input() {
     let scan = |h: &ScanHeader| [to_bytes(h), &body[..]].concat();
     header.header.protocol_version = PROTOCOL_VERSION + 1;
     c.publish_scan_bytes(scan(&header)).unwrap();
-    expect_rejection(&mut c, ErrorCode::ProtocolVersionMismatch);
+    common::expect_rejection(&mut c, ErrorCode::ProtocolVersionMismatch);
     header.header.protocol_version = PROTOCOL_VERSION;
     header.header.seq = 2;
     let whole = scan(&header);
     c.publish_scan_bytes(whole[..whole.len() - 100].to_vec())
         .unwrap();
-    expect_rejection(&mut c, ErrorCode::MalformedMessage);
+    common::expect_rejection(&mut c, ErrorCode::MalformedMessage);
     let mut intruder = Client::connect_zenoh("bad", &options).unwrap();
     intruder.open_ports().unwrap();
     intruder
         .publish_odometry(1_100_000_000, &WirePose::IDENTITY)
         .unwrap();
-    expect_rejection(&mut c, ErrorCode::WrongSessionToken);
+    common::expect_rejection(&mut c, ErrorCode::WrongSessionToken);
     c.unregister().unwrap();
-}
-
-fn expect_rejection(c: &mut Client, code: ErrorCode) {
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(10) {
-        for p in c.receive_poses().unwrap() {
-            if p.source == PoseSource::Rejection as u32 && p.error == code as u32 {
-                return;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    panic!("no rejection with {code:?}");
 }

@@ -70,20 +70,6 @@ fn start_daemon(world: &Path, work: &Path) -> (common::ChildGuard, Arc<Mutex<Vec
     (guard, log)
 }
 
-/// Waits for a rejection estimate with `code`.
-fn expect_rejection(client: &mut Client, code: ErrorCode) {
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(10) {
-        for p in client.receive_poses().unwrap() {
-            if p.source == PoseSource::Rejection as u32 && p.error == code as u32 {
-                return;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    panic!("no rejection with {code:?}");
-}
-
 /// Every estimate answering odometry message `seq` within `wait` (odometry poses and rejections).
 fn odometry_answers(client: &mut Client, seq: u64, wait: Duration) -> Vec<PoseEstimate> {
     let t0 = Instant::now();
@@ -132,11 +118,11 @@ fn sessions(c: &mut Client) {
     intruder
         .publish_odometry(2_400_000_000, &WirePose::IDENTITY)
         .unwrap();
-    expect_rejection(c, ErrorCode::WrongSessionToken);
+    common::expect_rejection(c, ErrorCode::WrongSessionToken);
     intruder
         .publish_scan(2_400_000_000, 100, &WirePose::IDENTITY, point)
         .unwrap();
-    expect_rejection(c, ErrorCode::WrongSessionToken);
+    common::expect_rejection(c, ErrorCode::WrongSessionToken);
 
     // With c's own token, for r1: an odometry jump and a reset, both refused.
     let r1 = RobotId::new("r1").unwrap();
@@ -191,7 +177,7 @@ fn bad_input_burst() {
         p
     })
     .unwrap();
-    expect_rejection(&mut c, ErrorCode::NonFinitePoint);
+    common::expect_rejection(&mut c, ErrorCode::NonFinitePoint);
     // Infinite point.
     c.publish_scan(1_000_000_001, 500, &WirePose::IDENTITY, |i| {
         let mut p = point(i);
@@ -201,15 +187,15 @@ fn bad_input_burst() {
         p
     })
     .unwrap();
-    expect_rejection(&mut c, ErrorCode::NonFinitePoint);
+    common::expect_rejection(&mut c, ErrorCode::NonFinitePoint);
     // Empty scan.
     c.publish_scan(1_000_000_002, 0, &WirePose::IDENTITY, point)
         .unwrap();
-    expect_rejection(&mut c, ErrorCode::EmptyScan);
+    common::expect_rejection(&mut c, ErrorCode::EmptyScan);
     // Over max_points (100000 in the test config).
     c.publish_scan(1_000_000_003, 100_001, &WirePose::IDENTITY, point)
         .unwrap();
-    expect_rejection(&mut c, ErrorCode::TooManyPoints);
+    common::expect_rejection(&mut c, ErrorCode::TooManyPoints);
     // Protocol version mismatch.
     let mut h = ScanHeader {
         header: Header::new(id, 1000, 1_000_000_004).with_token(c.session_token()),
@@ -217,29 +203,29 @@ fn bad_input_burst() {
     };
     h.header.protocol_version = PROTOCOL_VERSION + 7;
     c.publish_scan_with_header(h, 100, point).unwrap();
-    expect_rejection(&mut c, ErrorCode::ProtocolVersionMismatch);
+    common::expect_rejection(&mut c, ErrorCode::ProtocolVersionMismatch);
     // Another robot's id on this robot's service.
     let mut h2 = h;
     h2.header.protocol_version = PROTOCOL_VERSION;
     h2.header.robot_id = RobotId::new("r1").unwrap();
     c.publish_scan_with_header(h2, 100, point).unwrap();
-    expect_rejection(&mut c, ErrorCode::RobotMismatch);
+    common::expect_rejection(&mut c, ErrorCode::RobotMismatch);
     // Timestamps backwards.
     c.publish_odometry(500_000_000, &WirePose::IDENTITY)
         .unwrap();
-    expect_rejection(&mut c, ErrorCode::TimestampBackwards);
+    common::expect_rejection(&mut c, ErrorCode::TimestampBackwards);
     // Duplicated seq.
     let dup = Odometry::new(
         Header::new(id, s1, 2_000_000_000).with_token(c.session_token()),
         WirePose::IDENTITY,
     );
     c.publish_odometry_msg(&dup).unwrap();
-    expect_rejection(&mut c, ErrorCode::DuplicateSeq);
+    common::expect_rejection(&mut c, ErrorCode::DuplicateSeq);
     // Non-finite odometry pose.
     let mut nan = WirePose::IDENTITY;
     nan.position[0] = f64::NAN;
     c.publish_odometry(2_100_000_000, &nan).unwrap();
-    expect_rejection(&mut c, ErrorCode::InvalidPose);
+    common::expect_rejection(&mut c, ErrorCode::InvalidPose);
     // Odometry jump: 100 m in 0.1 s. Exactly one answer, a rejection carrying the last good pose; the jumped
     // pose is never published (the IPC side runs the localizer's odometry gate before it fuses anything).
     c.publish_odometry(2_200_000_000, &WirePose::IDENTITY)

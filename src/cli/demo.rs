@@ -187,7 +187,7 @@ fn plan(quick: bool) -> Plan {
             },
         ],
         node_spacing: 1.0,
-        offline_max_scans: Some(if quick { 100 } else { 300 }),
+        offline_max_scans: Some(if quick { 50 } else { 300 }),
         // The tiny world's drives are short: stream them at 2× real time so fewer scans are dropped on a busy
         // machine (the full demo's 1.1 km drives need 4× to fit its time budget).
         rate: if quick { 2.0 } else { 4.0 },

@@ -895,29 +895,43 @@ fn connect(
     let env = mcl_dlf::service::ipc_env::IpcConfig::for_client()?;
     tracing::debug!("{env}");
     let t = Instant::now();
+    // A zenoh session is kept across attempts (only the register is tried again); iceoryx2's ports are opened
+    // afresh, as the daemon's services may not exist yet.
+    let mut held: Option<Client> = None;
     loop {
-        let client = match remote {
-            Some(options) => Client::connect_zenoh(robot, options),
-            None => Client::connect(robot),
+        let opened = match (held.take(), remote) {
+            (Some(c), _) => Ok(c),
+            (None, Some(options)) => Client::connect_zenoh(robot, options),
+            (None, None) => Client::connect(robot),
         };
-        let attempt = client.and_then(|mut c| c.register().map(|_| c));
-        match attempt {
-            Ok(c) => return Ok(c),
-            Err(mcl_dlf_client::ClientError::Ipc { .. })
+        let e = match opened {
+            Ok(mut c) => match c.register() {
+                Ok(_) => return Ok(c),
+                Err(e) => {
+                    if c.is_remote() {
+                        held = Some(c);
+                    }
+                    e
+                }
+            },
+            Err(e) => e,
+        };
+        match e {
+            mcl_dlf_client::ClientError::Ipc { .. }
                 if let Some(p) = mcl_dlf::service::ipc_env::root_problem(&env.root) =>
             {
                 // Not the daemon's absence: iceoryx2's folder belongs to another user.
                 return Err(p.into());
             }
-            Err(e) if t.elapsed().as_secs_f64() < wait_s => {
+            e if t.elapsed().as_secs_f64() < wait_s => {
                 tracing_like_note(&e);
                 std::thread::sleep(Duration::from_millis(250));
             }
-            Err(e @ mcl_dlf_client::ClientError::Ipc { .. }) => {
+            e @ mcl_dlf_client::ClientError::Ipc { .. } => {
                 return Err(anyhow::Error::new(e)
                     .context(format!("iceoryx2 (resources under {})", env.root.display())));
             }
-            Err(e) => return Err(e.into()),
+            e => return Err(e.into()),
         }
     }
 }
@@ -929,12 +943,25 @@ pub fn init_logging(default: &str) {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default)),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(quiet_zenoh(default))),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
         .init();
     mcl_dlf::service::ipc_env::install_logger();
+}
+
+/// `default`, with zenoh's own crates at warnings only (their info lines are per session and per link).
+fn quiet_zenoh(default: &str) -> String {
+    let crates = [
+        "zenoh",
+        "zenoh_transport",
+        "zenoh_link_tcp",
+        "zenoh_config",
+        "zenoh_runtime",
+    ];
+    let quiet: Vec<String> = crates.iter().map(|c| format!("{c}=warn")).collect();
+    format!("{default},{}", quiet.join(","))
 }
 
 fn tracing_like_note(e: &dyn std::fmt::Display) {

@@ -5,7 +5,8 @@
 
 use anyhow::{Context, Result};
 use clap::Args;
-use mcl_dlf::service::fleet::config::check_endpoint;
+use mcl_dlf::service::fleet::config::{ZenohMode, check_endpoint};
+use mcl_dlf::service::fleet::session::zenoh_config;
 use zenoh::Wait;
 
 /// Arguments of `router`.
@@ -24,16 +25,7 @@ pub fn run(args: RouterArgs) -> Result<()> {
     for e in args.listen.iter().chain(&args.connect) {
         check_endpoint(e).map_err(|r| anyhow::anyhow!("{r}"))?;
     }
-    let mut c = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", "\"router\"".to_string()),
-        ("listen/endpoints", serde_json::to_string(&args.listen)?),
-        ("connect/endpoints", serde_json::to_string(&args.connect)?),
-        ("scouting/multicast/enabled", "false".to_string()),
-    ] {
-        c.insert_json5(key, &value)
-            .map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
-    }
+    let c = zenoh_config(ZenohMode::Router, &args.listen, &args.connect, false)?;
     let session = zenoh::open(c)
         .wait()
         .map_err(|e| anyhow::anyhow!("opening the zenoh router on {:?}: {e}", args.listen))?;

@@ -6,11 +6,10 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use mcl_dlf::service::fleet::config::{check_endpoint, check_prefix};
-use mcl_dlf_proto::fleet_keys::{
-    RemoteTopic, every_robot_key, parse_robot_key, parse_status_attachment,
-};
-use mcl_dlf_proto::{RobotStatus, WireStatus, from_bytes};
+use mcl_dlf::service::fleet::config::{ZenohMode, check_endpoint, check_prefix};
+use mcl_dlf::service::fleet::session::{StatusSample, read_status, zenoh_config};
+use mcl_dlf_proto::WireStatus;
+use mcl_dlf_proto::fleet_keys::{RemoteTopic, every_robot_key};
 use std::io::Write;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use zenoh::Wait;
@@ -36,36 +35,13 @@ pub struct WatchArgs {
     pub json: bool,
 }
 
-/// One status sample as received.
-struct Seen {
-    robot: String,
-    daemon: String,
-    status: RobotStatus,
-}
-
-/// Reads a status sample; `None` for one that is not (a wrong key, attachment or layout).
-fn seen(prefix: &str, sample: &zenoh::sample::Sample) -> Option<Seen> {
-    let (robot, topic) = parse_robot_key(prefix, sample.key_expr().as_str())?;
-    if topic != RemoteTopic::Status {
-        return None;
-    }
-    let attachment = sample.attachment()?.try_to_string().ok()?;
-    let (daemon, _) = parse_status_attachment(&attachment)?;
-    let status: RobotStatus = from_bytes(&sample.payload().to_bytes()).ok()?;
-    Some(Seen {
-        robot: robot.as_str().to_string(),
-        daemon: daemon.to_string(),
-        status,
-    })
-}
-
 fn unix_ms() -> u128 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_millis())
 }
 
-fn line(s: &Seen, json: bool) -> String {
+fn line(s: &StatusSample, json: bool) -> String {
     let st = &s.status;
     let state = WireStatus::from_u32(st.status).map_or("unknown", WireStatus::as_str);
     let q = st.pose.orientation;
@@ -74,7 +50,7 @@ fn line(s: &Seen, json: bool) -> String {
     if json {
         serde_json::json!({
             "unix_ms": unix_ms() as u64,
-            "robot": s.robot,
+            "robot": s.robot.as_str(),
             "daemon": s.daemon,
             "status": state,
             "last_fix_stamp_ns": st.last_fix_stamp_ns,
@@ -87,7 +63,10 @@ fn line(s: &Seen, json: bool) -> String {
     } else {
         format!(
             "{:<16} {:<34} {:<12} ({x:.2}, {y:.2}, {yaw:.3}) updates {}",
-            s.robot, s.daemon, state, st.updates
+            s.robot.as_str(),
+            s.daemon,
+            state,
+            st.updates
         )
     }
 }
@@ -104,15 +83,7 @@ pub fn run(args: WatchArgs) -> Result<()> {
             args.for_s
         );
     }
-    let mut c = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", "\"client\"".to_string()),
-        ("connect/endpoints", serde_json::to_string(&args.connect)?),
-        ("scouting/multicast/enabled", "false".to_string()),
-    ] {
-        c.insert_json5(key, &value)
-            .map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
-    }
+    let c = zenoh_config(ZenohMode::Client, &[], &args.connect, false)?;
     let session = zenoh::open(c)
         .wait()
         .map_err(|e| anyhow::anyhow!("connecting to {:?}: {e}", args.connect))?;
@@ -136,10 +107,10 @@ pub fn run(args: WatchArgs) -> Result<()> {
             Ok(None) => continue,
             Err(e) => bail!("the zenoh session closed: {e}"),
         };
-        let Some(s) = seen(&args.prefix, &sample) else {
+        let Some(s) = read_status(&args.prefix, &sample) else {
             continue;
         };
-        if args.robot.as_ref().is_some_and(|r| *r != s.robot) {
+        if args.robot.as_ref().is_some_and(|r| r != s.robot.as_str()) {
             continue;
         }
         writeln!(out, "{}", line(&s, args.json)).context("writing to stdout")?;

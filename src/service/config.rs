@@ -484,6 +484,17 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_fleet_config_turns_on_zenoh_and_nothing_else() {
+        let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/fleet.toml"));
+        let cfg = ServiceConfig::load(Some(path)).unwrap();
+        assert!(cfg.zenoh.enabled);
+        assert_eq!(cfg.zenoh.connect, ["tcp/127.0.0.1:7447"]);
+        let mut rest = cfg.clone();
+        rest.zenoh = ServiceConfig::default().zenoh;
+        assert_eq!(rest, ServiceConfig::default());
+    }
+
+    #[test]
     fn the_state_dir_defaults_to_systemd_then_the_user() {
         let env = |pairs: &'static [(&'static str, &'static str)]| {
             move |k: &str| {

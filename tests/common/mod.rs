@@ -158,3 +158,18 @@ impl Drop for ChildGuard {
         }
     }
 }
+
+/// Waits up to 10 s for a rejection estimate with `code` on `client`'s pose stream.
+pub fn expect_rejection(client: &mut mcl_dlf_client::Client, code: mcl_dlf_proto::ErrorCode) {
+    use mcl_dlf_proto::PoseSource;
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < std::time::Duration::from_secs(10) {
+        for p in client.receive_poses().unwrap() {
+            if p.source == PoseSource::Rejection as u32 && p.error == code as u32 {
+                return;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    panic!("no rejection with {code:?}");
+}

@@ -13,33 +13,7 @@ import time
 import iceoryx2 as iox2
 
 from . import proto
-
-
-class DaemonError(RuntimeError):
-    """The daemon refused a request; `code` is the error name (proto.ERROR_CODES)."""
-
-    def __init__(self, what, code):
-        super().__init__(f"{what}: {code}")
-        self.code = code
-
-
-def error_name(code):
-    """The name of a wire error code."""
-    return proto.ERROR_CODES[code] if 0 <= code < len(proto.ERROR_CODES) else f"error {code}"
-
-
-def _pose(x=0.0, y=0.0, z=0.0, qx=0.0, qy=0.0, qz=0.0, qw=1.0):
-    p = proto.WirePose()
-    p.position[:] = [x, y, z]
-    p.orientation[:] = [qx, qy, qz, qw]
-    return p
-
-
-def pose_from_xy_yaw(x, y, yaw):
-    """A planar pose as a `WirePose` (quaternion about z)."""
-    import math
-
-    return _pose(x, y, 0.0, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+from .common import DaemonError, Requests, _pose, error_name, pose_from_xy_yaw  # noqa: F401
 
 
 def ipc_config(root=None):
@@ -55,7 +29,7 @@ def ipc_config(root=None):
     return config
 
 
-class Client:
+class Client(Requests):
     """One robot's connection to the daemon."""
 
     def __init__(self, robot, node, notifier, control):
@@ -98,15 +72,7 @@ class Client:
 
     def request(self, kind, pose=None, sigma_xy=0.0, sigma_yaw=0.0, robot_id=None):
         """Sends a control request and waits for the `ControlResponse` (whatever its error code)."""
-        self._request_id += 1
-        req = proto.ControlRequest()
-        req.protocol_version = proto.PROTOCOL_VERSION
-        req.kind = kind
-        req.robot_id = self._id if robot_id is None else robot_id
-        req.request_id = self._request_id
-        req.pose = pose if pose is not None else _pose()
-        req.sigma_xy, req.sigma_yaw = sigma_xy, sigma_yaw
-        req.session_token = self.session_token
+        req = self._control_request(kind, pose, sigma_xy, sigma_yaw, robot_id)
         pending = self._control.send_copy(req)
         self._notify(proto.WAKE_CONTROL)
         t0 = time.monotonic()
@@ -118,55 +84,6 @@ class Client:
                 return out
             time.sleep(0.0005)
         raise TimeoutError(f"no answer from the daemon in {self.timeout_s} s")
-
-    def _checked(self, what, kind, ok_also=(), **kw):
-        r = self.request(kind, **kw)
-        name = error_name(r.error)
-        if name != "ok" and name not in ok_also:
-            raise DaemonError(what, name)
-        return r
-
-    def register(self):
-        """Registers the robot and opens its services. Registering again with the token of this client's session
-        is fine (`robot_exists`); a robot whose session another live client holds raises `session_held`."""
-        r = self._checked("register", proto.REQUEST_REGISTER, ok_also=("robot_exists",))
-        if r.session_token == 0:
-            raise DaemonError("register", "session_held")
-        self.session_token = r.session_token
-        self.open_ports()
-        return r
-
-    def unregister(self):
-        """Unregisters the robot."""
-        return self._checked("unregister", proto.REQUEST_UNREGISTER)
-
-    def reset_global(self):
-        """Back to global localization (a kidnapped robot)."""
-        return self._checked("reset", proto.REQUEST_RESET_GLOBAL)
-
-    def set_pose_hint(self, x, y, yaw, sigma_xy=3.0, sigma_yaw=0.5):
-        """An initial-pose hint in the map frame."""
-        return self._checked(
-            "pose hint",
-            proto.REQUEST_SET_POSE_HINT,
-            pose=pose_from_xy_yaw(x, y, yaw),
-            sigma_xy=sigma_xy,
-            sigma_yaw=sigma_yaw,
-        )
-
-    def status(self):
-        """This robot's status: a dict with status, updates and counters."""
-        r = self._checked("status", proto.REQUEST_STATUS)
-        e = r.robots[0]
-        return {
-            "status": proto.STATUS.get(e.status, "?"),
-            "updates": e.updates,
-            "scans_received": e.scans_received,
-            "scans_dropped": e.scans_dropped,
-            "poses_published": e.poses_published,
-            "map_id": bytes(r.map_id).rstrip(b"\0").decode(),
-            "weights_id": bytes(r.weights_id).rstrip(b"\0").decode(),
-        }
 
     def open_ports(self):
         """Opens the robot's scan, odometry and pose services (done by `register`)."""
@@ -189,15 +106,6 @@ class Client:
         )
         self._odom = odom.publisher_builder().create()
         self._pose = pose.subscriber_builder().create()
-
-    def _header(self, seq, stamp_ns):
-        h = proto.Header()
-        h.protocol_version = proto.PROTOCOL_VERSION
-        h.robot_id = self._id
-        h.seq = seq
-        h.stamp_ns = stamp_ns
-        h.session_token = self.session_token
-        return h
 
     def publish_scan(self, stamp_ns, points, sensor_pose=None):
         """Publishes a scan: `points` is a C-contiguous float32 array of shape (n, 4) (x, y, z, intensity) in the

@@ -18,7 +18,7 @@ import time
 import zenoh
 
 from . import proto
-from .client import DaemonError, _pose, error_name, pose_from_xy_yaw
+from .common import Requests, _pose
 
 SCAN_CODEC_MAGIC = b"MDLS"
 SCAN_CODEC_VERSION = 1
@@ -91,7 +91,7 @@ def _struct_from(cls, payload):
     return cls.from_buffer_copy(data)
 
 
-class RemoteClient:
+class RemoteClient(Requests):
     """One robot's connection to the fleet over zenoh."""
 
     def __init__(self, robot, session, prefix, encoding, lz4):
@@ -119,39 +119,28 @@ class RemoteClient:
         """Closes the zenoh session."""
         self._session.close()
 
-    def request_bytes(self, data):
-        """Sends `data` as a control query exactly as given; the first answer's bytes (TimeoutError if none)."""
-        replies = self._session.get(
+    def _query(self, data):
+        """Sends `data` to the fleet's control queryable: the daemon that owns the robot (or is to take it) answers;
+        the replies until the timeout."""
+        return self._session.get(
             control_key(self._prefix),
             payload=bytes(data),
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=self.timeout_s,
         )
-        for reply in replies:
+
+    def request_bytes(self, data):
+        """Sends `data` as a control query exactly as given; the first answer's bytes (TimeoutError if none)."""
+        for reply in self._query(data):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
         raise TimeoutError(f"no daemon answered in {self.timeout_s} s")
 
     def request(self, kind, pose=None, sigma_xy=0.0, sigma_yaw=0.0, robot_id=None):
         """Sends a control request and returns the `ControlResponse` to it (whatever its error code)."""
-        self._request_id += 1
-        req = proto.ControlRequest()
-        req.protocol_version = proto.PROTOCOL_VERSION
-        req.kind = kind
-        req.robot_id = self._id if robot_id is None else robot_id
-        req.request_id = self._request_id
-        req.pose = pose if pose is not None else _pose()
-        req.sigma_xy, req.sigma_yaw = sigma_xy, sigma_yaw
-        req.session_token = self.session_token
-        replies = self._session.get(
-            control_key(self._prefix),
-            payload=bytes(req),
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=self.timeout_s,
-        )
-        for reply in replies:
+        req = self._control_request(kind, pose, sigma_xy, sigma_yaw, robot_id)
+        for reply in self._query(bytes(req)):
             if reply.ok is None:
                 continue
             try:
@@ -162,54 +151,6 @@ class RemoteClient:
                 return r
         raise TimeoutError(f"no daemon answered in {self.timeout_s} s")
 
-    def _checked(self, what, kind, ok_also=(), **kw):
-        r = self.request(kind, **kw)
-        name = error_name(r.error)
-        if name != "ok" and name not in ok_also:
-            raise DaemonError(what, name)
-        return r
-
-    def register(self):
-        """Registers the robot and declares its publishers and pose subscriber (see `client.Client.register`)."""
-        r = self._checked("register", proto.REQUEST_REGISTER, ok_also=("robot_exists",))
-        if r.session_token == 0:
-            raise DaemonError("register", "session_held")
-        self.session_token = r.session_token
-        self.open_ports()
-        return r
-
-    def unregister(self):
-        """Unregisters the robot."""
-        return self._checked("unregister", proto.REQUEST_UNREGISTER)
-
-    def reset_global(self):
-        """Back to global localization (a kidnapped robot)."""
-        return self._checked("reset", proto.REQUEST_RESET_GLOBAL)
-
-    def set_pose_hint(self, x, y, yaw, sigma_xy=3.0, sigma_yaw=0.5):
-        """An initial-pose hint in the map frame."""
-        return self._checked(
-            "pose hint",
-            proto.REQUEST_SET_POSE_HINT,
-            pose=pose_from_xy_yaw(x, y, yaw),
-            sigma_xy=sigma_xy,
-            sigma_yaw=sigma_yaw,
-        )
-
-    def status(self):
-        """This robot's status: a dict with status, updates and counters."""
-        r = self._checked("status", proto.REQUEST_STATUS)
-        e = r.robots[0]
-        return {
-            "status": proto.STATUS.get(e.status, "?"),
-            "updates": e.updates,
-            "scans_received": e.scans_received,
-            "scans_dropped": e.scans_dropped,
-            "poses_published": e.poses_published,
-            "map_id": bytes(r.map_id).rstrip(b"\0").decode(),
-            "weights_id": bytes(r.weights_id).rstrip(b"\0").decode(),
-        }
-
     def open_ports(self):
         """Declares the robot's scan and odometry publishers and its pose subscriber (done by `register`)."""
         if self._scan is not None:
@@ -219,15 +160,6 @@ class RemoteClient:
         self._scan = self._session.declare_publisher(key("scan"), congestion_control=block)
         self._odom = self._session.declare_publisher(key("odom"), congestion_control=block)
         self._pose = self._session.declare_subscriber(key("pose"), zenoh.handlers.RingChannel(POSE_SLOTS))
-
-    def _header(self, seq, stamp_ns):
-        h = proto.Header()
-        h.protocol_version = proto.PROTOCOL_VERSION
-        h.robot_id = self._id
-        h.seq = seq
-        h.stamp_ns = stamp_ns
-        h.session_token = self.session_token
-        return h
 
     def publish_scan_bytes(self, data):
         """Publishes `data` exactly as given on the robot's scan key (a test sends malformed scans this way)."""

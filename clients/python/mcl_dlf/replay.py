@@ -1,6 +1,7 @@
 """Streams a drive written by `mcl-dlf-replay --dump` into the daemon as one robot and collects its poses.
 
-This module reads the dump and paces it; the protocol is `client.Client`'s.
+This module reads the dump and paces it; the protocol is the client's (`client.Client` over iceoryx2 by default,
+or any client with its methods, such as `remote.RemoteClient`).
 """
 
 import csv
@@ -11,7 +12,7 @@ import time
 import numpy as np
 
 from . import proto
-from .client import Client, _pose
+from .common import _pose
 
 
 def load_dump(folder):
@@ -36,7 +37,11 @@ def replay(folder, robot, rate=4.0, settle_s=2.0, client=None):
     `client`: a connected client of either transport (`client.Client`, `remote.RemoteClient`); None: `Client`
     over iceoryx2."""
     events, scans = load_dump(folder)
-    c = Client.connect(robot) if client is None else client
+    if client is None:
+        from .client import Client
+
+        client = Client.connect(robot)
+    c = client
     c.register()
     poses = []
     t0_wall, t0 = time.monotonic(), events[0][0]

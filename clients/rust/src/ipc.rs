@@ -169,9 +169,7 @@ impl IpcTransport {
     }
 
     fn ports(&self, robot: &RobotId) -> Result<&RobotPorts, ClientError> {
-        self.ports
-            .as_ref()
-            .ok_or_else(|| ClientError::NotRegistered(robot.as_str().to_string()))
+        crate::opened(&self.ports, robot)
     }
 
     /// Writes a scan of `n` points straight into a loaned sample and sends it.

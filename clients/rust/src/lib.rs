@@ -93,6 +93,13 @@ pub enum ClientError {
     NoZenoh,
 }
 
+/// A transport's open ports of `robot`, or [`ClientError::NotRegistered`].
+fn opened<'p, P>(ports: &'p Option<P>, robot: &RobotId) -> Result<&'p P, ClientError> {
+    ports
+        .as_ref()
+        .ok_or_else(|| ClientError::NotRegistered(robot.as_str().to_string()))
+}
+
 /// How the client reaches the daemon.
 enum Transport {
     Ipc(Box<ipc::IpcTransport>),

@@ -12,10 +12,10 @@ use mcl_dlf_proto::{
 };
 use std::time::Duration;
 use zenoh::Wait;
-use zenoh::handlers::{RingChannel, RingChannelHandler};
+use zenoh::handlers::{FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
-use zenoh::query::{ConsolidationMode, QueryTarget};
+use zenoh::query::{ConsolidationMode, QueryTarget, Reply};
 use zenoh::sample::Sample;
 
 /// Slots of the pose subscriber (the oldest give way when the client reads too rarely).
@@ -106,21 +106,30 @@ impl ZenohTransport {
         })
     }
 
+    /// Sends `bytes` to the fleet's control queryable: every daemon receives the query, the one that owns the
+    /// robot (or is to take it) answers, and the replies arrive until `timeout`.
+    fn query(
+        &self,
+        bytes: Vec<u8>,
+        timeout: Duration,
+    ) -> Result<FifoChannelHandler<Reply>, ClientError> {
+        self.session
+            .get(control_key(&self.options.prefix))
+            .payload(bytes)
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
+            .timeout(timeout)
+            .wait()
+            .map_err(zenoh_err("sending a control query"))
+    }
+
     /// Sends `req` to the fleet's control queryable and returns the first answer to it within `timeout`.
     pub(crate) fn request(
         &self,
         req: ControlRequest,
         timeout: Duration,
     ) -> Result<ControlResponse, ClientError> {
-        let replies = self
-            .session
-            .get(control_key(&self.options.prefix))
-            .payload(to_bytes(&req).to_vec())
-            .target(QueryTarget::All)
-            .consolidation(ConsolidationMode::None)
-            .timeout(timeout)
-            .wait()
-            .map_err(zenoh_err("sending a control query"))?;
+        let replies = self.query(to_bytes(&req).to_vec(), timeout)?;
         while let Ok(reply) = replies.recv() {
             let Ok(sample) = reply.result() else {
                 continue;
@@ -165,9 +174,7 @@ impl ZenohTransport {
     }
 
     fn ports(&self, robot: &RobotId) -> Result<&RobotPorts, ClientError> {
-        self.ports
-            .as_ref()
-            .ok_or_else(|| ClientError::NotRegistered(robot.as_str().to_string()))
+        crate::opened(&self.ports, robot)
     }
 
     /// Encodes a scan of `n` points (the header's bytes, then the points) and publishes it.
@@ -239,15 +246,7 @@ impl ZenohTransport {
         bytes: Vec<u8>,
         timeout: Duration,
     ) -> Result<Vec<u8>, ClientError> {
-        let replies = self
-            .session
-            .get(control_key(&self.options.prefix))
-            .payload(bytes)
-            .target(QueryTarget::All)
-            .consolidation(ConsolidationMode::None)
-            .timeout(timeout)
-            .wait()
-            .map_err(zenoh_err("sending a control query"))?;
+        let replies = self.query(bytes, timeout)?;
         while let Ok(reply) = replies.recv() {
             if let Ok(sample) = reply.result() {
                 return Ok(sample.payload().to_bytes().into_owned());

@@ -4,16 +4,16 @@
 //! bounded [`Mailbox`] and wakes the IPC thread (the same wake-up event the iceoryx2 clients notify), which
 //! takes the mailboxes' contents on its next round and decides there. Nothing here decides or localizes.
 
-use super::config::{ZenohConfig, ZenohMode};
+use super::config::ZenohConfig;
 use super::ownership::{DaemonId, Event};
+use super::session::{read_status, zenoh_config};
 use mcl_dlf_proto::fleet_keys::{
     RemoteTopic, control_key, daemon_key, every_daemon_key, every_owner_key, every_robot_key,
-    owner_key, parse_daemon_key, parse_owner_key, parse_robot_key, parse_status_attachment,
-    robot_key, status_attachment,
+    owner_key, parse_daemon_key, parse_owner_key, robot_key, status_attachment,
 };
 use mcl_dlf_proto::{
     ControlResponse, PoseEstimate, RobotId, RobotStatus, SCAN_CODEC_HEADER_LEN, ScanHeader,
-    from_bytes, to_bytes,
+    to_bytes,
 };
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
@@ -147,33 +147,18 @@ impl std::fmt::Debug for FleetLink {
     }
 }
 
-/// zenoh's config for `[zenoh]`.
-fn zenoh_config(cfg: &ZenohConfig) -> Result<zenoh::Config, FleetError> {
-    let mut c = zenoh::Config::default();
-    let mut set = |key: &'static str, value: String| {
-        c.insert_json5(key, &value)
-            .map_err(|source| FleetError::Config { key, source })
-    };
-    let json = |list: &[String]| serde_json::to_string(list).unwrap_or_else(|_| "[]".into());
-    set("mode", format!("\"{}\"", cfg.mode.as_str()))?;
-    set("connect/endpoints", json(&cfg.connect))?;
-    if cfg.mode != ZenohMode::Client {
-        set("listen/endpoints", json(&cfg.listen))?;
-    }
-    set(
-        "scouting/multicast/enabled",
-        cfg.multicast_scouting.to_string(),
-    )?;
-    Ok(c)
-}
-
 impl FleetLink {
     /// Opens the session of `cfg`, declares this daemon's token, and listens for the fleet's tokens, statuses
     /// and control queries, each handed to the IPC thread through a mailbox and `wake`.
     pub(crate) fn open(cfg: &ZenohConfig, wake: Wake) -> Result<Self, FleetError> {
-        let session = zenoh::open(zenoh_config(cfg)?)
-            .wait()
-            .map_err(FleetError::Open)?;
+        let mut config = zenoh_config(cfg.mode, &cfg.listen, &cfg.connect, cfg.multicast_scouting)?;
+        // A router that is down (or not up yet) does not stop the daemon: its local robots are served, and zenoh
+        // keeps trying the endpoints (its default gives a client up at once).
+        let key = "connect/exit_on_failure";
+        config
+            .insert_json5(key, "false")
+            .map_err(|source| FleetError::Config { key, source })?;
+        let session = zenoh::open(config).wait().map_err(FleetError::Open)?;
         let me: DaemonId = session.zid().to_string();
         let prefix = cfg.prefix.clone();
         let events = Arc::new(Mailbox::new(MAX_EVENTS));
@@ -372,24 +357,17 @@ pub(crate) fn max_scan_bytes(max_points: usize) -> usize {
     size_of::<ScanHeader>() + SCAN_CODEC_HEADER_LEN + max_points.saturating_mul(16) * 102 / 100 + 64
 }
 
-/// A status sample as an event: its robot from the key, its daemon and session from the attachment, its pose
-/// from the payload. Anything malformed is ignored (statuses are hints for a takeover, never commands).
+/// A status sample as an event: its robot, its daemon and session, its pose (anything malformed is ignored).
 fn status_event(prefix: &str, s: &Sample) -> Option<Event> {
-    let (robot, topic) = parse_robot_key(prefix, s.key_expr().as_str())?;
-    if topic != RemoteTopic::Status {
-        return None;
-    }
-    let attachment = s.attachment()?.try_to_string().ok()?;
-    let (daemon, token) = parse_status_attachment(&attachment)?;
-    let status: RobotStatus = from_bytes(&s.payload().to_bytes()).ok()?;
-    let pose = (status.last_fix_stamp_ns != 0)
-        .then(|| super::super::wire::pose_from_wire(&status.pose))
+    let seen = read_status(prefix, s)?;
+    let pose = (seen.status.last_fix_stamp_ns != 0)
+        .then(|| super::super::wire::pose_from_wire(&seen.status.pose))
         .flatten();
     Some(Event::Status {
-        robot,
-        daemon: daemon.to_string(),
+        robot: seen.robot,
+        daemon: seen.daemon,
         pose,
-        token,
+        token: seen.session_token,
     })
 }
 
