@@ -346,6 +346,9 @@ struct Summary {
     /// Scan published → its fix received, milliseconds (the transport both ways and the daemon's update; with
     /// `--rate max` the client polls every 2 ms).
     fix_latency_ms: Option<Spread>,
+    /// With `--rate max`: odometry published → its fused pose received, milliseconds. The daemon answers each
+    /// odometry message at once on its IPC thread, so this is the transport's round trip (polled every 20 µs).
+    odometry_rtt_ms: Option<Spread>,
     wall_s: f64,
 }
 
@@ -601,14 +604,38 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// When each scan went out, and how long its fix took to come back.
+/// When each scan went out, and how long its fix took to come back; the odometry round trips.
 #[derive(Default)]
 struct Latency {
     sent: HashMap<i64, Instant>,
     ms: Vec<f64>,
+    odometry_ms: Vec<f64>,
 }
 
 impl Latency {
+    /// Waits (up to 1 s, polling every 20 µs) for the answer to odometry message `seq`, timing it.
+    fn wait_odometry(
+        &mut self,
+        client: &mut Client,
+        seq: u64,
+        poses: &mut Vec<PoseEstimate>,
+    ) -> anyhow::Result<()> {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(1) {
+            let from = poses.len();
+            self.receive(client, poses)?;
+            if poses[from..]
+                .iter()
+                .any(|e| e.input_seq == seq && !is_fix(e))
+            {
+                self.odometry_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_micros(20));
+        }
+        Ok(())
+    }
+
     fn sent(&mut self, stamp_ns: i64) {
         self.sent.insert(stamp_ns, Instant::now());
     }
@@ -655,8 +682,11 @@ fn stream(
         }
         match ev {
             Event::Odometry(t, p) => {
-                client.publish_odometry(*t, &wire(p))?;
+                let seq = client.publish_odometry(*t, &wire(p))?;
                 summary.odometry_sent += 1;
+                if speed.is_none() {
+                    latency.wait_odometry(client, seq, &mut poses)?;
+                }
             }
             Event::Scan(i) => {
                 send_scan(client, &drive.session, *i, *stamp)?;
@@ -694,6 +724,7 @@ fn stream(
         latency.receive(client, &mut poses)?;
     }
     summary.fix_latency_ms = Spread::of(latency.ms);
+    summary.odometry_rtt_ms = Spread::of(latency.odometry_ms);
     Ok(poses)
 }
 
@@ -1065,6 +1096,12 @@ fn print_table(s: &Summary, out: &Path) {
         println!(
             "  latency      scan → fix median {:.1} ms, mean {:.1} ms, max {:.1} ms",
             l.median, l.mean, l.max
+        );
+    }
+    if let Some(l) = &s.odometry_rtt_ms {
+        println!(
+            "  round trip   odometry → pose median {:.2} ms, max {:.2} ms",
+            l.median, l.max
         );
     }
     println!("  report       {}", out.display());

@@ -488,6 +488,10 @@ mod tests {
         let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/fleet.toml"));
         let cfg = ServiceConfig::load(Some(path)).unwrap();
         assert!(cfg.zenoh.enabled);
+        assert_eq!(
+            cfg.zenoh.mode,
+            super::super::fleet::config::ZenohMode::Client
+        );
         assert_eq!(cfg.zenoh.connect, ["tcp/127.0.0.1:7447"]);
         let mut rest = cfg.clone();
         rest.zenoh = ServiceConfig::default().zenoh;

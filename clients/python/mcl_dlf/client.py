@@ -33,16 +33,10 @@ class Client(Requests):
     """One robot's connection to the daemon."""
 
     def __init__(self, robot, node, notifier, control):
-        self.robot = robot
-        self._id = proto.RobotId.of(robot)
+        super().__init__(robot)
         self._node = node
         self._notifier = notifier
         self._control = control
-        self._scan = self._odom = self._pose = None
-        self._scan_seq = self._odom_seq = self._request_id = 0
-        # The session token `register` got: every later message and request carries it.
-        self.session_token = 0
-        self.timeout_s = 5.0
 
     @classmethod
     def connect(cls, robot, root=None):

@@ -36,6 +36,15 @@ class Requests:
     """The messages of a robot's client, whichever transport its `request` and publishers use: the control
     requests, and the headers its messages carry."""
 
+    def __init__(self, robot):
+        self.robot = robot
+        self._id = proto.RobotId.of(robot)
+        self._scan = self._odom = self._pose = None
+        self._scan_seq = self._odom_seq = self._request_id = 0
+        # The session token `register` got: every later message and request carries it.
+        self.session_token = 0
+        self.timeout_s = 5.0
+
     def _control_request(self, kind, pose=None, sigma_xy=0.0, sigma_yaw=0.0, robot_id=None):
         """The next `ControlRequest` (its own request id, this client's session token)."""
         self._request_id += 1

@@ -95,16 +95,11 @@ class RemoteClient(Requests):
     """One robot's connection to the fleet over zenoh."""
 
     def __init__(self, robot, session, prefix, encoding, lz4):
-        self.robot = robot
-        self._id = proto.RobotId.of(robot)
+        super().__init__(robot)
         self._session = session
         self._prefix = prefix
         self.encoding = encoding
         self.lz4 = lz4
-        self._scan = self._odom = self._pose = None
-        self._scan_seq = self._odom_seq = self._request_id = 0
-        self.session_token = 0
-        self.timeout_s = 5.0
 
     @classmethod
     def connect(cls, robot, connect, prefix="mcl-dlf", encoding="quantized", lz4=True):

@@ -7,10 +7,13 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum ZenohMode {
-    /// Connects to its `connect` endpoints and to peers it hears of; listens on `listen`.
+    /// Connects to its `connect` endpoints and to peers it hears of; listens on `listen`: a daemon that robots
+    /// connect to directly. (Daemons that are peers of one router do not see each other's tokens through it:
+    /// a fleet's daemons are its clients.)
     #[default]
     Peer,
-    /// Connects to one router of `connect` (and listens on nothing).
+    /// Connects to one router of `connect`, which must be up when the session opens (and listens on nothing): the
+    /// mode of a fleet's daemons.
     Client,
     /// Routes for others too, like a zenoh router would.
     Router,

@@ -151,13 +151,7 @@ impl FleetLink {
     /// Opens the session of `cfg`, declares this daemon's token, and listens for the fleet's tokens, statuses
     /// and control queries, each handed to the IPC thread through a mailbox and `wake`.
     pub(crate) fn open(cfg: &ZenohConfig, wake: Wake) -> Result<Self, FleetError> {
-        let mut config = zenoh_config(cfg.mode, &cfg.listen, &cfg.connect, cfg.multicast_scouting)?;
-        // A router that is down (or not up yet) does not stop the daemon: its local robots are served, and zenoh
-        // keeps trying the endpoints (its default gives a client up at once).
-        let key = "connect/exit_on_failure";
-        config
-            .insert_json5(key, "false")
-            .map_err(|source| FleetError::Config { key, source })?;
+        let config = zenoh_config(cfg.mode, &cfg.listen, &cfg.connect, cfg.multicast_scouting)?;
         let session = zenoh::open(config).wait().map_err(FleetError::Open)?;
         let me: DaemonId = session.zid().to_string();
         let prefix = cfg.prefix.clone();
