@@ -36,11 +36,12 @@ world() { # seed sensor spacing -> data folder (simulated once)
 }
 
 map_of() { # data folder [LOWER,UPPER,COUNT beam pattern] -> map file (built and calibrated once)
-    local m="$1.map.safetensors" crop=()
+    local m="$1${SC_ORIGIN_HEIGHT:+.h$SC_ORIGIN_HEIGHT}.map.safetensors" crop=()
     if [[ -n ${2:-} ]]; then
-        m="$1.beams$2.map.safetensors"
+        m="$1${SC_ORIGIN_HEIGHT:+.h$SC_ORIGIN_HEIGHT}.beams$2.map.safetensors"
         crop=("--sc-beams=$2")
     fi
+    [[ -n ${SC_ORIGIN_HEIGHT:-} ]] && crop+=("--sc-origin-height=$SC_ORIGIN_HEIGHT")
     [[ -f $m ]] || "$BIN" map build --dataset "$1" --sessions "$MAPPING" --descriptor scancontext \
         --calibrate "$CALIBRATE" "${crop[@]}" --out "$m" >/dev/null
     echo "$m"

@@ -1,5 +1,6 @@
 //! Scan Context on real KITTI scans (sequence 00, HDL-64E): consecutive scans 94/95 (≈1 m apart) must be closer
-//! than 94/198 (another place), and a scan rotated about z by whole sectors must match itself at the right yaw.
+//! than 94/198 (another place), and a scan rotated about z by whole sectors must match itself at the right yaw;
+//! with heights from the ground (the default) and from the sensor's origin + 2 m (the reference implementation's).
 
 use mcl_dlf::cloud::PointCloud;
 use mcl_dlf::net::descriptor::{DescriptorKind, PlaceDescriptor};
@@ -27,9 +28,20 @@ fn rotated(cloud: &PointCloud, yaw_deg: f32) -> PointCloud {
     PointCloud::from_points(cloud.points.iter().map(|p| r * p).collect())
 }
 
+/// Both height references.
+fn configs() -> [ScanContext; 2] {
+    [ScanContextConfig::default(), ScanContextConfig::reference()]
+        .map(|c| ScanContext::new(c).unwrap())
+}
+
 #[test]
 fn consecutive_kitti_scans_are_closer_than_different_places() {
-    let sc = ScanContext::new(ScanContextConfig::default()).unwrap();
+    for sc in configs() {
+        consecutive_scans_are_closer(&sc);
+    }
+}
+
+fn consecutive_scans_are_closer(sc: &ScanContext) {
     assert_eq!(sc.kind(), DescriptorKind::Scancontext);
     assert_eq!(sc.dim(), 1200);
     let [d94, d95, d198, d199] =
@@ -55,7 +67,12 @@ fn consecutive_kitti_scans_are_closer_than_different_places() {
 
 #[test]
 fn rotating_a_real_scan_by_whole_sectors_is_recovered() {
-    let sc = ScanContext::new(ScanContextConfig::default()).unwrap();
+    for sc in configs() {
+        rotation_is_recovered(&sc);
+    }
+}
+
+fn rotation_is_recovered(sc: &ScanContext) {
     let cloud = read_kitti_bin("000094");
     let base = sc.describe(&cloud).unwrap();
     let other_place = sc.describe(&read_kitti_bin("000198")).unwrap();
@@ -83,7 +100,12 @@ fn rotating_a_real_scan_by_whole_sectors_is_recovered() {
 
 #[test]
 fn ring_key_prefilter_retrieves_the_right_place() {
-    let sc = ScanContext::new(ScanContextConfig::default()).unwrap();
+    for sc in configs() {
+        prefilter_retrieves(&sc);
+    }
+}
+
+fn prefilter_retrieves(sc: &ScanContext) {
     let map: Vec<Vec<f32>> = ["000094", "000198"]
         .map(|f| sc.describe(&read_kitti_bin(f)).unwrap())
         .into();

@@ -67,6 +67,10 @@ pub struct BuildArgs {
     /// NCLT's Velodyne: 0.95 m above the body origin).
     #[arg(long, default_value_t = 0.95)]
     pub sc_sensor_z: f32,
+    /// Scan Context: measure heights from the scans' origin plus this many metres (the reference
+    /// implementation: 2 on KITTI's sensor frame), not from the ground each scan shows (the default).
+    #[arg(long, value_name = "METRES", allow_hyphen_values = true)]
+    pub sc_origin_height: Option<f32>,
     /// Output map file (.safetensors).
     #[arg(long)]
     pub out: PathBuf,
@@ -130,7 +134,15 @@ pub fn run(args: MapArgs) -> Result<()> {
 
 fn build(a: BuildArgs) -> Result<()> {
     let kind = parse_kind(&a.descriptor)?;
+    let heights = match a.sc_origin_height {
+        Some(offset) => ScanContextConfig {
+            sensor_height: offset,
+            ..ScanContextConfig::reference()
+        },
+        None => ScanContextConfig::default(),
+    };
     let (descriptor, weights_id) = match (&a.sc_beams, kind) {
+        (None, DescriptorKind::Scancontext) if a.weights.is_none() => build_scancontext(heights)?,
         (None, _) => build_descriptor(kind, a.weights.as_deref())?,
         (Some(range), DescriptorKind::Scancontext) => {
             let &[lower_deg, upper_deg, count] = range.as_slice() else {
@@ -148,7 +160,7 @@ fn build(a: BuildArgs) -> Result<()> {
                     count: count as u32,
                     origin_z: a.sc_sensor_z,
                 }),
-                ..ScanContextConfig::default()
+                ..heights
             })?
         }
         (Some(_), DescriptorKind::Minkunext) => {

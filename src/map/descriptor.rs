@@ -6,7 +6,7 @@ use super::MapError;
 use crate::cloud::PointCloud;
 use crate::net::NetError;
 use crate::net::descriptor::{DescriptorKind, PlaceDescriptor};
-use crate::net::scancontext::{BeamPattern, ScanContext, ScanContextConfig};
+use crate::net::scancontext::{BeamPattern, HeightReference, ScanContext, ScanContextConfig};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -28,8 +28,14 @@ pub const SPECTRUM_HARMONICS: usize = 8;
 /// The weights id of a Scan Context configuration (it has no weights: the id names its parameters, and a beam
 /// pattern as `-beams{lower}to{upper}x{count}z{origin_z}`).
 pub fn scancontext_id(c: &ScanContextConfig) -> String {
+    // Heights from the origin: `-h{offset}` (the maps built before heights from the ground); from the ground:
+    // `-g{offset}`.
+    let reference = match c.heights {
+        HeightReference::Origin => 'h',
+        HeightReference::Ground => 'g',
+    };
     let mut id = format!(
-        "scancontext-fft{}-r{}-s{}-m{}-h{}",
+        "scancontext-fft{}-r{}-s{}-m{}-{reference}{}",
         SPECTRUM_HARMONICS, c.rings, c.sectors, c.max_radius, c.sensor_height
     );
     if let Some(b) = c.beams {
@@ -62,6 +68,21 @@ pub fn scancontext_config_of(id: &str) -> Result<ScanContextConfig, MapError> {
         reason,
     };
     let mut config = ScanContextConfig::default();
+    // The heights' reference and offset, up to the beam pattern.
+    let plain = id.split_once("-beams").map_or(id, |(plain, _)| plain);
+    for (tag, heights) in [
+        ("-h", HeightReference::Origin),
+        ("-g", HeightReference::Ground),
+    ] {
+        if let Some((_, value)) = plain.rsplit_once(tag) {
+            config.heights = heights;
+            config.sensor_height = value.parse().map_err(|_| {
+                bad(format!(
+                    "descriptor id `{id}`: unreadable height offset `{value}`"
+                ))
+            })?;
+        }
+    }
     if let Some((_, beams)) = id.split_once("-beams") {
         config.beams = Some(parse_beams(beams).ok_or_else(|| {
             bad(format!(
@@ -282,7 +303,24 @@ mod tests {
         );
         assert_eq!(beam_pattern_of(DescriptorKind::Scancontext, &plain), None);
         assert_eq!(beam_pattern_of(DescriptorKind::Minkunext, &id), None);
+        // Heights from the ground are `-g`; the maps built before (heights from the origin + 2 m) still read.
+        assert_eq!(plain, "scancontext-fft8-r20-s60-m80-g0");
+        let origin = ScanContextConfig::reference();
+        assert_eq!(scancontext_id(&origin), "scancontext-fft8-r20-s60-m80-h2");
+        assert_eq!(
+            scancontext_config_of("scancontext-fft8-r20-s60-m80-h2").unwrap(),
+            origin
+        );
+        assert_eq!(
+            scancontext_config_of("scancontext-fft8-r20-s60-m80-h2-beams-15to1x9z0.95").unwrap(),
+            ScanContextConfig {
+                beams: cropped.beams,
+                ..origin
+            }
+        );
         for bad in [
+            format!("{plain}x"),
+            "scancontext-fft8-r20-s60-m80-h".to_string(),
             format!("{plain}-beamsxto1x9z0.95"),
             format!("{plain}-beams-15to1x9"),
             "scancontext-fft8-r40-s60-m80-h2".to_string(),

@@ -3,7 +3,8 @@
 //!
 //! A scan is binned into a polar grid of `rings` × `sectors` cells (ring = horizontal range bin out to
 //! `max_radius`, sector = azimuth bin counter-clockwise from +x); each cell holds the maximum point height
-//! (z + `sensor_height`, clamped at 0; empty cells are 0). Two descriptors are compared under every column
+//! (measured from the ground the scan shows, or from its origin as in the reference implementation, plus
+//! `sensor_height`, clamped at 0; empty cells are 0). Two descriptors are compared under every column
 //! (sector) shift, which makes the distance invariant to the sensor's yaw and yields a yaw estimate. The ring key
 //! (mean of each ring) is rotation invariant and serves as a cheap prefilter for retrieval ([`RingKeyIndex`]).
 //!
@@ -32,11 +33,49 @@ pub struct ScanContextConfig {
     pub sectors: usize,
     /// Horizontal range covered, metres; points at or beyond it are ignored.
     pub max_radius: f32,
-    /// Added to every z before binning so that cell heights are ≥ 0 (the sensor's height above the ground);
-    /// heights still below 0 after the offset are clamped to 0.
+    /// Where heights are measured from.
+    pub heights: HeightReference,
+    /// Added to every height before binning (with [`HeightReference::Origin`]: the origin's height above the
+    /// ground, so that cell heights are ≥ 0); heights still below 0 after the offset are clamped to 0.
     pub sensor_height: f32,
     /// Keep only the points on these beams (see [`BeamPattern`]); unset: every point.
     pub beams: Option<BeamPattern>,
+}
+
+/// Where a Scan Context cell's height is measured from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeightReference {
+    /// The ground under the sensor, estimated from the scan ([`ground_height`]): a ground cell holds about 0
+    /// whatever the frame's origin (a sensor frame, a body frame), the mount height or a snow cover, so a cell is
+    /// told apart by what stands on the ground, not by whether a ring reached it. That is what a map of one
+    /// sensor and season needs to match the scans of another.
+    Ground,
+    /// The frame's origin, as in the reference implementation (z + 2 m on KITTI's sensor frame, 1.73 m above
+    /// the road). In a frame whose origin is not that far above the ground, every ground cell holds a large
+    /// height, and the descriptor mostly records which cells the rings reached.
+    Origin,
+}
+
+/// The ground's height in a scan's frame: the 10 % quantile of the heights of the points 3 to 20 m away
+/// horizontally (all points when fewer than 30 lie there). The lowest tenth of the near points is ground in
+/// any outdoor scan (obstacles stand on it; range noise spreads it by centimetres).
+pub fn ground_height(points: &[(f32, f32)]) -> f32 {
+    const NEAR: std::ops::Range<f32> = 3.0..20.0;
+    const QUANTILE: f32 = 0.1;
+    let mut z: Vec<f32> = points
+        .iter()
+        .filter(|(range, _)| NEAR.contains(range))
+        .map(|&(_, z)| z)
+        .collect();
+    if z.len() < 30 {
+        z = points.iter().map(|&(_, z)| z).collect();
+    }
+    if z.is_empty() {
+        return 0.0;
+    }
+    let k = ((z.len() as f32 * QUANTILE) as usize).min(z.len() - 1);
+    *z.select_nth_unstable_by(k, f32::total_cmp).1
 }
 
 /// A sensor's beams, evenly spaced in elevation: the points of a denser sensor that lie on them are what the
@@ -90,13 +129,26 @@ impl BeamPattern {
 }
 
 impl Default for ScanContextConfig {
+    /// The paper's bins, with heights measured from the ground ([`HeightReference::Ground`], no offset).
     fn default() -> Self {
         Self {
             rings: 20,
             sectors: 60,
             max_radius: 80.0,
-            sensor_height: 2.0,
+            heights: HeightReference::Ground,
+            sensor_height: 0.0,
             beams: None,
+        }
+    }
+}
+
+impl ScanContextConfig {
+    /// The reference implementation's parameters: the paper's bins, heights from the origin + 2 m.
+    pub fn reference() -> Self {
+        Self {
+            heights: HeightReference::Origin,
+            sensor_height: 2.0,
+            ..Self::default()
         }
     }
 }
@@ -185,20 +237,39 @@ impl ScanContext {
             rings,
             sectors,
             max_radius,
+            heights,
             sensor_height,
             beams,
         } = self.config;
+        // (range, index) of the points binned: within the radius and on the beams.
+        let kept: Vec<(f32, usize)> = cloud
+            .points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (p.x.hypot(p.y), i))
+            .filter(|&(range, i)| {
+                range < max_radius && beams.is_none_or(|b| b.keeps(range, cloud.points[i].z))
+            })
+            .collect();
+        if kept.is_empty() {
+            return Err(NetError::NoPointsInRange {
+                total: cloud.len(),
+                max_radius,
+            });
+        }
+        let offset = sensor_height
+            - match heights {
+                HeightReference::Origin => 0.0,
+                HeightReference::Ground => ground_height(
+                    &kept
+                        .iter()
+                        .map(|&(range, i)| (range, cloud.points[i].z))
+                        .collect::<Vec<_>>(),
+                ),
+            };
         let mut cells = vec![0.0f32; rings * sectors];
-        let mut used = 0usize;
-        for p in &cloud.points {
-            let range = p.x.hypot(p.y);
-            if range >= max_radius {
-                continue;
-            }
-            if beams.is_some_and(|b| !b.keeps(range, p.z)) {
-                continue;
-            }
-            used += 1;
+        for &(range, i) in &kept {
+            let p = cloud.points[i];
             let ring = ((range / max_radius * rings as f32) as usize).min(rings - 1);
             let mut azimuth = p.y.atan2(p.x);
             if azimuth < 0.0 {
@@ -206,13 +277,7 @@ impl ScanContext {
             }
             let sector = ((azimuth / TAU * sectors as f32) as usize).min(sectors - 1);
             let cell = &mut cells[ring * sectors + sector];
-            *cell = cell.max(p.z + sensor_height);
-        }
-        if used == 0 {
-            return Err(NetError::NoPointsInRange {
-                total: cloud.len(),
-                max_radius,
-            });
+            *cell = cell.max(p.z + offset);
         }
         Ok(cells)
     }
@@ -437,13 +502,14 @@ mod tests {
             .collect()
     }
 
+    /// Heights from the origin + 2 m (the reference's), so that a point's cell value is known exactly.
     fn sc() -> ScanContext {
-        ScanContext::new(ScanContextConfig::default()).unwrap()
+        ScanContext::new(ScanContextConfig::reference()).unwrap()
     }
 
     /// Points at cell centres of (ring, sector) with the given heights above the sensor offset.
     fn cloud_at_cells(cells: &[(usize, usize, f32)]) -> PointCloud {
-        let cfg = ScanContextConfig::default();
+        let cfg = ScanContextConfig::reference();
         let points = cells
             .iter()
             .map(|&(r, s, h)| {
@@ -539,7 +605,7 @@ mod tests {
         ));
     }
 
-    /// The default configuration over evenly spaced beams.
+    /// The reference configuration over evenly spaced beams.
     fn with_beams(lower_deg: f32, upper_deg: f32, count: u32, origin_z: f32) -> ScanContextConfig {
         ScanContextConfig {
             beams: Some(BeamPattern {
@@ -548,8 +614,75 @@ mod tests {
                 count,
                 origin_z,
             }),
-            ..Default::default()
+            ..ScanContextConfig::reference()
         }
+    }
+
+    /// A flat ground at `ground` under a 40 m disc, a 3 m wall 10 m ahead and a 1 m box 6 m to the left.
+    fn scene(ground: f32) -> PointCloud {
+        let mut pts = Vec::new();
+        for r in 1..=40 {
+            for a in 0..90 {
+                let az = a as f32 * TAU / 90.0;
+                pts.push(Point3::new(
+                    r as f32 * az.cos(),
+                    r as f32 * az.sin(),
+                    ground,
+                ));
+            }
+        }
+        for k in 0..30 {
+            let y = -3.0 + k as f32 * 0.2;
+            pts.push(Point3::new(10.0, y, ground + 3.0));
+            pts.push(Point3::new(0.3 + k as f32 * 0.02, 6.0, ground + 1.0));
+        }
+        PointCloud::from_points(pts)
+    }
+
+    #[test]
+    fn heights_from_the_ground_do_not_depend_on_the_frames_origin() {
+        let ground = ScanContext::new(ScanContextConfig::default()).unwrap();
+        // The same scene in a body frame (ground 0.3 m below the origin) and a sensor frame (1.73 m below).
+        let (body, sensor) = (scene(-0.3), scene(-1.73));
+        let (mb, ms) = (
+            ground.matrix(&body).unwrap(),
+            ground.matrix(&sensor).unwrap(),
+        );
+        let diff = mb
+            .iter()
+            .zip(&ms)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(diff < 1e-5, "ground-relative cells differ by {diff} m");
+        // Ground cells hold 0, the wall its 3 m, the box its 1 m.
+        let cell = |range: f32, deg: f32| {
+            let ring = (range / 80.0 * 20.0) as usize;
+            ring * 60 + (deg.rem_euclid(360.0) / 6.0) as usize
+        };
+        assert!(mb[cell(30.0, 120.0)].abs() < 1e-5);
+        assert!((mb[cell(10.1, 0.0)] - 3.0).abs() < 1e-5);
+        assert!((mb[cell(6.0, 87.0)] - 1.0).abs() < 1e-4);
+        // From the origin (the reference), the two frames give cells 1.43 m apart, the ground included.
+        let origin = sc();
+        let (ob, os) = (
+            origin.matrix(&body).unwrap(),
+            origin.matrix(&sensor).unwrap(),
+        );
+        assert!((ob[cell(30.0, 120.0)] - 1.7).abs() < 1e-5);
+        assert!((ob[cell(10.1, 0.0)] - os[cell(10.1, 0.0)] - 1.43).abs() < 1e-4);
+    }
+
+    #[test]
+    fn the_ground_is_the_low_tenth_of_the_near_points() {
+        // 90 ground points at -0.3 m and 60 on a wall up to 6 m, all 3-20 m away; far points below are ignored.
+        let mut pts: Vec<(f32, f32)> = (0..90).map(|i| (3.0 + i as f32 * 0.1, -0.3)).collect();
+        pts.extend((0..60).map(|i| (12.0, i as f32 * 0.1)));
+        pts.extend((0..40).map(|_| (40.0, -5.0)));
+        assert_eq!(ground_height(&pts), -0.3);
+        // Fewer than 30 near points: the quantile of all of them.
+        let sparse: Vec<(f32, f32)> = (0..20).map(|i| (1.0, i as f32)).collect();
+        assert_eq!(ground_height(&sparse), 2.0);
+        assert_eq!(ground_height(&[]), 0.0);
     }
 
     #[test]
