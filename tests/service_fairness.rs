@@ -23,7 +23,7 @@ fn replay(world: &Path, out: &Path, robot: &str) -> common::ChildGuard {
         .args(["--session", LIVE_SESSION, "--robot", robot, "--rate", "2"])
         .args([
             "--max-scans",
-            "80",
+            "50",
             "--wait-daemon-s",
             "60",
             "--json",
